@@ -1,0 +1,152 @@
+//! Benchmarks that print timings (never asserted in tests).
+
+use std::time::{Duration, Instant};
+
+use burn::tensor::{Device, Distribution, Tensor};
+
+use crate::geometry::Intrinsics;
+use crate::model::matching_encoder::DepthBinning;
+use crate::model::resnet::ResnetDepth;
+use crate::model::{ManyDepth, ModelConfig};
+
+/// Min and median of repeated timings.
+#[derive(Debug, Clone, Copy)]
+pub struct Timing {
+    pub min: Duration,
+    pub median: Duration,
+}
+
+impl Timing {
+    fn from(mut samples: Vec<Duration>) -> Self {
+        samples.sort();
+        Timing {
+            min: samples[0],
+            median: samples[samples.len() / 2],
+        }
+    }
+}
+
+impl std::fmt::Display for Timing {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        let ms = |d: Duration| d.as_secs_f64() * 1e3;
+        write!(f, "{:8.1} {:8.1}", ms(self.min), ms(self.median))
+    }
+}
+
+/// The parts of one multi-frame prediction, timed separately.
+pub struct InferTimings {
+    pub width: usize,
+    pub height: usize,
+    pub pose: Timing,
+    pub features_and_cost_volume: Timing,
+    pub cost_volume: Timing,
+    pub rest_of_encoder: Timing,
+    pub decoder: Timing,
+    pub total: Timing,
+    pub mono_total: Timing,
+}
+
+fn timed<T>(device: &Device, f: impl FnOnce() -> T) -> (T, Duration) {
+    let start = Instant::now();
+    let out = f();
+    device.sync().expect("device sync");
+    (out, start.elapsed())
+}
+
+/// Times multi-frame inference (batch 1) at `width` x `height` with random weights: `runs`
+/// repetitions after one warm-up.
+pub fn bench_infer(width: usize, height: usize, runs: usize, device: &Device) -> InferTimings {
+    let config = ModelConfig {
+        resnet: ResnetDepth::R18,
+        height,
+        width,
+        num_depth_bins: 96,
+        binning: DepthBinning::Linear,
+        min_depth_bin: 0.75,
+        max_depth_bin: 23.5,
+    };
+    let model = ManyDepth::new(config, false, device);
+    let image = || {
+        Tensor::<4>::random(
+            [1, 3, height, width],
+            Distribution::Uniform(0.0, 1.0),
+            device,
+        )
+    };
+    let (target, source) = (image(), image());
+    let k = model
+        .matching_intrinsics(&Intrinsics::KITTI, 1, device)
+        .expect("KITTI intrinsics invert");
+    let bins = config.depth_bins();
+    let mut parts: [Vec<Duration>; 7] = Default::default();
+    for run in 0..=runs {
+        let start = Instant::now();
+        let (pose, t_pose) = timed(device, || model.pose_trace(source.clone(), target.clone()));
+        let ((f0, f1, src1), t_feat) = timed(device, || {
+            let (f0, f1) = model.encoder.extract(target.clone());
+            let (_, src1) = model.encoder.extract(source.clone());
+            (f0, f1, src1)
+        });
+        let lookup = (
+            src1.unsqueeze_dim::<5>(1),
+            pose.cam_t_cam.unsqueeze_dim::<4>(1),
+        );
+        let ((volume, missing), t_cv) = timed(device, || {
+            model.encoder.cost_volume(&f1, Some(lookup), &k, &bins)
+        });
+        let (matching, t_rest) = timed(device, || {
+            model.encoder.encode_matched(f0, f1, volume, missing, &bins)
+        });
+        let (_, t_dec) = timed(device, || model.depth.forward(&matching.features));
+        let total = start.elapsed();
+        let (_, t_mono) = timed(device, || {
+            model.predict(target.clone(), None, &k, crate::infer::Mode::Mono)
+        });
+        if run > 0 {
+            for (v, t) in
+                parts
+                    .iter_mut()
+                    .zip([t_pose, t_feat + t_cv, t_cv, t_rest, t_dec, total, t_mono])
+            {
+                v.push(t);
+            }
+        }
+    }
+    let [pose, feat, cv, rest, dec, total, mono] = parts.map(Timing::from);
+    InferTimings {
+        width,
+        height,
+        pose,
+        features_and_cost_volume: feat,
+        cost_volume: cv,
+        rest_of_encoder: rest,
+        decoder: dec,
+        total,
+        mono_total: mono,
+    }
+}
+
+impl std::fmt::Display for InferTimings {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        writeln!(
+            f,
+            "multi-frame inference, batch 1, {}x{} (ms: min median)",
+            self.width, self.height
+        )?;
+        writeln!(f, "  pose network                  {}", self.pose)?;
+        writeln!(
+            f,
+            "  features + cost volume        {}",
+            self.features_and_cost_volume
+        )?;
+        writeln!(f, "    of which cost volume        {}", self.cost_volume)?;
+        writeln!(
+            f,
+            "  rest of encoder               {}",
+            self.rest_of_encoder
+        )?;
+        writeln!(f, "  depth decoder                 {}", self.decoder)?;
+        writeln!(f, "  whole multi-frame step        {}", self.total)?;
+        write!(f, "  mono mode (no pose, no volume) {}", self.mono_total)
+    }
+}

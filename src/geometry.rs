@@ -1,0 +1,223 @@
+//! Camera geometry: back-projection, projection, axis-angle rotations and pose matrices.
+//!
+//! Poses are 4x4 matrices that map points of the current camera into another camera. Intrinsics
+//! are 4x4 too (K padded with an identity row and column), as the published code keeps them.
+
+use burn::tensor::{Device, Tensor, TensorData};
+
+/// Converts the network's sigmoid output to (scaled disparity, depth) in `[min_depth, max_depth]`.
+pub fn disp_to_depth<const D: usize>(
+    disp: Tensor<D>,
+    min_depth: f64,
+    max_depth: f64,
+) -> (Tensor<D>, Tensor<D>) {
+    let (min_disp, max_disp) = (1.0 / max_depth, 1.0 / min_depth);
+    let scaled = disp.mul_scalar(max_disp - min_disp).add_scalar(min_disp);
+    let depth = scaled.clone().recip();
+    (scaled, depth)
+}
+
+/// Rotation matrices (B,4,4) from axis-angle vectors (B,3): Rodrigues' formula.
+pub fn rot_from_axisangle(vec: Tensor<2>) -> Tensor<3> {
+    let angle = vec.clone().powi_scalar(2).sum_dim(1).sqrt(); // (B,1)
+    let axis = vec.div(angle.clone().add_scalar(1e-7));
+    let (ca, sa) = (angle.clone().cos(), angle.sin());
+    let c = ca.clone().neg().add_scalar(1.0);
+    let comp = |i: usize| axis.clone().narrow(1, i, 1);
+    let (x, y, z) = (comp(0), comp(1), comp(2));
+    let (xs, ys, zs) = (
+        x.clone() * sa.clone(),
+        y.clone() * sa.clone(),
+        z.clone() * sa,
+    );
+    let (xc, yc, zc) = (x.clone() * c.clone(), y.clone() * c.clone(), z.clone() * c);
+    let (xyc, yzc, zxc) = (
+        x.clone() * yc.clone(),
+        y.clone() * zc.clone(),
+        z.clone() * xc.clone(),
+    );
+    let zero = x.zeros_like();
+    let one = zero.ones_like();
+    let entries = vec![
+        x * xc + ca.clone(),
+        xyc.clone() - zs.clone(),
+        zxc.clone() + ys.clone(),
+        zero.clone(),
+        xyc + zs,
+        y * yc + ca.clone(),
+        yzc.clone() - xs.clone(),
+        zero.clone(),
+        zxc - ys,
+        yzc + xs,
+        z * zc + ca,
+        zero.clone(),
+        zero.clone(),
+        zero.clone(),
+        zero,
+        one,
+    ];
+    let batch = entries[0].dims()[0];
+    Tensor::cat(entries, 1).reshape([batch, 4, 4])
+}
+
+/// Translation matrices (B,4,4) from translation vectors (B,3).
+pub fn translation_matrix(t: Tensor<2>) -> Tensor<3> {
+    let comp = |i: usize| t.clone().narrow(1, i, 1);
+    let zero = comp(0).zeros_like();
+    let one = zero.ones_like();
+    let (o, z) = (|| one.clone(), || zero.clone());
+    let entries = vec![
+        o(),
+        z(),
+        z(),
+        comp(0),
+        z(),
+        o(),
+        z(),
+        comp(1),
+        z(),
+        z(),
+        o(),
+        comp(2),
+        z(),
+        z(),
+        z(),
+        o(),
+    ];
+    let batch = zero.dims()[0];
+    Tensor::cat(entries, 1).reshape([batch, 4, 4])
+}
+
+/// The 4x4 transform from the pose network's axis-angle and translation (each (B,3)): T·R, or
+/// with `invert` the inverse rigid transform R^T·T(-t).
+pub fn transformation_from_parameters(
+    axisangle: Tensor<2>,
+    translation: Tensor<2>,
+    invert: bool,
+) -> Tensor<3> {
+    let r = rot_from_axisangle(axisangle);
+    if invert {
+        r.swap_dims(1, 2)
+            .matmul(translation_matrix(translation.neg()))
+    } else {
+        translation_matrix(translation).matmul(r)
+    }
+}
+
+/// Homogeneous camera points (B,4,H*W) of pixel centres at the given depths (B,1,H,W).
+pub fn backproject(depth: Tensor<4>, inv_k: Tensor<3>) -> Tensor<3> {
+    let [batch, _, height, width] = depth.dims();
+    let device = depth.device();
+    let pix = pixel_grid(batch, height, width, &device);
+    let rays = inv_k.narrow(1, 0, 3).narrow(2, 0, 3).matmul(pix); // (B,3,HW)
+    let cam = depth.reshape([batch, 1, height * width]) * rays;
+    Tensor::cat(
+        vec![cam, Tensor::ones([batch, 1, height * width], &device)],
+        1,
+    )
+}
+
+/// Projects camera points (B,4,N) by K·T into normalised sampling coordinates (B,H,W,2) in
+/// [-1, 1] (corner-aligned), as `grid_sample(align_corners=True)` reads them.
+pub fn project(
+    points: Tensor<3>,
+    k: Tensor<3>,
+    t: Tensor<3>,
+    height: usize,
+    width: usize,
+) -> Tensor<4> {
+    let [batch, _, _] = points.dims();
+    let p = k.matmul(t).narrow(1, 0, 3);
+    let cam = p.matmul(points); // (B,3,N)
+    let z = cam.clone().narrow(1, 2, 1).add_scalar(1e-7);
+    let xy = cam.narrow(1, 0, 2).div(z); // (B,2,N)
+    let xy = xy.reshape([batch, 2, height, width]).permute([0, 2, 3, 1]);
+    let scale = Tensor::<1>::from_data(
+        TensorData::new(
+            vec![1.0 / (width - 1) as f32, 1.0 / (height - 1) as f32],
+            [2],
+        ),
+        &xy.device(),
+    )
+    .reshape([1, 1, 1, 2]);
+    (xy * scale).sub_scalar(0.5).mul_scalar(2.0)
+}
+
+/// Pixel centres [x, y, 1] (B,3,H*W), row-major.
+fn pixel_grid(batch: usize, height: usize, width: usize, device: &Device) -> Tensor<3> {
+    let n = height * width;
+    let mut data = Vec::with_capacity(3 * n);
+    data.extend((0..n).map(|i| (i % width) as f32));
+    data.extend((0..n).map(|i| (i / width) as f32));
+    data.extend(std::iter::repeat_n(1f32, n));
+    Tensor::<2>::from_data(TensorData::new(data, [3, n]), device)
+        .unsqueeze_dim::<3>(0)
+        .repeat_dim(0, batch)
+}
+
+/// Intrinsics on the host: a 3x3 matrix normalised by image size, as the published demo's JSON.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Intrinsics {
+    pub k: [[f64; 3]; 3],
+}
+
+impl Intrinsics {
+    /// The fixed normalised KITTI intrinsics used by the published loaders.
+    pub const KITTI: Intrinsics = Intrinsics {
+        k: [[0.58, 0.0, 0.5], [0.0, 1.92, 0.5], [0.0, 0.0, 1.0]],
+    };
+
+    /// The 4x4 K for an image of `width` x `height` pixels (rows 0 and 1 scaled).
+    pub fn scaled(&self, width: f64, height: f64) -> [[f64; 4]; 4] {
+        let mut m = [[0.0; 4]; 4];
+        for r in 0..3 {
+            for c in 0..3 {
+                m[r][c] = self.k[r][c];
+            }
+        }
+        m[3][3] = 1.0;
+        for c in 0..4 {
+            m[0][c] *= width;
+            m[1][c] *= height;
+        }
+        m
+    }
+}
+
+/// Inverse of a 4x4 matrix by Gauss-Jordan elimination; `None` when it is singular.
+pub fn invert4(m: [[f64; 4]; 4]) -> Option<[[f64; 4]; 4]> {
+    let mut a = m;
+    let mut inv = [[0.0; 4]; 4];
+    for (i, row) in inv.iter_mut().enumerate() {
+        row[i] = 1.0;
+    }
+    for col in 0..4 {
+        let pivot = (col..4).max_by(|&x, &y| a[x][col].abs().total_cmp(&a[y][col].abs()))?;
+        if a[pivot][col].abs() < 1e-12 {
+            return None;
+        }
+        a.swap(col, pivot);
+        inv.swap(col, pivot);
+        let p = a[col][col];
+        for c in 0..4 {
+            a[col][c] /= p;
+            inv[col][c] /= p;
+        }
+        for r in 0..4 {
+            if r != col {
+                let f = a[r][col];
+                for c in 0..4 {
+                    a[r][c] -= f * a[col][c];
+                    inv[r][c] -= f * inv[col][c];
+                }
+            }
+        }
+    }
+    inv.iter().flatten().all(|v| v.is_finite()).then_some(inv)
+}
+
+/// A batch of identical 4x4 matrices as a (B,4,4) tensor.
+pub fn matrix_tensor(m: &[[f64; 4]; 4], batch: usize, device: &Device) -> Tensor<3> {
+    let data: Vec<f32> = m.iter().flatten().map(|&v| v as f32).collect();
+    Tensor::<3>::from_data(TensorData::new(data, [1, 4, 4]), device).repeat_dim(0, batch)
+}

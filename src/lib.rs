@@ -1,0 +1,19 @@
+//! ManyDepth (Watson et al., CVPR 2021): self-supervised multi-frame monocular depth, in Rust.
+//!
+//! The networks live in [`model`], the cost volume kernel in [`ops`], camera maths in
+//! [`geometry`], model folders in [`checkpoint`] and single-pair prediction in [`infer`].
+
+pub mod bench;
+pub mod checkpoint;
+pub mod geometry;
+pub mod image_io;
+pub mod infer;
+pub mod model;
+pub mod ops;
+pub mod util;
+
+/// The device for the backend this binary was built for: flex (CPU) unless a GPU feature and
+/// `MANYDEPTH_DEVICE` say otherwise.
+pub fn default_device() -> burn::tensor::Device {
+    burn::tensor::Device::flex()
+}

@@ -1,0 +1,239 @@
+//! `ResnetEncoderMatching`: a ResNet whose layer-1 features of the current frame are matched
+//! against those of the lookup frames in an adaptive cost volume before layers 2-4.
+
+use burn::module::Module;
+use burn::nn::conv::Conv2d;
+use burn::nn::BatchNorm;
+use burn::tensor::activation::relu;
+use burn::tensor::{Device, Int, Tensor, TensorData};
+
+use super::resnet::{conv, maxpool, normalize, run_stage, stages, stem, ResnetDepth, Stage};
+use crate::ops::cost_volume;
+
+/// How the depth planes are spaced between the minimum and maximum depth.
+#[derive(
+    Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize, clap::ValueEnum,
+)]
+#[serde(rename_all = "lowercase")]
+pub enum DepthBinning {
+    Linear,
+    Inverse,
+}
+
+/// The depth of each cost-volume plane, increasing.
+pub fn depth_bins(min: f64, max: f64, count: usize, binning: DepthBinning) -> Vec<f32> {
+    let lin = |a: f64, b: f64, i: usize| {
+        if count == 1 {
+            a
+        } else {
+            a + (b - a) * i as f64 / (count - 1) as f64
+        }
+    };
+    match binning {
+        DepthBinning::Linear => (0..count).map(|i| lin(min, max, i) as f32).collect(),
+        // Uniform in disparity: 1 / linspace(1/max, 1/min), reversed so that depth increases.
+        DepthBinning::Inverse => (0..count)
+            .rev()
+            .map(|i| (1.0 / lin(1.0 / max, 1.0 / min, i)) as f32)
+            .collect(),
+    }
+}
+
+/// The stem as the published code names it: `layer0.0` conv, `layer0.1` bn (remapped at load).
+#[derive(Module, Debug)]
+pub struct Layer0 {
+    pub conv: Conv2d,
+    pub bn: BatchNorm,
+}
+
+#[derive(Module, Debug)]
+pub struct ResnetEncoderMatching {
+    pub layer0: Layer0,
+    /// `layer1.1.*` in the official files (`layer1.0` is the max pool).
+    pub layer1: Stage,
+    pub layer2: Stage,
+    pub layer3: Stage,
+    pub layer4: Stage,
+    /// Reduces [layer1 features, cost volume] back to layer-1 channels (`reduce_conv.0`).
+    pub reduce_conv: Conv2d,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct MatchingConfig {
+    pub depth: ResnetDepth,
+    pub num_depth_bins: usize,
+    pub binning: DepthBinning,
+}
+
+impl MatchingConfig {
+    pub fn init(&self, device: &Device) -> ResnetEncoderMatching {
+        let (conv0, bn0) = stem(3, device);
+        let [layer1, layer2, layer3, layer4] = stages(self.depth, device);
+        let c1 = self.depth.channels()[1];
+        ResnetEncoderMatching {
+            layer0: Layer0 {
+                conv: conv0,
+                bn: bn0,
+            },
+            layer1,
+            layer2,
+            layer3,
+            layer4,
+            reduce_conv: conv(c1 + self.num_depth_bins, c1, 3, 1, true, device),
+        }
+    }
+}
+
+/// The frames matched against the current one: images (B,N,3,H,W) and the poses (B,N,4,4) that
+/// map current-frame points into each of them (all zeros: skip that frame).
+pub struct Lookup {
+    pub images: Tensor<5>,
+    pub poses: Tensor<4>,
+}
+
+/// Intrinsics at the matching (1/4) resolution, (B,4,4).
+pub struct MatchingIntrinsics {
+    pub k: Tensor<3>,
+    pub inv_k: Tensor<3>,
+}
+
+pub struct MatchingOutput {
+    /// The five feature maps for the decoder.
+    pub features: Vec<Tensor<4>>,
+    /// Disparity (1/depth) of each pixel's lowest-cost plane, (B,h,w).
+    pub lowest_cost: Tensor<3>,
+    /// 1 where every plane had a match, (B,h,w).
+    pub confidence: Tensor<3>,
+    /// The volume before confidence masking, missing entries set to the pixel max, (B,D,h,w).
+    pub cost_volume: Tensor<4>,
+    pub missing: Tensor<4>,
+}
+
+impl ResnetEncoderMatching {
+    /// The stem and layer 1 of one batch of images in [0, 1].
+    pub fn extract(&self, image: Tensor<4>) -> (Tensor<4>, Tensor<4>) {
+        let f0 = relu(
+            self.layer0
+                .bn
+                .forward(self.layer0.conv.forward(normalize(image))),
+        );
+        let f1 = run_stage(&self.layer1, maxpool().forward(f0.clone()));
+        (f0, f1)
+    }
+
+    /// Encodes `current` (B,3,H,W); without `lookup` the cost volume is zero (mono mode).
+    pub fn forward(
+        &self,
+        current: Tensor<4>,
+        lookup: Option<Lookup>,
+        intrinsics: &MatchingIntrinsics,
+        bins: &[f32],
+    ) -> MatchingOutput {
+        let (f0, f1) = self.extract(current);
+        let lookup_feats = lookup.map(|l| {
+            let [b, n, c, h, w] = l.images.dims();
+            // The lookup features need no gradient; in training mode they still pass through
+            // BatchNorm with batch statistics, as the published code's no_grad block does.
+            let (_, feats) = self.extract(l.images.reshape([b * n, c, h, w]));
+            let [_, fc, fh, fw] = feats.dims();
+            (feats.detach().reshape([b, n, fc, fh, fw]), l.poses)
+        });
+        self.match_and_encode(f0, f1, lookup_feats, intrinsics, bins)
+    }
+
+    /// The cost volume (B,D,h,w) and missing mask from the current layer-1 features and, when
+    /// there are lookup frames, their layer-1 features (B,N,C,h,w) and poses (B,N,4,4).
+    pub fn cost_volume(
+        &self,
+        f1: &Tensor<4>,
+        lookup: Option<(Tensor<5>, Tensor<4>)>,
+        intrinsics: &MatchingIntrinsics,
+        bins: &[f32],
+    ) -> (Tensor<4>, Tensor<4>) {
+        let device = f1.device();
+        let [b, _, h, w] = f1.dims();
+        let d = bins.len();
+        match lookup {
+            Some((feats, poses)) => cost_volume(
+                f1.clone(),
+                feats,
+                poses,
+                intrinsics.k.clone(),
+                intrinsics.inv_k.clone(),
+                Tensor::from_data(TensorData::new(bins.to_vec(), [d]), &device),
+            ),
+            None => (
+                Tensor::zeros([b, d, h, w], &device),
+                Tensor::ones([b, d, h, w], &device),
+            ),
+        }
+    }
+
+    /// Builds the cost volume from precomputed lookup features and finishes encoding: the
+    /// streaming path reuses the previous frame's layer-1 features this way.
+    pub fn match_and_encode(
+        &self,
+        f0: Tensor<4>,
+        f1: Tensor<4>,
+        lookup: Option<(Tensor<5>, Tensor<4>)>,
+        intrinsics: &MatchingIntrinsics,
+        bins: &[f32],
+    ) -> MatchingOutput {
+        let (volume, missing) = self.cost_volume(&f1, lookup, intrinsics, bins);
+        self.encode_matched(f0, f1, volume, missing, bins)
+    }
+
+    /// Layers 2-4 on the layer-1 features reduced together with the confidence-masked volume.
+    pub fn encode_matched(
+        &self,
+        f0: Tensor<4>,
+        f1: Tensor<4>,
+        volume: Tensor<4>,
+        missing: Tensor<4>,
+        bins: &[f32],
+    ) -> MatchingOutput {
+        let device = f1.device();
+        let [b, _, h, w] = f1.dims();
+        let confidence = missing
+            .clone()
+            .sum_dim(1)
+            .equal_elem(0.0)
+            .float()
+            .squeeze_dim::<3>(1);
+
+        // Zero costs count as 100 so that fully missing pixels fall back to the first plane.
+        let viz = volume
+            .clone()
+            .mask_fill(volume.clone().equal_elem(0.0), 100.0);
+        let argmin: Tensor<3, Int> = viz.argmin(1).squeeze_dim::<3>(1);
+        let disparities: Vec<f32> = bins.iter().map(|d| 1.0 / d).collect();
+        let lowest_cost =
+            Tensor::<1>::from_data(TensorData::new(disparities, [bins.len()]), &device)
+                .select(0, argmin.reshape([b * h * w]))
+                .reshape([b, h, w]);
+
+        let masked = volume.clone() * confidence.clone().unsqueeze_dim::<4>(1);
+        let post = relu(
+            self.reduce_conv
+                .forward(Tensor::cat(vec![f1.clone(), masked], 1)),
+        );
+        let f2 = run_stage(&self.layer2, post);
+        let f3 = run_stage(&self.layer3, f2.clone());
+        let f4 = run_stage(&self.layer4, f3.clone());
+        MatchingOutput {
+            features: vec![f0, f1, f2, f3, f4],
+            lowest_cost,
+            confidence,
+            cost_volume: volume,
+            missing,
+        }
+    }
+}
+
+/// Official key names to this module's.
+pub const MATCHING_KEYS: &[(&str, &str)] = &[
+    (r"^layer0.0.", "layer0.conv."),
+    (r"^layer0.1.", "layer0.bn."),
+    (r"^layer1.1.", "layer1."),
+    (r"^reduce_conv.0.", "reduce_conv."),
+];
