@@ -221,3 +221,71 @@ pub fn matrix_tensor(m: &[[f64; 4]; 4], batch: usize, device: &Device) -> Tensor
     let data: Vec<f32> = m.iter().flatten().map(|&v| v as f32).collect();
     Tensor::<3>::from_data(TensorData::new(data, [1, 4, 4]), device).repeat_dim(0, batch)
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn dev() -> Device {
+        Device::flex()
+    }
+
+    fn vals<const D: usize>(t: Tensor<D>) -> Vec<f32> {
+        t.into_data().convert::<f32>().try_to_vec::<f32>().unwrap()
+    }
+
+    #[test]
+    fn quarter_turn_about_z() {
+        let v = Tensor::<2>::from_floats([[0.0, 0.0, std::f32::consts::FRAC_PI_2]], &dev());
+        let r = vals(rot_from_axisangle(v));
+        let want = [0., -1., 0., 0., 1., 0., 0., 0., 0., 0., 1., 0., 0., 0., 0., 1.];
+        for (g, w) in r.iter().zip(want) {
+            assert!((g - w).abs() < 1e-5, "{r:?}");
+        }
+    }
+
+    #[test]
+    fn inverted_transform_undoes_the_forward_one() {
+        let a = Tensor::<2>::from_floats([[0.1, -0.2, 0.05]], &dev());
+        let t = Tensor::<2>::from_floats([[0.3, 0.1, -1.2]], &dev());
+        let fwd = transformation_from_parameters(a.clone(), t.clone(), false);
+        let inv = transformation_from_parameters(a, t, true);
+        let id = vals(fwd.matmul(inv));
+        for (i, v) in id.iter().enumerate() {
+            let want = if i % 5 == 0 { 1.0 } else { 0.0 };
+            assert!((v - want).abs() < 1e-5, "{id:?}");
+        }
+    }
+
+    #[test]
+    fn backprojected_points_project_back_to_their_pixels() {
+        let (h, w) = (6, 8);
+        let k = Intrinsics::KITTI.scaled(w as f64, h as f64);
+        let inv = invert4(k).unwrap();
+        let depth = Tensor::<4>::full([1, 1, h, w], 7.5, &dev());
+        let points = backproject(depth, matrix_tensor(&inv, 1, &dev()));
+        let eye = matrix_tensor(&invert4([[1.0, 0., 0., 0.], [0., 1., 0., 0.], [0., 0., 1., 0.], [0., 0., 0., 1.]]).unwrap(), 1, &dev());
+        let grid = vals(project(points, matrix_tensor(&k, 1, &dev()), eye, h, w));
+        for y in 0..h {
+            for x in 0..w {
+                let i = 2 * (y * w + x);
+                let gx = (grid[i] + 1.0) / 2.0 * (w - 1) as f32;
+                let gy = (grid[i + 1] + 1.0) / 2.0 * (h - 1) as f32;
+                assert!((gx - x as f32).abs() < 1e-4 && (gy - y as f32).abs() < 1e-4);
+            }
+        }
+    }
+
+    #[test]
+    fn disp_to_depth_spans_the_range() {
+        let d = Tensor::<1>::from_floats([0.0, 1.0], &dev());
+        let (_, depth) = disp_to_depth(d, 0.1, 100.0);
+        let v = vals(depth);
+        assert!((v[0] - 100.0).abs() < 1e-3 && (v[1] - 0.1).abs() < 1e-6);
+    }
+
+    #[test]
+    fn singular_matrices_do_not_invert() {
+        assert!(invert4([[1.0, 2., 0., 0.], [2., 4., 0., 0.], [0., 0., 1., 0.], [0., 0., 0., 1.]]).is_none());
+    }
+}

@@ -154,6 +154,23 @@ pub fn resize_bilinear(x: Tensor<4>, height: usize, width: usize) -> Tensor<4> {
     )
 }
 
+/// Frames of one sequence share a camera, so their sizes should agree. Both are resized to the
+/// network's size independently (as the published demo does), so a few pixels of difference
+/// from cropping are accepted; anything more means the frames do not belong together.
+pub fn check_pair_sizes(source: (u32, u32), target: (u32, u32)) -> Result<()> {
+    let close = |a: u32, b: u32| (a as f64 - b as f64).abs() <= 0.05 * a.max(b) as f64;
+    if !(close(source.0, target.0) && close(source.1, target.1)) {
+        bail!(
+            "frame sizes differ: {}x{} and {}x{} (more than 5%)",
+            source.0,
+            source.1,
+            target.0,
+            target.1
+        );
+    }
+    Ok(())
+}
+
 /// What `manydepth infer` is asked to do.
 pub struct InferRequest {
     pub model: PathBuf,
@@ -171,16 +188,8 @@ pub fn run_infer(req: &InferRequest, device: &Device) -> Result<Vec<PathBuf>> {
     let target_img = load_rgb(&req.target)?;
     let source_img = req.source.as_deref().map(load_rgb).transpose()?;
     if let (Some(src), Some(path)) = (&source_img, &req.source) {
-        if src.dimensions() != target_img.dimensions() {
-            bail!(
-                "{}: size {}x{} differs from the target's {}x{}",
-                path.display(),
-                src.width(),
-                src.height(),
-                target_img.width(),
-                target_img.height()
-            );
-        }
+        check_pair_sizes(src.dimensions(), target_img.dimensions())
+            .with_context(|| format!("{} vs {}", path.display(), req.target.display()))?;
     }
     let intrinsics = load_intrinsics(&req.intrinsics)?;
     let model =

@@ -237,3 +237,23 @@ pub const MATCHING_KEYS: &[(&str, &str)] = &[
     (r"^layer1.1.", "layer1."),
     (r"^reduce_conv.0.", "reduce_conv."),
 ];
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn bins_span_the_range_in_increasing_depth() {
+        for binning in [DepthBinning::Linear, DepthBinning::Inverse] {
+            let b = depth_bins(0.75, 23.5, 96, binning);
+            assert_eq!(b.len(), 96);
+            assert!((b[0] - 0.75).abs() < 1e-6 && (b[95] - 23.5).abs() < 1e-4, "{binning:?}");
+            assert!(b.windows(2).all(|w| w[1] > w[0]), "{binning:?}");
+        }
+        // Inverse binning is uniform in disparity.
+        let b = depth_bins(1.0, 10.0, 4, DepthBinning::Inverse);
+        let disp: Vec<f32> = b.iter().map(|d| 1.0 / d).collect();
+        let step = disp[0] - disp[1];
+        assert!(disp.windows(2).all(|w| ((w[0] - w[1]) - step).abs() < 1e-6));
+    }
+}
