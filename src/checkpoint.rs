@@ -8,8 +8,8 @@ use anyhow::{bail, Context, Result};
 use burn::module::Module;
 use burn::store::pytorch_reader::PytorchReader;
 use burn::store::{
-    ApplyResult, BurnToPyTorchAdapter, ModuleSnapshot, PyTorchToBurnAdapter, PytorchStore,
-    SafetensorsStore,
+    ApplyError, ApplyResult, BurnToPyTorchAdapter, ModuleSnapshot, PyTorchToBurnAdapter,
+    PytorchStore, SafetensorsStore,
 };
 use burn::tensor::Device;
 
@@ -96,6 +96,7 @@ pub fn load_network<M: Module>(module: M, path: &Path, net: NetworkFile) -> Resu
         let mut store = SafetensorsStore::from_file(path)
             .with_from_adapter(PyTorchToBurnAdapter)
             .allow_partial(true)
+            .validate(false)
             .map_indices_contiguous(false);
         for (from, to) in rewrites(net.rules, true) {
             store = store.with_key_remapping(from, to);
@@ -106,6 +107,7 @@ pub fn load_network<M: Module>(module: M, path: &Path, net: NetworkFile) -> Resu
     } else {
         let mut store = PytorchStore::from_file(path)
             .allow_partial(true)
+            .validate(false)
             .map_indices_contiguous(false);
         for (from, to) in rewrites(net.rules, true) {
             store = store.with_key_remapping(from, to);
@@ -115,7 +117,20 @@ pub fn load_network<M: Module>(module: M, path: &Path, net: NetworkFile) -> Resu
         })?
     };
     if let Some(err) = result.errors.first() {
-        bail!("{}: {err}", path.display());
+        let msg = match err {
+            ApplyError::ShapeMismatch {
+                path: key,
+                expected,
+                found,
+            } => format!(
+                "tensor '{}' has shape {:?}, expected {:?}",
+                official_name(key, net),
+                found.to_vec(),
+                expected.to_vec()
+            ),
+            other => other.to_string(),
+        };
+        bail!("{}: {msg}", path.display());
     }
     if let Some((key, _)) = result.missing.first() {
         bail!(

@@ -238,7 +238,9 @@ mod tests {
     fn quarter_turn_about_z() {
         let v = Tensor::<2>::from_floats([[0.0, 0.0, std::f32::consts::FRAC_PI_2]], &dev());
         let r = vals(rot_from_axisangle(v));
-        let want = [0., -1., 0., 0., 1., 0., 0., 0., 0., 0., 1., 0., 0., 0., 0., 1.];
+        let want = [
+            0., -1., 0., 0., 1., 0., 0., 0., 0., 0., 1., 0., 0., 0., 0., 1.,
+        ];
         for (g, w) in r.iter().zip(want) {
             assert!((g - w).abs() < 1e-5, "{r:?}");
         }
@@ -264,7 +266,17 @@ mod tests {
         let inv = invert4(k).unwrap();
         let depth = Tensor::<4>::full([1, 1, h, w], 7.5, &dev());
         let points = backproject(depth, matrix_tensor(&inv, 1, &dev()));
-        let eye = matrix_tensor(&invert4([[1.0, 0., 0., 0.], [0., 1., 0., 0.], [0., 0., 1., 0.], [0., 0., 0., 1.]]).unwrap(), 1, &dev());
+        let eye = matrix_tensor(
+            &invert4([
+                [1.0, 0., 0., 0.],
+                [0., 1., 0., 0.],
+                [0., 0., 1., 0.],
+                [0., 0., 0., 1.],
+            ])
+            .unwrap(),
+            1,
+            &dev(),
+        );
         let grid = vals(project(points, matrix_tensor(&k, 1, &dev()), eye, h, w));
         for y in 0..h {
             for x in 0..w {
@@ -286,6 +298,12 @@ mod tests {
 
     #[test]
     fn singular_matrices_do_not_invert() {
-        assert!(invert4([[1.0, 2., 0., 0.], [2., 4., 0., 0.], [0., 0., 1., 0.], [0., 0., 0., 1.]]).is_none());
+        assert!(invert4([
+            [1.0, 2., 0., 0.],
+            [2., 4., 0., 0.],
+            [0., 0., 1., 0.],
+            [0., 0., 0., 1.]
+        ])
+        .is_none());
     }
 }

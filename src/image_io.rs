@@ -36,8 +36,13 @@ fn resize_axis(img: &RgbImage, width: u32, height: u32) -> RgbImage {
     if img.width() == width && img.height() == height {
         return img.clone();
     }
-    let src = Image::from_vec_u8(img.width(), img.height(), img.as_raw().clone(), PixelType::U8x3)
-        .expect("RGB buffer matches its size");
+    let src = Image::from_vec_u8(
+        img.width(),
+        img.height(),
+        img.as_raw().clone(),
+        PixelType::U8x3,
+    )
+    .expect("RGB buffer matches its size");
     let mut dst = Image::new(width, height, PixelType::U8x3);
     Resizer::new()
         .resize(

@@ -247,7 +247,10 @@ mod tests {
         for binning in [DepthBinning::Linear, DepthBinning::Inverse] {
             let b = depth_bins(0.75, 23.5, 96, binning);
             assert_eq!(b.len(), 96);
-            assert!((b[0] - 0.75).abs() < 1e-6 && (b[95] - 23.5).abs() < 1e-4, "{binning:?}");
+            assert!(
+                (b[0] - 0.75).abs() < 1e-6 && (b[95] - 23.5).abs() < 1e-4,
+                "{binning:?}"
+            );
             assert!(b.windows(2).all(|w| w[1] > w[0]), "{binning:?}");
         }
         // Inverse binning is uniform in disparity.
