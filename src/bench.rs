@@ -42,6 +42,7 @@ pub struct InferTimings {
     pub cost_volume: Timing,
     pub rest_of_encoder: Timing,
     pub decoder: Timing,
+    /// `predict` in multi mode, where the pose network runs beside the feature extraction.
     pub total: Timing,
     pub mono_total: Timing,
 }
@@ -80,7 +81,6 @@ pub fn bench_infer(width: usize, height: usize, runs: usize, device: &Device) ->
     let bins = config.depth_bins();
     let mut parts: [Vec<Duration>; 7] = Default::default();
     for run in 0..=runs {
-        let start = Instant::now();
         let (pose, t_pose) = timed(device, || model.pose_trace(source.clone(), target.clone()));
         let ((f0, f1, src1), t_feat) = timed(device, || {
             let (f0, f1) = model.encoder.extract(target.clone());
@@ -98,7 +98,14 @@ pub fn bench_infer(width: usize, height: usize, runs: usize, device: &Device) ->
             model.encoder.encode_matched(f0, f1, volume, missing, &bins)
         });
         let (_, t_dec) = timed(device, || model.depth.forward(&matching.features));
-        let total = start.elapsed();
+        let (_, total) = timed(device, || {
+            model.predict(
+                target.clone(),
+                Some(source.clone()),
+                &k,
+                crate::infer::Mode::Multi,
+            )
+        });
         let (_, t_mono) = timed(device, || {
             model.predict(target.clone(), None, &k, crate::infer::Mode::Mono)
         });
@@ -146,7 +153,11 @@ impl std::fmt::Display for InferTimings {
             self.rest_of_encoder
         )?;
         writeln!(f, "  depth decoder                 {}", self.decoder)?;
-        writeln!(f, "  whole multi-frame step        {}", self.total)?;
+        writeln!(
+            f,
+            "  whole multi-frame step        {}  (pose net beside features)",
+            self.total
+        )?;
         write!(f, "  mono mode (no pose, no volume) {}", self.mono_total)
     }
 }

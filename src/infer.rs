@@ -11,7 +11,7 @@ use crate::geometry::{disp_to_depth, invert4, matrix_tensor, Intrinsics};
 use crate::image_io::{
     colorize, colorize_disparity, load_rgb, resize_lanczos, save_image, to_tensor,
 };
-use crate::model::matching_encoder::{Lookup, MatchingIntrinsics, MatchingOutput};
+use crate::model::matching_encoder::{MatchingIntrinsics, MatchingOutput};
 use crate::model::{pose_matrix, ManyDepth};
 use crate::util::{to_vec, write_npy};
 
@@ -109,6 +109,9 @@ impl ManyDepth {
 
     /// Predicts depth for `target` (B,3,H,W in [0,1], the network's size) using `source`, the
     /// frame before it, as `mode` says. Without a source only mono mode is possible.
+    ///
+    /// The pose network and the feature extraction are independent, so they run side by side
+    /// (the CPU backend keeps about one core busy per graph).
     pub fn predict(
         &self,
         target: Tensor<4>,
@@ -116,25 +119,30 @@ impl ManyDepth {
         intrinsics: &MatchingIntrinsics,
         mode: Mode,
     ) -> Prediction {
-        let (lookup, pose) = match (mode, source) {
-            (Mode::Mono, _) | (_, None) => (None, None),
-            (mode, Some(source)) => {
-                let trace = self.pose_trace(source.clone(), target.clone());
-                let image = if mode == Mode::Static {
-                    target.clone()
-                } else {
-                    source
-                };
-                let lookup = Lookup {
-                    images: image.unsqueeze_dim(1),
-                    poses: trace.cam_t_cam.clone().unsqueeze_dim(1),
-                };
-                (Some(lookup), Some(trace))
-            }
+        let source = source.filter(|_| mode != Mode::Mono);
+        let (pose, ((f0, f1), source_f1)) = match &source {
+            None => (None, (self.encoder.extract(target.clone()), None)),
+            Some(src) => rayon::join(
+                || Some(self.pose_trace(src.clone(), target.clone())),
+                || {
+                    let current = self.encoder.extract(target.clone());
+                    let lookup = (mode == Mode::Multi).then(|| self.encoder.extract(src.clone()).1);
+                    (current, lookup)
+                },
+            ),
         };
+        // In static mode the lookup frame is the target itself, whose features are at hand.
+        let lookup = pose.as_ref().map(|p| {
+            let feats = source_f1.unwrap_or_else(|| f1.clone());
+            (
+                feats.unsqueeze_dim::<5>(1),
+                p.cam_t_cam.clone().unsqueeze_dim::<4>(1),
+            )
+        });
+        let bins = self.config.depth_bins();
         let matching = self
             .encoder
-            .forward(target, lookup, intrinsics, &self.config.depth_bins());
+            .match_and_encode(f0, f1, lookup, intrinsics, &bins);
         let disp = self.depth.forward(&matching.features);
         let (_, depth) = disp_to_depth(disp[0].clone(), 0.1, 100.0);
         Prediction {

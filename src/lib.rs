@@ -10,6 +10,7 @@ pub mod image_io;
 pub mod infer;
 pub mod model;
 pub mod ops;
+pub mod stream;
 pub mod util;
 
 /// The device for the backend this binary was built for: flex (CPU) unless a GPU feature and
