@@ -10,8 +10,10 @@ pub mod image_io;
 pub mod infer;
 pub mod model;
 pub mod ops;
+pub mod pointcloud;
 pub mod stream;
 pub mod util;
+pub mod video;
 
 /// The device for the backend this binary was built for: flex (CPU) unless a GPU feature and
 /// `MANYDEPTH_DEVICE` say otherwise.

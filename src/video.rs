@@ -1,0 +1,416 @@
+//! `manydepth video`: depth for every frame of a sequence, streamed.
+
+use std::cmp::Ordering;
+use std::path::{Path, PathBuf};
+use std::process::Command;
+use std::time::Instant;
+
+use anyhow::{bail, Context, Result};
+use burn::tensor::{Device, Tensor, TensorData};
+use image::RgbImage;
+use indicatif::{ProgressBar, ProgressStyle};
+
+use crate::checkpoint::{load_model, Teacher};
+use crate::image_io::{colorize, load_rgb, percentile, resize_lanczos, save_image, to_tensor};
+use crate::infer::{load_intrinsics, resize_bilinear, Mode};
+use crate::pointcloud::{ground_plane_scale, write_ply, Pinhole};
+use crate::stream::{DepthStream, StreamOptions};
+use crate::util::{read_npy, to_vec, write_npy};
+
+const IMAGE_EXTENSIONS: &[&str] = &["png", "jpg", "jpeg", "bmp", "ppm", "tif", "tiff"];
+const VIDEO_EXTENSIONS: &[&str] = &["mp4", "mkv", "avi", "mov", "webm", "m4v", "mpg", "mpeg"];
+
+/// Compares names the way people number frames: `frame2` before `frame10`.
+pub fn natural_cmp(a: &str, b: &str) -> Ordering {
+    let (mut a, mut b) = (a, b);
+    loop {
+        match (a.is_empty(), b.is_empty()) {
+            (true, true) => return Ordering::Equal,
+            (true, false) => return Ordering::Less,
+            (false, true) => return Ordering::Greater,
+            _ => {}
+        }
+        let da = a.chars().next().unwrap().is_ascii_digit();
+        let db = b.chars().next().unwrap().is_ascii_digit();
+        let split = |s: &str, digits: bool| {
+            s.find(|c: char| c.is_ascii_digit() != digits)
+                .unwrap_or(s.len())
+        };
+        let (ca, ra) = a.split_at(split(a, da));
+        let (cb, rb) = b.split_at(split(b, db));
+        let ord = if da && db {
+            let (ta, tb) = (ca.trim_start_matches('0'), cb.trim_start_matches('0'));
+            ta.len()
+                .cmp(&tb.len())
+                .then_with(|| ta.cmp(tb))
+                .then_with(|| ca.len().cmp(&cb.len()))
+        } else {
+            ca.cmp(cb)
+        };
+        if ord != Ordering::Equal {
+            return ord;
+        }
+        (a, b) = (ra, rb);
+    }
+}
+
+fn has_extension(path: &Path, list: &[&str]) -> bool {
+    path.extension()
+        .and_then(|e| e.to_str())
+        .is_some_and(|e| list.contains(&e.to_ascii_lowercase().as_str()))
+}
+
+fn sort_naturally(paths: &mut [PathBuf]) {
+    paths.sort_by(|a, b| natural_cmp(&a.to_string_lossy(), &b.to_string_lossy()));
+}
+
+/// The ffmpeg executable: `MANYDEPTH_FFMPEG` if set, else `ffmpeg` on the PATH.
+fn ffmpeg() -> Result<String> {
+    let exe = std::env::var("MANYDEPTH_FFMPEG").unwrap_or_else(|_| "ffmpeg".into());
+    match Command::new(&exe).arg("-version").output() {
+        Ok(out) if out.status.success() => Ok(exe),
+        _ => bail!(
+            "ffmpeg not found ('{exe}'): video files are decoded and encoded by ffmpeg; install it \
+             (Debian/Ubuntu: apt-get install ffmpeg) or pass a folder of frames instead"
+        ),
+    }
+}
+
+/// The frames of `input`: a folder (sorted naturally), a glob pattern, one image, or a video
+/// file, which ffmpeg decodes into `scratch`.
+pub fn list_frames(input: &str, scratch: &Path) -> Result<Vec<PathBuf>> {
+    let path = Path::new(input);
+    let mut frames: Vec<PathBuf> = if path.is_dir() {
+        std::fs::read_dir(path)
+            .with_context(|| format!("{input}: cannot list"))?
+            .filter_map(|e| e.ok().map(|e| e.path()))
+            .filter(|p| p.is_file() && has_extension(p, IMAGE_EXTENSIONS))
+            .collect()
+    } else if path.is_file() && has_extension(path, VIDEO_EXTENSIONS) {
+        let exe = ffmpeg()?;
+        std::fs::create_dir_all(scratch)
+            .with_context(|| format!("creating {}", scratch.display()))?;
+        let out = Command::new(exe)
+            .args(["-loglevel", "error", "-y", "-i"])
+            .arg(path)
+            .arg(scratch.join("%06d.png"))
+            .output()
+            .context("running ffmpeg")?;
+        if !out.status.success() {
+            bail!(
+                "{input}: ffmpeg could not decode it: {}",
+                String::from_utf8_lossy(&out.stderr).trim()
+            );
+        }
+        std::fs::read_dir(scratch)?
+            .filter_map(|e| e.ok().map(|e| e.path()))
+            .collect()
+    } else if path.is_file() {
+        vec![path.to_path_buf()]
+    } else if input.contains(['*', '?', '[']) {
+        glob::glob(input)
+            .with_context(|| format!("{input}: bad glob pattern"))?
+            .filter_map(|p| p.ok())
+            .filter(|p| p.is_file())
+            .collect()
+    } else {
+        bail!("{input}: no such folder, file or glob");
+    };
+    if frames.is_empty() {
+        bail!("{input}: no frames found");
+    }
+    sort_naturally(&mut frames);
+    Ok(frames)
+}
+
+/// What `manydepth video` is asked to do.
+#[derive(Debug, Clone)]
+pub struct VideoRequest {
+    pub model: PathBuf,
+    pub input: String,
+    pub intrinsics: PathBuf,
+    pub out: PathBuf,
+    pub mode: Option<Mode>,
+    pub options: StreamOptions,
+    /// Put the input frame above each depth image.
+    pub side_by_side: bool,
+    /// Encode the colour frames to this video file (ffmpeg).
+    pub video: Option<PathBuf>,
+    /// Write the colour frames as this animated GIF.
+    pub gif: Option<PathBuf>,
+    pub fps: f64,
+    pub save_ply: bool,
+    pub max_depth: f64,
+    pub metric_scale: Option<f64>,
+    pub camera_height: Option<f64>,
+}
+
+/// What was written, per frame.
+pub struct VideoSummary {
+    pub frames: usize,
+    pub seconds: f64,
+    pub files: Vec<PathBuf>,
+}
+
+struct Done {
+    stem: String,
+    disp: PathBuf,
+    source: PathBuf,
+    size: (u32, u32),
+    min: f32,
+    p95: f32,
+}
+
+/// Runs the stream over every frame. A frame that cannot be read or has another size than the
+/// first ends the run with its name; the outputs of the frames before it are kept and the
+/// colour images, video and GIF are still made from them.
+pub fn run_video(req: &VideoRequest, device: &Device) -> Result<VideoSummary> {
+    let intrinsics = load_intrinsics(&req.intrinsics)?;
+    let model = load_model(&req.model, Teacher::Skip, None, device)?;
+    if req.video.is_some() {
+        ffmpeg()?;
+    }
+    let scratch = req.out.join(".frames");
+    let frames = list_frames(&req.input, &scratch)?;
+    std::fs::create_dir_all(&req.out).with_context(|| format!("creating {}", req.out.display()))?;
+
+    let (w, h) = (model.config.width, model.config.height);
+    let k = intrinsics.scaled(w as f64, h as f64);
+    let camera = Pinhole {
+        fx: k[0][0],
+        fy: k[1][1],
+        cx: k[0][2],
+        cy: k[1][2],
+    };
+    let mut stream = DepthStream::new(&model, &intrinsics, req.options, device)?;
+    let bar = ProgressBar::new(frames.len() as u64).with_style(
+        ProgressStyle::with_template("{bar:40} {pos}/{len} frames  {per_sec}  eta {eta}  {msg}")
+            .expect("valid template"),
+    );
+    let start = Instant::now();
+    let mut done: Vec<Done> = vec![];
+    let mut files = vec![];
+    let mut failure = None;
+    let mut last_scale = None;
+    let mut without_ground = vec![];
+    for path in &frames {
+        let step = (|| -> Result<()> {
+            let img = load_rgb(path)?;
+            if let Some(first) = done.first() {
+                if img.dimensions() != first.size {
+                    bail!(
+                        "{}: frame is {}x{}, the sequence's first frame {}x{}",
+                        path.display(),
+                        img.width(),
+                        img.height(),
+                        first.size.0,
+                        first.size.1
+                    );
+                }
+            }
+            let small = resize_lanczos(&img, w as u32, h as u32);
+            let pred = stream.push(to_tensor(&small, device), req.mode);
+            let stem = path
+                .file_stem()
+                .map(|s| s.to_string_lossy().into_owned())
+                .unwrap_or_default();
+            let disp_path = req.out.join(format!("{stem}_disp.npy"));
+            let depth_path = req.out.join(format!("{stem}_depth.npy"));
+            let disp = to_vec(pred.disp[0].clone());
+            write_npy(&disp_path, pred.disp[0].clone())?;
+            write_npy(&depth_path, pred.depth.clone())?;
+            files.extend([disp_path.clone(), depth_path]);
+            if req.save_ply {
+                let depth = to_vec(pred.depth);
+                let scale = match (req.camera_height, req.metric_scale) {
+                    // A frame whose ground is hidden keeps the last frame's scale.
+                    (Some(height), _) => {
+                        ground_plane_scale(&depth, w, &camera, height).or(last_scale)
+                    }
+                    (None, Some(s)) => Some(s),
+                    (None, None) => Some(1.0),
+                };
+                last_scale = scale;
+                match scale {
+                    Some(scale) => {
+                        let scaled: Vec<f32> = depth.iter().map(|d| d * scale as f32).collect();
+                        let ply = req.out.join(format!("{stem}.ply"));
+                        write_ply(&ply, &scaled, w, &camera, &small, req.max_depth)?;
+                        files.push(ply);
+                    }
+                    None => without_ground.push(stem.clone()),
+                }
+            }
+            done.push(Done {
+                stem,
+                disp: disp_path,
+                source: path.clone(),
+                size: img.dimensions(),
+                min: disp.iter().copied().fold(f32::INFINITY, f32::min),
+                p95: percentile(&disp, 95.0),
+            });
+            Ok(())
+        })();
+        if let Err(e) = step {
+            failure = Some(e);
+            break;
+        }
+        bar.inc(1);
+    }
+    bar.finish_and_clear();
+    if !without_ground.is_empty() {
+        eprintln!(
+            "warning: no ground plane found in {} frame(s) before a scale was known, so no point cloud for: {}",
+            without_ground.len(),
+            without_ground.join(", ")
+        );
+    }
+    let seconds = start.elapsed().as_secs_f64();
+    files.extend(render(req, &done, device)?);
+    let _ = std::fs::remove_dir_all(&scratch);
+    if let Some(e) = failure {
+        return Err(e.context(format!(
+            "stopped after {} frames (their outputs are kept)",
+            done.len()
+        )));
+    }
+    Ok(VideoSummary {
+        frames: done.len(),
+        seconds,
+        files,
+    })
+}
+
+/// Colour images with one colour scale for the whole sequence, then the video and GIF.
+fn render(req: &VideoRequest, done: &[Done], device: &Device) -> Result<Vec<PathBuf>> {
+    if done.is_empty() {
+        return Ok(vec![]);
+    }
+    let vmin = done.iter().map(|d| d.min).fold(f32::INFINITY, f32::min);
+    let vmax = done.iter().map(|d| d.p95).fold(f32::NEG_INFINITY, f32::max);
+    let mut files = vec![];
+    let mut sequence = vec![];
+    for d in done {
+        let disp = read_npy(&d.disp)?;
+        let shape = disp.shape().to_vec();
+        let t = Tensor::<4>::from_data(
+            TensorData::new(disp.into_raw_vec_and_offset().0, shape),
+            device,
+        );
+        let (ow, oh) = d.size;
+        let full = to_vec(resize_bilinear(t, oh as usize, ow as usize));
+        let mut img = colorize(&full, ow, oh, vmin, vmax, colorous::MAGMA);
+        if req.side_by_side {
+            img = stack_vertically(&load_rgb(&d.source)?, &img);
+        }
+        let path = req.out.join(format!("{}_disp.png", d.stem));
+        save_image(&img, &path)?;
+        files.push(path.clone());
+        sequence.push(path);
+    }
+    if let Some(video) = &req.video {
+        encode_video(&sequence, video, req.fps, &req.out.join(".encode"))?;
+        files.push(video.clone());
+    }
+    if let Some(gif) = &req.gif {
+        write_gif(&sequence, gif, req.fps)?;
+        files.push(gif.clone());
+    }
+    Ok(files)
+}
+
+fn stack_vertically(top: &RgbImage, bottom: &RgbImage) -> RgbImage {
+    let w = top.width().max(bottom.width());
+    let mut out = RgbImage::new(w, top.height() + bottom.height());
+    image::imageops::overlay(&mut out, top, 0, 0);
+    image::imageops::overlay(&mut out, bottom, 0, top.height() as i64);
+    out
+}
+
+/// Encodes images (all one size) to a video with ffmpeg (H.264, yuv420p when it has it).
+fn encode_video(frames: &[PathBuf], video: &Path, fps: f64, scratch: &Path) -> Result<()> {
+    let exe = ffmpeg()?;
+    std::fs::create_dir_all(scratch)?;
+    for (i, f) in frames.iter().enumerate() {
+        let link = scratch.join(format!("{i:06}.png"));
+        let _ = std::fs::remove_file(&link);
+        std::fs::copy(f, &link).with_context(|| format!("staging {}", f.display()))?;
+    }
+    let result = crate::util::atomic_write_with(video, |tmp| {
+        let ext = video.extension().and_then(|e| e.to_str()).unwrap_or("mp4");
+        let out = Command::new(&exe)
+            .args([
+                "-loglevel",
+                "error",
+                "-y",
+                "-framerate",
+                &fps.to_string(),
+                "-i",
+            ])
+            .arg(scratch.join("%06d.png"))
+            // Even sizes for yuv420p.
+            .args([
+                "-vf",
+                "pad=ceil(iw/2)*2:ceil(ih/2)*2",
+                "-pix_fmt",
+                "yuv420p",
+                "-f",
+            ])
+            .arg(match ext {
+                "mkv" => "matroska",
+                "mov" => "mov",
+                "avi" => "avi",
+                "webm" => "webm",
+                _ => "mp4",
+            })
+            .arg(tmp)
+            .output()
+            .context("running ffmpeg")?;
+        if !out.status.success() {
+            bail!(
+                "ffmpeg could not encode: {}",
+                String::from_utf8_lossy(&out.stderr).trim()
+            );
+        }
+        Ok(())
+    });
+    let _ = std::fs::remove_dir_all(scratch);
+    result
+}
+
+/// An animated GIF of the images, at most 640 pixels wide.
+fn write_gif(frames: &[PathBuf], path: &Path, fps: f64) -> Result<()> {
+    crate::util::atomic_write_with(path, |tmp| {
+        let file = std::io::BufWriter::new(std::fs::File::create(tmp)?);
+        let mut encoder = image::codecs::gif::GifEncoder::new_with_speed(file, 10);
+        encoder.set_repeat(image::codecs::gif::Repeat::Infinite)?;
+        let delay = image::Delay::from_numer_denom_ms((1000.0 / fps.max(0.1)) as u32, 1);
+        for f in frames {
+            let mut img = load_rgb(f)?;
+            if img.width() > 640 {
+                let h = (img.height() as f64 * 640.0 / img.width() as f64).round() as u32;
+                img = resize_lanczos(&img, 640, h.max(1));
+            }
+            let rgba = image::DynamicImage::ImageRgb8(img).to_rgba8();
+            encoder.encode_frame(image::Frame::from_parts(rgba, 0, 0, delay))?;
+        }
+        Ok(())
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::natural_cmp;
+    use std::cmp::Ordering::*;
+
+    #[test]
+    fn numbers_sort_by_value() {
+        assert_eq!(natural_cmp("frame2.png", "frame10.png"), Less);
+        assert_eq!(natural_cmp("a10b", "a9b"), Greater);
+        assert_eq!(natural_cmp("0001.png", "0001.png"), Equal);
+        assert_eq!(natural_cmp("img_01", "img_1"), Greater);
+        let mut v = vec!["10.jpg", "9.jpg", "100.jpg", "1.jpg"];
+        v.sort_by(|a, b| natural_cmp(a, b));
+        assert_eq!(v, ["1.jpg", "9.jpg", "10.jpg", "100.jpg"]);
+    }
+}
