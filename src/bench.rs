@@ -161,3 +161,70 @@ impl std::fmt::Display for InferTimings {
         write!(f, "  mono mode (no pose, no volume) {}", self.mono_total)
     }
 }
+
+/// Frames per second of the streaming path against pairwise `predict` calls.
+pub struct StreamTimings {
+    pub width: usize,
+    pub height: usize,
+    pub frames: usize,
+    pub stream_fps: f64,
+    pub pairwise_fps: f64,
+}
+
+/// Streams `frames` random frames (after one warm-up frame pair) and predicts the same
+/// frames pairwise, as calling `infer` on each consecutive pair would.
+pub fn bench_stream(width: usize, height: usize, frames: usize, device: &Device) -> StreamTimings {
+    let config = ModelConfig {
+        resnet: ResnetDepth::R18,
+        height,
+        width,
+        num_depth_bins: 96,
+        binning: DepthBinning::Linear,
+        min_depth_bin: 0.75,
+        max_depth_bin: 23.5,
+    };
+    let model = ManyDepth::new(config, false, device);
+    let images: Vec<Tensor<4>> = (0..frames + 2)
+        .map(|_| Tensor::random([1, 3, height, width], Distribution::Uniform(0.0, 1.0), device))
+        .collect();
+    let mut stream = crate::stream::DepthStream::new(&model, &Intrinsics::KITTI, Default::default(), device)
+        .expect("KITTI intrinsics invert");
+    stream.push(images[0].clone(), None);
+    stream.push(images[1].clone(), None);
+    let start = Instant::now();
+    for img in &images[2..] {
+        stream.push(img.clone(), None);
+    }
+    device.sync().expect("device sync");
+    let stream_s = start.elapsed().as_secs_f64();
+
+    let k = model.matching_intrinsics(&Intrinsics::KITTI, 1, device).expect("KITTI intrinsics invert");
+    let start = Instant::now();
+    for pair in images[1..].windows(2) {
+        model.predict(pair[1].clone(), Some(pair[0].clone()), &k, crate::infer::Mode::Multi);
+    }
+    device.sync().expect("device sync");
+    let pairwise_s = start.elapsed().as_secs_f64();
+    StreamTimings {
+        width,
+        height,
+        frames,
+        stream_fps: frames as f64 / stream_s,
+        pairwise_fps: frames as f64 / pairwise_s,
+    }
+}
+
+impl std::fmt::Display for StreamTimings {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(
+            f,
+            "streaming {}x{}, {} frames: {:.2} frames/s streamed, {:.2} frames/s pairwise ({:.0}% faster)",
+            self.width,
+            self.height,
+            self.frames,
+            self.stream_fps,
+            self.pairwise_fps,
+            (self.stream_fps / self.pairwise_fps - 1.0) * 100.0
+        )
+    }
+}

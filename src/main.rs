@@ -104,6 +104,14 @@ enum BenchWhat {
         #[arg(long, value_delimiter = ',', default_value = "640x192,1024x320")]
         sizes: Vec<String>,
     },
+    /// Frames per second of `DepthStream` against pairwise prediction.
+    Stream {
+        /// Frames timed per size.
+        #[arg(long, default_value_t = 8)]
+        frames: usize,
+        #[arg(long, value_delimiter = ',', default_value = "640x192,1024x320")]
+        sizes: Vec<String>,
+    },
 }
 
 fn parse_size(s: &str) -> Result<(usize, usize)> {
@@ -206,6 +214,15 @@ fn run(cli: Cli) -> Result<()> {
                     "{}",
                     manydepth::bench::bench_infer(w, h, runs.max(1), &device)
                 );
+            }
+        }
+        Command::Bench {
+            what: BenchWhat::Stream { frames, sizes },
+        } => {
+            println!("threads: {}", rayon::current_num_threads());
+            for size in sizes {
+                let (w, h) = parse_size(&size)?;
+                println!("{}", manydepth::bench::bench_stream(w, h, frames.max(1), &device));
             }
         }
     }
