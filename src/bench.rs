@@ -185,10 +185,17 @@ pub fn bench_stream(width: usize, height: usize, frames: usize, device: &Device)
     };
     let model = ManyDepth::new(config, false, device);
     let images: Vec<Tensor<4>> = (0..frames + 2)
-        .map(|_| Tensor::random([1, 3, height, width], Distribution::Uniform(0.0, 1.0), device))
+        .map(|_| {
+            Tensor::random(
+                [1, 3, height, width],
+                Distribution::Uniform(0.0, 1.0),
+                device,
+            )
+        })
         .collect();
-    let mut stream = crate::stream::DepthStream::new(&model, &Intrinsics::KITTI, Default::default(), device)
-        .expect("KITTI intrinsics invert");
+    let mut stream =
+        crate::stream::DepthStream::new(&model, &Intrinsics::KITTI, Default::default(), device)
+            .expect("KITTI intrinsics invert");
     stream.push(images[0].clone(), None);
     stream.push(images[1].clone(), None);
     let start = Instant::now();
@@ -198,10 +205,17 @@ pub fn bench_stream(width: usize, height: usize, frames: usize, device: &Device)
     device.sync().expect("device sync");
     let stream_s = start.elapsed().as_secs_f64();
 
-    let k = model.matching_intrinsics(&Intrinsics::KITTI, 1, device).expect("KITTI intrinsics invert");
+    let k = model
+        .matching_intrinsics(&Intrinsics::KITTI, 1, device)
+        .expect("KITTI intrinsics invert");
     let start = Instant::now();
     for pair in images[1..].windows(2) {
-        model.predict(pair[1].clone(), Some(pair[0].clone()), &k, crate::infer::Mode::Multi);
+        model.predict(
+            pair[1].clone(),
+            Some(pair[0].clone()),
+            &k,
+            crate::infer::Mode::Multi,
+        );
     }
     device.sync().expect("device sync");
     let pairwise_s = start.elapsed().as_secs_f64();

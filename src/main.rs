@@ -222,7 +222,10 @@ fn run(cli: Cli) -> Result<()> {
             println!("threads: {}", rayon::current_num_threads());
             for size in sizes {
                 let (w, h) = parse_size(&size)?;
-                println!("{}", manydepth::bench::bench_stream(w, h, frames.max(1), &device));
+                println!(
+                    "{}",
+                    manydepth::bench::bench_stream(w, h, frames.max(1), &device)
+                );
             }
         }
     }

@@ -3,10 +3,10 @@
 
 use burn::module::Module;
 use burn::nn::conv::Conv2d;
-use burn::nn::BatchNorm;
 use burn::tensor::activation::relu;
 use burn::tensor::{Device, Int, Tensor, TensorData};
 
+use super::batch_norm::BatchNorm;
 use super::resnet::{conv, maxpool, normalize, run_stage, stages, stem, ResnetDepth, Stage};
 use crate::ops::cost_volume;
 

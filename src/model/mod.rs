@@ -1,5 +1,6 @@
 //! The ManyDepth networks and the bundle that runs them together.
 
+pub mod batch_norm;
 pub mod depth_decoder;
 pub mod matching_encoder;
 pub mod pose;
