@@ -144,7 +144,7 @@ pub fn load_network<M: Module>(module: M, path: &Path, net: NetworkFile) -> Resu
 }
 
 /// The official name of one of our module paths (for messages).
-fn official_name(key: &str, net: NetworkFile) -> String {
+pub fn official_name(key: &str, net: NetworkFile) -> String {
     let key = key.replace(".gamma", ".weight").replace(".beta", ".bias");
     rewrites(net.rules, false)
         .iter()

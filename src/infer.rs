@@ -158,7 +158,9 @@ impl ManyDepth {
 pub fn resize_bilinear(x: Tensor<4>, height: usize, width: usize) -> Tensor<4> {
     interpolate(
         x,
-        InterpolateOptions::new(InterpolateMode::Bilinear).with_output_size([height, width]),
+        InterpolateOptions::new(InterpolateMode::Bilinear)
+            .with_align_corners(false)
+            .with_output_size([height, width]),
     )
 }
 

@@ -8,10 +8,12 @@ pub mod checkpoint;
 pub mod geometry;
 pub mod image_io;
 pub mod infer;
+pub mod loss;
 pub mod model;
 pub mod ops;
 pub mod pointcloud;
 pub mod stream;
+pub mod train;
 pub mod util;
 pub mod video;
 
