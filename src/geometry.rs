@@ -211,15 +211,15 @@ impl Intrinsics {
     /// The 4x4 K for an image of `width` x `height` pixels (rows 0 and 1 scaled).
     pub fn scaled(&self, width: f64, height: f64) -> [[f64; 4]; 4] {
         let mut m = [[0.0; 4]; 4];
-        for r in 0..3 {
-            for c in 0..3 {
-                m[r][c] = self.k[r][c];
-            }
+        for (row, k) in m.iter_mut().zip(&self.k) {
+            row[..3].copy_from_slice(k);
         }
         m[3][3] = 1.0;
-        for c in 0..4 {
-            m[0][c] *= width;
-            m[1][c] *= height;
+        for v in &mut m[0] {
+            *v *= width;
+        }
+        for v in &mut m[1] {
+            *v *= height;
         }
         m
     }

@@ -69,15 +69,20 @@ fn options() -> TrainOptions {
     }
 }
 
-fn run(
-    augmentation: &[MatchingAugmentation],
-) -> Option<(
-    StepOutputs,
-    BTreeMap<String, f64>,
-    TrainModels,
-    serde_json::Value,
-    std::path::PathBuf,
-)> {
+/// One step's outputs, gradient norms, the models after it, the manifest and `../shared`.
+struct Run {
+    out: StepOutputs,
+    norms: BTreeMap<String, f64>,
+    models: TrainModels,
+    manifest: serde_json::Value,
+    shared: std::path::PathBuf,
+}
+
+/// The steps draw automasking noise from the device's generator: one at a time, seeded.
+static SERIAL: std::sync::Mutex<()> = std::sync::Mutex::new(());
+
+fn run(augmentation: &[MatchingAugmentation]) -> Option<Run> {
+    let _serial = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
     let shared = shared()?;
     let device = Device::flex().autodiff();
     device.seed(7);
@@ -100,7 +105,13 @@ fn run(
         &std::fs::read_to_string(reference(&shared, "manifest.json")).unwrap(),
     )
     .unwrap();
-    Some((out, norms, models, manifest, shared))
+    Some(Run {
+        out,
+        norms,
+        models,
+        manifest,
+        shared,
+    })
 }
 
 fn scalar(t: &Tensor<1>) -> f64 {
@@ -169,20 +180,31 @@ fn check_grads(norms: &BTreeMap<String, f64>, expected: &serde_json::Value) {
         expected.len(),
         "the same parameters have gradients"
     );
-    // Most norms agree to a few 1e-4. A handful of small bias gradients (sums over every pixel,
-    // norms ~1e-3) differ by up to 1e-2: see the note on the training issue.
+    // Most norms agree to a few 1e-4. The teacher and pose networks learn from the teacher's
+    // automasked loss, whose N(0, 1e-5) tie-breaking noise moves a few small bias gradients
+    // (sums over every pixel) by up to ~4e-2 between seeds; the student's are deterministic
+    // but a few of its small biases still differ by up to 1e-2 (see the training issue's note).
     assert!(median < 5e-4, "median relative error {median:e}");
-    assert!(
-        errs[0].0 < 1.5e-2,
-        "{}: relative error {:e}",
-        errs[0].1,
-        errs[0].0
-    );
+    for (err, k, got, want) in &errs {
+        let noisy = k.starts_with("mono_") || k.starts_with("pose");
+        let tol = if noisy { 6e-2 } else { 1.5e-2 };
+        assert!(
+            *err < tol,
+            "{k}: grad norm {got} vs {want}, relative error {err:e}"
+        );
+    }
 }
 
 #[test]
 fn training_step_matches() {
-    let Some((out, norms, models, manifest, shared)) = run(&[MatchingAugmentation::None; 2]) else {
+    let Some(Run {
+        out,
+        norms,
+        models,
+        manifest,
+        shared,
+    }) = run(&[MatchingAugmentation::None; 2])
+    else {
         return;
     };
     let m = &manifest["train"];
@@ -258,7 +280,14 @@ fn augmented_training_step_matches() {
         MatchingAugmentation::StaticCamera,
         MatchingAugmentation::ZeroCostVolume,
     ];
-    let Some((out, norms, _, manifest, shared)) = run(&aug) else {
+    let Some(Run {
+        out,
+        norms,
+        manifest,
+        shared,
+        ..
+    }) = run(&aug)
+    else {
         return;
     };
     let m = &manifest["train_augmented"];

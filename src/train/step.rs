@@ -111,6 +111,7 @@ struct Reconstruction {
 }
 
 /// How the losses of one network treat pixels.
+#[allow(clippy::large_enum_variant)] // built once per loss call
 enum Masking<'a> {
     /// The teacher: automasking against the unwarped sources (unless disabled).
     Teacher,
