@@ -242,3 +242,96 @@ impl std::fmt::Display for StreamTimings {
         )
     }
 }
+
+/// Seconds per training step (forward, backward) at one size, random weights and images.
+pub struct TrainTimings {
+    pub width: usize,
+    pub height: usize,
+    pub batch: usize,
+    pub step: Timing,
+}
+
+/// Times `runs` training steps (after one warm-up): teacher, pose, student and the backward
+/// pass. The optimiser update is not included yet.
+pub fn bench_train(width: usize, height: usize, batch: usize, runs: usize) -> TrainTimings {
+    use crate::train::options::TrainOptions;
+    use crate::train::step::{Batch, FrameImages, MatchingAugmentation, StepContext, Trackers, TrainModels};
+    let device = Device::flex().autodiff();
+    let opts = TrainOptions {
+        width,
+        height,
+        batch_size: batch,
+        ..TrainOptions::default()
+    };
+    let resnet = ResnetDepth::R18;
+    let matching = crate::model::matching_encoder::MatchingConfig {
+        depth: resnet,
+        num_depth_bins: opts.num_depth_bins,
+        binning: opts.depth_binning,
+    };
+    let models = TrainModels {
+        encoder: matching.init(&device),
+        depth: crate::model::depth_decoder(resnet, &device),
+        pose: crate::model::PoseNet::new(resnet, &device),
+        mono: crate::model::MonoDepth::new(resnet, &device),
+    };
+    let pyramid = || -> Vec<Tensor<4>> {
+        (0..4)
+            .map(|s| Tensor::random([batch, 3, height >> s, width >> s], Distribution::Uniform(0.0, 1.0), &device))
+            .collect()
+    };
+    let frames = opts
+        .all_frame_ids()
+        .into_iter()
+        .map(|f| {
+            let color = pyramid();
+            let color_aug = color[0].clone();
+            (f, FrameImages { color, color_aug })
+        })
+        .collect();
+    let (mut k, mut inv_k) = (vec![], vec![]);
+    for s in 0..4 {
+        let m = Intrinsics::KITTI.scaled((width >> s) as f64, (height >> s) as f64);
+        k.push(crate::geometry::matrix_tensor(&m, batch, &device));
+        inv_k.push(crate::geometry::matrix_tensor(&crate::geometry::invert4(m).expect("KITTI K inverts"), batch, &device));
+    }
+    let data = Batch { frames, k, inv_k };
+    let augmentation = vec![MatchingAugmentation::None; batch];
+    let ctx = StepContext {
+        options: &opts,
+        trackers: Trackers::default(),
+        train_teacher_and_pose: true,
+        augmentation: &augmentation,
+    };
+    let mut samples = vec![];
+    for run in 0..=runs {
+        let (_, t) = timed(&device, || {
+            let out = models.step(&data, &ctx);
+            out.losses.total.backward()
+        });
+        if run > 0 {
+            samples.push(t);
+        }
+    }
+    TrainTimings {
+        width,
+        height,
+        batch,
+        step: Timing::from(samples),
+    }
+}
+
+impl std::fmt::Display for TrainTimings {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        let s = |d: Duration| d.as_secs_f64();
+        write!(
+            f,
+            "training step (forward + backward), batch {}, {}x{}: min {:.2} s, median {:.2} s",
+            self.batch,
+            self.width,
+            self.height,
+            s(self.step.min),
+            s(self.step.median)
+        )
+    }
+}

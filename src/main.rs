@@ -104,6 +104,15 @@ enum BenchWhat {
         #[arg(long, value_delimiter = ',', default_value = "640x192,1024x320")]
         sizes: Vec<String>,
     },
+    /// Seconds per training step (forward and backward), random weights.
+    Train {
+        /// Timed steps per configuration (after one warm-up).
+        #[arg(long, default_value_t = 2)]
+        runs: usize,
+        /// Configurations as BATCHxWIDTHxHEIGHT.
+        #[arg(long, value_delimiter = ',', default_value = "4x320x96,12x640x192")]
+        configs: Vec<String>,
+    },
     /// Frames per second of `DepthStream` against pairwise prediction.
     Stream {
         /// Frames timed per size.
@@ -214,6 +223,19 @@ fn run(cli: Cli) -> Result<()> {
                     "{}",
                     manydepth::bench::bench_infer(w, h, runs.max(1), &device)
                 );
+            }
+        }
+        Command::Bench {
+            what: BenchWhat::Train { runs, configs },
+        } => {
+            println!("threads: {}", rayon::current_num_threads());
+            for config in configs {
+                let (batch, size) = config
+                    .split_once('x')
+                    .ok_or_else(|| anyhow::anyhow!("'{config}' is not BATCHxWIDTHxHEIGHT"))?;
+                let (w, h) = parse_size(size)?;
+                let batch: usize = batch.parse()?;
+                println!("{}", manydepth::bench::bench_train(w, h, batch, runs.max(1)));
             }
         }
         Command::Bench {
