@@ -255,7 +255,9 @@ pub struct TrainTimings {
 /// pass. The optimiser update is not included yet.
 pub fn bench_train(width: usize, height: usize, batch: usize, runs: usize) -> TrainTimings {
     use crate::train::options::TrainOptions;
-    use crate::train::step::{Batch, FrameImages, MatchingAugmentation, StepContext, Trackers, TrainModels};
+    use crate::train::step::{
+        Batch, FrameImages, MatchingAugmentation, StepContext, Trackers, TrainModels,
+    };
     let device = Device::flex().autodiff();
     let opts = TrainOptions {
         width,
@@ -277,7 +279,13 @@ pub fn bench_train(width: usize, height: usize, batch: usize, runs: usize) -> Tr
     };
     let pyramid = || -> Vec<Tensor<4>> {
         (0..4)
-            .map(|s| Tensor::random([batch, 3, height >> s, width >> s], Distribution::Uniform(0.0, 1.0), &device))
+            .map(|s| {
+                Tensor::random(
+                    [batch, 3, height >> s, width >> s],
+                    Distribution::Uniform(0.0, 1.0),
+                    &device,
+                )
+            })
             .collect()
     };
     let frames = opts
@@ -293,7 +301,11 @@ pub fn bench_train(width: usize, height: usize, batch: usize, runs: usize) -> Tr
     for s in 0..4 {
         let m = Intrinsics::KITTI.scaled((width >> s) as f64, (height >> s) as f64);
         k.push(crate::geometry::matrix_tensor(&m, batch, &device));
-        inv_k.push(crate::geometry::matrix_tensor(&crate::geometry::invert4(m).expect("KITTI K inverts"), batch, &device));
+        inv_k.push(crate::geometry::matrix_tensor(
+            &crate::geometry::invert4(m).expect("KITTI K inverts"),
+            batch,
+            &device,
+        ));
     }
     let data = Batch { frames, k, inv_k };
     let augmentation = vec![MatchingAugmentation::None; batch];

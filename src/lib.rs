@@ -5,6 +5,8 @@
 
 pub mod bench;
 pub mod checkpoint;
+pub mod data;
+pub mod eval;
 pub mod geometry;
 pub mod image_io;
 pub mod infer;

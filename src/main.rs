@@ -3,6 +3,8 @@ use std::path::PathBuf;
 use anyhow::Result;
 use clap::{Parser, Subcommand};
 
+use manydepth::eval::metrics::Scaling;
+use manydepth::eval::{export_gt, run_eval, split_file, EvalRequest, EvalSplit};
 use manydepth::infer::{run_infer, InferRequest, Mode};
 use manydepth::stream::StreamOptions;
 use manydepth::video::{run_video, VideoRequest};
@@ -85,6 +87,68 @@ enum Command {
         /// many metres above it (KITTI: 1.65).
         #[arg(long, conflicts_with = "metric_scale")]
         camera_height: Option<f64>,
+    },
+    /// Write the ground truth of a KITTI split as one compressed file, for `eval`.
+    ExportGt {
+        /// The KITTI raw folder (dates at the top level).
+        #[arg(long)]
+        data_path: PathBuf,
+        #[arg(long, value_enum, default_value_t = EvalSplit::Eigen)]
+        split: EvalSplit,
+        /// The split files' folder (the published `splits/`).
+        #[arg(long, default_value = "splits")]
+        splits_dir: PathBuf,
+        /// A split file to use instead of `<splits-dir>/<split>/test_files.txt`.
+        #[arg(long)]
+        split_file: Option<PathBuf>,
+        /// Output (default `<splits-dir>/<split>/gt_depths.npz`).
+        #[arg(long)]
+        out: Option<PathBuf>,
+    },
+    /// Evaluate a model on a KITTI benchmark split and print the standard metrics.
+    Eval {
+        #[arg(long)]
+        model: PathBuf,
+        /// The KITTI raw folder.
+        #[arg(long)]
+        data_path: PathBuf,
+        #[arg(long, value_enum, default_value_t = EvalSplit::Eigen)]
+        split: EvalSplit,
+        #[arg(long, default_value = "splits")]
+        splits_dir: PathBuf,
+        #[arg(long)]
+        split_file: Option<PathBuf>,
+        /// Ground truth written by `export-gt` (default `<splits-dir>/<split>/gt_depths.npz`).
+        #[arg(long)]
+        gt: Option<PathBuf>,
+        #[arg(long, value_enum, default_value_t = Mode::Multi)]
+        mode: Mode,
+        /// Predict frames that start a sequence in mono mode (the published code matches them
+        /// against a black image).
+        #[arg(long)]
+        mono_at_start: bool,
+        /// Evaluate the single-frame teacher (mono_encoder/mono_depth).
+        #[arg(long)]
+        eval_teacher: bool,
+        /// A stereo-trained model: no median scaling, depth x 5.4.
+        #[arg(long)]
+        eval_stereo: bool,
+        #[arg(long)]
+        disable_median_scaling: bool,
+        #[arg(long, default_value_t = 1.0)]
+        pred_depth_scale_factor: f64,
+        /// Write the predicted disparities (network resolution) to this .npz.
+        #[arg(long)]
+        save_pred_disps: Option<PathBuf>,
+        /// Write abs-rel error maps (blue 0 to red 0.2) into this folder.
+        #[arg(long)]
+        save_error_maps: Option<PathBuf>,
+        /// How many frames get an error map.
+        #[arg(long, default_value_t = 20)]
+        error_maps: usize,
+        /// Write the report as JSON here.
+        #[arg(long)]
+        json: Option<PathBuf>,
     },
     /// Print timings.
     Bench {
@@ -225,6 +289,63 @@ fn run(cli: Cli) -> Result<()> {
                 );
             }
         }
+        Command::ExportGt {
+            data_path,
+            split,
+            splits_dir,
+            split_file: file,
+            out,
+        } => {
+            let lines = split_file(&splits_dir, split, file.as_deref());
+            let out = out.unwrap_or_else(|| lines.with_file_name("gt_depths.npz"));
+            let n = export_gt(&data_path, split, &lines, &out)?;
+            println!("wrote {n} ground-truth maps to {}", out.display());
+        }
+        Command::Eval {
+            model,
+            data_path,
+            split,
+            splits_dir,
+            split_file: file,
+            gt,
+            mode,
+            mono_at_start,
+            eval_teacher,
+            eval_stereo,
+            disable_median_scaling,
+            pred_depth_scale_factor,
+            save_pred_disps,
+            save_error_maps,
+            error_maps,
+            json,
+        } => {
+            let lines_file = split_file(&splits_dir, split, file.as_deref());
+            let gt = gt.unwrap_or_else(|| lines_file.with_file_name("gt_depths.npz"));
+            let scaling = Scaling {
+                median: !(eval_stereo || disable_median_scaling),
+                factor: if eval_stereo {
+                    5.4
+                } else {
+                    pred_depth_scale_factor
+                },
+            };
+            let req = EvalRequest {
+                model,
+                data_path,
+                split,
+                lines_file,
+                gt,
+                mode,
+                mono_at_start,
+                eval_teacher,
+                scaling,
+                save_pred_disps,
+                save_error_maps,
+                error_maps,
+                json,
+            };
+            println!("{}", run_eval(&req, &device)?);
+        }
         Command::Bench {
             what: BenchWhat::Train { runs, configs },
         } => {
@@ -235,7 +356,10 @@ fn run(cli: Cli) -> Result<()> {
                     .ok_or_else(|| anyhow::anyhow!("'{config}' is not BATCHxWIDTHxHEIGHT"))?;
                 let (w, h) = parse_size(size)?;
                 let batch: usize = batch.parse()?;
-                println!("{}", manydepth::bench::bench_train(w, h, batch, runs.max(1)));
+                println!(
+                    "{}",
+                    manydepth::bench::bench_train(w, h, batch, runs.max(1))
+                );
             }
         }
         Command::Bench {

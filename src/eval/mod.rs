@@ -1,0 +1,358 @@
+//! `manydepth export-gt` and `manydepth eval`: the standard depth benchmarks.
+
+pub mod gt;
+pub mod metrics;
+
+use std::path::{Path, PathBuf};
+
+use anyhow::{bail, Context, Result};
+use burn::tensor::{Device, Tensor, TensorData};
+use indicatif::{ProgressBar, ProgressStyle};
+use ndarray::Array2;
+
+use crate::checkpoint::{load_model, Teacher};
+use crate::data::kitti::{read_split, KittiRaw, SplitLine};
+use crate::geometry::{disp_to_depth, Intrinsics};
+use crate::image_io::{colorize, load_rgb, resize_lanczos, save_image, to_tensor};
+use crate::infer::{resize_bilinear, Mode};
+use crate::util::to_vec;
+use gt::{read_depth_png, read_gt, read_velodyne, write_gt, VeloToImage};
+use metrics::{evaluate_frame, format_table, ratio_summary, DepthMetrics, Protocol, Scaling};
+
+/// The benchmark splits.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum, serde::Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum EvalSplit {
+    /// The 697 Eigen test frames against projected Velodyne scans.
+    Eigen,
+    /// The 652 of them with the improved (annotated) KITTI ground truth.
+    EigenBenchmark,
+}
+
+impl EvalSplit {
+    fn dir(self) -> &'static str {
+        match self {
+            EvalSplit::Eigen => "eigen",
+            EvalSplit::EigenBenchmark => "eigen_benchmark",
+        }
+    }
+
+    fn protocol(self) -> Protocol {
+        match self {
+            EvalSplit::Eigen => Protocol::Eigen,
+            EvalSplit::EigenBenchmark => Protocol::Benchmark,
+        }
+    }
+}
+
+/// Where a split's files are: `--split-file` or `<splits-dir>/<split>/test_files.txt`.
+pub fn split_file(splits_dir: &Path, split: EvalSplit, file: Option<&Path>) -> PathBuf {
+    file.map(Path::to_path_buf)
+        .unwrap_or_else(|| splits_dir.join(split.dir()).join("test_files.txt"))
+}
+
+fn progress(len: usize, what: &str) -> ProgressBar {
+    ProgressBar::new(len as u64).with_style(
+        ProgressStyle::with_template(&format!(
+            "{{bar:40}} {{pos}}/{{len}} {what}  {{per_sec}}  eta {{eta}}"
+        ))
+        .expect("valid template"),
+    )
+}
+
+/// Writes the ground truth of every line of the split: projected Velodyne points (eigen) or the
+/// improved ground-truth PNGs (eigen_benchmark).
+pub fn export_gt(
+    data_path: &Path,
+    split: EvalSplit,
+    lines_file: &Path,
+    out: &Path,
+) -> Result<usize> {
+    let lines = read_split(lines_file)?;
+    let raw = KittiRaw {
+        root: data_path.to_path_buf(),
+    };
+    let bar = progress(lines.len(), "frames");
+    let mut projections: std::collections::HashMap<PathBuf, VeloToImage> = Default::default();
+    let mut maps = Vec::with_capacity(lines.len());
+    for line in &lines {
+        let (h, w, depth) = match split {
+            EvalSplit::Eigen => {
+                let dir = raw.calib_dir(line);
+                if !projections.contains_key(&dir) {
+                    projections.insert(dir.clone(), VeloToImage::from_calib_dir(&dir, 2)?);
+                }
+                let proj = &projections[&dir];
+                let points = read_velodyne(&raw.velodyne(line))?;
+                (proj.size.0, proj.size.1, proj.depth_map(&points))
+            }
+            EvalSplit::EigenBenchmark => read_depth_png(&raw.improved_gt(line))?,
+        };
+        maps.push(Array2::from_shape_vec((h, w), depth)?);
+        bar.inc(1);
+    }
+    bar.finish_and_clear();
+    write_gt(out, &maps)?;
+    Ok(maps.len())
+}
+
+#[derive(Debug, Clone)]
+pub struct EvalRequest {
+    pub model: PathBuf,
+    pub data_path: PathBuf,
+    pub split: EvalSplit,
+    pub lines_file: PathBuf,
+    pub gt: PathBuf,
+    pub mode: Mode,
+    /// Predict frames without a previous frame in mono mode instead of against a black image.
+    pub mono_at_start: bool,
+    pub eval_teacher: bool,
+    pub scaling: Scaling,
+    pub save_pred_disps: Option<PathBuf>,
+    pub save_error_maps: Option<PathBuf>,
+    pub error_maps: usize,
+    pub json: Option<PathBuf>,
+}
+
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct EvalReport {
+    pub split: EvalSplit,
+    pub mode: Mode,
+    pub eval_teacher: bool,
+    pub frames: usize,
+    pub median_scaling: bool,
+    pub scale_factor: f64,
+    pub ratio_median: Option<f64>,
+    pub ratio_std: Option<f64>,
+    pub metrics: DepthMetrics,
+}
+
+impl std::fmt::Display for EvalReport {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        if let (Some(m), Some(s)) = (self.ratio_median, self.ratio_std) {
+            writeln!(f, " Scaling ratios | med: {m:0.3} | std: {s:0.3}")?;
+        }
+        write!(f, "{}", format_table(&self.metrics))
+    }
+}
+
+/// A black frame: what the published evaluation matches the first frame of a sequence against.
+fn black(like: &Tensor<4>) -> Tensor<4> {
+    like.zeros_like()
+}
+
+/// Predicts every frame of the split and scores it against the ground truth.
+pub fn run_eval(req: &EvalRequest, device: &Device) -> Result<EvalReport> {
+    let lines = read_split(&req.lines_file)?;
+    let gts = read_gt(&req.gt)?;
+    if gts.len() != lines.len() {
+        bail!(
+            "{}: {} ground-truth maps for {} frames in {}",
+            req.gt.display(),
+            gts.len(),
+            lines.len(),
+            req.lines_file.display()
+        );
+    }
+    let teacher = if req.eval_teacher {
+        Teacher::Required
+    } else {
+        Teacher::Skip
+    };
+    let model = load_model(&req.model, teacher, None, device)?;
+    let raw = KittiRaw {
+        root: req.data_path.clone(),
+    };
+    for line in &lines {
+        let p = raw.image(line);
+        if !p.is_file() {
+            bail!(
+                "{}: frame of split line '{} {} {}' not found",
+                p.display(),
+                line.folder,
+                line.frame,
+                line.side
+            );
+        }
+    }
+    let (w, h) = (model.config.width, model.config.height);
+    let k = model.matching_intrinsics(&Intrinsics::KITTI, 1, device)?;
+    let load = |line: &SplitLine| -> Result<Tensor<4>> {
+        Ok(to_tensor(
+            &resize_lanczos(&load_rgb(&raw.image(line))?, w as u32, h as u32),
+            device,
+        ))
+    };
+    let mut pred_writer = match &req.save_pred_disps {
+        Some(p) => Some(PredWriter::new(p)?),
+        None => None,
+    };
+    let bar = progress(lines.len(), "frames");
+    let mut results = vec![];
+    let mut ratios = vec![];
+    for (i, (line, gt)) in lines.iter().zip(&gts).enumerate() {
+        let rgb = load_rgb(&raw.image(line))?;
+        if gt.dim() != (rgb.height() as usize, rgb.width() as usize) {
+            bail!(
+                "{}: ground truth {i} is {}x{}, but its frame {} is {}x{}",
+                req.gt.display(),
+                gt.dim().1,
+                gt.dim().0,
+                raw.image(line).display(),
+                rgb.width(),
+                rgb.height()
+            );
+        }
+        let target = to_tensor(&resize_lanczos(&rgb, w as u32, h as u32), device);
+        let disp = if req.eval_teacher {
+            model.mono.as_ref().expect("teacher loaded").forward(target)[0].clone()
+        } else {
+            let prev = line.offset(-1);
+            let has_prev = raw.image(&prev).is_file();
+            let (source, mode) = match (has_prev, req.mono_at_start) {
+                (true, _) => (Some(load(&prev)?), req.mode),
+                (false, true) => (None, Mode::Mono),
+                (false, false) => (Some(black(&target)), req.mode),
+            };
+            model.predict(target, source, &k, mode).disp[0].clone()
+        };
+        let (scaled, _) = disp_to_depth(disp, 0.1, 100.0);
+        let (gh, gw) = gt.dim();
+        let pred_disp = to_vec(resize_bilinear(scaled.clone(), gh, gw));
+        let pred_depth: Vec<f32> = pred_disp.iter().map(|d| 1.0 / d).collect();
+        let gt_values: Vec<f32> = gt.iter().copied().collect();
+        if let Some(wr) = pred_writer.as_mut() {
+            wr.add(i, scaled)?;
+        }
+        let Some(r) = evaluate_frame(
+            &gt_values,
+            &pred_depth,
+            gw,
+            gh,
+            req.split.protocol(),
+            req.scaling,
+        ) else {
+            bail!(
+                "{}: ground truth {i} ({} {}) has no valid pixel",
+                req.gt.display(),
+                line.folder,
+                line.frame
+            );
+        };
+        if let (Some(dir), true) = (&req.save_error_maps, i < req.error_maps) {
+            let scale = r.ratio.unwrap_or(1.0) * req.scaling.factor;
+            save_error_map(
+                &dir.join(format!("{i:04}.png")),
+                &rgb,
+                &pred_disp,
+                &gt_values,
+                gw,
+                gh,
+                scale,
+            )?;
+        }
+        ratios.extend(r.ratio);
+        results.push(r.metrics);
+        bar.inc(1);
+    }
+    bar.finish_and_clear();
+    if let Some(wr) = pred_writer {
+        wr.finish()?;
+    }
+    let summary = (!ratios.is_empty()).then(|| ratio_summary(&ratios));
+    let report = EvalReport {
+        split: req.split,
+        mode: req.mode,
+        eval_teacher: req.eval_teacher,
+        frames: results.len(),
+        median_scaling: req.scaling.median,
+        scale_factor: req.scaling.factor,
+        ratio_median: summary.map(|s| s.0),
+        ratio_std: summary.map(|s| s.1),
+        metrics: DepthMetrics::mean(&results),
+    };
+    if let Some(path) = &req.json {
+        crate::util::atomic_write(path, serde_json::to_string_pretty(&report)?.as_bytes())?;
+    }
+    Ok(report)
+}
+
+/// Streams predicted disparities (scaled, network resolution) into one compressed `.npz`.
+struct PredWriter {
+    path: PathBuf,
+    tmp: PathBuf,
+    npz: ndarray_npy::NpzWriter<std::fs::File>,
+}
+
+impl PredWriter {
+    fn new(path: &Path) -> Result<Self> {
+        let tmp = path.with_extension("npz.partial");
+        let file =
+            std::fs::File::create(&tmp).with_context(|| format!("creating {}", tmp.display()))?;
+        Ok(Self {
+            path: path.to_path_buf(),
+            tmp,
+            npz: ndarray_npy::NpzWriter::new_compressed(file),
+        })
+    }
+
+    fn add(&mut self, i: usize, disp: Tensor<4>) -> Result<()> {
+        let [_, _, h, w] = disp.dims();
+        let a = Array2::from_shape_vec((h, w), to_vec(disp))?;
+        self.npz.add_array(format!("{i:04}"), &a)?;
+        Ok(())
+    }
+
+    fn finish(self) -> Result<()> {
+        self.npz.finish()?;
+        std::fs::rename(&self.tmp, &self.path)
+            .with_context(|| format!("moving {} into place", self.path.display()))
+    }
+}
+
+/// The paper's error map: abs-rel error at ground-truth pixels, blue (0) to red (0.2), under the
+/// input and the predicted disparity.
+fn save_error_map(
+    path: &Path,
+    rgb: &image::RgbImage,
+    disp: &[f32],
+    gt: &[f32],
+    w: usize,
+    h: usize,
+    scale: f64,
+) -> Result<()> {
+    let errors: Vec<f32> = gt
+        .iter()
+        .zip(disp)
+        .map(|(&g, &d)| {
+            if g > 0.0 {
+                let pred = ((1.0 / d) as f64 * scale).clamp(1e-3, 80.0);
+                ((pred - g as f64).abs() / g as f64) as f32
+            } else {
+                f32::NAN
+            }
+        })
+        .collect();
+    let mut err_img = colorize(&errors, w as u32, h as u32, 0.0, 0.2, colorous::TURBO);
+    for (px, e) in err_img.pixels_mut().zip(&errors) {
+        if e.is_nan() {
+            *px = image::Rgb([0, 0, 0]);
+        }
+    }
+    let disp_img = crate::image_io::colorize_disparity(disp, w as u32, h as u32);
+    let rgb = resize_lanczos(rgb, w as u32, h as u32);
+    let mut out = image::RgbImage::new(w as u32, 3 * h as u32);
+    image::imageops::overlay(&mut out, &rgb, 0, 0);
+    image::imageops::overlay(&mut out, &disp_img, 0, h as i64);
+    image::imageops::overlay(&mut out, &err_img, 0, 2 * h as i64);
+    save_image(&out, path)
+}
+
+/// A (1,1,h,w) tensor of a map, for tests and tools.
+pub fn map_tensor(map: &Array2<f32>, device: &Device) -> Tensor<4> {
+    let (h, w) = map.dim();
+    Tensor::from_data(
+        TensorData::new(map.iter().copied().collect::<Vec<f32>>(), [1, 1, h, w]),
+        device,
+    )
+}
