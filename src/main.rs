@@ -149,6 +149,10 @@ enum Command {
         /// Write the report as JSON here.
         #[arg(long)]
         json: Option<PathBuf>,
+        /// Test-time refinement: self-supervised steps on each frame and its neighbours before
+        /// predicting it (the paper's +TTR uses 50); weights are restored per sequence.
+        #[arg(long, default_value_t = 0)]
+        ttr_steps: usize,
     },
     /// Print timings.
     Bench {
@@ -318,6 +322,7 @@ fn run(cli: Cli) -> Result<()> {
             save_error_maps,
             error_maps,
             json,
+            ttr_steps,
         } => {
             let lines_file = split_file(&splits_dir, split, file.as_deref());
             let gt = gt.unwrap_or_else(|| lines_file.with_file_name("gt_depths.npz"));
@@ -343,6 +348,7 @@ fn run(cli: Cli) -> Result<()> {
                 save_error_maps,
                 error_maps,
                 json,
+                ttr_steps,
             };
             println!("{}", run_eval(&req, &device)?);
         }

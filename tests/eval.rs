@@ -277,7 +277,30 @@ fn export_gt_then_eval_on_a_tiny_split() {
     assert!(report["metrics"]["abs_rel"].as_f64().unwrap() > 0.0);
     assert!(maps_dir.join("0000.png").is_file() && preds.is_file());
 
-    // The teacher and mono-at-start variants run too.
+    // Test-time refinement runs (one step, on the frame that has a previous frame).
+    let run = manydepth(&[
+        "eval",
+        "--model",
+        &s(&weights),
+        "--data-path",
+        &s(&root),
+        "--split",
+        "eigen-benchmark",
+        "--split-file",
+        &s(&split),
+        "--gt",
+        &s(&gt),
+        "--ttr-steps",
+        "1",
+        "--mono-at-start",
+    ]);
+    assert!(
+        run.status.success(),
+        "{}",
+        String::from_utf8_lossy(&run.stderr)
+    );
+
+    // The teacher variant runs too.
     let run = manydepth(&[
         "eval",
         "--model",

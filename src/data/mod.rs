@@ -1,3 +1,28 @@
 //! Data sets: split files and the folder layouts of KITTI raw, KITTI odometry and Cityscapes.
 
 pub mod kitti;
+
+use burn::tensor::{Device, Tensor};
+use image::RgbImage;
+
+use crate::image_io::{resize_lanczos, to_tensor};
+
+/// The 4-scale pyramid of a frame at the network's `width` x `height`: each scale resized from
+/// the one above with Lanczos, as the published loaders do.
+pub fn pyramid(img: &RgbImage, width: u32, height: u32) -> Vec<RgbImage> {
+    let mut levels = vec![resize_lanczos(img, width, height)];
+    for s in 1..4 {
+        let prev = &levels[s - 1];
+        levels.push(resize_lanczos(
+            prev,
+            (width >> s).max(1),
+            (height >> s).max(1),
+        ));
+    }
+    levels
+}
+
+/// A pyramid as (1,3,h,w) tensors.
+pub fn pyramid_tensors(levels: &[RgbImage], device: &Device) -> Vec<Tensor<4>> {
+    levels.iter().map(|l| to_tensor(l, device)).collect()
+}

@@ -2,6 +2,7 @@
 
 pub mod gt;
 pub mod metrics;
+pub mod ttr;
 
 use std::path::{Path, PathBuf};
 
@@ -112,11 +113,14 @@ pub struct EvalRequest {
     pub save_error_maps: Option<PathBuf>,
     pub error_maps: usize,
     pub json: Option<PathBuf>,
+    /// Test-time refinement steps per frame (0: none; the paper uses 50).
+    pub ttr_steps: usize,
 }
 
 #[derive(Debug, Clone, serde::Serialize)]
 pub struct EvalReport {
     pub split: EvalSplit,
+    pub ttr_steps: usize,
     pub mode: Mode,
     pub eval_teacher: bool,
     pub frames: usize,
@@ -187,6 +191,10 @@ pub fn run_eval(req: &EvalRequest, device: &Device) -> Result<EvalReport> {
         Some(p) => Some(PredWriter::new(p)?),
         None => None,
     };
+    let mut refiner = match req.ttr_steps {
+        0 => None,
+        steps => Some(ttr::Refiner::new(&req.model, steps, 1e-4)?),
+    };
     let bar = progress(lines.len(), "frames");
     let mut results = vec![];
     let mut ratios = vec![];
@@ -214,7 +222,11 @@ pub fn run_eval(req: &EvalRequest, device: &Device) -> Result<EvalReport> {
                 (false, true) => (None, Mode::Mono),
                 (false, false) => (Some(black(&target)), req.mode),
             };
-            model.predict(target, source, &k, mode).disp[0].clone()
+            let active = match refiner.as_mut() {
+                Some(r) => r.refine(&raw, line)?,
+                None => &model,
+            };
+            active.predict(target, source, &k, mode).disp[0].clone()
         };
         let (scaled, _) = disp_to_depth(disp, 0.1, 100.0);
         let (gh, gw) = gt.dim();
@@ -262,6 +274,7 @@ pub fn run_eval(req: &EvalRequest, device: &Device) -> Result<EvalReport> {
     let summary = (!ratios.is_empty()).then(|| ratio_summary(&ratios));
     let report = EvalReport {
         split: req.split,
+        ttr_steps: req.ttr_steps,
         mode: req.mode,
         eval_teacher: req.eval_teacher,
         frames: results.len(),
