@@ -385,3 +385,132 @@ fn export_gt_then_eval_on_a_tiny_split() {
     assert!(!run.status.success());
     assert!(String::from_utf8_lossy(&run.stderr).contains("/nonexistent"));
 }
+
+#[test]
+fn odometry_trajectory_error_end_to_end() {
+    let Some(shared) = shared() else { return };
+    let tmp = tempfile::tempdir().unwrap();
+    let root = tmp.path().join("odom");
+    let images = root.join("sequences/09/image_2");
+    std::fs::create_dir_all(&images).unwrap();
+    std::fs::create_dir_all(root.join("poses")).unwrap();
+    let mut poses = String::new();
+    for i in 0..4 {
+        let src = shared.join(format!(
+            "data/samples/kitti_odometry_06/kitti06-{}-color.png",
+            12 + i.min(2)
+        ));
+        std::fs::copy(src, images.join(format!("{i:06}.png"))).unwrap();
+        poses += &format!("1 0 0 0 0 1 0 0 0 0 1 {}\n", i as f64 * 0.9);
+    }
+    std::fs::write(root.join("poses/09.txt"), poses).unwrap();
+    let split = tmp.path().join("test_files_09.txt");
+    std::fs::write(&split, "9 0 l\n9 1 l\n9 2 l\n").unwrap();
+    let s = |p: &Path| p.to_str().unwrap().to_string();
+    let json = tmp.path().join("pose.json");
+    let run = manydepth(&[
+        "eval",
+        "--model",
+        &s(&reference(&shared, "weights")),
+        "--data-path",
+        &s(&root),
+        "--split",
+        "odom_9",
+        "--split-file",
+        &s(&split),
+        "--json",
+        &s(&json),
+    ]);
+    assert!(
+        run.status.success(),
+        "{}",
+        String::from_utf8_lossy(&run.stderr)
+    );
+    assert!(String::from_utf8_lossy(&run.stdout).contains("Trajectory error"));
+    let report: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
+    assert!(report["trajectory_error"]["mean"]
+        .as_f64()
+        .unwrap()
+        .is_finite());
+}
+
+#[test]
+fn cityscapes_export_and_eval_end_to_end() {
+    let Some(shared) = shared() else { return };
+    let tmp = tempfile::tempdir().unwrap();
+    let root = tmp.path().join("cityscapes");
+    let dirs = [
+        "leftImg8bit/test/aachen",
+        "leftImg8bit_sequence/test/aachen",
+        "camera/test/aachen",
+        "disparity/test/aachen",
+    ];
+    for d in dirs {
+        std::fs::create_dir_all(root.join(d)).unwrap();
+    }
+    let rgb = image::open(shared.join("data/samples/kitti_depth_gt/rgb/0000000050.png"))
+        .unwrap()
+        .to_rgb8();
+    let big = image::imageops::resize(&rgb, 2048, 1024, image::imageops::FilterType::Triangle);
+    big.save(root.join("leftImg8bit/test/aachen/aachen_000001_000019_leftImg8bit.png"))
+        .unwrap();
+    big.save(root.join("leftImg8bit_sequence/test/aachen/aachen_000001_000017_leftImg8bit.png"))
+        .unwrap();
+    let camera = r#"{"extrinsic": {"baseline": 0.209313}, "intrinsic": {"fx": 2262.52, "fy": 2265.30, "u0": 1096.98, "v0": 513.137}}"#;
+    std::fs::write(
+        root.join("camera/test/aachen/aachen_000001_000019_camera.json"),
+        camera,
+    )
+    .unwrap();
+    let disparity = image::ImageBuffer::<image::Luma<u16>, _>::from_fn(2048, 1024, |_, y| {
+        image::Luma([if y > 300 { 2000 + y as u16 * 10 } else { 0 }])
+    });
+    disparity
+        .save(root.join("disparity/test/aachen/aachen_000001_000019_disparity.png"))
+        .unwrap();
+    let split = tmp.path().join("test_files.txt");
+    std::fs::write(&split, "aachen aachen_000001_000019\n").unwrap();
+    let s = |p: &Path| p.to_str().unwrap().to_string();
+    let gt = tmp.path().join("gt.npz");
+    let run = manydepth(&[
+        "export-gt",
+        "--data-path",
+        &s(&root),
+        "--split",
+        "cityscapes",
+        "--split-file",
+        &s(&split),
+        "--out",
+        &s(&gt),
+    ]);
+    assert!(
+        run.status.success(),
+        "{}",
+        String::from_utf8_lossy(&run.stderr)
+    );
+    let maps = read_gt(&gt).unwrap();
+    assert_eq!(maps[0].dim(), (768, 2048), "the ego car's quarter removed");
+    // disparity p = 2000 + 10 y at row 400: depth = baseline * fx * 256 / (p - 1).
+    let want = 0.209313 * 2262.52 * 256.0 / (6000.0 - 1.0);
+    assert!((maps[0][[400, 1000]] as f64 - want).abs() < 1e-3);
+    let run = manydepth(&[
+        "eval",
+        "--model",
+        &s(&reference(&shared, "weights")),
+        "--data-path",
+        &s(&root),
+        "--split",
+        "cityscapes",
+        "--split-file",
+        &s(&split),
+        "--gt",
+        &s(&gt),
+    ]);
+    assert!(
+        run.status.success(),
+        "{}",
+        String::from_utf8_lossy(&run.stderr)
+    );
+    assert!(String::from_utf8_lossy(&run.stdout).contains("abs_rel"));
+}

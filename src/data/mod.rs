@@ -1,5 +1,6 @@
 //! Data sets: split files and the folder layouts of KITTI raw, KITTI odometry and Cityscapes.
 
+pub mod cityscapes;
 pub mod kitti;
 
 use burn::tensor::{Device, Tensor};

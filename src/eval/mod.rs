@@ -2,6 +2,7 @@
 
 pub mod gt;
 pub mod metrics;
+pub mod pose;
 pub mod ttr;
 
 use std::path::{Path, PathBuf};
@@ -12,7 +13,8 @@ use indicatif::{ProgressBar, ProgressStyle};
 use ndarray::Array2;
 
 use crate::checkpoint::{load_model, Teacher};
-use crate::data::kitti::{read_split, KittiRaw, SplitLine};
+use crate::data::cityscapes::{self, crop_ego_car, Cityscapes, CityscapesLine};
+use crate::data::kitti::{read_split, KittiOdometry, KittiRaw, SplitLine};
 use crate::geometry::{disp_to_depth, Intrinsics};
 use crate::image_io::{colorize, load_rgb, resize_lanczos, save_image, to_tensor};
 use crate::infer::{resize_bilinear, Mode};
@@ -28,28 +30,37 @@ pub enum EvalSplit {
     Eigen,
     /// The 652 of them with the improved (annotated) KITTI ground truth.
     EigenBenchmark,
+    /// Pose: trajectory error on KITTI odometry sequence 09.
+    #[value(name = "odom_9")]
+    #[serde(rename = "odom_9")]
+    Odom9,
+    /// Pose: trajectory error on KITTI odometry sequence 10.
+    #[value(name = "odom_10")]
+    #[serde(rename = "odom_10")]
+    Odom10,
+    /// The 1525 Cityscapes test frames, ground truth from their disparity.
+    Cityscapes,
 }
 
 impl EvalSplit {
-    fn dir(self) -> &'static str {
-        match self {
-            EvalSplit::Eigen => "eigen",
-            EvalSplit::EigenBenchmark => "eigen_benchmark",
-        }
-    }
-
     fn protocol(self) -> Protocol {
         match self {
             EvalSplit::Eigen => Protocol::Eigen,
-            EvalSplit::EigenBenchmark => Protocol::Benchmark,
+            EvalSplit::Cityscapes => Protocol::Cityscapes,
+            _ => Protocol::Benchmark,
         }
     }
 }
 
-/// Where a split's files are: `--split-file` or `<splits-dir>/<split>/test_files.txt`.
+/// Where a split's files are: `--split-file` or the published place under `<splits-dir>`.
 pub fn split_file(splits_dir: &Path, split: EvalSplit, file: Option<&Path>) -> PathBuf {
-    file.map(Path::to_path_buf)
-        .unwrap_or_else(|| splits_dir.join(split.dir()).join("test_files.txt"))
+    file.map(Path::to_path_buf).unwrap_or_else(|| match split {
+        EvalSplit::Eigen => splits_dir.join("eigen/test_files.txt"),
+        EvalSplit::EigenBenchmark => splits_dir.join("eigen_benchmark/test_files.txt"),
+        EvalSplit::Odom9 => splits_dir.join("odom/test_files_09.txt"),
+        EvalSplit::Odom10 => splits_dir.join("odom/test_files_10.txt"),
+        EvalSplit::Cityscapes => splits_dir.join("cityscapes/test_files.txt"),
+    })
 }
 
 fn progress(len: usize, what: &str) -> ProgressBar {
@@ -69,6 +80,12 @@ pub fn export_gt(
     lines_file: &Path,
     out: &Path,
 ) -> Result<usize> {
+    if matches!(split, EvalSplit::Odom9 | EvalSplit::Odom10) {
+        bail!("the odometry splits are scored against poses/NN.txt, which eval reads directly");
+    }
+    if split == EvalSplit::Cityscapes {
+        return export_cityscapes_gt(data_path, lines_file, out);
+    }
     let lines = read_split(lines_file)?;
     let raw = KittiRaw {
         root: data_path.to_path_buf(),
@@ -87,9 +104,33 @@ pub fn export_gt(
                 let points = read_velodyne(&raw.velodyne(line))?;
                 (proj.size.0, proj.size.1, proj.depth_map(&points))
             }
-            EvalSplit::EigenBenchmark => read_depth_png(&raw.improved_gt(line))?,
+            _ => read_depth_png(&raw.improved_gt(line))?,
         };
         maps.push(Array2::from_shape_vec((h, w), depth)?);
+        bar.inc(1);
+    }
+    bar.finish_and_clear();
+    write_gt(out, &maps)?;
+    Ok(maps.len())
+}
+
+/// Cityscapes ground truth from the disparity maps, without the ego car's bottom quarter.
+fn export_cityscapes_gt(data_path: &Path, lines_file: &Path, out: &Path) -> Result<usize> {
+    let cs = Cityscapes {
+        root: data_path.to_path_buf(),
+        split: "test".into(),
+    };
+    let lines = cityscapes::read_split(lines_file)?;
+    let bar = progress(lines.len(), "frames");
+    let mut maps = Vec::with_capacity(lines.len());
+    for line in &lines {
+        let (_, fx, baseline) = cs.read_camera(line)?;
+        let (h, w, depth) = cityscapes::depth_from_disparity(&cs.disparity(line), fx, baseline)?;
+        let rows = (h as f64 * 0.75).round() as usize;
+        maps.push(Array2::from_shape_vec(
+            (rows, w),
+            depth[..rows * w].to_vec(),
+        )?);
         bar.inc(1);
     }
     bar.finish_and_clear();
@@ -128,7 +169,8 @@ pub struct EvalReport {
     pub scale_factor: f64,
     pub ratio_median: Option<f64>,
     pub ratio_std: Option<f64>,
-    pub metrics: DepthMetrics,
+    pub metrics: Option<DepthMetrics>,
+    pub trajectory_error: Option<TrajectoryError>,
 }
 
 impl std::fmt::Display for EvalReport {
@@ -136,27 +178,132 @@ impl std::fmt::Display for EvalReport {
         if let (Some(m), Some(s)) = (self.ratio_median, self.ratio_std) {
             writeln!(f, " Scaling ratios | med: {m:0.3} | std: {s:0.3}")?;
         }
-        write!(f, "{}", format_table(&self.metrics))
+        if let Some(m) = &self.metrics {
+            write!(f, "{}", format_table(m))?;
+        }
+        if let Some(t) = &self.trajectory_error {
+            write!(
+                f,
+                "\n   Trajectory error: {:0.3}, std: {:0.3}\n",
+                t.mean, t.std
+            )?;
+        }
+        Ok(())
     }
 }
 
-/// A black frame: what the published evaluation matches the first frame of a sequence against.
-fn black(like: &Tensor<4>) -> Tensor<4> {
-    like.zeros_like()
+/// The frames of a depth split: where each frame, its lookup frame and its camera come from.
+enum Frames {
+    Kitti {
+        raw: KittiRaw,
+        lines: Vec<SplitLine>,
+    },
+    Cityscapes {
+        cs: Cityscapes,
+        lines: Vec<CityscapesLine>,
+    },
 }
 
-/// Predicts every frame of the split and scores it against the ground truth.
+impl Frames {
+    fn len(&self) -> usize {
+        match self {
+            Frames::Kitti { lines, .. } => lines.len(),
+            Frames::Cityscapes { lines, .. } => lines.len(),
+        }
+    }
+
+    fn target_path(&self, i: usize) -> PathBuf {
+        match self {
+            Frames::Kitti { raw, lines } => raw.image(&lines[i]),
+            Frames::Cityscapes { cs, lines } => cs.image(&lines[i]),
+        }
+    }
+
+    /// The frame as the network sees it (Cityscapes without the ego car).
+    fn target(&self, i: usize) -> Result<image::RgbImage> {
+        let img = load_rgb(&self.target_path(i))?;
+        Ok(match self {
+            Frames::Kitti { .. } => img,
+            Frames::Cityscapes { .. } => crop_ego_car(&img),
+        })
+    }
+
+    /// The lookup frame: the previous KITTI frame, or the Cityscapes frame two before (as
+    /// published); `None` where the sequence has none.
+    fn previous(&self, i: usize) -> Result<Option<image::RgbImage>> {
+        let path = match self {
+            Frames::Kitti { raw, lines } => raw.image(&lines[i].offset(-1)),
+            Frames::Cityscapes { cs, lines } => {
+                cs.sequence_image(&lines[i].city, &lines[i].offset(-2)?)
+            }
+        };
+        if !path.is_file() {
+            return Ok(None);
+        }
+        let img = load_rgb(&path)?;
+        Ok(Some(match self {
+            Frames::Kitti { .. } => img,
+            Frames::Cityscapes { .. } => crop_ego_car(&img),
+        }))
+    }
+
+    fn intrinsics(&self, i: usize) -> Result<Intrinsics> {
+        match self {
+            Frames::Kitti { .. } => Ok(Intrinsics::KITTI),
+            Frames::Cityscapes { cs, lines } => Ok(cs.read_camera(&lines[i])?.0),
+        }
+    }
+}
+
+/// Scores a model on a split: depth metrics, or trajectory error for the odometry splits.
 pub fn run_eval(req: &EvalRequest, device: &Device) -> Result<EvalReport> {
-    let lines = read_split(&req.lines_file)?;
+    match req.split {
+        EvalSplit::Odom9 => run_pose_eval(req, 9, device),
+        EvalSplit::Odom10 => run_pose_eval(req, 10, device),
+        _ => run_depth_eval(req, device),
+    }
+}
+
+fn run_depth_eval(req: &EvalRequest, device: &Device) -> Result<EvalReport> {
+    let frames = if req.split == EvalSplit::Cityscapes {
+        let lines = cityscapes::read_split(&req.lines_file)?;
+        Frames::Cityscapes {
+            cs: Cityscapes {
+                root: req.data_path.clone(),
+                split: "test".into(),
+            },
+            lines,
+        }
+    } else {
+        Frames::Kitti {
+            raw: KittiRaw {
+                root: req.data_path.clone(),
+            },
+            lines: read_split(&req.lines_file)?,
+        }
+    };
     let gts = read_gt(&req.gt)?;
-    if gts.len() != lines.len() {
+    if gts.len() != frames.len() {
         bail!(
             "{}: {} ground-truth maps for {} frames in {}",
             req.gt.display(),
             gts.len(),
-            lines.len(),
+            frames.len(),
             req.lines_file.display()
         );
+    }
+    for i in 0..frames.len() {
+        let p = frames.target_path(i);
+        if !p.is_file() {
+            bail!(
+                "{}: frame {i} of {} not found",
+                p.display(),
+                req.lines_file.display()
+            );
+        }
+    }
+    if req.ttr_steps > 0 && !matches!(frames, Frames::Kitti { .. }) {
+        bail!("--ttr-steps is implemented for the KITTI splits");
     }
     let teacher = if req.eval_teacher {
         Teacher::Required
@@ -164,29 +311,8 @@ pub fn run_eval(req: &EvalRequest, device: &Device) -> Result<EvalReport> {
         Teacher::Skip
     };
     let model = load_model(&req.model, teacher, None, device)?;
-    let raw = KittiRaw {
-        root: req.data_path.clone(),
-    };
-    for line in &lines {
-        let p = raw.image(line);
-        if !p.is_file() {
-            bail!(
-                "{}: frame of split line '{} {} {}' not found",
-                p.display(),
-                line.folder,
-                line.frame,
-                line.side
-            );
-        }
-    }
-    let (w, h) = (model.config.width, model.config.height);
-    let k = model.matching_intrinsics(&Intrinsics::KITTI, 1, device)?;
-    let load = |line: &SplitLine| -> Result<Tensor<4>> {
-        Ok(to_tensor(
-            &resize_lanczos(&load_rgb(&raw.image(line))?, w as u32, h as u32),
-            device,
-        ))
-    };
+    let (w, h) = (model.config.width as u32, model.config.height as u32);
+    let prep = |img: &image::RgbImage| to_tensor(&resize_lanczos(img, w, h), device);
     let mut pred_writer = match &req.save_pred_disps {
         Some(p) => Some(PredWriter::new(p)?),
         None => None,
@@ -195,36 +321,36 @@ pub fn run_eval(req: &EvalRequest, device: &Device) -> Result<EvalReport> {
         0 => None,
         steps => Some(ttr::Refiner::new(&req.model, steps, 1e-4)?),
     };
-    let bar = progress(lines.len(), "frames");
+    let bar = progress(frames.len(), "frames");
     let mut results = vec![];
     let mut ratios = vec![];
-    for (i, (line, gt)) in lines.iter().zip(&gts).enumerate() {
-        let rgb = load_rgb(&raw.image(line))?;
+    for (i, gt) in gts.iter().enumerate() {
+        let rgb = frames.target(i)?;
         if gt.dim() != (rgb.height() as usize, rgb.width() as usize) {
             bail!(
                 "{}: ground truth {i} is {}x{}, but its frame {} is {}x{}",
                 req.gt.display(),
                 gt.dim().1,
                 gt.dim().0,
-                raw.image(line).display(),
+                frames.target_path(i).display(),
                 rgb.width(),
                 rgb.height()
             );
         }
-        let target = to_tensor(&resize_lanczos(&rgb, w as u32, h as u32), device);
+        let target = prep(&rgb);
         let disp = if req.eval_teacher {
             model.mono.as_ref().expect("teacher loaded").forward(target)[0].clone()
         } else {
-            let prev = line.offset(-1);
-            let has_prev = raw.image(&prev).is_file();
-            let (source, mode) = match (has_prev, req.mono_at_start) {
-                (true, _) => (Some(load(&prev)?), req.mode),
-                (false, true) => (None, Mode::Mono),
-                (false, false) => (Some(black(&target)), req.mode),
+            let k = model.matching_intrinsics(&frames.intrinsics(i)?, 1, device)?;
+            // Without a previous frame the published evaluation matches against a black image.
+            let (source, mode) = match (frames.previous(i)?, req.mono_at_start) {
+                (Some(prev), _) => (Some(prep(&prev)), req.mode),
+                (None, true) => (None, Mode::Mono),
+                (None, false) => (Some(target.zeros_like()), req.mode),
             };
-            let active = match refiner.as_mut() {
-                Some(r) => r.refine(&raw, line)?,
-                None => &model,
+            let active = match (refiner.as_mut(), &frames) {
+                (Some(r), Frames::Kitti { raw, lines }) => r.refine(raw, &lines[i])?,
+                _ => &model,
             };
             active.predict(target, source, &k, mode).disp[0].clone()
         };
@@ -244,12 +370,7 @@ pub fn run_eval(req: &EvalRequest, device: &Device) -> Result<EvalReport> {
             req.split.protocol(),
             req.scaling,
         ) else {
-            bail!(
-                "{}: ground truth {i} ({} {}) has no valid pixel",
-                req.gt.display(),
-                line.folder,
-                line.frame
-            );
+            bail!("{}: ground truth {i} has no valid pixel", req.gt.display());
         };
         if let (Some(dir), true) = (&req.save_error_maps, i < req.error_maps) {
             let scale = r.ratio.unwrap_or(1.0) * req.scaling.factor;
@@ -282,12 +403,77 @@ pub fn run_eval(req: &EvalRequest, device: &Device) -> Result<EvalReport> {
         scale_factor: req.scaling.factor,
         ratio_median: summary.map(|s| s.0),
         ratio_std: summary.map(|s| s.1),
-        metrics: DepthMetrics::mean(&results),
+        metrics: Some(DepthMetrics::mean(&results)),
+        trajectory_error: None,
     };
-    if let Some(path) = &req.json {
-        crate::util::atomic_write(path, serde_json::to_string_pretty(&report)?.as_bytes())?;
-    }
+    write_report(req, &report)?;
     Ok(report)
+}
+
+fn write_report(req: &EvalRequest, report: &EvalReport) -> Result<()> {
+    if let Some(path) = &req.json {
+        crate::util::atomic_write(path, serde_json::to_string_pretty(report)?.as_bytes())?;
+    }
+    Ok(())
+}
+
+/// The odometry evaluation: the pose network on consecutive frames (cat[I_i, I_i+1]) against
+/// `poses/NN.txt`, as ATE over 5-frame snippets.
+fn run_pose_eval(req: &EvalRequest, sequence: u32, device: &Device) -> Result<EvalReport> {
+    let lines = read_split(&req.lines_file)?;
+    let odom = KittiOdometry {
+        root: req.data_path.clone(),
+    };
+    let poses_path = req.data_path.join(format!("poses/{sequence:02}.txt"));
+    let gt = pose::read_poses(&poses_path)?;
+    let model = load_model(&req.model, Teacher::Skip, None, device)?;
+    let (w, h) = (model.config.width as u32, model.config.height as u32);
+    let load = |line: &SplitLine| -> Result<Tensor<4>> {
+        let path = odom.image(line)?;
+        Ok(to_tensor(&resize_lanczos(&load_rgb(&path)?, w, h), device))
+    };
+    let bar = progress(lines.len(), "pairs");
+    let mut pred = Vec::with_capacity(lines.len());
+    for line in &lines {
+        let out = model.pose.forward(load(line)?, load(&line.offset(1))?);
+        let m = to_vec(crate::model::pose_matrix(&out, false));
+        pred.push(std::array::from_fn(|r| {
+            std::array::from_fn(|c| m[r * 4 + c] as f64)
+        }));
+        bar.inc(1);
+    }
+    bar.finish_and_clear();
+    let first = lines.first().map(|l| l.frame as usize).unwrap_or(0);
+    let last = first + pred.len();
+    if gt.len() <= last {
+        bail!(
+            "{}: {} poses, the split needs frames {first}..={last}",
+            poses_path.display(),
+            gt.len()
+        );
+    }
+    let (mean, std) = pose::trajectory_error(&pred, &gt[first..=last]);
+    let report = EvalReport {
+        split: req.split,
+        ttr_steps: 0,
+        mode: Mode::Multi,
+        eval_teacher: false,
+        frames: pred.len(),
+        median_scaling: false,
+        scale_factor: 1.0,
+        ratio_median: None,
+        ratio_std: None,
+        metrics: None,
+        trajectory_error: Some(TrajectoryError { mean, std }),
+    };
+    write_report(req, &report)?;
+    Ok(report)
+}
+
+#[derive(Debug, Clone, Copy, serde::Serialize)]
+pub struct TrajectoryError {
+    pub mean: f64,
+    pub std: f64,
 }
 
 /// Streams predicted disparities (scaled, network resolution) into one compressed `.npz`.
