@@ -344,6 +344,8 @@ fn run_depth_eval(req: &EvalRequest, device: &Device) -> Result<EvalReport> {
             let k = model.matching_intrinsics(&frames.intrinsics(i)?, 1, device)?;
             // Without a previous frame the published evaluation matches against a black image.
             let (source, mode) = match (frames.previous(i)?, req.mono_at_start) {
+                // A static camera, as published: every input frame is the current one.
+                _ if req.mode == Mode::Static => (Some(target.clone()), Mode::Static),
                 (Some(prev), _) => (Some(prep(&prev)), req.mode),
                 (None, true) => (None, Mode::Mono),
                 (None, false) => (Some(target.zeros_like()), req.mode),
