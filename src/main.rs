@@ -7,6 +7,8 @@ use manydepth::eval::metrics::Scaling;
 use manydepth::eval::{export_gt, run_eval, split_file, EvalRequest, EvalSplit};
 use manydepth::infer::{run_infer, InferRequest, Mode};
 use manydepth::stream::StreamOptions;
+use manydepth::train::options::TrainOptions;
+use manydepth::train::trainer::run_train;
 use manydepth::video::{run_video, VideoRequest};
 
 /// ManyDepth: self-supervised multi-frame monocular depth estimation.
@@ -154,6 +156,11 @@ enum Command {
         #[arg(long, default_value_t = 0)]
         ttr_steps: usize,
     },
+    /// Train ManyDepth from monocular video (every option of the published trainer).
+    Train {
+        #[command(flatten)]
+        options: Box<TrainOptions>,
+    },
     /// Print timings.
     Bench {
         #[command(subcommand)]
@@ -292,6 +299,17 @@ fn run(cli: Cli) -> Result<()> {
                     manydepth::bench::bench_infer(w, h, runs.max(1), &device)
                 );
             }
+        }
+        Command::Train { options } => {
+            let summary = run_train(&options)?;
+            println!(
+                "{} steps, last loss {:.5}; checkpoint: {}",
+                summary.steps,
+                summary.final_loss,
+                summary
+                    .last_checkpoint
+                    .map_or("none".into(), |p| p.display().to_string())
+            );
         }
         Command::ExportGt {
             data_path,

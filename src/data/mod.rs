@@ -1,6 +1,8 @@
 //! Data sets: split files and the folder layouts of KITTI raw, KITTI odometry and Cityscapes.
 
+pub mod augment;
 pub mod cityscapes;
+pub mod dataset;
 pub mod kitti;
 
 use burn::tensor::{Device, Tensor};

@@ -135,6 +135,18 @@ pub struct TrainOptions {
     /// Continue a run from the last checkpoint in its folder.
     #[arg(long)]
     pub resume: bool,
+    /// The split files' folder (the published `splits/`).
+    #[arg(long, default_value = "splits")]
+    pub splits_dir: PathBuf,
+    /// Normalised intrinsics JSON (3x3) for --dataset video-folder.
+    #[arg(long)]
+    pub intrinsics: Option<PathBuf>,
+    /// For --dataset video-folder: neighbouring frames are this many frames apart.
+    #[arg(long, default_value_t = 1)]
+    pub frame_stride: usize,
+    /// Stop after this many steps (0: run every epoch); for smoke runs.
+    #[arg(long, default_value_t = 0)]
+    pub max_steps: usize,
 }
 
 fn parse_layers(s: &str) -> Result<usize, String> {

@@ -1,0 +1,404 @@
+//! The training program: data, the epoch loop with the published schedule (Adam 1e-4,
+//! StepLR(15, 0.1), freezing of teacher, pose and trackers with a fresh optimiser), logging
+//! and checkpoints that `infer` loads and `--resume` continues from.
+
+use std::io::Write;
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use anyhow::{bail, Context, Result};
+use burn::module::Module;
+use burn::optim::{AdamConfig, GradientsParams};
+use burn::tensor::Device;
+use indicatif::{ProgressBar, ProgressStyle};
+use rand::rngs::StdRng;
+use rand::seq::SliceRandom;
+use rand::{Rng, SeedableRng};
+
+use super::options::{Dataset, Split, TrainOptions, WeightsInit};
+use super::step::{MatchingAugmentation, StepContext, Trackers, TrainModels};
+use crate::checkpoint::{load_model, save_model, Teacher};
+use crate::data::dataset::{
+    CityscapesTriplets, FrameSource, KittiOdomSource, KittiRawSource, Loader, VideoFolderSource,
+};
+use crate::data::kitti::{read_split, KittiOdometry, KittiRaw};
+use crate::model::resnet::ResnetDepth;
+use crate::model::{ManyDepth, ModelConfig};
+
+/// What a run remembers between checkpoints.
+#[derive(Debug, Clone, serde::Serialize, serde::Deserialize)]
+pub struct TrainState {
+    pub epoch: usize,
+    pub step: usize,
+    pub trackers: Trackers,
+    pub teacher_frozen: bool,
+    pub options: TrainOptions,
+}
+
+fn split_dir(split: Split) -> &'static str {
+    match split {
+        Split::EigenZhou => "eigen_zhou",
+        Split::EigenFull => "eigen_full",
+        Split::Odom => "odom",
+        Split::Benchmark => "benchmark",
+        Split::CityscapesPreprocessed => "cityscapes_preprocessed",
+    }
+}
+
+/// The training frames of the options' data set.
+pub fn frame_source(opts: &TrainOptions) -> Result<Box<dyn FrameSource>> {
+    let data = opts.data_path.clone().context("--data-path is required")?;
+    if !data.exists() {
+        bail!("{}: data path not found", data.display());
+    }
+    let split_file = opts
+        .splits_dir
+        .join(split_dir(opts.split))
+        .join("train_files.txt");
+    Ok(match opts.dataset {
+        Dataset::Kitti => Box::new(KittiRawSource {
+            raw: KittiRaw { root: data },
+            lines: read_split(&split_file)?,
+        }),
+        Dataset::KittiOdom => Box::new(KittiOdomSource {
+            odom: KittiOdometry { root: data },
+            lines: read_split(&split_file)?,
+        }),
+        Dataset::CityscapesPreprocessed => Box::new(CityscapesTriplets {
+            root: data,
+            lines: crate::data::cityscapes::read_split(&split_file)?,
+        }),
+        Dataset::VideoFolder => {
+            let k = opts
+                .intrinsics
+                .as_deref()
+                .context("--dataset video-folder needs --intrinsics JSON")?;
+            let frames = crate::video::list_frames(
+                data.to_str().context("non-UTF-8 data path")?,
+                &std::env::temp_dir(),
+            )?;
+            let reach = opts
+                .all_frame_ids()
+                .iter()
+                .map(|f| f.unsigned_abs() as usize)
+                .max()
+                .unwrap_or(1);
+            let source = VideoFolderSource {
+                frames,
+                stride: opts.frame_stride.max(1),
+                intrinsics: crate::infer::load_intrinsics(k)?,
+                reach,
+            };
+            if source.is_empty() {
+                bail!(
+                    "{}: too few frames for offsets up to {reach} at stride {}",
+                    data.display(),
+                    source.stride
+                );
+            }
+            Box::new(source)
+        }
+    })
+}
+
+fn model_config(opts: &TrainOptions, trackers: Trackers) -> Result<ModelConfig> {
+    Ok(ModelConfig {
+        resnet: ResnetDepth::from_layers(opts.num_layers).context("unsupported --num-layers")?,
+        height: opts.height,
+        width: opts.width,
+        num_depth_bins: opts.num_depth_bins,
+        binning: opts.depth_binning,
+        min_depth_bin: trackers.min_depth,
+        max_depth_bin: trackers.max_depth,
+    })
+}
+
+/// Fresh, fine-tuned (`--load-weights-folder`, `--mono-weights-folder`) or resumed networks.
+fn initial_models(
+    opts: &TrainOptions,
+    resume: Option<&Path>,
+    device: &Device,
+) -> Result<(TrainModels, Trackers)> {
+    if opts.weights_init == WeightsInit::Pretrained {
+        let file = opts.imagenet_weights.as_deref().context(
+            "--weights-init pretrained needs --imagenet-weights FILE: torchvision's ImageNet checkpoint \
+             (resnet18-f37072fd.pth, from https://download.pytorch.org/models/); or use --weights-init scratch",
+        )?;
+        bail!(
+            "{}: ImageNet initialisation is not implemented yet; use --weights-init scratch",
+            file.display()
+        );
+    }
+    let config = model_config(opts, Trackers::default())?;
+    let fresh = ManyDepth::new(config, true, device);
+    let mut models = TrainModels {
+        encoder: fresh.encoder,
+        depth: fresh.depth,
+        pose: fresh.pose,
+        mono: fresh.mono.expect("teacher built"),
+    };
+    let mut trackers = Trackers::default();
+    let from = resume
+        .map(Path::to_path_buf)
+        .or_else(|| opts.load_weights_folder.clone());
+    if let Some(dir) = from {
+        let m = load_model(&dir, Teacher::IfPresent, Some(opts.depth_binning), device)?;
+        models.encoder = m.encoder;
+        models.depth = m.depth;
+        models.pose = m.pose;
+        if let Some(mono) = m.mono {
+            models.mono = mono;
+        }
+        trackers = Trackers {
+            min_depth: m.config.min_depth_bin,
+            max_depth: m.config.max_depth_bin,
+        };
+    }
+    if let Some(dir) = &opts.mono_weights_folder {
+        let m = load_model(dir, Teacher::Required, Some(opts.depth_binning), device)?;
+        models.mono = m.mono.expect("teacher required");
+    }
+    Ok((models, trackers))
+}
+
+/// The newest `weights_N` folder of a run, if any.
+fn last_checkpoint(models_dir: &Path) -> Option<(usize, PathBuf)> {
+    std::fs::read_dir(models_dir)
+        .ok()?
+        .filter_map(|e| e.ok())
+        .filter_map(|e| {
+            let n: usize = e
+                .file_name()
+                .to_str()?
+                .strip_prefix("weights_")?
+                .parse()
+                .ok()?;
+            e.path()
+                .join("train_state.json")
+                .is_file()
+                .then(|| (n, e.path()))
+        })
+        .max_by_key(|(n, _)| *n)
+}
+
+/// Saves `weights_{epoch}` atomically: written under a temporary name, then renamed.
+fn save_checkpoint(models: &TrainModels, state: &TrainState, models_dir: &Path) -> Result<PathBuf> {
+    let config = model_config(&state.options, state.trackers)?;
+    let model = ManyDepth {
+        config,
+        encoder: models.encoder.valid(),
+        depth: models.depth.valid(),
+        pose: models.pose.valid(),
+        mono: Some(models.mono.valid()),
+    };
+    let dir = models_dir.join(format!("weights_{}", state.epoch));
+    let tmp = models_dir.join(format!(".weights_{}.partial", state.epoch));
+    let _ = std::fs::remove_dir_all(&tmp);
+    save_model(&model, &tmp)?;
+    crate::util::atomic_write(
+        &tmp.join("train_state.json"),
+        serde_json::to_string_pretty(state)?.as_bytes(),
+    )?;
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::rename(&tmp, &dir).with_context(|| format!("moving {} into place", dir.display()))?;
+    Ok(dir)
+}
+
+pub struct TrainSummary {
+    pub steps: usize,
+    pub last_checkpoint: Option<PathBuf>,
+    pub final_loss: f64,
+}
+
+/// Runs (or resumes) training as the options say.
+pub fn run_train(opts: &TrainOptions) -> Result<TrainSummary> {
+    let device = Device::flex().autodiff();
+    if !opts.width.is_multiple_of(32) || !opts.height.is_multiple_of(32) {
+        bail!(
+            "--width and --height must be multiples of 32 (got {}x{})",
+            opts.width,
+            opts.height
+        );
+    }
+    let run_dir = opts.log_dir.join(&opts.model_name);
+    let models_dir = run_dir.join("models");
+    std::fs::create_dir_all(&models_dir)
+        .with_context(|| format!("creating {}", models_dir.display()))?;
+    let resume = if opts.resume {
+        last_checkpoint(&models_dir)
+    } else {
+        None
+    };
+    let mut state = match &resume {
+        Some((_, dir)) => {
+            let text = std::fs::read_to_string(dir.join("train_state.json"))?;
+            let mut s: TrainState = serde_json::from_str(&text)
+                .with_context(|| format!("{}: bad train state", dir.display()))?;
+            s.epoch += 1;
+            s
+        }
+        None => TrainState {
+            epoch: 0,
+            step: 0,
+            trackers: Trackers::default(),
+            teacher_frozen: opts.freeze_teacher_and_pose,
+            options: opts.clone(),
+        },
+    };
+    let (mut models, trackers) =
+        initial_models(opts, resume.as_ref().map(|(_, d)| d.as_path()), &device)?;
+    if resume.is_some() || opts.load_weights_folder.is_some() {
+        state.trackers = trackers;
+    }
+    let source = frame_source(opts)?;
+    let loss_ids = opts.frame_ids.clone();
+    let matching_only_ids = opts
+        .all_frame_ids()
+        .into_iter()
+        .filter(|f| !loss_ids.contains(f))
+        .collect();
+    let loader = Loader {
+        source,
+        width: opts.width,
+        height: opts.height,
+        loss_ids,
+        matching_only_ids,
+        augment: true,
+    };
+    let n = loader.source.len();
+    if n < opts.batch_size {
+        bail!(
+            "{} training samples, fewer than one batch of {}",
+            n,
+            opts.batch_size
+        );
+    }
+    let seed = opts.seed.unwrap_or(0);
+    device.seed(seed);
+    let mut optim = AdamConfig::new().init();
+    let mut lr_base_epoch = 0;
+    if state.teacher_frozen {
+        models.mono = models.mono.freeze();
+        models.pose = models.pose.freeze();
+        lr_base_epoch = state.epoch;
+    }
+    let mut log = std::fs::OpenOptions::new()
+        .create(true)
+        .append(true)
+        .open(run_dir.join("log.jsonl"))
+        .with_context(|| format!("opening {}", run_dir.join("log.jsonl").display()))?;
+    let steps_per_epoch = n / opts.batch_size;
+    let mut last_checkpoint = resume.map(|(_, d)| d);
+    let mut final_loss = f64::NAN;
+    for epoch in state.epoch..opts.num_epochs {
+        state.epoch = epoch;
+        if !state.teacher_frozen
+            && opts.freeze_teacher_step < 0
+            && epoch >= opts.freeze_teacher_epoch
+        {
+            // The published schedule: teacher, pose network and bins fixed; a fresh Adam for
+            // the student, whose learning-rate schedule starts again.
+            state.teacher_frozen = true;
+            models.mono = models.mono.freeze();
+            models.pose = models.pose.freeze();
+            optim = AdamConfig::new().init();
+            lr_base_epoch = epoch;
+        }
+        let lr = opts.learning_rate
+            * 0.1f64.powi(((epoch - lr_base_epoch) / opts.scheduler_step_size.max(1)) as i32);
+        let mut order: Vec<usize> = (0..n).collect();
+        order.shuffle(&mut StdRng::seed_from_u64(
+            seed ^ (epoch as u64).wrapping_mul(0x9e37_79b9),
+        ));
+        let bar = ProgressBar::new(steps_per_epoch as u64).with_style(
+            ProgressStyle::with_template("epoch {msg} {bar:30} {pos}/{len}  {per_sec}  eta {eta}")
+                .expect("valid template"),
+        );
+        for (b, chunk) in order.chunks_exact(opts.batch_size).enumerate() {
+            let start = Instant::now();
+            let batch_seed = seed.wrapping_add((state.step as u64).wrapping_mul(7919));
+            let batch = loader.batch(chunk, batch_seed, &device)?;
+            let mut rng = StdRng::seed_from_u64(batch_seed ^ 0x5bd1_e995);
+            let augmentation: Vec<MatchingAugmentation> = (0..opts.batch_size)
+                .map(
+                    |_| match (opts.no_matching_augmentation, rng.random::<f32>()) {
+                        (true, _) => MatchingAugmentation::None,
+                        (false, r) if r < 0.25 => MatchingAugmentation::StaticCamera,
+                        (false, r) if r < 0.5 => MatchingAugmentation::ZeroCostVolume,
+                        _ => MatchingAugmentation::None,
+                    },
+                )
+                .collect();
+            let ctx = StepContext {
+                options: opts,
+                trackers: state.trackers,
+                train_teacher_and_pose: !state.teacher_frozen,
+                augmentation: &augmentation,
+            };
+            let out = models.step(&batch, &ctx);
+            let loss: f64 = out.losses.total.clone().into_scalar::<f32>() as f64;
+            if !loss.is_finite() {
+                bail!(
+                    "the loss became {loss} at step {} (epoch {epoch}); the last good checkpoint is {}",
+                    state.step,
+                    last_checkpoint.as_ref().map_or("none".into(), |p| p.display().to_string())
+                );
+            }
+            let grads = GradientsParams::from_grads(out.losses.total.backward(), &models);
+            models = optim.step(lr, models, grads);
+            state.trackers = out.trackers;
+            state.step += 1;
+            final_loss = loss;
+            if opts.freeze_teacher_step >= 0
+                && !state.teacher_frozen
+                && state.step as i64 >= opts.freeze_teacher_step
+            {
+                state.teacher_frozen = true;
+                models.mono = models.mono.freeze();
+                models.pose = models.pose.freeze();
+                optim = AdamConfig::new().init();
+                lr_base_epoch = epoch;
+            }
+            let early = b % opts.log_frequency.max(1) == 0 && state.step < 2000;
+            if early || state.step % 2000 == 0 {
+                let scales: Vec<serde_json::Value> = out
+                    .losses
+                    .scales
+                    .iter()
+                    .map(|l| {
+                        serde_json::json!({
+                            "reproj_loss": l.reprojection.clone().into_scalar::<f32>(),
+                            "consistency_loss": l.consistency.clone().into_scalar::<f32>(),
+                            "loss": l.loss.clone().into_scalar::<f32>(),
+                        })
+                    })
+                    .collect();
+                let line = serde_json::json!({
+                    "step": state.step, "epoch": epoch, "loss": loss, "scales": scales, "lr": lr,
+                    "min_depth_tracker": state.trackers.min_depth, "max_depth_tracker": state.trackers.max_depth,
+                    "examples_per_s": opts.batch_size as f64 / start.elapsed().as_secs_f64(),
+                });
+                writeln!(log, "{line}")?;
+            }
+            bar.set_message(format!("{epoch} loss {loss:.4}"));
+            bar.inc(1);
+            if opts.max_steps > 0 && state.step >= opts.max_steps {
+                break;
+            }
+        }
+        bar.finish_and_clear();
+        let last_epoch =
+            epoch + 1 == opts.num_epochs || (opts.max_steps > 0 && state.step >= opts.max_steps);
+        if (epoch + 1) % opts.save_frequency.max(1) == 0 || last_epoch {
+            last_checkpoint = Some(save_checkpoint(&models, &state, &models_dir)?);
+        }
+        if opts.max_steps > 0 && state.step >= opts.max_steps {
+            break;
+        }
+    }
+    Ok(TrainSummary {
+        steps: state.step,
+        last_checkpoint,
+        final_loss,
+    })
+}

@@ -1,0 +1,90 @@
+//! `manydepth train` end to end at a tiny size: checkpoints that load, and resuming.
+
+mod common;
+
+use std::path::Path;
+use std::process::Command;
+
+use common::*;
+use manydepth::checkpoint::{load_model, Teacher};
+
+fn train(shared: &Path, runs: &Path, k: &Path, extra: &[&str]) -> std::process::Output {
+    Command::new(env!("CARGO_BIN_EXE_manydepth"))
+        .args([
+            "train",
+            "--dataset",
+            "video-folder",
+            "--width",
+            "96",
+            "--height",
+            "64",
+            "--batch-size",
+            "1",
+        ])
+        .arg("--data-path")
+        .arg(shared.join("data/samples/kitti_odometry_06"))
+        .arg("--intrinsics")
+        .arg(k)
+        .arg("--log-dir")
+        .arg(runs)
+        .args(["--model-name", "smoke", "--log-frequency", "1"])
+        .args(extra)
+        .output()
+        .expect("run manydepth")
+}
+
+#[test]
+fn trains_checkpoints_and_resumes() {
+    let Some(shared) = shared() else { return };
+    let tmp = tempfile::tempdir().unwrap();
+    let k = shared.join("data/samples/test_sequence/test_sequence_intrinsics.json");
+    let runs = tmp.path().join("runs");
+    let run = train(&shared, &runs, &k, &["--num-epochs", "1"]);
+    assert!(
+        run.status.success(),
+        "{}",
+        String::from_utf8_lossy(&run.stderr)
+    );
+    let models = runs.join("smoke/models");
+    let model = load_model(
+        &models.join("weights_0"),
+        Teacher::Required,
+        None,
+        &manydepth::default_device(),
+    )
+    .unwrap();
+    assert_eq!((model.config.width, model.config.height), (96, 64));
+    assert!(std::fs::read_to_string(runs.join("smoke/log.jsonl"))
+        .unwrap()
+        .contains("\"loss\""));
+
+    let run = train(&shared, &runs, &k, &["--num-epochs", "2", "--resume"]);
+    assert!(
+        run.status.success(),
+        "{}",
+        String::from_utf8_lossy(&run.stderr)
+    );
+    let state: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(models.join("weights_1/train_state.json")).unwrap(),
+    )
+    .unwrap();
+    assert_eq!(state["epoch"], 1);
+    assert_eq!(state["step"], 2, "resumed after the first epoch's step");
+}
+
+#[test]
+fn bad_training_setups_are_clear_errors() {
+    let Some(shared) = shared() else { return };
+    let tmp = tempfile::tempdir().unwrap();
+    let k = shared.join("data/samples/test_sequence/test_sequence_intrinsics.json");
+    let run = train(&shared, tmp.path(), &k, &["--weights-init", "pretrained"]);
+    assert!(!run.status.success());
+    assert!(String::from_utf8_lossy(&run.stderr).contains("--imagenet-weights"));
+    let run = Command::new(env!("CARGO_BIN_EXE_manydepth"))
+        .args(["train", "--data-path", "/no/such/kitti", "--log-dir"])
+        .arg(tmp.path())
+        .output()
+        .unwrap();
+    assert!(!run.status.success());
+    assert!(String::from_utf8_lossy(&run.stderr).contains("/no/such/kitti"));
+}
