@@ -88,3 +88,83 @@ fn bad_training_setups_are_clear_errors() {
     assert!(!run.status.success());
     assert!(String::from_utf8_lossy(&run.stderr).contains("/no/such/kitti"));
 }
+
+/// A safetensors file's tensors by name (the header's order is not stable).
+fn tensors(path: &Path) -> std::collections::BTreeMap<String, Vec<u8>> {
+    let bytes = std::fs::read(path).unwrap();
+    let n = u64::from_le_bytes(bytes[..8].try_into().unwrap()) as usize;
+    let header: serde_json::Value = serde_json::from_slice(&bytes[8..8 + n]).unwrap();
+    let data = &bytes[8 + n..];
+    header
+        .as_object()
+        .unwrap()
+        .iter()
+        .filter(|(k, _)| *k != "__metadata__")
+        .map(|(k, v)| {
+            let o = v["data_offsets"].as_array().unwrap();
+            let (a, b) = (
+                o[0].as_u64().unwrap() as usize,
+                o[1].as_u64().unwrap() as usize,
+            );
+            (k.clone(), data[a..b].to_vec())
+        })
+        .collect()
+}
+
+#[test]
+fn a_resumed_run_continues_exactly() {
+    let Some(shared) = shared() else { return };
+    let tmp = tempfile::tempdir().unwrap();
+    let k = shared.join("data/samples/test_sequence/test_sequence_intrinsics.json");
+    let (straight, stopped) = (tmp.path().join("straight"), tmp.path().join("stopped"));
+    let run = train(
+        &shared,
+        &straight,
+        &k,
+        &["--num-epochs", "2", "--seed", "3"],
+    );
+    assert!(
+        run.status.success(),
+        "{}",
+        String::from_utf8_lossy(&run.stderr)
+    );
+    // The same run killed after its first checkpoint, then resumed.
+    let run = train(&shared, &stopped, &k, &["--num-epochs", "1", "--seed", "3"]);
+    assert!(
+        run.status.success(),
+        "{}",
+        String::from_utf8_lossy(&run.stderr)
+    );
+    let run = train(
+        &shared,
+        &stopped,
+        &k,
+        &["--num-epochs", "2", "--seed", "3", "--resume"],
+    );
+    assert!(
+        run.status.success(),
+        "{}",
+        String::from_utf8_lossy(&run.stderr)
+    );
+    for net in [
+        "encoder",
+        "depth",
+        "pose_encoder",
+        "pose",
+        "mono_encoder",
+        "mono_depth",
+    ] {
+        let file = format!("smoke/models/weights_1/{net}.safetensors");
+        let (a, b) = (
+            tensors(&straight.join(&file)),
+            tensors(&stopped.join(&file)),
+        );
+        assert_eq!(a.len(), b.len());
+        for (name, bytes) in &a {
+            assert!(
+                b[name] == *bytes,
+                "{net}.{name}: the resumed run differs from the uninterrupted one"
+            );
+        }
+    }
+}

@@ -8,7 +8,8 @@ use std::time::Instant;
 
 use anyhow::{bail, Context, Result};
 use burn::module::Module;
-use burn::optim::{AdamConfig, GradientsParams};
+use burn::optim::{AdamConfig, GradientsParams, ModuleOptimizer};
+use burn::store::{BurnpackStore, ModuleSnapshot};
 use burn::tensor::Device;
 use indicatif::{ProgressBar, ProgressStyle};
 use rand::rngs::StdRng;
@@ -181,8 +182,18 @@ fn last_checkpoint(models_dir: &Path) -> Option<(usize, PathBuf)> {
         .max_by_key(|(n, _)| *n)
 }
 
+/// Files under `weights_N/resume/` that make `--resume` exact: the networks with their
+/// parameter ids (burnpack) and the optimiser's moments, keyed by those ids.
+const RESUME_MODELS: &str = "resume/train_models.bpk";
+const RESUME_OPTIMIZER: &str = "resume/optimizer.bpk";
+
 /// Saves `weights_{epoch}` atomically: written under a temporary name, then renamed.
-fn save_checkpoint(models: &TrainModels, state: &TrainState, models_dir: &Path) -> Result<PathBuf> {
+fn save_checkpoint(
+    models: &TrainModels,
+    optim: &ModuleOptimizer,
+    state: &TrainState,
+    models_dir: &Path,
+) -> Result<PathBuf> {
     let config = model_config(&state.options, state.trackers)?;
     let model = ManyDepth {
         config,
@@ -195,6 +206,14 @@ fn save_checkpoint(models: &TrainModels, state: &TrainState, models_dir: &Path) 
     let tmp = models_dir.join(format!(".weights_{}.partial", state.epoch));
     let _ = std::fs::remove_dir_all(&tmp);
     save_model(&model, &tmp)?;
+    std::fs::create_dir_all(tmp.join("resume"))?;
+    let mut store = BurnpackStore::from_file(tmp.join(RESUME_MODELS));
+    models
+        .save_into(&mut store)
+        .map_err(|e| anyhow::anyhow!("saving the training state: {e}"))?;
+    optim
+        .save(tmp.join(RESUME_OPTIMIZER))
+        .map_err(|e| anyhow::anyhow!("saving the optimiser state: {e:?}"))?;
     crate::util::atomic_write(
         &tmp.join("train_state.json"),
         serde_json::to_string_pretty(state)?.as_bytes(),
@@ -245,8 +264,8 @@ pub fn run_train(opts: &TrainOptions) -> Result<TrainSummary> {
             options: opts.clone(),
         },
     };
-    let (mut models, trackers) =
-        initial_models(opts, resume.as_ref().map(|(_, d)| d.as_path()), &device)?;
+    let last_resumed = resume.as_ref().map(|(_, d)| d.clone());
+    let (mut models, trackers) = initial_models(opts, last_resumed.as_deref(), &device)?;
     if resume.is_some() || opts.load_weights_folder.is_some() {
         state.trackers = trackers;
     }
@@ -274,8 +293,19 @@ pub fn run_train(opts: &TrainOptions) -> Result<TrainSummary> {
         );
     }
     let seed = opts.seed.unwrap_or(0);
-    device.seed(seed);
     let mut optim = AdamConfig::new().init();
+    if let Some(dir) = &last_resumed {
+        let mut store = BurnpackStore::from_file(dir.join(RESUME_MODELS));
+        models
+            .load_from(&mut store)
+            .map_err(|e| anyhow::anyhow!("{}: unreadable training state: {e}", dir.display()))?;
+        optim = optim.load(dir.join(RESUME_OPTIMIZER)).map_err(|e| {
+            anyhow::anyhow!(
+                "{}: unreadable optimiser state: {e:?}",
+                dir.join(RESUME_OPTIMIZER).display()
+            )
+        })?;
+    }
     let mut lr_base_epoch = 0;
     if state.teacher_frozen {
         models.mono = models.mono.freeze();
@@ -329,6 +359,9 @@ pub fn run_train(opts: &TrainOptions) -> Result<TrainSummary> {
                     },
                 )
                 .collect();
+            // The automasking noise of each step depends on the step alone, so that a resumed
+            // run draws what the uninterrupted one would have.
+            device.seed(seed ^ (state.step as u64).wrapping_mul(0x2545_f491));
             let ctx = StepContext {
                 options: opts,
                 trackers: state.trackers,
@@ -390,7 +423,7 @@ pub fn run_train(opts: &TrainOptions) -> Result<TrainSummary> {
         let last_epoch =
             epoch + 1 == opts.num_epochs || (opts.max_steps > 0 && state.step >= opts.max_steps);
         if (epoch + 1) % opts.save_frequency.max(1) == 0 || last_epoch {
-            last_checkpoint = Some(save_checkpoint(&models, &state, &models_dir)?);
+            last_checkpoint = Some(save_checkpoint(&models, &optim, &state, &models_dir)?);
         }
         if opts.max_steps > 0 && state.step >= opts.max_steps {
             break;
