@@ -168,3 +168,72 @@ fn a_resumed_run_continues_exactly() {
         }
     }
 }
+
+#[test]
+fn kitti_training_logs_validation_and_tensorboard() {
+    let Some(shared) = shared() else { return };
+    let tmp = tempfile::tempdir().unwrap();
+    let drive = "2011_09_26/2011_09_26_drive_0001_sync";
+    let images = tmp.path().join("kitti").join(drive).join("image_02/data");
+    std::fs::create_dir_all(&images).unwrap();
+    for (i, f) in [12, 13, 14, 13].iter().enumerate() {
+        let src = shared.join(format!(
+            "data/samples/kitti_odometry_06/kitti06-{f}-color.png"
+        ));
+        std::fs::copy(src, images.join(format!("{i:010}.png"))).unwrap();
+    }
+    let splits = tmp.path().join("splits/eigen_zhou");
+    std::fs::create_dir_all(&splits).unwrap();
+    std::fs::write(
+        splits.join("train_files.txt"),
+        format!("{drive} 1 l\n{drive} 2 l\n"),
+    )
+    .unwrap();
+    std::fs::write(splits.join("val_files.txt"), format!("{drive} 2 l\n")).unwrap();
+    let runs = tmp.path().join("runs");
+    let run = Command::new(env!("CARGO_BIN_EXE_manydepth"))
+        .args([
+            "train",
+            "--width",
+            "96",
+            "--height",
+            "64",
+            "--batch-size",
+            "1",
+            "--num-epochs",
+            "1",
+            "--png",
+        ])
+        .args([
+            "--max-steps",
+            "1",
+            "--log-frequency",
+            "1",
+            "--model-name",
+            "kitti",
+        ])
+        .arg("--data-path")
+        .arg(tmp.path().join("kitti"))
+        .arg("--splits-dir")
+        .arg(tmp.path().join("splits"))
+        .arg("--log-dir")
+        .arg(&runs)
+        .output()
+        .unwrap();
+    assert!(
+        run.status.success(),
+        "{}",
+        String::from_utf8_lossy(&run.stderr)
+    );
+    let log = std::fs::read_to_string(runs.join("kitti/log.jsonl")).unwrap();
+    assert!(
+        log.contains("\"val/loss\"") && log.contains("\"reproj_loss/3\""),
+        "{log}"
+    );
+    for dir in ["train", "val"] {
+        let events = std::fs::read_dir(runs.join("kitti").join(dir))
+            .unwrap()
+            .count();
+        assert_eq!(events, 1, "one TensorBoard event file in {dir}");
+    }
+}

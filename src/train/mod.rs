@@ -2,6 +2,7 @@
 
 pub mod options;
 pub mod step;
+pub mod tensorboard;
 pub mod trainer;
 
 use std::collections::BTreeMap;

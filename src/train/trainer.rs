@@ -18,6 +18,7 @@ use rand::{Rng, SeedableRng};
 
 use super::options::{Dataset, Split, TrainOptions, WeightsInit};
 use super::step::{MatchingAugmentation, StepContext, Trackers, TrainModels};
+use super::tensorboard::EventWriter;
 use crate::checkpoint::{load_model, save_model, Teacher};
 use crate::data::dataset::{
     CityscapesTriplets, FrameSource, KittiOdomSource, KittiRawSource, Loader, VideoFolderSource,
@@ -48,14 +49,27 @@ fn split_dir(split: Split) -> &'static str {
 
 /// The training frames of the options' data set.
 pub fn frame_source(opts: &TrainOptions) -> Result<Box<dyn FrameSource>> {
+    source_from(opts, "train_files.txt")
+}
+
+/// The validation frames (`val_files.txt` of the split), where the data set has them.
+pub fn validation_source(opts: &TrainOptions) -> Result<Option<Box<dyn FrameSource>>> {
+    let file = opts
+        .splits_dir
+        .join(split_dir(opts.split))
+        .join("val_files.txt");
+    if opts.dataset == Dataset::VideoFolder || !file.is_file() {
+        return Ok(None);
+    }
+    source_from(opts, "val_files.txt").map(Some)
+}
+
+fn source_from(opts: &TrainOptions, file: &str) -> Result<Box<dyn FrameSource>> {
     let data = opts.data_path.clone().context("--data-path is required")?;
     if !data.exists() {
         bail!("{}: data path not found", data.display());
     }
-    let split_file = opts
-        .splits_dir
-        .join(split_dir(opts.split))
-        .join("train_files.txt");
+    let split_file = opts.splits_dir.join(split_dir(opts.split)).join(file);
     Ok(match opts.dataset {
         Dataset::Kitti => Box::new(KittiRawSource {
             raw: KittiRaw { root: data },
@@ -223,6 +237,42 @@ fn save_checkpoint(
     Ok(dir)
 }
 
+/// Loss terms under the published names (`loss`, `loss/0`, `reproj_loss/0`, ...).
+fn loss_scalars(losses: &super::step::Losses) -> Vec<(String, f64)> {
+    let v = |t: &burn::tensor::Tensor<1>| t.clone().into_scalar::<f32>() as f64;
+    let mut out = vec![("loss".to_string(), v(&losses.total))];
+    for (s, l) in losses.scales.iter().enumerate() {
+        out.push((format!("loss/{s}"), v(&l.loss)));
+        out.push((format!("reproj_loss/{s}"), v(&l.reprojection)));
+        out.push((format!("consistency_loss/{s}"), v(&l.consistency)));
+    }
+    out
+}
+
+/// The losses of one validation batch, networks in evaluation mode and without gradients.
+fn validate(
+    models: &TrainModels,
+    loader: &Loader,
+    state: &TrainState,
+    opts: &TrainOptions,
+    device: &Device,
+) -> Result<Vec<(String, f64)>> {
+    let n = loader.source.len();
+    let indices: Vec<usize> = (0..opts.batch_size.min(n))
+        .map(|i| (state.step * opts.batch_size + i) % n)
+        .collect();
+    let plain = device.clone().without_autodiff();
+    let batch = loader.batch(&indices, state.step as u64, &plain)?;
+    let augmentation = vec![MatchingAugmentation::None; indices.len()];
+    let ctx = StepContext {
+        options: opts,
+        trackers: state.trackers,
+        train_teacher_and_pose: true,
+        augmentation: &augmentation,
+    };
+    Ok(loss_scalars(&models.valid().step(&batch, &ctx).losses))
+}
+
 pub struct TrainSummary {
     pub steps: usize,
     pub last_checkpoint: Option<PathBuf>,
@@ -312,6 +362,16 @@ pub fn run_train(opts: &TrainOptions) -> Result<TrainSummary> {
         models.pose = models.pose.freeze();
         lr_base_epoch = state.epoch;
     }
+    let val_loader = validation_source(opts)?.map(|source| Loader {
+        source,
+        width: opts.width,
+        height: opts.height,
+        loss_ids: loader.loss_ids.clone(),
+        matching_only_ids: loader.matching_only_ids.clone(),
+        augment: false,
+    });
+    let mut tb_train = EventWriter::create(&run_dir.join("train"))?;
+    let mut tb_val = EventWriter::create(&run_dir.join("val"))?;
     let mut log = std::fs::OpenOptions::new()
         .create(true)
         .append(true)
@@ -392,26 +452,32 @@ pub fn run_train(opts: &TrainOptions) -> Result<TrainSummary> {
                 optim = AdamConfig::new().init();
                 lr_base_epoch = epoch;
             }
+            // The published schedule: every log_frequency batches early on, then every 2000 steps.
             let early = b % opts.log_frequency.max(1) == 0 && state.step < 2000;
             if early || state.step % 2000 == 0 {
-                let scales: Vec<serde_json::Value> = out
-                    .losses
-                    .scales
+                let mut scalars = loss_scalars(&out.losses);
+                scalars.push(("min_depth_tracker".into(), state.trackers.min_depth));
+                scalars.push(("max_depth_tracker".into(), state.trackers.max_depth));
+                scalars.push(("learning_rate".into(), lr));
+                scalars.push((
+                    "examples_per_s".into(),
+                    opts.batch_size as f64 / start.elapsed().as_secs_f64(),
+                ));
+                let mut line: serde_json::Map<String, serde_json::Value> = scalars
                     .iter()
-                    .map(|l| {
-                        serde_json::json!({
-                            "reproj_loss": l.reprojection.clone().into_scalar::<f32>(),
-                            "consistency_loss": l.consistency.clone().into_scalar::<f32>(),
-                            "loss": l.loss.clone().into_scalar::<f32>(),
-                        })
-                    })
+                    .map(|(k, v)| (k.clone(), serde_json::json!(v)))
                     .collect();
-                let line = serde_json::json!({
-                    "step": state.step, "epoch": epoch, "loss": loss, "scales": scales, "lr": lr,
-                    "min_depth_tracker": state.trackers.min_depth, "max_depth_tracker": state.trackers.max_depth,
-                    "examples_per_s": opts.batch_size as f64 / start.elapsed().as_secs_f64(),
-                });
-                writeln!(log, "{line}")?;
+                line.insert("step".into(), state.step.into());
+                line.insert("epoch".into(), epoch.into());
+                tb_train.scalars(state.step, &scalars)?;
+                if let Some(val) = &val_loader {
+                    let val_scalars = validate(&models, val, &state, opts, &device)?;
+                    for (k, v) in &val_scalars {
+                        line.insert(format!("val/{k}"), serde_json::json!(v));
+                    }
+                    tb_val.scalars(state.step, &val_scalars)?;
+                }
+                writeln!(log, "{}", serde_json::Value::Object(line))?;
             }
             bar.set_message(format!("{epoch} loss {loss:.4}"));
             bar.inc(1);
