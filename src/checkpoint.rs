@@ -365,3 +365,26 @@ pub fn save_model(model: &ManyDepth, dir: &Path) -> Result<()> {
     }
     Ok(())
 }
+
+/// torchvision's ResNet keys (`conv1.weight`, `layer1.0.bn1.weight`, ...) onto a
+/// `ResnetEncoder` (`encoder.` + the same).
+const TORCHVISION_KEYS: KeyRules = &[("^", "^encoder.")];
+
+/// A torchvision ImageNet ResNet file.
+pub const IMAGENET: NetworkFile = NetworkFile {
+    stem: "imagenet",
+    rules: &[TORCHVISION_KEYS, RESNET_KEYS],
+};
+
+/// Loads torchvision's ImageNet checkpoint (e.g. `resnet18-f37072fd.pth`, or the same keys as
+/// safetensors) into a fresh single-image encoder; its `fc` is ignored.
+pub fn load_imagenet(
+    path: &Path,
+    depth: ResnetDepth,
+    device: &Device,
+) -> Result<crate::model::resnet::ResnetEncoder> {
+    if !path.is_file() {
+        bail!("{}: ImageNet weights not found (torchvision publishes resnet18-f37072fd.pth and friends)", path.display());
+    }
+    load_network(crate::model::mono_encoder(depth, 1, device), path, IMAGENET)
+}

@@ -237,3 +237,80 @@ fn kitti_training_logs_validation_and_tensorboard() {
         assert_eq!(events, 1, "one TensorBoard event file in {dir}");
     }
 }
+
+#[test]
+fn imagenet_weights_initialise_every_encoder() {
+    use burn::tensor::Tensor;
+    use manydepth::checkpoint::{save_network, IMAGENET};
+    let Some(shared) = shared() else { return };
+    let tmp = tempfile::tempdir().unwrap();
+    let device = manydepth::default_device();
+    // A file in torchvision's layout: conv1.weight, bn1.weight, layer1.0.downsample.0.weight...
+    let imagenet =
+        manydepth::model::mono_encoder(manydepth::model::resnet::ResnetDepth::R18, 1, &device);
+    let file = save_network(&imagenet, tmp.path(), IMAGENET, &[]).unwrap();
+    let keys = String::from_utf8_lossy(&std::fs::read(&file).unwrap()[..4000]).to_string();
+    assert!(
+        keys.contains("\"conv1.weight\"") && keys.contains("layer2.0.downsample.0.weight"),
+        "torchvision names"
+    );
+
+    let k = shared.join("data/samples/test_sequence/test_sequence_intrinsics.json");
+    let runs = tmp.path().join("runs");
+    let f = file.to_str().unwrap();
+    // Learning rate 0: the checkpoint holds the initial weights.
+    let run = train(
+        &shared,
+        &runs,
+        &k,
+        &[
+            "--num-epochs",
+            "1",
+            "--weights-init",
+            "pretrained",
+            "--imagenet-weights",
+            f,
+            "--learning-rate",
+            "0",
+        ],
+    );
+    assert!(
+        run.status.success(),
+        "{}",
+        String::from_utf8_lossy(&run.stderr)
+    );
+    let m = load_model(
+        &runs.join("smoke/models/weights_0"),
+        Teacher::Required,
+        None,
+        &device,
+    )
+    .unwrap();
+    let w = imagenet.encoder.conv1.weight.val();
+    let same = |a: Tensor<4>, b: Tensor<4>| values(a).1 == values(b).1;
+    assert!(
+        same(
+            m.mono.unwrap().encoder.encoder.conv1.weight.val(),
+            w.clone()
+        ),
+        "teacher conv1"
+    );
+    assert!(
+        same(m.encoder.layer0.conv.weight.val(), w.clone()),
+        "matching encoder stem"
+    );
+    assert!(
+        same(
+            m.pose.encoder.encoder.conv1.weight.val(),
+            Tensor::cat(vec![w.clone(), w], 1).div_scalar(2.0)
+        ),
+        "pose conv1: RGB kernels repeated and halved"
+    );
+    assert!(
+        same(
+            m.encoder.layer4[1].conv2.weight.val(),
+            imagenet.encoder.layer4[1].conv2.weight.val()
+        ),
+        "matching encoder layer4"
+    );
+}

@@ -10,7 +10,7 @@ use anyhow::{bail, Context, Result};
 use burn::module::Module;
 use burn::optim::{AdamConfig, GradientsParams, ModuleOptimizer};
 use burn::store::{BurnpackStore, ModuleSnapshot};
-use burn::tensor::Device;
+use burn::tensor::{Device, Tensor};
 use indicatif::{ProgressBar, ProgressStyle};
 use rand::rngs::StdRng;
 use rand::seq::SliceRandom;
@@ -19,7 +19,7 @@ use rand::{Rng, SeedableRng};
 use super::options::{Dataset, Split, TrainOptions, WeightsInit};
 use super::step::{MatchingAugmentation, StepContext, Trackers, TrainModels};
 use super::tensorboard::EventWriter;
-use crate::checkpoint::{load_model, save_model, Teacher};
+use crate::checkpoint::{load_imagenet, load_model, save_model, Teacher};
 use crate::data::dataset::{
     CityscapesTriplets, FrameSource, KittiOdomSource, KittiRawSource, Loader, VideoFolderSource,
 };
@@ -134,17 +134,14 @@ fn initial_models(
     resume: Option<&Path>,
     device: &Device,
 ) -> Result<(TrainModels, Trackers)> {
-    if opts.weights_init == WeightsInit::Pretrained {
-        let file = opts.imagenet_weights.as_deref().context(
-            "--weights-init pretrained needs --imagenet-weights FILE: torchvision's ImageNet checkpoint \
-             (resnet18-f37072fd.pth, from https://download.pytorch.org/models/); or use --weights-init scratch",
-        )?;
-        bail!(
-            "{}: ImageNet initialisation is not implemented yet; use --weights-init scratch",
-            file.display()
-        );
-    }
     let config = model_config(opts, Trackers::default())?;
+    let pretrained = match opts.weights_init {
+        WeightsInit::Scratch => None,
+        WeightsInit::Pretrained => Some(opts.imagenet_weights.as_deref().context(
+            "--weights-init pretrained needs --imagenet-weights FILE: torchvision's ImageNet checkpoint \
+             (resnet18-f37072fd.pth for ResNet-18, from download.pytorch.org/models); or use --weights-init scratch",
+        )?),
+    };
     let fresh = ManyDepth::new(config, true, device);
     let mut models = TrainModels {
         encoder: fresh.encoder,
@@ -152,6 +149,9 @@ fn initial_models(
         pose: fresh.pose,
         mono: fresh.mono.expect("teacher built"),
     };
+    if let Some(file) = pretrained {
+        init_from_imagenet(&mut models, file, config.resnet, device)?;
+    }
     let mut trackers = Trackers::default();
     let from = resume
         .map(Path::to_path_buf)
@@ -174,6 +174,35 @@ fn initial_models(
         models.mono = m.mono.expect("teacher required");
     }
     Ok((models, trackers))
+}
+
+/// ImageNet weights in every encoder, as the published code builds them: the teacher's as they
+/// are, the pose encoder's 6-channel conv1 from the RGB kernels repeated and halved, and the
+/// matching encoder's stem and stages (its reduce_conv stays random). Each network loads its
+/// own copy, so parameter ids (and optimiser states) stay distinct.
+fn init_from_imagenet(
+    models: &mut TrainModels,
+    file: &Path,
+    depth: ResnetDepth,
+    device: &Device,
+) -> Result<()> {
+    models.mono.encoder = load_imagenet(file, depth, device)?;
+    let mut pose = load_imagenet(file, depth, device)?;
+    pose.encoder.conv1.weight = pose
+        .encoder
+        .conv1
+        .weight
+        .map(|w| Tensor::cat(vec![w.clone(), w], 1).div_scalar(2.0));
+    models.pose.encoder = pose;
+    let tv = load_imagenet(file, depth, device)?.encoder;
+    let m = &mut models.encoder;
+    m.layer0.conv = tv.conv1;
+    m.layer0.bn = tv.bn1;
+    m.layer1 = tv.layer1;
+    m.layer2 = tv.layer2;
+    m.layer3 = tv.layer3;
+    m.layer4 = tv.layer4;
+    Ok(())
 }
 
 /// The newest `weights_N` folder of a run, if any.
