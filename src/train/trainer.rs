@@ -355,14 +355,14 @@ pub fn run_train(opts: &TrainOptions) -> Result<TrainSummary> {
         .into_iter()
         .filter(|f| !loss_ids.contains(f))
         .collect();
-    let loader = Loader {
+    let loader = std::sync::Arc::new(Loader {
         source,
         width: opts.width,
         height: opts.height,
         loss_ids,
         matching_only_ids,
         augment: true,
-    };
+    });
     let n = loader.source.len();
     if n < opts.batch_size {
         bail!(
@@ -433,10 +433,30 @@ pub fn run_train(opts: &TrainOptions) -> Result<TrainSummary> {
             ProgressStyle::with_template("epoch {msg} {bar:30} {pos}/{len}  {per_sec}  eta {eta}")
                 .expect("valid template"),
         );
-        for (b, chunk) in order.chunks_exact(opts.batch_size).enumerate() {
+        // Batches are decoded on another thread, two ahead, while the step runs.
+        let step0 = state.step;
+        let chunks: Vec<Vec<usize>> = order
+            .chunks_exact(opts.batch_size)
+            .map(<[usize]>::to_vec)
+            .collect();
+        let (tx, rx) = std::sync::mpsc::sync_channel::<Result<super::step::Batch>>(2);
+        let (producer, producer_device) = (loader.clone(), device.clone());
+        std::thread::spawn(move || {
+            for (b, chunk) in chunks.iter().enumerate() {
+                let batch_seed = seed.wrapping_add(((step0 + b) as u64).wrapping_mul(7919));
+                // A closed channel means the epoch ended early: stop decoding.
+                if tx
+                    .send(producer.batch(chunk, batch_seed, &producer_device))
+                    .is_err()
+                {
+                    break;
+                }
+            }
+        });
+        for (b, batch) in rx.iter().enumerate() {
             let start = Instant::now();
+            let batch = batch?;
             let batch_seed = seed.wrapping_add((state.step as u64).wrapping_mul(7919));
-            let batch = loader.batch(chunk, batch_seed, &device)?;
             let mut rng = StdRng::seed_from_u64(batch_seed ^ 0x5bd1_e995);
             let augmentation: Vec<MatchingAugmentation> = (0..opts.batch_size)
                 .map(
