@@ -249,6 +249,16 @@ pub struct TrainTimings {
     pub height: usize,
     pub batch: usize,
     pub step: Timing,
+    /// The process's peak resident memory (VmHWM) after the runs, where the OS reports it.
+    pub peak_memory_mib: Option<f64>,
+}
+
+/// Peak resident set size from /proc (Linux).
+fn peak_memory_mib() -> Option<f64> {
+    let status = std::fs::read_to_string("/proc/self/status").ok()?;
+    let line = status.lines().find(|l| l.starts_with("VmHWM:"))?;
+    let kib: f64 = line.split_whitespace().nth(1)?.parse().ok()?;
+    Some(kib / 1024.0)
 }
 
 /// Times `runs` training steps (after one warm-up): teacher, pose, student and the backward
@@ -330,6 +340,7 @@ pub fn bench_train(width: usize, height: usize, batch: usize, runs: usize) -> Tr
         height,
         batch,
         step: Timing::from(samples),
+        peak_memory_mib: peak_memory_mib(),
     }
 }
 
@@ -338,12 +349,13 @@ impl std::fmt::Display for TrainTimings {
         let s = |d: Duration| d.as_secs_f64();
         write!(
             f,
-            "training step (forward + backward), batch {}, {}x{}: min {:.2} s, median {:.2} s",
+            "training step (forward + backward), batch {}, {}x{}: min {:.2} s, median {:.2} s, peak memory {}",
             self.batch,
             self.width,
             self.height,
             s(self.step.min),
-            s(self.step.median)
+            s(self.step.median),
+            self.peak_memory_mib.map_or("unknown".into(), |m| format!("{m:.0} MiB"))
         )
     }
 }

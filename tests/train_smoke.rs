@@ -314,3 +314,41 @@ fn imagenet_weights_initialise_every_encoder() {
         "matching encoder layer4"
     );
 }
+
+#[test]
+fn a_missing_training_frame_is_named() {
+    let Some(shared) = shared() else { return };
+    let tmp = tempfile::tempdir().unwrap();
+    let drive = "2011_09_26/2011_09_26_drive_0001_sync";
+    let images = tmp.path().join("kitti").join(drive).join("image_02/data");
+    std::fs::create_dir_all(&images).unwrap();
+    for i in 0..2 {
+        let src = shared.join("data/samples/kitti_odometry_06/kitti06-12-color.png");
+        std::fs::copy(src, images.join(format!("{i:010}.png"))).unwrap();
+    }
+    let splits = tmp.path().join("splits/eigen_zhou");
+    std::fs::create_dir_all(&splits).unwrap();
+    std::fs::write(splits.join("train_files.txt"), format!("{drive} 1 l\n")).unwrap();
+    let run = Command::new(env!("CARGO_BIN_EXE_manydepth"))
+        .args([
+            "train",
+            "--width",
+            "96",
+            "--height",
+            "64",
+            "--batch-size",
+            "1",
+            "--png",
+        ])
+        .arg("--data-path")
+        .arg(tmp.path().join("kitti"))
+        .arg("--splits-dir")
+        .arg(tmp.path().join("splits"))
+        .arg("--log-dir")
+        .arg(tmp.path().join("runs"))
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&run.stderr);
+    assert!(!run.status.success());
+    assert!(err.contains("0000000002.png"), "{err}");
+}

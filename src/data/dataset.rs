@@ -32,6 +32,9 @@ pub trait FrameSource: Send + Sync {
 
     /// The sample's normalised intrinsics.
     fn intrinsics(&self, i: usize) -> Result<Intrinsics>;
+
+    /// Where frame `offset` of sample `i` is (or would be), for messages.
+    fn describe(&self, i: usize, offset: i32) -> String;
 }
 
 fn load_if_present(path: &Path) -> Result<Option<RgbImage>> {
@@ -60,6 +63,13 @@ impl FrameSource for KittiRawSource {
     fn intrinsics(&self, _: usize) -> Result<Intrinsics> {
         Ok(Intrinsics::KITTI)
     }
+
+    fn describe(&self, i: usize, offset: i32) -> String {
+        self.raw
+            .image(&self.lines[i].offset(offset as i64))
+            .display()
+            .to_string()
+    }
 }
 
 /// KITTI odometry, `sequence frame side` lines (splits/odom).
@@ -79,6 +89,13 @@ impl FrameSource for KittiOdomSource {
 
     fn intrinsics(&self, _: usize) -> Result<Intrinsics> {
         Ok(Intrinsics::KITTI)
+    }
+
+    fn describe(&self, i: usize, offset: i32) -> String {
+        match self.odom.image(&self.lines[i].offset(offset as i64)) {
+            Ok(p) => p.display().to_string(),
+            Err(e) => e.to_string(),
+        }
     }
 }
 
@@ -136,6 +153,15 @@ impl FrameSource for CityscapesTriplets {
             ],
         })
     }
+
+    fn describe(&self, i: usize, offset: i32) -> String {
+        let line = &self.lines[i];
+        let file = self
+            .root
+            .join(&line.city)
+            .join(format!("{}.jpg", line.frame));
+        format!("frame {offset:+} of {}", file.display())
+    }
 }
 
 /// A user's video: a folder of frames (sorted naturally) with one intrinsics JSON, every
@@ -172,6 +198,17 @@ impl FrameSource for VideoFolderSource {
     fn intrinsics(&self, _: usize) -> Result<Intrinsics> {
         Ok(self.intrinsics)
     }
+
+    fn describe(&self, i: usize, offset: i32) -> String {
+        let idx = self.centre(i) as i64 + offset as i64 * self.stride as i64;
+        match usize::try_from(idx).ok().and_then(|j| self.frames.get(j)) {
+            Some(p) => p.display().to_string(),
+            None => format!(
+                "frame {idx} of the video folder (it has {})",
+                self.frames.len()
+            ),
+        }
+    }
 }
 
 /// Turns a frame source into batches at the network's size.
@@ -204,8 +241,13 @@ impl Loader {
         for &f in self.loss_ids.iter().chain(&self.matching_only_ids) {
             let img = match self.source.frame(i, f)? {
                 Some(img) => img,
-                None if self.matching_only_ids.contains(&f) => RgbImage::new(size.map_or(w, |s: (u32, u32)| s.0), size.map_or(h, |s| s.1)),
-                None => bail!("sample {i}: frame {f:+} of it does not exist (is the split for this data set?)"),
+                None if self.matching_only_ids.contains(&f) => {
+                    RgbImage::new(size.map_or(w, |s: (u32, u32)| s.0), size.map_or(h, |s| s.1))
+                }
+                None => bail!(
+                    "{}: frame {f:+} of training sample {i} not found",
+                    self.source.describe(i, f)
+                ),
             };
             size.get_or_insert(img.dimensions());
             let img = if flip {
