@@ -54,10 +54,9 @@ fn timed<T>(device: &Device, f: impl FnOnce() -> T) -> (T, Duration) {
     (out, start.elapsed())
 }
 
-/// Times multi-frame inference (batch 1) at `width` x `height` with random weights: `runs`
-/// repetitions after one warm-up.
-pub fn bench_infer(width: usize, height: usize, runs: usize, device: &Device) -> InferTimings {
-    let config = ModelConfig {
+/// The published model's shape (ResNet-18, 96 linear bins) at a benchmark size.
+fn bench_config(width: usize, height: usize) -> ModelConfig {
+    ModelConfig {
         resnet: ResnetDepth::R18,
         height,
         width,
@@ -65,7 +64,13 @@ pub fn bench_infer(width: usize, height: usize, runs: usize, device: &Device) ->
         binning: DepthBinning::Linear,
         min_depth_bin: 0.75,
         max_depth_bin: 23.5,
-    };
+    }
+}
+
+/// Times multi-frame inference (batch 1) at `width` x `height` with random weights: `runs`
+/// repetitions after one warm-up.
+pub fn bench_infer(width: usize, height: usize, runs: usize, device: &Device) -> InferTimings {
+    let config = bench_config(width, height);
     let model = ManyDepth::new(config, false, device);
     let image = || {
         Tensor::<4>::random(
@@ -174,15 +179,7 @@ pub struct StreamTimings {
 /// Streams `frames` random frames (after one warm-up frame pair) and predicts the same
 /// frames pairwise, as calling `infer` on each consecutive pair would.
 pub fn bench_stream(width: usize, height: usize, frames: usize, device: &Device) -> StreamTimings {
-    let config = ModelConfig {
-        resnet: ResnetDepth::R18,
-        height,
-        width,
-        num_depth_bins: 96,
-        binning: DepthBinning::Linear,
-        min_depth_bin: 0.75,
-        max_depth_bin: 23.5,
-    };
+    let config = bench_config(width, height);
     let model = ManyDepth::new(config, false, device);
     let images: Vec<Tensor<4>> = (0..frames + 2)
         .map(|_| {

@@ -8,8 +8,8 @@ use anyhow::{bail, Context, Result};
 use burn::module::Module;
 use burn::store::pytorch_reader::PytorchReader;
 use burn::store::{
-    ApplyError, ApplyResult, BurnToPyTorchAdapter, ModuleSnapshot, PyTorchToBurnAdapter,
-    PytorchStore, SafetensorsStore,
+    ApplyError, ApplyResult, BurnToPyTorchAdapter, KeyRemapper, ModuleSnapshot,
+    PyTorchToBurnAdapter, PytorchStore, SafetensorsStore,
 };
 use burn::tensor::Device;
 
@@ -92,15 +92,15 @@ fn is_safetensors(path: &Path) -> bool {
 /// the encoder's geometry buffers) are ignored.
 pub fn load_network<M: Module>(module: M, path: &Path, net: NetworkFile) -> Result<M> {
     let mut module = module;
+    let remapper =
+        KeyRemapper::from_patterns(rewrites(net.rules, true)).expect("key rules are valid regexes");
     let result: ApplyResult = if is_safetensors(path) {
         let mut store = SafetensorsStore::from_file(path)
             .with_from_adapter(PyTorchToBurnAdapter)
             .allow_partial(true)
             .validate(false)
-            .map_indices_contiguous(false);
-        for (from, to) in rewrites(net.rules, true) {
-            store = store.with_key_remapping(from, to);
-        }
+            .map_indices_contiguous(false)
+            .remap(remapper);
         module.load_from(&mut store).map_err(|e| {
             anyhow::anyhow!("{}: not a readable safetensors file: {e}", path.display())
         })?
@@ -108,10 +108,8 @@ pub fn load_network<M: Module>(module: M, path: &Path, net: NetworkFile) -> Resu
         let mut store = PytorchStore::from_file(path)
             .allow_partial(true)
             .validate(false)
-            .map_indices_contiguous(false);
-        for (from, to) in rewrites(net.rules, true) {
-            store = store.with_key_remapping(from, to);
-        }
+            .map_indices_contiguous(false)
+            .remap(remapper);
         module.load_from(&mut store).map_err(|e| {
             anyhow::anyhow!("{}: not a readable PyTorch checkpoint: {e}", path.display())
         })?
@@ -162,10 +160,11 @@ pub fn save_network<M: Module>(
     net: NetworkFile,
     metadata: &[(&str, String)],
 ) -> Result<PathBuf> {
-    let mut store = SafetensorsStore::from_bytes(None).with_to_adapter(BurnToPyTorchAdapter);
-    for (from, to) in rewrites(net.rules, false) {
-        store = store.with_key_remapping(from, to);
-    }
+    let remapper = KeyRemapper::from_patterns(rewrites(net.rules, false))
+        .expect("key rules are valid regexes");
+    let mut store = SafetensorsStore::from_bytes(None)
+        .with_to_adapter(BurnToPyTorchAdapter)
+        .remap(remapper);
     for (k, v) in metadata {
         store = store.metadata(*k, v.clone());
     }

@@ -92,17 +92,8 @@ enum Command {
     },
     /// Write the ground truth of a KITTI split as one compressed file, for `eval`.
     ExportGt {
-        /// The KITTI raw folder (dates at the top level).
-        #[arg(long)]
-        data_path: PathBuf,
-        #[arg(long, value_enum, default_value_t = EvalSplit::Eigen)]
-        split: EvalSplit,
-        /// The split files' folder (the published `splits/`).
-        #[arg(long, default_value = "splits")]
-        splits_dir: PathBuf,
-        /// A split file to use instead of `<splits-dir>/<split>/test_files.txt`.
-        #[arg(long)]
-        split_file: Option<PathBuf>,
+        #[command(flatten)]
+        data: SplitArgs,
         /// Output (default `<splits-dir>/<split>/gt_depths.npz`).
         #[arg(long)]
         out: Option<PathBuf>,
@@ -111,15 +102,8 @@ enum Command {
     Eval {
         #[arg(long)]
         model: PathBuf,
-        /// The KITTI raw folder.
-        #[arg(long)]
-        data_path: PathBuf,
-        #[arg(long, value_enum, default_value_t = EvalSplit::Eigen)]
-        split: EvalSplit,
-        #[arg(long, default_value = "splits")]
-        splits_dir: PathBuf,
-        #[arg(long)]
-        split_file: Option<PathBuf>,
+        #[command(flatten)]
+        data: SplitArgs,
         /// Ground truth written by `export-gt` (default `<splits-dir>/<split>/gt_depths.npz`).
         #[arg(long)]
         gt: Option<PathBuf>,
@@ -166,6 +150,28 @@ enum Command {
         #[command(subcommand)]
         what: BenchWhat,
     },
+}
+
+/// A benchmark split's data and split file.
+#[derive(clap::Args)]
+struct SplitArgs {
+    /// The data set's folder (KITTI raw, KITTI odometry or Cityscapes).
+    #[arg(long)]
+    data_path: PathBuf,
+    #[arg(long, value_enum, default_value_t = EvalSplit::Eigen)]
+    split: EvalSplit,
+    /// The split files' folder (the published `splits/`).
+    #[arg(long, default_value = "splits")]
+    splits_dir: PathBuf,
+    /// A split file to use instead of the split's file under `--splits-dir`.
+    #[arg(long)]
+    split_file: Option<PathBuf>,
+}
+
+impl SplitArgs {
+    fn lines_file(&self) -> PathBuf {
+        split_file(&self.splits_dir, self.split, self.split_file.as_deref())
+    }
 }
 
 #[derive(Subcommand)]
@@ -311,24 +317,15 @@ fn run(cli: Cli) -> Result<()> {
                     .map_or("none".into(), |p| p.display().to_string())
             );
         }
-        Command::ExportGt {
-            data_path,
-            split,
-            splits_dir,
-            split_file: file,
-            out,
-        } => {
-            let lines = split_file(&splits_dir, split, file.as_deref());
+        Command::ExportGt { data, out } => {
+            let lines = data.lines_file();
             let out = out.unwrap_or_else(|| lines.with_file_name("gt_depths.npz"));
-            let n = export_gt(&data_path, split, &lines, &out)?;
+            let n = export_gt(&data.data_path, data.split, &lines, &out)?;
             println!("wrote {n} ground-truth maps to {}", out.display());
         }
         Command::Eval {
             model,
-            data_path,
-            split,
-            splits_dir,
-            split_file: file,
+            data,
             gt,
             mode,
             mono_at_start,
@@ -342,7 +339,7 @@ fn run(cli: Cli) -> Result<()> {
             json,
             ttr_steps,
         } => {
-            let lines_file = split_file(&splits_dir, split, file.as_deref());
+            let lines_file = data.lines_file();
             let gt = gt.unwrap_or_else(|| lines_file.with_file_name("gt_depths.npz"));
             let scaling = Scaling {
                 median: !(eval_stereo || disable_median_scaling),
@@ -354,8 +351,8 @@ fn run(cli: Cli) -> Result<()> {
             };
             let req = EvalRequest {
                 model,
-                data_path,
-                split,
+                data_path: data.data_path,
+                split: data.split,
                 lines_file,
                 gt,
                 mode,

@@ -169,27 +169,36 @@ fn a_resumed_run_continues_exactly() {
     }
 }
 
-#[test]
-fn kitti_training_logs_validation_and_tensorboard() {
-    let Some(shared) = shared() else { return };
-    let tmp = tempfile::tempdir().unwrap();
+/// `root/kitti`: a KITTI raw drive whose frames 0.. are the given odometry sample frames, and
+/// `root/splits/eigen_zhou` with those train (and val) lines.
+fn kitti_tree(shared: &Path, root: &Path, frames: &[u32], train: &[u32], val: Option<&[u32]>) {
     let drive = "2011_09_26/2011_09_26_drive_0001_sync";
-    let images = tmp.path().join("kitti").join(drive).join("image_02/data");
+    let images = root.join("kitti").join(drive).join("image_02/data");
     std::fs::create_dir_all(&images).unwrap();
-    for (i, f) in [12, 13, 14, 13].iter().enumerate() {
+    for (i, f) in frames.iter().enumerate() {
         let src = shared.join(format!(
             "data/samples/kitti_odometry_06/kitti06-{f}-color.png"
         ));
         std::fs::copy(src, images.join(format!("{i:010}.png"))).unwrap();
     }
-    let splits = tmp.path().join("splits/eigen_zhou");
+    let splits = root.join("splits/eigen_zhou");
     std::fs::create_dir_all(&splits).unwrap();
-    std::fs::write(
-        splits.join("train_files.txt"),
-        format!("{drive} 1 l\n{drive} 2 l\n"),
-    )
-    .unwrap();
-    std::fs::write(splits.join("val_files.txt"), format!("{drive} 2 l\n")).unwrap();
+    let lines = |ids: &[u32]| {
+        ids.iter()
+            .map(|i| format!("{drive} {i} l\n"))
+            .collect::<String>()
+    };
+    std::fs::write(splits.join("train_files.txt"), lines(train)).unwrap();
+    if let Some(val) = val {
+        std::fs::write(splits.join("val_files.txt"), lines(val)).unwrap();
+    }
+}
+
+#[test]
+fn kitti_training_logs_validation_and_tensorboard() {
+    let Some(shared) = shared() else { return };
+    let tmp = tempfile::tempdir().unwrap();
+    kitti_tree(&shared, tmp.path(), &[12, 13, 14, 13], &[1, 2], Some(&[2]));
     let runs = tmp.path().join("runs");
     let run = Command::new(env!("CARGO_BIN_EXE_manydepth"))
         .args([
@@ -319,16 +328,7 @@ fn imagenet_weights_initialise_every_encoder() {
 fn a_missing_training_frame_is_named() {
     let Some(shared) = shared() else { return };
     let tmp = tempfile::tempdir().unwrap();
-    let drive = "2011_09_26/2011_09_26_drive_0001_sync";
-    let images = tmp.path().join("kitti").join(drive).join("image_02/data");
-    std::fs::create_dir_all(&images).unwrap();
-    for i in 0..2 {
-        let src = shared.join("data/samples/kitti_odometry_06/kitti06-12-color.png");
-        std::fs::copy(src, images.join(format!("{i:010}.png"))).unwrap();
-    }
-    let splits = tmp.path().join("splits/eigen_zhou");
-    std::fs::create_dir_all(&splits).unwrap();
-    std::fs::write(splits.join("train_files.txt"), format!("{drive} 1 l\n")).unwrap();
+    kitti_tree(&shared, tmp.path(), &[12, 12], &[1], None);
     let run = Command::new(env!("CARGO_BIN_EXE_manydepth"))
         .args([
             "train",
