@@ -215,6 +215,16 @@ fn parse_size(s: &str) -> Result<(usize, usize)> {
     Ok((w, h))
 }
 
+/// Runs a benchmark at each WIDTHxHEIGHT and prints its report.
+fn per_size(sizes: &[String], bench: impl Fn(usize, usize) -> String) -> Result<()> {
+    println!("threads: {}", rayon::current_num_threads());
+    for size in sizes {
+        let (w, h) = parse_size(size)?;
+        println!("{}", bench(w, h));
+    }
+    Ok(())
+}
+
 fn main() -> std::process::ExitCode {
     match run(Cli::parse()) {
         Ok(()) => std::process::ExitCode::SUCCESS,
@@ -296,16 +306,9 @@ fn run(cli: Cli) -> Result<()> {
         }
         Command::Bench {
             what: BenchWhat::Infer { runs, sizes },
-        } => {
-            println!("threads: {}", rayon::current_num_threads());
-            for size in sizes {
-                let (w, h) = parse_size(&size)?;
-                println!(
-                    "{}",
-                    manydepth::bench::bench_infer(w, h, runs.max(1), &device)
-                );
-            }
-        }
+        } => per_size(&sizes, |w, h| {
+            manydepth::bench::bench_infer(w, h, runs.max(1), &device).to_string()
+        })?,
         Command::Train { options } => {
             let summary = run_train(&options)?;
             println!(
@@ -385,16 +388,9 @@ fn run(cli: Cli) -> Result<()> {
         }
         Command::Bench {
             what: BenchWhat::Stream { frames, sizes },
-        } => {
-            println!("threads: {}", rayon::current_num_threads());
-            for size in sizes {
-                let (w, h) = parse_size(&size)?;
-                println!(
-                    "{}",
-                    manydepth::bench::bench_stream(w, h, frames.max(1), &device)
-                );
-            }
-        }
+        } => per_size(&sizes, |w, h| {
+            manydepth::bench::bench_stream(w, h, frames.max(1), &device).to_string()
+        })?,
     }
     Ok(())
 }

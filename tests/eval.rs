@@ -322,25 +322,28 @@ fn export_gt_then_eval_on_a_tiny_split() {
     );
 
     // Errors: a split naming a missing frame, ground truth of another size, a wrong data path.
+    let eval_benchmark = |split: &Path, gt: &Path| {
+        manydepth(&[
+            "eval",
+            "--model",
+            &s(&weights),
+            "--data-path",
+            &s(&root),
+            "--split",
+            "eigen-benchmark",
+            "--split-file",
+            &s(split),
+            "--gt",
+            &s(gt),
+        ])
+    };
     let bad_split = tmp.path().join("bad_split.txt");
     std::fs::write(
         &bad_split,
         format!("{DRIVE} 5 l\n{DRIVE} 77 l\n{DRIVE} 100 l\n"),
     )
     .unwrap();
-    let run = manydepth(&[
-        "eval",
-        "--model",
-        &s(&weights),
-        "--data-path",
-        &s(&root),
-        "--split",
-        "eigen-benchmark",
-        "--split-file",
-        &s(&bad_split),
-        "--gt",
-        &s(&gt),
-    ]);
+    let run = eval_benchmark(&bad_split, &gt);
     assert!(!run.status.success());
     assert!(
         String::from_utf8_lossy(&run.stderr).contains("0000000077.png"),
@@ -351,19 +354,7 @@ fn export_gt_then_eval_on_a_tiny_split() {
     let small = tmp.path().join("small.npz");
     manydepth::eval::gt::write_gt(&small, &vec![ndarray::Array2::<f32>::ones((10, 10)); 3])
         .unwrap();
-    let run = manydepth(&[
-        "eval",
-        "--model",
-        &s(&weights),
-        "--data-path",
-        &s(&root),
-        "--split",
-        "eigen-benchmark",
-        "--split-file",
-        &s(&split),
-        "--gt",
-        &s(&small),
-    ]);
+    let run = eval_benchmark(&split, &small);
     assert!(!run.status.success());
     assert!(
         String::from_utf8_lossy(&run.stderr).contains("is 10x10"),
