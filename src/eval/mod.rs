@@ -8,7 +8,7 @@ pub mod ttr;
 use std::path::{Path, PathBuf};
 
 use anyhow::{bail, Context, Result};
-use burn::tensor::{Device, Tensor, TensorData};
+use burn::tensor::{Device, Tensor};
 use indicatif::{ProgressBar, ProgressStyle};
 use ndarray::Array2;
 
@@ -547,13 +547,4 @@ fn save_error_map(
     image::imageops::overlay(&mut out, &disp_img, 0, h as i64);
     image::imageops::overlay(&mut out, &err_img, 0, 2 * h as i64);
     save_image(&out, path)
-}
-
-/// A (1,1,h,w) tensor of a map, for tests and tools.
-pub fn map_tensor(map: &Array2<f32>, device: &Device) -> Tensor<4> {
-    let (h, w) = map.dim();
-    Tensor::from_data(
-        TensorData::new(map.iter().copied().collect::<Vec<f32>>(), [1, 1, h, w]),
-        device,
-    )
 }
