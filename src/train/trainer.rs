@@ -34,6 +34,9 @@ pub struct TrainState {
     pub step: usize,
     pub trackers: Trackers,
     pub teacher_frozen: bool,
+    /// The epoch the learning-rate schedule counts from (the freeze restarts it).
+    #[serde(default)]
+    pub lr_base_epoch: usize,
     pub options: TrainOptions,
 }
 
@@ -340,6 +343,7 @@ pub fn run_train(opts: &TrainOptions) -> Result<TrainSummary> {
             step: 0,
             trackers: Trackers::default(),
             teacher_frozen: opts.freeze_teacher_and_pose,
+            lr_base_epoch: 0,
             options: opts.clone(),
         },
     };
@@ -385,11 +389,9 @@ pub fn run_train(opts: &TrainOptions) -> Result<TrainSummary> {
             )
         })?;
     }
-    let mut lr_base_epoch = 0;
     if state.teacher_frozen {
         models.mono = models.mono.freeze();
         models.pose = models.pose.freeze();
-        lr_base_epoch = state.epoch;
     }
     let val_loader = validation_source(opts)?.map(|source| Loader {
         source,
@@ -421,10 +423,10 @@ pub fn run_train(opts: &TrainOptions) -> Result<TrainSummary> {
             models.mono = models.mono.freeze();
             models.pose = models.pose.freeze();
             optim = AdamConfig::new().init();
-            lr_base_epoch = epoch;
+            state.lr_base_epoch = epoch;
         }
         let lr = opts.learning_rate
-            * 0.1f64.powi(((epoch - lr_base_epoch) / opts.scheduler_step_size.max(1)) as i32);
+            * 0.1f64.powi(((epoch - state.lr_base_epoch) / opts.scheduler_step_size.max(1)) as i32);
         let mut order: Vec<usize> = (0..n).collect();
         order.shuffle(&mut StdRng::seed_from_u64(
             seed ^ (epoch as u64).wrapping_mul(0x9e37_79b9),
@@ -499,7 +501,7 @@ pub fn run_train(opts: &TrainOptions) -> Result<TrainSummary> {
                 models.mono = models.mono.freeze();
                 models.pose = models.pose.freeze();
                 optim = AdamConfig::new().init();
-                lr_base_epoch = epoch;
+                state.lr_base_epoch = epoch;
             }
             // The published schedule: every log_frequency batches early on, then every 2000 steps.
             let early = b % opts.log_frequency.max(1) == 0 && state.step < 2000;
