@@ -352,3 +352,37 @@ fn a_missing_training_frame_is_named() {
     assert!(!run.status.success());
     assert!(err.contains("0000000002.png"), "{err}");
 }
+
+#[test]
+fn the_teacher_and_pose_network_freeze_on_schedule() {
+    let Some(shared) = shared() else { return };
+    let tmp = tempfile::tempdir().unwrap();
+    let k = shared.join("data/samples/test_sequence/test_sequence_intrinsics.json");
+    let runs = tmp.path().join("runs");
+    let run = train(
+        &shared,
+        &runs,
+        &k,
+        &["--num-epochs", "2", "--freeze-teacher-epoch", "1"],
+    );
+    assert!(
+        run.status.success(),
+        "{}",
+        String::from_utf8_lossy(&run.stderr)
+    );
+    let models = runs.join("smoke/models");
+    let state: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(models.join("weights_1/train_state.json")).unwrap(),
+    )
+    .unwrap();
+    assert_eq!(state["teacher_frozen"], true);
+    assert_eq!(state["lr_base_epoch"], 1);
+    for net in ["mono_encoder", "mono_depth", "pose_encoder", "pose"] {
+        let a = tensors(&models.join(format!("weights_0/{net}.safetensors")));
+        let b = tensors(&models.join(format!("weights_1/{net}.safetensors")));
+        assert!(a == b, "{net} changed after the freeze");
+    }
+    let a = tensors(&models.join("weights_0/depth.safetensors"));
+    let b = tensors(&models.join("weights_1/depth.safetensors"));
+    assert!(a != b, "the student still trains");
+}
