@@ -386,3 +386,28 @@ fn the_teacher_and_pose_network_freeze_on_schedule() {
     let b = tensors(&models.join("weights_1/depth.safetensors"));
     assert!(a != b, "the student still trains");
 }
+
+#[test]
+fn a_diverging_run_stops_and_keeps_its_last_checkpoint() {
+    let Some(shared) = shared() else { return };
+    let tmp = tempfile::tempdir().unwrap();
+    let k = shared.join("data/samples/test_sequence/test_sequence_intrinsics.json");
+    let runs = tmp.path().join("runs");
+    // An absurd learning rate blows the weights up after the first step.
+    let run = train(
+        &shared,
+        &runs,
+        &k,
+        &["--num-epochs", "3", "--learning-rate", "1e30"],
+    );
+    let err = String::from_utf8_lossy(&run.stderr);
+    assert!(!run.status.success(), "the run should stop");
+    assert!(
+        err.contains("the loss became") && err.contains("at step"),
+        "{err}"
+    );
+    let last = runs.join("smoke/models/weights_0");
+    assert!(err.contains("weights_0"), "{err}");
+    load_model(&last, Teacher::Required, None, &manydepth::default_device())
+        .expect("the last checkpoint is intact");
+}

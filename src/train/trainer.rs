@@ -431,9 +431,12 @@ pub fn run_train(opts: &TrainOptions) -> Result<TrainSummary> {
         order.shuffle(&mut StdRng::seed_from_u64(
             seed ^ (epoch as u64).wrapping_mul(0x9e37_79b9),
         ));
-        let bar = ProgressBar::new(steps_per_epoch as u64).with_style(
-            ProgressStyle::with_template("epoch {msg} {bar:30} {pos}/{len}  {per_sec}  eta {eta}")
-                .expect("valid template"),
+        // Counted in examples, so that the rate reads as examples/s.
+        let bar = ProgressBar::new((steps_per_epoch * opts.batch_size) as u64).with_style(
+            ProgressStyle::with_template(
+                "epoch {msg} {bar:30} {pos}/{len} examples  {per_sec}  eta {eta}",
+            )
+            .expect("valid template"),
         );
         // Batches are decoded on another thread, two ahead, while the step runs.
         let step0 = state.step;
@@ -531,7 +534,7 @@ pub fn run_train(opts: &TrainOptions) -> Result<TrainSummary> {
                 writeln!(log, "{}", serde_json::Value::Object(line))?;
             }
             bar.set_message(format!("{epoch} loss {loss:.4}"));
-            bar.inc(1);
+            bar.inc(opts.batch_size as u64);
             if opts.max_steps > 0 && state.step >= opts.max_steps {
                 break;
             }
