@@ -180,10 +180,10 @@ fn check_grads(norms: &BTreeMap<String, f64>, expected: &serde_json::Value) {
         expected.len(),
         "the same parameters have gradients"
     );
-    // Most norms agree to a few 1e-4. The teacher and pose networks learn from the teacher's
-    // automasked loss, whose N(0, 1e-5) tie-breaking noise moves a few small bias gradients
-    // (sums over every pixel) by up to ~4e-2 between seeds; the student's are deterministic
-    // but a few of its small biases still differ by up to 1e-2 (see the training issue's note).
+    // Most norms agree to a few 1e-4. A few small bias gradients (sums over every pixel with
+    // heavy cancellation) differ by up to 1e-2: the same step with the batch in the other order
+    // moves them as much (see `bias_gradients_depend_on_summation_order`). The teacher's and
+    // pose network's also carry the automasking noise: up to ~4e-2 between seeds.
     assert!(median < 5e-4, "median relative error {median:e}");
     for (err, k, got, want) in &errs {
         let noisy = k.starts_with("mono_") || k.starts_with("pose");
@@ -312,4 +312,54 @@ fn augmented_training_step_matches() {
     assert!(lowest >= 0.995 && cmask >= 0.995);
     check_losses(&out, &m["losses"]);
     check_grads(&norms, &m["grad_norms"]);
+}
+
+/// The measurement behind the gradient tolerances: the same step on the same two samples in the
+/// other batch order (the same gradient mathematically) moves some bias-gradient norms by as
+/// much as they differ from the published ones. `cargo test --test parity_train -- --ignored`.
+#[test]
+#[ignore]
+fn bias_gradients_depend_on_summation_order() {
+    let Some(shared) = shared() else { return };
+    let _serial = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    let device = Device::flex().autodiff();
+    let opts = options();
+    let swap4 = |t: Tensor<4>| Tensor::cat(vec![t.clone().narrow(0, 1, 1), t.narrow(0, 0, 1)], 0);
+    let swap3 = |t: Tensor<3>| Tensor::cat(vec![t.clone().narrow(0, 1, 1), t.narrow(0, 0, 1)], 0);
+    let mut norms = vec![];
+    for reversed in [false, true] {
+        device.seed(7);
+        let models = models(&shared, &device);
+        let mut b = batch(&shared, &device);
+        if reversed {
+            for f in b.frames.values_mut() {
+                f.color = f.color.iter().cloned().map(swap4).collect();
+                f.color_aug = swap4(f.color_aug.clone());
+            }
+            b.k = b.k.into_iter().map(swap3).collect();
+            b.inv_k = b.inv_k.into_iter().map(swap3).collect();
+        }
+        let ctx = StepContext {
+            options: &opts,
+            trackers: Trackers {
+                min_depth: 0.6,
+                max_depth: 14.0,
+            },
+            train_teacher_and_pose: true,
+            augmentation: &[MatchingAugmentation::None; 2],
+        };
+        let out = models.step(&b, &ctx);
+        norms.push(grad_norms(&models, &out.losses.total.backward()));
+    }
+    for k in [
+        "depth.decoder.12.conv.bias",
+        "depth.decoder.12.conv.weight",
+        "depth.decoder.10.conv.bias",
+    ] {
+        let rel = (norms[0][k] - norms[1][k]).abs() / norms[0][k];
+        eprintln!(
+            "{k}: {:.6e} vs {:.6e} in the other order (rel {rel:.1e})",
+            norms[0][k], norms[1][k]
+        );
+    }
 }
