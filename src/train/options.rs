@@ -125,6 +125,10 @@ pub struct TrainOptions {
     /// Start from this model folder (official .pth or ours).
     #[arg(long)]
     pub load_weights_folder: Option<PathBuf>,
+    /// Networks taken from --load-weights-folder.
+    #[arg(long, num_args = 1.., value_delimiter = ',', default_values_t = ["encoder".to_string(), "depth".to_string(), "pose_encoder".to_string(), "pose".to_string()],
+          value_parser = ["encoder", "depth", "pose_encoder", "pose", "mono_encoder", "mono_depth"])]
+    pub models_to_load: Vec<String>,
     /// Take the teacher from this folder.
     #[arg(long)]
     pub mono_weights_folder: Option<PathBuf>,

@@ -161,11 +161,27 @@ fn initial_models(
         .or_else(|| opts.load_weights_folder.clone());
     if let Some(dir) = from {
         let m = load_model(&dir, Teacher::IfPresent, Some(opts.depth_binning), device)?;
-        models.encoder = m.encoder;
-        models.depth = m.depth;
-        models.pose = m.pose;
+        // A resumed run takes everything; fine-tuning takes what --models-to-load names.
+        let wanted = |name: &str| resume.is_some() || opts.models_to_load.iter().any(|n| n == name);
+        if wanted("encoder") {
+            models.encoder = m.encoder;
+        }
+        if wanted("depth") {
+            models.depth = m.depth;
+        }
+        if wanted("pose_encoder") {
+            models.pose.encoder = m.pose.encoder;
+        }
+        if wanted("pose") {
+            models.pose.decoder = m.pose.decoder;
+        }
         if let Some(mono) = m.mono {
-            models.mono = mono;
+            if wanted("mono_encoder") {
+                models.mono.encoder = mono.encoder;
+            }
+            if wanted("mono_depth") {
+                models.mono.decoder = mono.decoder;
+            }
         }
         trackers = Trackers {
             min_depth: m.config.min_depth_bin,
