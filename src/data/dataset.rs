@@ -14,9 +14,9 @@ use rayon::prelude::*;
 use super::augment::ColorJitter;
 use super::cityscapes::CityscapesLine;
 use super::kitti::{KittiOdometry, KittiRaw, SplitLine};
-use super::{pyramid, pyramid_tensors};
+use super::pyramid;
 use crate::geometry::{invert4, matrix_tensor, Intrinsics};
-use crate::image_io::load_rgb;
+use crate::image_io::{load_rgb, to_tensor};
 use crate::train::step::{Batch, FrameImages};
 
 /// Where the frames of training samples come from.
@@ -279,14 +279,14 @@ impl Loader {
                 .map(|s| {
                     let levels: Vec<Tensor<4>> = samples
                         .iter()
-                        .map(|x| pyramid_tensors(&x.frames[&f].0[s..=s], device).remove(0))
+                        .map(|x| to_tensor(&x.frames[&f].0[s], device))
                         .collect();
                     Tensor::cat(levels, 0)
                 })
                 .collect();
             let augs: Vec<Tensor<4>> = samples
                 .iter()
-                .map(|x| crate::image_io::to_tensor(&x.frames[&f].1, device))
+                .map(|x| to_tensor(&x.frames[&f].1, device))
                 .collect();
             frames.insert(
                 f,
