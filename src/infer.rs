@@ -182,12 +182,24 @@ pub fn check_pair_sizes(source: (u32, u32), target: (u32, u32)) -> Result<()> {
 }
 
 /// What `manydepth infer` is asked to do.
+#[derive(Debug, Clone, clap::Args)]
 pub struct InferRequest {
+    /// Model folder (the official .pth files, or one written by `manydepth train`).
+    #[arg(long)]
     pub model: PathBuf,
+    /// The frame to predict depth for.
+    #[arg(long)]
     pub target: PathBuf,
+    /// The previous frame (without it, mono mode).
+    #[arg(long)]
     pub source: Option<PathBuf>,
+    /// Normalised intrinsics: a 3x3 JSON array, as the published demo's.
+    #[arg(long)]
     pub intrinsics: PathBuf,
+    #[arg(long, value_enum, default_value_t = Mode::Multi)]
     pub mode: Mode,
+    /// Output folder.
+    #[arg(long, default_value = ".")]
     pub out: PathBuf,
 }
 

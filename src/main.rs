@@ -6,7 +6,6 @@ use clap::{Parser, Subcommand};
 use manydepth::eval::metrics::Scaling;
 use manydepth::eval::{export_gt, run_eval, split_file, EvalRequest, EvalSplit};
 use manydepth::infer::{run_infer, InferRequest, Mode};
-use manydepth::stream::StreamOptions;
 use manydepth::train::options::TrainOptions;
 use manydepth::train::trainer::run_train;
 use manydepth::video::{run_video, VideoRequest};
@@ -22,74 +21,9 @@ struct Cli {
 #[derive(Subcommand)]
 enum Command {
     /// Predict depth for one frame, using the frame before it when given.
-    Infer {
-        /// Model folder (the official .pth files, or one written by `manydepth train`).
-        #[arg(long)]
-        model: PathBuf,
-        /// The frame to predict depth for.
-        #[arg(long)]
-        target: PathBuf,
-        /// The previous frame (without it, mono mode).
-        #[arg(long)]
-        source: Option<PathBuf>,
-        /// Normalised intrinsics: a 3x3 JSON array, as the published demo's.
-        #[arg(long)]
-        intrinsics: PathBuf,
-        #[arg(long, value_enum, default_value_t = Mode::Multi)]
-        mode: Mode,
-        /// Output folder.
-        #[arg(long, default_value = ".")]
-        out: PathBuf,
-    },
+    Infer(InferRequest),
     /// Predict depth for every frame of a sequence: a folder of frames, a glob or a video file.
-    Video {
-        /// Model folder.
-        #[arg(long)]
-        model: PathBuf,
-        /// A folder of frames (sorted naturally), a glob such as 'frames/*.jpg', or a video file
-        /// (decoded with ffmpeg).
-        #[arg(long)]
-        input: String,
-        /// Normalised intrinsics JSON (3x3), as for `infer`.
-        #[arg(long)]
-        intrinsics: PathBuf,
-        #[arg(long, default_value = "video_out")]
-        out: PathBuf,
-        /// Force a mode for every frame (default: multi, mono for the first frame).
-        #[arg(long, value_enum)]
-        mode: Option<Mode>,
-        /// Use frame t - STRIDE as the lookup frame (to reach ~10 fps motion on faster video).
-        #[arg(long, default_value_t = 1)]
-        stride: usize,
-        /// Previous frames matched in the cost volume.
-        #[arg(long, default_value_t = 1)]
-        matching_frames: usize,
-        /// Show each input frame above its depth.
-        #[arg(long)]
-        side_by_side: bool,
-        /// Also encode the colour frames as this video (ffmpeg), e.g. depth.mp4.
-        #[arg(long)]
-        video: Option<PathBuf>,
-        /// Also write the colour frames as this animated GIF.
-        #[arg(long)]
-        gif: Option<PathBuf>,
-        /// Frame rate of the video and GIF.
-        #[arg(long, default_value_t = 10.0)]
-        fps: f64,
-        /// Write a coloured point cloud (.ply) per frame.
-        #[arg(long)]
-        save_ply: bool,
-        /// Points farther than this (after scaling) are left out of the point clouds.
-        #[arg(long, default_value_t = 80.0)]
-        max_depth: f64,
-        /// Multiply network depth by this to get metres.
-        #[arg(long)]
-        metric_scale: Option<f64>,
-        /// Estimate the metric scale per frame from the ground plane, the camera being this
-        /// many metres above it (KITTI: 1.65).
-        #[arg(long, conflicts_with = "metric_scale")]
-        camera_height: Option<f64>,
-    },
+    Video(VideoRequest),
     /// Write the ground truth of a KITTI split as one compressed file, for `eval`.
     ExportGt {
         #[command(flatten)]
@@ -238,62 +172,12 @@ fn main() -> std::process::ExitCode {
 fn run(cli: Cli) -> Result<()> {
     let device = manydepth::default_device();
     match cli.command {
-        Command::Infer {
-            model,
-            target,
-            source,
-            intrinsics,
-            mode,
-            out,
-        } => {
-            let req = InferRequest {
-                model,
-                target,
-                source,
-                intrinsics,
-                mode,
-                out,
-            };
+        Command::Infer(req) => {
             for file in run_infer(&req, &device)? {
                 println!("wrote {}", file.display());
             }
         }
-        Command::Video {
-            model,
-            input,
-            intrinsics,
-            out,
-            mode,
-            stride,
-            matching_frames,
-            side_by_side,
-            video,
-            gif,
-            fps,
-            save_ply,
-            max_depth,
-            metric_scale,
-            camera_height,
-        } => {
-            let req = VideoRequest {
-                model,
-                input,
-                intrinsics,
-                out,
-                mode,
-                options: StreamOptions {
-                    matching_frames,
-                    stride,
-                },
-                side_by_side,
-                video,
-                gif,
-                fps,
-                save_ply,
-                max_depth,
-                metric_scale,
-                camera_height,
-            };
+        Command::Video(req) => {
             let summary = run_video(&req, &device)?;
             println!(
                 "{} frames in {:.1} s ({:.2} frames/s); {} files in {}",

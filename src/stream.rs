@@ -12,12 +12,14 @@ use crate::infer::{Mode, Prediction};
 use crate::model::matching_encoder::MatchingIntrinsics;
 use crate::model::ManyDepth;
 
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::Args)]
 pub struct StreamOptions {
     /// Previous frames matched in the cost volume (the published models use 1).
+    #[arg(long, default_value_t = 1)]
     pub matching_frames: usize,
     /// The lookup frame of frame t is t - stride (skip frames of fast video to reach the
     /// ~10 fps motion KITTI-trained models expect).
+    #[arg(long, default_value_t = 1)]
     pub stride: usize,
 }
 

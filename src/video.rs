@@ -124,24 +124,49 @@ pub fn list_frames(input: &str, scratch: &Path) -> Result<Vec<PathBuf>> {
 }
 
 /// What `manydepth video` is asked to do.
-#[derive(Debug, Clone)]
+#[derive(Debug, Clone, clap::Args)]
 pub struct VideoRequest {
+    /// Model folder.
+    #[arg(long)]
     pub model: PathBuf,
+    /// A folder of frames (sorted naturally), a glob such as 'frames/*.jpg', or a video file
+    /// (decoded with ffmpeg).
+    #[arg(long)]
     pub input: String,
+    /// Normalised intrinsics JSON (3x3), as for `infer`.
+    #[arg(long)]
     pub intrinsics: PathBuf,
+    #[arg(long, default_value = "video_out")]
     pub out: PathBuf,
+    /// Force a mode for every frame (default: multi, mono for the first frame).
+    #[arg(long, value_enum)]
     pub mode: Option<Mode>,
+    #[command(flatten)]
     pub options: StreamOptions,
-    /// Put the input frame above each depth image.
+    /// Show each input frame above its depth.
+    #[arg(long)]
     pub side_by_side: bool,
-    /// Encode the colour frames to this video file (ffmpeg).
+    /// Also encode the colour frames as this video (ffmpeg), e.g. depth.mp4.
+    #[arg(long)]
     pub video: Option<PathBuf>,
-    /// Write the colour frames as this animated GIF.
+    /// Also write the colour frames as this animated GIF.
+    #[arg(long)]
     pub gif: Option<PathBuf>,
+    /// Frame rate of the video and GIF.
+    #[arg(long, default_value_t = 10.0)]
     pub fps: f64,
+    /// Write a coloured point cloud (.ply) per frame.
+    #[arg(long)]
     pub save_ply: bool,
+    /// Points farther than this (after scaling) are left out of the point clouds.
+    #[arg(long, default_value_t = 80.0)]
     pub max_depth: f64,
+    /// Multiply network depth by this to get metres.
+    #[arg(long)]
     pub metric_scale: Option<f64>,
+    /// Estimate the metric scale per frame from the ground plane, the camera being this many
+    /// metres above it (KITTI: 1.65).
+    #[arg(long, conflicts_with = "metric_scale")]
     pub camera_height: Option<f64>,
 }
 
