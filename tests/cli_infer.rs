@@ -48,11 +48,7 @@ fn demo_pair_matches_the_published_disparity() {
     let d = demo(&shared);
     let out = tempfile::tempdir().unwrap();
     let run = infer(&d, out.path(), &[]);
-    assert!(
-        run.status.success(),
-        "{}",
-        String::from_utf8_lossy(&run.stderr)
-    );
+    assert_success(&run);
     let disp = out.path().join("test_sequence_target_disp_multi.npy");
     let want = reference(&shared, "infer/multi/disp0.npy");
     let (gs, g) = npy(&disp);
@@ -91,11 +87,7 @@ fn without_source_it_runs_mono() {
         .arg(out.path())
         .output()
         .unwrap();
-    assert!(
-        run.status.success(),
-        "{}",
-        String::from_utf8_lossy(&run.stderr)
-    );
+    assert_success(&run);
     assert!(out
         .path()
         .join("test_sequence_target_disp_mono.npy")

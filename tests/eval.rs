@@ -204,11 +204,7 @@ fn export_gt_then_eval_on_a_tiny_split() {
         "--out",
         &s(&gt),
     ]);
-    assert!(
-        run.status.success(),
-        "{}",
-        String::from_utf8_lossy(&run.stderr)
-    );
+    assert_success(&run);
     let maps = read_gt(&gt).unwrap();
     assert_eq!(maps.len(), 3);
     assert_eq!(maps[0].dim(), (375, 1242));
@@ -225,11 +221,7 @@ fn export_gt_then_eval_on_a_tiny_split() {
         "--out",
         &s(&velo_gt),
     ]);
-    assert!(
-        run.status.success(),
-        "{}",
-        String::from_utf8_lossy(&run.stderr)
-    );
+    assert_success(&run);
     assert!(
         read_gt(&velo_gt).unwrap()[0]
             .iter()
@@ -262,11 +254,7 @@ fn export_gt_then_eval_on_a_tiny_split() {
         &s(&preds),
     ]);
     let stdout = String::from_utf8_lossy(&run.stdout);
-    assert!(
-        run.status.success(),
-        "{}",
-        String::from_utf8_lossy(&run.stderr)
-    );
+    assert_success(&run);
     assert!(
         stdout.contains("abs_rel") && stdout.contains("Scaling ratios"),
         "{stdout}"
@@ -294,11 +282,7 @@ fn export_gt_then_eval_on_a_tiny_split() {
         "1",
         "--mono-at-start",
     ]);
-    assert!(
-        run.status.success(),
-        "{}",
-        String::from_utf8_lossy(&run.stderr)
-    );
+    assert_success(&run);
 
     // The teacher variant runs too.
     let run = manydepth(&[
@@ -315,11 +299,7 @@ fn export_gt_then_eval_on_a_tiny_split() {
         &s(&velo_gt),
         "--eval-teacher",
     ]);
-    assert!(
-        run.status.success(),
-        "{}",
-        String::from_utf8_lossy(&run.stderr)
-    );
+    assert_success(&run);
 
     // Errors: a split naming a missing frame, ground truth of another size, a wrong data path.
     let eval_benchmark = |split: &Path, gt: &Path| {
@@ -412,11 +392,7 @@ fn odometry_trajectory_error_end_to_end() {
         "--json",
         &s(&json),
     ]);
-    assert!(
-        run.status.success(),
-        "{}",
-        String::from_utf8_lossy(&run.stderr)
-    );
+    assert_success(&run);
     assert!(String::from_utf8_lossy(&run.stdout).contains("Trajectory error"));
     let report: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
@@ -475,11 +451,7 @@ fn cityscapes_export_and_eval_end_to_end() {
         "--out",
         &s(&gt),
     ]);
-    assert!(
-        run.status.success(),
-        "{}",
-        String::from_utf8_lossy(&run.stderr)
-    );
+    assert_success(&run);
     let maps = read_gt(&gt).unwrap();
     assert_eq!(maps[0].dim(), (768, 2048), "the ego car's quarter removed");
     // disparity p = 2000 + 10 y at row 400: depth = baseline * fx * 256 / (p - 1).
@@ -498,10 +470,6 @@ fn cityscapes_export_and_eval_end_to_end() {
         "--gt",
         &s(&gt),
     ]);
-    assert!(
-        run.status.success(),
-        "{}",
-        String::from_utf8_lossy(&run.stderr)
-    );
+    assert_success(&run);
     assert!(String::from_utf8_lossy(&run.stdout).contains("abs_rel"));
 }

@@ -125,11 +125,7 @@ fn video_over_a_folder_of_frames() {
             gif.to_str().unwrap(),
         ],
     );
-    assert!(
-        run.status.success(),
-        "{}",
-        String::from_utf8_lossy(&run.stderr)
-    );
+    assert_success(&run);
     for i in 12..=14 {
         for suffix in ["_disp.npy", "_depth.npy", "_disp.png", ".ply"] {
             let f = out.path().join(format!("kitti06-{i}-color{suffix}"));
@@ -262,11 +258,7 @@ fn video_files_round_trip_through_ffmpeg_when_it_is_installed() {
         &out,
         &["--video", encoded.to_str().unwrap()],
     );
-    assert!(
-        run.status.success(),
-        "{}",
-        String::from_utf8_lossy(&run.stderr)
-    );
+    assert_success(&run);
     assert!(out.join("000003_disp.png").is_file());
     assert!(encoded.is_file());
 }

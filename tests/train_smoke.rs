@@ -40,11 +40,7 @@ fn trains_checkpoints_and_resumes() {
     let k = shared.join("data/samples/test_sequence/test_sequence_intrinsics.json");
     let runs = tmp.path().join("runs");
     let run = train(&shared, &runs, &k, &["--num-epochs", "1"]);
-    assert!(
-        run.status.success(),
-        "{}",
-        String::from_utf8_lossy(&run.stderr)
-    );
+    assert_success(&run);
     let models = runs.join("smoke/models");
     let model = load_model(
         &models.join("weights_0"),
@@ -59,11 +55,7 @@ fn trains_checkpoints_and_resumes() {
         .contains("\"loss\""));
 
     let run = train(&shared, &runs, &k, &["--num-epochs", "2", "--resume"]);
-    assert!(
-        run.status.success(),
-        "{}",
-        String::from_utf8_lossy(&run.stderr)
-    );
+    assert_success(&run);
     let state: serde_json::Value = serde_json::from_str(
         &std::fs::read_to_string(models.join("weights_1/train_state.json")).unwrap(),
     )
@@ -123,29 +115,17 @@ fn a_resumed_run_continues_exactly() {
         &k,
         &["--num-epochs", "2", "--seed", "3"],
     );
-    assert!(
-        run.status.success(),
-        "{}",
-        String::from_utf8_lossy(&run.stderr)
-    );
+    assert_success(&run);
     // The same run killed after its first checkpoint, then resumed.
     let run = train(&shared, &stopped, &k, &["--num-epochs", "1", "--seed", "3"]);
-    assert!(
-        run.status.success(),
-        "{}",
-        String::from_utf8_lossy(&run.stderr)
-    );
+    assert_success(&run);
     let run = train(
         &shared,
         &stopped,
         &k,
         &["--num-epochs", "2", "--seed", "3", "--resume"],
     );
-    assert!(
-        run.status.success(),
-        "{}",
-        String::from_utf8_lossy(&run.stderr)
-    );
+    assert_success(&run);
     for net in [
         "encoder",
         "depth",
@@ -229,11 +209,7 @@ fn kitti_training_logs_validation_and_tensorboard() {
         .arg(&runs)
         .output()
         .unwrap();
-    assert!(
-        run.status.success(),
-        "{}",
-        String::from_utf8_lossy(&run.stderr)
-    );
+    assert_success(&run);
     let log = std::fs::read_to_string(runs.join("kitti/log.jsonl")).unwrap();
     assert!(
         log.contains("\"val/loss\"") && log.contains("\"reproj_loss/3\""),
@@ -283,11 +259,7 @@ fn imagenet_weights_initialise_every_encoder() {
             "0",
         ],
     );
-    assert!(
-        run.status.success(),
-        "{}",
-        String::from_utf8_lossy(&run.stderr)
-    );
+    assert_success(&run);
     let m = load_model(
         &runs.join("smoke/models/weights_0"),
         Teacher::Required,
@@ -365,11 +337,7 @@ fn the_teacher_and_pose_network_freeze_on_schedule() {
         &k,
         &["--num-epochs", "2", "--freeze-teacher-epoch", "1"],
     );
-    assert!(
-        run.status.success(),
-        "{}",
-        String::from_utf8_lossy(&run.stderr)
-    );
+    assert_success(&run);
     let models = runs.join("smoke/models");
     let state: serde_json::Value = serde_json::from_str(
         &std::fs::read_to_string(models.join("weights_1/train_state.json")).unwrap(),

@@ -84,3 +84,13 @@ pub fn equal_fraction<const D: usize>(name: &str, got: Tensor<D>, want: &Path) -
     assert_eq!(gs, ws, "{name}: shape");
     g.iter().zip(&w).filter(|(a, b)| a == b).count() as f64 / g.len() as f64
 }
+
+/// Fails the test with the command's stderr unless it exited successfully.
+#[track_caller]
+pub fn assert_success(run: &std::process::Output) {
+    assert!(
+        run.status.success(),
+        "{}",
+        String::from_utf8_lossy(&run.stderr)
+    );
+}
