@@ -73,12 +73,20 @@ enum Command {
         /// predicting it (the paper's +TTR uses 50); weights are restored per sequence.
         #[arg(long, default_value_t = 0)]
         ttr_steps: usize,
+        /// Also report moving-object and static pixels apart (masks written by `synth`).
+        #[arg(long)]
+        moving_masks: bool,
     },
     /// Train ManyDepth from monocular video (every option of the published trainer).
     Train {
         #[command(flatten)]
         options: Box<TrainOptions>,
     },
+    /// Render synthetic driving sequences with ground truth, in the KITTI raw layout.
+    Synth(manydepth::synth::SynthOptions),
+    /// The proof on synthetic data: generate, train, evaluate trained vs untrained, every
+    /// mode, with and without motion masking; writes results.md and results.json.
+    Experiment(manydepth::experiment::ExperimentOptions),
     /// Print timings.
     Bench {
         #[command(subcommand)]
@@ -204,6 +212,26 @@ fn run(cli: Cli) -> Result<()> {
                     .map_or("none".into(), |p| p.display().to_string())
             );
         }
+        Command::Synth(opts) => {
+            let start = std::time::Instant::now();
+            let manifest = manydepth::synth::run_synth(&opts)?;
+            let frames: usize = manifest.sequences.iter().map(|s| s.frames).sum();
+            println!(
+                "wrote {frames} frames in {} sequences to {} in {:.1} s (splits: {})",
+                manifest.sequences.len(),
+                opts.out.display(),
+                start.elapsed().as_secs_f64(),
+                opts.out.join("splits/synth").display()
+            );
+        }
+        Command::Experiment(opts) if opts.prepare_only => {
+            manydepth::experiment::prepare(&opts)?;
+            println!("prepared {}", opts.out.display());
+        }
+        Command::Experiment(opts) => {
+            manydepth::experiment::run_experiment(&opts, &device)?;
+            print!("{}", std::fs::read_to_string(opts.out.join("results.md"))?);
+        }
         Command::ExportGt { data, out } => {
             let lines = data.lines_file();
             let out = out.unwrap_or_else(|| lines.with_file_name("gt_depths.npz"));
@@ -225,6 +253,7 @@ fn run(cli: Cli) -> Result<()> {
             error_maps,
             json,
             ttr_steps,
+            moving_masks,
         } => {
             let lines_file = data.lines_file();
             let gt = gt.unwrap_or_else(|| lines_file.with_file_name("gt_depths.npz"));
@@ -251,6 +280,7 @@ fn run(cli: Cli) -> Result<()> {
                 error_maps,
                 json,
                 ttr_steps,
+                moving_masks,
             };
             println!("{}", run_eval(&req, &device)?);
         }

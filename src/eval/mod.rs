@@ -156,7 +156,20 @@ pub struct EvalRequest {
     pub json: Option<PathBuf>,
     /// Test-time refinement steps per frame (0: none; the paper uses 50).
     pub ttr_steps: usize,
+    /// Also score moving-object and static pixels apart, from the `moving_mask/` PNGs that
+    /// `synth` writes beside each frame.
+    pub moving_masks: bool,
 }
+
+/// Metrics over one kind of pixel (on moving objects, or off them), averaged over the frames
+/// with at least [`MIN_REGION_PIXELS`] such pixels with ground truth.
+#[derive(Debug, Clone, Copy, serde::Serialize)]
+pub struct RegionMetrics {
+    pub frames: usize,
+    pub metrics: DepthMetrics,
+}
+
+pub const MIN_REGION_PIXELS: usize = 20;
 
 #[derive(Debug, Clone, serde::Serialize)]
 pub struct EvalReport {
@@ -170,6 +183,9 @@ pub struct EvalReport {
     pub ratio_median: Option<f64>,
     pub ratio_std: Option<f64>,
     pub metrics: Option<DepthMetrics>,
+    /// With `moving_masks`: pixels on moving objects, and all others.
+    pub moving: Option<RegionMetrics>,
+    pub static_pixels: Option<RegionMetrics>,
     pub trajectory_error: Option<TrajectoryError>,
 }
 
@@ -180,6 +196,19 @@ impl std::fmt::Display for EvalReport {
         }
         if let Some(m) = &self.metrics {
             write!(f, "{}", format_table(m))?;
+        }
+        for (name, region) in [
+            ("moving objects", &self.moving),
+            ("static pixels", &self.static_pixels),
+        ] {
+            if let Some(r) = region {
+                write!(
+                    f,
+                    "\n\n {name} ({} frames):{}",
+                    r.frames,
+                    format_table(&r.metrics)
+                )?;
+            }
         }
         if let Some(t) = &self.trajectory_error {
             write!(
@@ -245,6 +274,23 @@ impl Frames {
             Frames::Kitti { .. } => img,
             Frames::Cityscapes { .. } => crop_ego_car(&img),
         }))
+    }
+
+    /// The moving-object mask of a frame (`synth`'s `moving_mask/` beside `image_0X/`).
+    fn moving_mask(&self, i: usize) -> Result<Vec<bool>> {
+        let Frames::Kitti { raw, lines } = self else {
+            bail!("moving-object masks exist for KITTI-layout data (manydepth synth) only");
+        };
+        let line = &lines[i];
+        let path = raw
+            .root
+            .join(&line.folder)
+            .join(format!("moving_mask/image_0{}", line.camera()))
+            .join(format!("{:010}.png", line.frame));
+        let mask = image::open(&path)
+            .with_context(|| format!("{}: cannot read moving-object mask", path.display()))?
+            .to_luma8();
+        Ok(mask.pixels().map(|p| p[0] > 127).collect())
     }
 
     fn intrinsics(&self, i: usize) -> Result<Intrinsics> {
@@ -323,6 +369,7 @@ fn run_depth_eval(req: &EvalRequest, device: &Device) -> Result<EvalReport> {
     };
     let bar = progress(frames.len(), "frames");
     let mut results = vec![];
+    let mut regions: [Vec<DepthMetrics>; 2] = [vec![], vec![]];
     let mut ratios = vec![];
     for (i, gt) in gts.iter().enumerate() {
         let rgb = frames.target(i)?;
@@ -386,6 +433,30 @@ fn run_depth_eval(req: &EvalRequest, device: &Device) -> Result<EvalReport> {
                 scale,
             )?;
         }
+        if req.moving_masks {
+            let mask = frames.moving_mask(i)?;
+            if mask.len() != gt_values.len() {
+                bail!("moving-object mask {i} is not the size of its ground truth {gw}x{gh}");
+            }
+            // The image's own scale, so that each region is judged as part of the whole.
+            let fixed = Scaling {
+                median: false,
+                factor: r.ratio.unwrap_or(1.0) * req.scaling.factor,
+            };
+            for (moving, acc) in [true, false].into_iter().zip(regions.iter_mut()) {
+                let region: Vec<f32> = (gt_values.iter().zip(&mask))
+                    .map(|(&g, &m)| if m == moving { g } else { 0.0 })
+                    .collect();
+                let valid = region.iter().filter(|&&g| g > 0.0).count();
+                if valid >= MIN_REGION_PIXELS {
+                    let protocol = req.split.protocol();
+                    acc.extend(
+                        evaluate_frame(&region, &pred_depth, gw, gh, protocol, fixed)
+                            .map(|r| r.metrics),
+                    );
+                }
+            }
+        }
         ratios.extend(r.ratio);
         results.push(r.metrics);
         bar.inc(1);
@@ -406,10 +477,19 @@ fn run_depth_eval(req: &EvalRequest, device: &Device) -> Result<EvalReport> {
         ratio_median: summary.map(|s| s.0),
         ratio_std: summary.map(|s| s.1),
         metrics: Some(DepthMetrics::mean(&results)),
+        moving: region_metrics(&regions[0], req.moving_masks),
+        static_pixels: region_metrics(&regions[1], req.moving_masks),
         trajectory_error: None,
     };
     write_report(req, &report)?;
     Ok(report)
+}
+
+fn region_metrics(frames: &[DepthMetrics], wanted: bool) -> Option<RegionMetrics> {
+    (wanted && !frames.is_empty()).then(|| RegionMetrics {
+        frames: frames.len(),
+        metrics: DepthMetrics::mean(frames),
+    })
 }
 
 fn write_report(req: &EvalRequest, report: &EvalReport) -> Result<()> {
@@ -466,6 +546,8 @@ fn run_pose_eval(req: &EvalRequest, sequence: u32, device: &Device) -> Result<Ev
         ratio_median: None,
         ratio_std: None,
         metrics: None,
+        moving: None,
+        static_pixels: None,
         trajectory_error: Some(TrajectoryError { mean, std }),
     };
     write_report(req, &report)?;

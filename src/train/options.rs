@@ -14,6 +14,8 @@ pub enum Split {
     Odom,
     Benchmark,
     CityscapesPreprocessed,
+    /// `manydepth synth` data (`<splits-dir>/synth`).
+    Synth,
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum, serde::Serialize, serde::Deserialize)]

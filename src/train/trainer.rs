@@ -47,6 +47,7 @@ fn split_dir(split: Split) -> &'static str {
         Split::Odom => "odom",
         Split::Benchmark => "benchmark",
         Split::CityscapesPreprocessed => "cityscapes_preprocessed",
+        Split::Synth => "synth",
     }
 }
 
@@ -224,8 +225,8 @@ fn init_from_imagenet(
     Ok(())
 }
 
-/// The newest `weights_N` folder of a run, if any.
-fn last_checkpoint(models_dir: &Path) -> Option<(usize, PathBuf)> {
+/// The newest complete `weights_N` folder of a run, if any.
+pub fn last_checkpoint(models_dir: &Path) -> Option<(usize, PathBuf)> {
     std::fs::read_dir(models_dir)
         .ok()?
         .filter_map(|e| e.ok())
@@ -249,6 +250,35 @@ fn last_checkpoint(models_dir: &Path) -> Option<(usize, PathBuf)> {
 const RESUME_MODELS: &str = "resume/train_models.bpk";
 const RESUME_OPTIMIZER: &str = "resume/optimizer.bpk";
 
+/// The trained networks as the model `infer` and `eval` use.
+fn inference_model(models: &TrainModels, config: ModelConfig) -> ManyDepth {
+    ManyDepth {
+        config,
+        encoder: models.encoder.valid(),
+        depth: models.depth.valid(),
+        pose: models.pose.valid(),
+        mono: Some(models.mono.valid()),
+    }
+}
+
+/// Saves the networks a run with these options starts from as a model folder, written
+/// atomically: the untrained baseline that training is compared with.
+pub fn save_initial_model(opts: &TrainOptions, dir: &Path) -> Result<()> {
+    let device = Device::flex().autodiff();
+    device.seed(opts.seed.unwrap_or(0));
+    let (models, trackers) = initial_models(opts, None, &device)?;
+    let model = inference_model(&models, model_config(opts, trackers)?);
+    let name = dir
+        .file_name()
+        .map(|n| n.to_string_lossy().into_owned())
+        .unwrap_or_default();
+    let tmp = dir.with_file_name(format!(".{name}.partial{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&tmp);
+    save_model(&model, &tmp)?;
+    let _ = std::fs::remove_dir_all(dir);
+    std::fs::rename(&tmp, dir).with_context(|| format!("moving {} into place", dir.display()))
+}
+
 /// Saves `weights_{epoch}` atomically: written under a temporary name, then renamed.
 fn save_checkpoint(
     models: &TrainModels,
@@ -256,14 +286,7 @@ fn save_checkpoint(
     state: &TrainState,
     models_dir: &Path,
 ) -> Result<PathBuf> {
-    let config = model_config(&state.options, state.trackers)?;
-    let model = ManyDepth {
-        config,
-        encoder: models.encoder.valid(),
-        depth: models.depth.valid(),
-        pose: models.pose.valid(),
-        mono: Some(models.mono.valid()),
-    };
+    let model = inference_model(models, model_config(&state.options, state.trackers)?);
     let dir = models_dir.join(format!("weights_{}", state.epoch));
     let tmp = models_dir.join(format!(".weights_{}.partial", state.epoch));
     let _ = std::fs::remove_dir_all(&tmp);
@@ -330,9 +353,13 @@ pub struct TrainSummary {
 /// Runs (or resumes) training as the options say.
 pub fn run_train(opts: &TrainOptions) -> Result<TrainSummary> {
     let device = Device::flex().autodiff();
-    if !opts.width.is_multiple_of(32) || !opts.height.is_multiple_of(32) {
+    // The deepest features are 1/32 of the input, and their reflection padding needs 2 pixels.
+    if !opts.width.is_multiple_of(32)
+        || !opts.height.is_multiple_of(32)
+        || opts.width.min(opts.height) < 64
+    {
         bail!(
-            "--width and --height must be multiples of 32 (got {}x{})",
+            "--width and --height must be multiples of 32, at least 64 (got {}x{})",
             opts.width,
             opts.height
         );
@@ -364,6 +391,8 @@ pub fn run_train(opts: &TrainOptions) -> Result<TrainSummary> {
         },
     };
     let last_resumed = resume.as_ref().map(|(_, d)| d.clone());
+    // Fresh weights follow the seed too (a resumed run loads its own).
+    device.seed(opts.seed.unwrap_or(0));
     let (mut models, trackers) = initial_models(opts, last_resumed.as_deref(), &device)?;
     if resume.is_some() || opts.load_weights_folder.is_some() {
         state.trackers = trackers;
