@@ -89,6 +89,9 @@ pub struct Row {
 pub struct TrainingRecord {
     pub variant: Variant,
     pub steps: usize,
+    /// When the teacher and pose network froze (from the checkpoint: a run resumed with a
+    /// larger --steps keeps the freeze of its first budget).
+    pub teacher_frozen_at: Option<usize>,
     /// Wall-clock seconds of training recorded by this experiment (0 when unknown).
     pub seconds: f64,
     pub checkpoint: PathBuf,
@@ -103,7 +106,6 @@ pub struct ExperimentResults {
     pub network_size: [usize; 2],
     pub batch_size: usize,
     pub learning_rate: f64,
-    pub freeze_teacher_step: i64,
     pub training: Vec<TrainingRecord>,
     pub rows: Vec<Row>,
     pub findings: Vec<String>,
@@ -194,20 +196,22 @@ fn train(opts: &ExperimentOptions, variant: Variant) -> Result<TrainingRecord> {
     let train_opts = opts.train_options(variant);
     let run_dir = train_opts.log_dir.join(&train_opts.model_name);
     let timing = run_dir.join("experiment_seconds.json");
-    let done = |dir: &Path| -> Result<Option<usize>> {
-        let state: TrainState =
-            serde_json::from_str(&std::fs::read_to_string(dir.join("train_state.json"))?)?;
-        Ok((state.step >= opts.steps).then_some(state.step))
+    let state = |dir: &Path| -> Result<TrainState> {
+        let path = dir.join("train_state.json");
+        serde_json::from_str(&std::fs::read_to_string(&path)?)
+            .with_context(|| format!("{}: bad train state", path.display()))
     };
     let mut seconds: f64 = std::fs::read_to_string(&timing)
         .ok()
         .and_then(|t| serde_json::from_str(&t).ok())
         .unwrap_or(0.0);
     if let Some((_, dir)) = last_checkpoint(&run_dir.join("models")) {
-        if let Some(steps) = done(&dir)? {
+        let s = state(&dir)?;
+        if s.step >= opts.steps {
             return Ok(TrainingRecord {
                 variant,
-                steps,
+                steps: s.step,
+                teacher_frozen_at: s.teacher_frozen_at,
                 seconds,
                 checkpoint: dir,
             });
@@ -218,13 +222,15 @@ fn train(opts: &ExperimentOptions, variant: Variant) -> Result<TrainingRecord> {
     let summary = run_train(&train_opts)?;
     seconds += start.elapsed().as_secs_f64();
     crate::util::atomic_write(&timing, seconds.to_string().as_bytes())?;
+    let checkpoint = summary
+        .last_checkpoint
+        .context("training wrote no checkpoint")?;
     Ok(TrainingRecord {
         variant,
         steps: summary.steps,
+        teacher_frozen_at: state(&checkpoint)?.teacher_frozen_at,
         seconds,
-        checkpoint: summary
-            .last_checkpoint
-            .context("training wrote no checkpoint")?,
+        checkpoint,
     })
 }
 
@@ -305,8 +311,7 @@ fn markdown(results: &ExperimentResults) -> String {
          Data: `manydepth synth`, {} sequences of {} frames rendered at {}x{} (seed {}), {} \
          test frames from {} held-out sequences; eigen_benchmark protocol (every pixel with \
          ground truth, depth capped to [0.001, 80] m, per-image median scaling).\n\
-         Networks at {}x{}, batch {}, ResNet-18 from scratch, Adam {:e}; teacher and pose \
-         network frozen from step {}.\n\n",
+         Networks at {}x{}, batch {}, ResNet-18 from scratch, Adam {:e}.\n\n",
         d.sequences,
         d.frames,
         d.width,
@@ -318,11 +323,13 @@ fn markdown(results: &ExperimentResults) -> String {
         results.network_size[1],
         results.batch_size,
         results.learning_rate,
-        results.freeze_teacher_step,
     );
     for t in &results.training {
+        let frozen = t.teacher_frozen_at.map_or("never frozen".into(), |s| {
+            format!("teacher and pose frozen at step {s}")
+        });
         s.push_str(&format!(
-            "- `{}`: {} steps ({:.0} min of training here), checkpoint `{}`\n",
+            "- `{}`: {} steps, {frozen} ({:.0} min of training here), checkpoint `{}`\n",
             t.variant.name(),
             t.steps,
             t.seconds / 60.0,
@@ -479,7 +486,6 @@ pub fn run_experiment(opts: &ExperimentOptions, device: &Device) -> Result<Exper
         network_size: [opts.width, opts.height],
         batch_size: opts.batch_size,
         learning_rate: opts.learning_rate,
-        freeze_teacher_step: opts.train_options(Variant::Manydepth).freeze_teacher_step,
         findings: findings(&rows),
         training,
         rows,

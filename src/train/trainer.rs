@@ -34,6 +34,9 @@ pub struct TrainState {
     pub step: usize,
     pub trackers: Trackers,
     pub teacher_frozen: bool,
+    /// The step at which the teacher and pose network were frozen.
+    #[serde(default)]
+    pub teacher_frozen_at: Option<usize>,
     /// The epoch the learning-rate schedule counts from (the freeze restarts it).
     #[serde(default)]
     pub lr_base_epoch: usize,
@@ -386,6 +389,7 @@ pub fn run_train(opts: &TrainOptions) -> Result<TrainSummary> {
             step: 0,
             trackers: Trackers::default(),
             teacher_frozen: opts.freeze_teacher_and_pose,
+            teacher_frozen_at: opts.freeze_teacher_and_pose.then_some(0),
             lr_base_epoch: 0,
             options: opts.clone(),
         },
@@ -465,6 +469,7 @@ pub fn run_train(opts: &TrainOptions) -> Result<TrainSummary> {
             // The published schedule: teacher, pose network and bins fixed; a fresh Adam for
             // the student, whose learning-rate schedule starts again.
             state.teacher_frozen = true;
+            state.teacher_frozen_at = Some(state.step);
             models.mono = models.mono.freeze();
             models.pose = models.pose.freeze();
             optim = AdamConfig::new().init();
@@ -546,6 +551,8 @@ pub fn run_train(opts: &TrainOptions) -> Result<TrainSummary> {
                 && state.step as i64 >= opts.freeze_teacher_step
             {
                 state.teacher_frozen = true;
+                state.teacher_frozen_at = Some(state.step);
+                state.teacher_frozen_at = Some(state.step);
                 models.mono = models.mono.freeze();
                 models.pose = models.pose.freeze();
                 optim = AdamConfig::new().init();
