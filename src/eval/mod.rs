@@ -276,8 +276,9 @@ impl Frames {
         }))
     }
 
-    /// The moving-object mask of a frame (`synth`'s `moving_mask/` beside `image_0X/`).
-    fn moving_mask(&self, i: usize) -> Result<Vec<bool>> {
+    /// The moving-object mask of a frame (`synth`'s `moving_mask/` beside `image_0X/`), which
+    /// must be `w` x `h` like its ground truth.
+    fn moving_mask(&self, i: usize, w: usize, h: usize) -> Result<Vec<bool>> {
         let Frames::Kitti { raw, lines } = self else {
             bail!("moving-object masks exist for KITTI-layout data (manydepth synth) only");
         };
@@ -290,6 +291,14 @@ impl Frames {
         let mask = image::open(&path)
             .with_context(|| format!("{}: cannot read moving-object mask", path.display()))?
             .to_luma8();
+        if mask.dimensions() != (w as u32, h as u32) {
+            bail!(
+                "{}: mask is {}x{}, its ground truth {w}x{h}",
+                path.display(),
+                mask.width(),
+                mask.height()
+            );
+        }
         Ok(mask.pixels().map(|p| p[0] > 127).collect())
     }
 
@@ -434,10 +443,7 @@ fn run_depth_eval(req: &EvalRequest, device: &Device) -> Result<EvalReport> {
             )?;
         }
         if req.moving_masks {
-            let mask = frames.moving_mask(i)?;
-            if mask.len() != gt_values.len() {
-                bail!("moving-object mask {i} is not the size of its ground truth {gw}x{gh}");
-            }
+            let mask = frames.moving_mask(i, gw, gh)?;
             // The image's own scale, so that each region is judged as part of the whole.
             let fixed = Scaling {
                 median: false,
