@@ -191,36 +191,57 @@ fn data(opts: &ExperimentOptions) -> Result<SynthManifest> {
     })
 }
 
-/// Trains one variant to the step budget (resuming), returning its final checkpoint.
-fn train(opts: &ExperimentOptions, variant: Variant) -> Result<TrainingRecord> {
-    let train_opts = opts.train_options(variant);
-    let run_dir = train_opts.log_dir.join(&train_opts.model_name);
-    let timing = run_dir.join("experiment_seconds.json");
-    let state = |dir: &Path| -> Result<TrainState> {
-        let path = dir.join("train_state.json");
-        serde_json::from_str(&std::fs::read_to_string(&path)?)
-            .with_context(|| format!("{}: bad train state", path.display()))
+fn read_state(dir: &Path) -> Result<TrainState> {
+    let path = dir.join("train_state.json");
+    serde_json::from_str(&std::fs::read_to_string(&path)?)
+        .with_context(|| format!("{}: bad train state", path.display()))
+}
+
+fn run_dir(opts: &ExperimentOptions, variant: Variant) -> PathBuf {
+    opts.out.join("runs").join(variant.name())
+}
+
+/// Seconds this experiment has spent training a variant, over all invocations.
+fn timing_file(opts: &ExperimentOptions, variant: Variant) -> PathBuf {
+    run_dir(opts, variant).join("experiment_seconds.json")
+}
+
+/// A variant already trained to the step budget (by this or another invocation).
+fn finished(opts: &ExperimentOptions, variant: Variant) -> Result<Option<TrainingRecord>> {
+    let Some((_, dir)) = last_checkpoint(&run_dir(opts, variant).join("models")) else {
+        return Ok(None);
     };
-    let mut seconds: f64 = std::fs::read_to_string(&timing)
+    let state = read_state(&dir)?;
+    if state.step < opts.steps {
+        return Ok(None);
+    }
+    let seconds = std::fs::read_to_string(timing_file(opts, variant))
         .ok()
         .and_then(|t| serde_json::from_str(&t).ok())
         .unwrap_or(0.0);
-    if let Some((_, dir)) = last_checkpoint(&run_dir.join("models")) {
-        let s = state(&dir)?;
-        if s.step >= opts.steps {
-            return Ok(TrainingRecord {
-                variant,
-                steps: s.step,
-                teacher_frozen_at: s.teacher_frozen_at,
-                seconds,
-                checkpoint: dir,
-            });
-        }
+    Ok(Some(TrainingRecord {
+        variant,
+        steps: state.step,
+        teacher_frozen_at: state.teacher_frozen_at,
+        seconds,
+        checkpoint: dir,
+    }))
+}
+
+/// Trains one variant to the step budget (resuming), returning its final checkpoint.
+fn train(opts: &ExperimentOptions, variant: Variant) -> Result<TrainingRecord> {
+    if let Some(done) = finished(opts, variant)? {
+        return Ok(done);
     }
     eprintln!("training {} for {} steps", variant.name(), opts.steps);
+    let timing = timing_file(opts, variant);
+    let before: f64 = std::fs::read_to_string(&timing)
+        .ok()
+        .and_then(|t| serde_json::from_str(&t).ok())
+        .unwrap_or(0.0);
     let start = Instant::now();
-    let summary = run_train(&train_opts)?;
-    seconds += start.elapsed().as_secs_f64();
+    let summary = run_train(&opts.train_options(variant))?;
+    let seconds = before + start.elapsed().as_secs_f64();
     crate::util::atomic_write(&timing, seconds.to_string().as_bytes())?;
     let checkpoint = summary
         .last_checkpoint
@@ -228,7 +249,7 @@ fn train(opts: &ExperimentOptions, variant: Variant) -> Result<TrainingRecord> {
     Ok(TrainingRecord {
         variant,
         steps: summary.steps,
-        teacher_frozen_at: state(&checkpoint)?.teacher_frozen_at,
+        teacher_frozen_at: read_state(&checkpoint)?.teacher_frozen_at,
         seconds,
         checkpoint,
     })
@@ -429,14 +450,7 @@ pub fn run_experiment(opts: &ExperimentOptions, device: &Device) -> Result<Exper
     // Models trained by another invocation are evaluated too.
     for v in [Variant::Manydepth, Variant::NoMotionMasking] {
         if !opts.variants.contains(&v) {
-            let models = opts.out.join("runs").join(v.name()).join("models");
-            if let Some((_, dir)) = last_checkpoint(&models) {
-                let state: TrainState =
-                    serde_json::from_str(&std::fs::read_to_string(dir.join("train_state.json"))?)?;
-                if state.step >= opts.steps {
-                    training.push(train(opts, v)?);
-                }
-            }
+            training.extend(finished(opts, v)?);
         }
     }
     training.sort_by_key(|t| t.variant as u8);

@@ -107,8 +107,12 @@ pub fn colorize_disparity(values: &[f32], width: u32, height: u32) -> RgbImage {
     colorize(values, width, height, vmin, vmax, colorous::MAGMA)
 }
 
-/// Saves an image atomically; the format follows the extension.
-pub fn save_image(img: &RgbImage, path: &Path) -> Result<()> {
+/// Saves an image (colour, 8- or 16-bit grey) atomically; the format follows the extension.
+pub fn save_image<P>(img: &image::ImageBuffer<P, Vec<P::Subpixel>>, path: &Path) -> Result<()>
+where
+    P: image::PixelWithColorType,
+    [P::Subpixel]: image::EncodableLayout,
+{
     let format = image::ImageFormat::from_path(path)
         .with_context(|| format!("{}: unknown image format", path.display()))?;
     crate::util::atomic_write_with(path, |tmp| {

@@ -251,26 +251,22 @@ fn written_poses_and_depths_agree_between_frames() {
     assert!(err.contains("--overwrite"), "{err}");
 }
 
+fn tiny_experiment(out: &Path) -> std::process::Output {
+    Command::new(env!("CARGO_BIN_EXE_manydepth"))
+        .args(["experiment", "--out", out.to_str().unwrap()])
+        .args(["--sequences", "4", "--frames", "5"])
+        .args(["--render-width", "64", "--render-height", "64"])
+        .args(["--width", "64", "--height", "64"])
+        .args(["--batch-size", "2", "--steps", "1"])
+        .output()
+        .unwrap()
+}
+
 #[test]
 fn the_experiment_runs_end_to_end_at_a_tiny_size() {
     let tmp = tempfile::tempdir().unwrap();
     let out = tmp.path().join("exp");
-    let run = Command::new(env!("CARGO_BIN_EXE_manydepth"))
-        .args(["experiment", "--out", out.to_str().unwrap()])
-        .args(["--sequences", "4", "--frames", "5"])
-        .args(["--render-width", "64", "--render-height", "64"])
-        .args([
-            "--width",
-            "64",
-            "--height",
-            "64",
-            "--batch-size",
-            "2",
-            "--steps",
-            "1",
-        ])
-        .output()
-        .unwrap();
+    let run = tiny_experiment(&out);
     assert_success(&run);
     let results = std::fs::read_to_string(out.join("results.md")).unwrap();
     for row in [
@@ -290,22 +286,7 @@ fn the_experiment_runs_end_to_end_at_a_tiny_size() {
     assert_eq!(json["rows"].as_array().unwrap().len(), 9);
     assert!(json["rows"][1]["report"]["static_pixels"]["metrics"]["abs_rel"].is_number());
     // Rerunning finds everything done: no training, the same table.
-    let again = Command::new(env!("CARGO_BIN_EXE_manydepth"))
-        .args(["experiment", "--out", out.to_str().unwrap()])
-        .args(["--sequences", "4", "--frames", "5"])
-        .args(["--render-width", "64", "--render-height", "64"])
-        .args([
-            "--width",
-            "64",
-            "--height",
-            "64",
-            "--batch-size",
-            "2",
-            "--steps",
-            "1",
-        ])
-        .output()
-        .unwrap();
+    let again = tiny_experiment(&out);
     assert_success(&again);
     assert!(!String::from_utf8_lossy(&again.stderr).contains("training"));
 }

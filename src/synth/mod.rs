@@ -23,7 +23,8 @@ use anyhow::{bail, Context, Result};
 use indicatif::{ProgressBar, ProgressStyle};
 
 use crate::geometry::Intrinsics;
-use crate::util::{atomic_write, atomic_write_with};
+use crate::image_io::save_image;
+use crate::util::atomic_write;
 pub use render::{Camera, Frame};
 pub use world::{World, WorldOptions};
 
@@ -189,7 +190,7 @@ fn calib_files(cam: &Camera) -> [(&'static str, String); 3] {
 pub fn write_frame(frame: &Frame, drive: &Path, t: usize, max_depth: f32) -> Result<()> {
     let name = format!("{t:010}.png");
     let (w, h) = (frame.rgb.width(), frame.rgb.height());
-    crate::image_io::save_image(&frame.rgb, &drive.join("image_02/data").join(&name))?;
+    save_image(&frame.rgb, &drive.join("image_02/data").join(&name))?;
     let depth: Vec<u16> = frame
         .depth
         .iter()
@@ -204,23 +205,17 @@ pub fn write_frame(frame: &Frame, drive: &Path, t: usize, max_depth: f32) -> Res
         .collect();
     let depth = image::ImageBuffer::<image::Luma<u16>, _>::from_raw(w, h, depth)
         .expect("one depth per pixel");
-    let path = drive.join("proj_depth/groundtruth/image_02").join(&name);
-    atomic_write_with(&path, |tmp| {
-        depth
-            .save_with_format(tmp, image::ImageFormat::Png)
-            .map_err(Into::into)
-    })?;
+    save_image(
+        &depth,
+        &drive.join("proj_depth/groundtruth/image_02").join(&name),
+    )?;
     let mask: Vec<u8> = frame
         .moving
         .iter()
         .map(|&m| if m { 255 } else { 0 })
         .collect();
     let mask = image::GrayImage::from_raw(w, h, mask).expect("one mask value per pixel");
-    let path = drive.join("moving_mask/image_02").join(&name);
-    atomic_write_with(&path, |tmp| {
-        mask.save_with_format(tmp, image::ImageFormat::Png)
-            .map_err(Into::into)
-    })
+    save_image(&mask, &drive.join("moving_mask/image_02").join(&name))
 }
 
 /// Generates the data set; `synth.json` is written last, so its presence means complete.
