@@ -1,0 +1,194 @@
+//! `manydepth export-gt` and `manydepth eval`.
+
+use std::path::{Path, PathBuf};
+
+use anyhow::{bail, Result};
+use manydepth::io::check_writable;
+use manydepth::Mode;
+use manydepth_train::eval::metrics::Scaling;
+use manydepth_train::eval::{export_gt, run_eval, split_file, EvalRequest, EvalSplit};
+
+use crate::progress::Bar;
+use crate::DeviceArgs;
+
+/// A benchmark split's data and split file.
+#[derive(Debug, Clone, clap::Args)]
+pub struct SplitArgs {
+    /// The data set's folder (KITTI raw, KITTI odometry or Cityscapes).
+    #[arg(long)]
+    pub data_path: PathBuf,
+    /// The benchmark.
+    #[arg(long, value_enum, default_value_t = EvalSplit::Eigen)]
+    pub split: EvalSplit,
+    /// The split files' folder (the published `splits/`).
+    #[arg(long, default_value = "splits")]
+    pub splits_dir: PathBuf,
+    /// A split file to use instead of the split's file under `--splits-dir`.
+    #[arg(long)]
+    pub split_file: Option<PathBuf>,
+}
+
+impl SplitArgs {
+    fn lines_file(&self) -> PathBuf {
+        split_file(&self.splits_dir, self.split, self.split_file.as_deref())
+    }
+
+    /// The split file and the data folder exist.
+    fn check(&self) -> Result<PathBuf> {
+        let lines = self.lines_file();
+        if !lines.is_file() {
+            bail!("{}: split file not found", lines.display());
+        }
+        if !self.data_path.is_dir() {
+            bail!("{}: data path not found", self.data_path.display());
+        }
+        Ok(lines)
+    }
+}
+
+/// What `manydepth export-gt` is asked to do.
+#[derive(Debug, Clone, clap::Args)]
+pub struct ExportGtArgs {
+    #[command(flatten)]
+    data: SplitArgs,
+    /// Output (default `<splits-dir>/<split>/gt_depths.npz`).
+    #[arg(long)]
+    out: Option<PathBuf>,
+}
+
+/// Writes the split's ground truth.
+pub fn export(args: &ExportGtArgs) -> Result<()> {
+    let lines = args.data.check()?;
+    let out = args
+        .out
+        .clone()
+        .unwrap_or_else(|| lines.with_file_name("gt_depths.npz"));
+    check_writable(&out)?;
+    let n = export_gt(
+        &args.data.data_path,
+        args.data.split,
+        &lines,
+        &out,
+        &mut Bar::default(),
+    )?;
+    println!("wrote {n} ground-truth maps to {}", out.display());
+    Ok(())
+}
+
+/// What `manydepth eval` is asked to do.
+#[derive(Debug, Clone, clap::Args)]
+pub struct EvalArgs {
+    /// Model folder.
+    #[arg(long)]
+    model: PathBuf,
+    #[command(flatten)]
+    data: SplitArgs,
+    /// Ground truth written by `export-gt` (default `<splits-dir>/<split>/gt_depths.npz`).
+    #[arg(long)]
+    gt: Option<PathBuf>,
+    /// multi, mono or static.
+    #[arg(long, default_value_t = Mode::Multi)]
+    mode: Mode,
+    /// Predict frames that start a sequence in mono mode (the published code matches them
+    /// against a black image).
+    #[arg(long)]
+    mono_at_start: bool,
+    /// Evaluate the single-frame teacher (mono_encoder/mono_depth).
+    #[arg(long)]
+    eval_teacher: bool,
+    /// A stereo-trained model: no median scaling, depth x 5.4.
+    #[arg(long, conflicts_with_all = ["disable_median_scaling", "pred_depth_scale_factor"])]
+    eval_stereo: bool,
+    /// No per-image median scaling.
+    #[arg(long)]
+    disable_median_scaling: bool,
+    /// Multiply predicted depths by this (finite, positive).
+    #[arg(long, default_value_t = 1.0)]
+    pred_depth_scale_factor: f64,
+    /// Write the predicted disparities (network resolution) to this .npz.
+    #[arg(long)]
+    save_pred_disps: Option<PathBuf>,
+    /// Write abs-rel error maps (blue 0 to red 0.2) into this folder.
+    #[arg(long)]
+    save_error_maps: Option<PathBuf>,
+    /// How many frames get an error map.
+    #[arg(long, default_value_t = 20)]
+    error_maps: usize,
+    /// Write the report as JSON here.
+    #[arg(long)]
+    json: Option<PathBuf>,
+    /// Test-time refinement: self-supervised steps on each frame and its neighbours before
+    /// predicting it (the paper's +TTR uses 50); weights are restored per sequence.
+    #[arg(long, default_value_t = 0)]
+    ttr_steps: usize,
+    /// Also report moving-object and static pixels apart (masks written by `synth`).
+    #[arg(long)]
+    moving_masks: bool,
+    #[command(flatten)]
+    device: DeviceArgs,
+}
+
+impl EvalArgs {
+    /// The request, checked: inputs exist, numbers are in range, outputs can be written.
+    fn request(&self) -> Result<EvalRequest> {
+        let lines_file = self.data.check()?;
+        let odometry = matches!(self.data.split, EvalSplit::Odom9 | EvalSplit::Odom10);
+        let gt = self
+            .gt
+            .clone()
+            .unwrap_or_else(|| lines_file.with_file_name("gt_depths.npz"));
+        if !odometry && !gt.is_file() {
+            bail!(
+                "{}: ground truth not found (run `manydepth export-gt` first)",
+                gt.display()
+            );
+        }
+        if !self.model.is_dir() {
+            bail!("{}: model folder not found", self.model.display());
+        }
+        let scaling = Scaling {
+            median: !(self.eval_stereo || self.disable_median_scaling),
+            factor: if self.eval_stereo {
+                5.4
+            } else {
+                self.pred_depth_scale_factor
+            },
+        };
+        scaling.validate()?;
+        let outputs: Vec<&Path> = [self.json.as_deref(), self.save_pred_disps.as_deref()]
+            .into_iter()
+            .flatten()
+            .collect();
+        for path in outputs {
+            check_writable(path)?;
+        }
+        if let Some(dir) = &self.save_error_maps {
+            check_writable(&dir.join("0000.png"))?;
+        }
+        Ok(EvalRequest {
+            model: self.model.clone(),
+            data_path: self.data.data_path.clone(),
+            split: self.data.split,
+            lines_file,
+            gt,
+            mode: self.mode,
+            mono_at_start: self.mono_at_start,
+            eval_teacher: self.eval_teacher,
+            scaling,
+            save_pred_disps: self.save_pred_disps.clone(),
+            save_error_maps: self.save_error_maps.clone(),
+            error_maps: self.error_maps,
+            json: self.json.clone(),
+            ttr_steps: self.ttr_steps,
+            moving_masks: self.moving_masks,
+        })
+    }
+}
+
+/// Evaluates and prints the published table.
+pub fn run(args: &EvalArgs) -> Result<()> {
+    let request = args.request()?;
+    let device = args.device.open()?;
+    println!("{}", run_eval(&request, &device, &mut Bar::default())?);
+    Ok(())
+}

@@ -1,0 +1,83 @@
+//! `manydepth`: depth from video frames, training, evaluation, synthetic data and benchmarks.
+
+mod bench;
+mod evaluate;
+mod experiment;
+mod infer;
+mod npy;
+mod pointcloud;
+mod progress;
+mod synth;
+mod train;
+mod video;
+
+use anyhow::Result;
+use clap::{Parser, Subcommand};
+use manydepth::{Device, DeviceSpec};
+
+/// ManyDepth: self-supervised multi-frame monocular depth estimation.
+#[derive(Parser)]
+#[command(version, about)]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+/// Where the networks run.
+#[derive(Debug, Clone, clap::Args)]
+pub struct DeviceArgs {
+    /// cpu, cuda, cuda:N, wgpu, wgpu:N or vulkan (GPU backends need their cargo feature).
+    #[arg(long, env = "MANYDEPTH_DEVICE", default_value = "cpu")]
+    pub device: DeviceSpec,
+}
+
+impl DeviceArgs {
+    /// Opens the device, naming it when it cannot be opened.
+    pub fn open(&self) -> Result<Device> {
+        Ok(self.device.open()?)
+    }
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Predict depth for one frame, using the frame before it when given.
+    Infer(infer::InferArgs),
+    /// Predict depth for every frame of a sequence: a folder of frames, a glob or a video file.
+    Video(video::VideoArgs),
+    /// Write the ground truth of a benchmark split as one compressed file, for `eval`.
+    ExportGt(evaluate::ExportGtArgs),
+    /// Evaluate a model on a benchmark split and print the standard metrics.
+    Eval(evaluate::EvalArgs),
+    /// Train ManyDepth from monocular video (every option of the published trainer).
+    Train(train::TrainArgs),
+    /// Render synthetic driving sequences with ground truth, in the KITTI raw layout.
+    Synth(synth::SynthOptions),
+    /// The proof on synthetic data: generate, train, evaluate trained vs untrained, every
+    /// mode, with and without motion masking; writes results.md and results.json.
+    Experiment(experiment::ExperimentOptions),
+    /// Print timings.
+    Bench(bench::BenchArgs),
+}
+
+fn main() -> std::process::ExitCode {
+    match run(Cli::parse()) {
+        Ok(()) => std::process::ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("error: {e:#}");
+            std::process::ExitCode::FAILURE
+        }
+    }
+}
+
+fn run(cli: Cli) -> Result<()> {
+    match cli.command {
+        Command::Infer(args) => infer::run(&args),
+        Command::Video(args) => video::run(&args),
+        Command::ExportGt(args) => evaluate::export(&args),
+        Command::Eval(args) => evaluate::run(&args),
+        Command::Train(args) => train::run(&args),
+        Command::Synth(opts) => synth::run(&opts),
+        Command::Experiment(opts) => experiment::run(&opts),
+        Command::Bench(args) => bench::run(&args),
+    }
+}

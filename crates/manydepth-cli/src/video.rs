@@ -1,0 +1,412 @@
+//! `manydepth video`: depth for every frame of a sequence, streamed.
+
+use std::path::{Path, PathBuf};
+use std::process::Command;
+use std::time::Instant;
+
+use anyhow::{bail, Context, Result};
+use image::RgbImage;
+use manydepth::image::{resize_bilinear, resize_lanczos, to_tensor};
+use manydepth::io::{atomic_write_with, check_writable};
+use manydepth::{DepthStream, Device, Intrinsics, ManyDepth, Mode, StreamOptions, Tensor};
+use manydepth_train::data::frames::{has_extension, list_frames};
+use manydepth_train::data::load_rgb;
+use manydepth_train::viz::{colorize, percentile, save_image, to_vec};
+use manydepth_train::Progress;
+
+use crate::npy::{read_npy, write_npy};
+use crate::pointcloud::{ground_plane_scale, write_ply, Pinhole};
+use crate::progress::Bar;
+use crate::DeviceArgs;
+
+const VIDEO_EXTENSIONS: &[&str] = &["mp4", "mkv", "avi", "mov", "webm", "m4v", "mpg", "mpeg"];
+
+/// The ffmpeg executable: `MANYDEPTH_FFMPEG` if set, else `ffmpeg` on the PATH.
+fn ffmpeg() -> Result<String> {
+    let exe = std::env::var("MANYDEPTH_FFMPEG").unwrap_or_else(|_| "ffmpeg".into());
+    match Command::new(&exe).arg("-version").output() {
+        Ok(out) if out.status.success() => Ok(exe),
+        _ => bail!(
+            "ffmpeg not found ('{exe}'): video files are decoded and encoded by ffmpeg; install it \
+             (Debian/Ubuntu: apt-get install ffmpeg) or pass a folder of frames instead"
+        ),
+    }
+}
+
+/// The frames of `input`: a folder (sorted naturally), a glob pattern, one image, or a video
+/// file, which ffmpeg decodes into `scratch`.
+fn frames_of(input: &str, scratch: &Path) -> Result<Vec<PathBuf>> {
+    let path = Path::new(input);
+    if !(path.is_file() && has_extension(path, VIDEO_EXTENSIONS)) {
+        return Ok(list_frames(input)?);
+    }
+    let exe = ffmpeg()?;
+    std::fs::create_dir_all(scratch).with_context(|| format!("creating {}", scratch.display()))?;
+    let out = Command::new(exe)
+        .args(["-loglevel", "error", "-y", "-i"])
+        .arg(path)
+        .arg(scratch.join("%06d.png"))
+        .output()
+        .context("running ffmpeg")?;
+    if !out.status.success() {
+        bail!(
+            "{input}: ffmpeg could not decode it: {}",
+            String::from_utf8_lossy(&out.stderr).trim()
+        );
+    }
+    Ok(list_frames(&scratch.to_string_lossy())?)
+}
+
+/// What `manydepth video` is asked to do.
+#[derive(Debug, Clone, clap::Args)]
+pub struct VideoArgs {
+    /// Model folder.
+    #[arg(long)]
+    pub model: PathBuf,
+    /// A folder of frames (sorted naturally), a glob such as 'frames/*.jpg', or a video file
+    /// (decoded with ffmpeg).
+    #[arg(long)]
+    pub input: String,
+    /// Normalised intrinsics JSON (3x3), as for `infer`.
+    #[arg(long)]
+    pub intrinsics: PathBuf,
+    /// Output folder.
+    #[arg(long, default_value = "video_out")]
+    pub out: PathBuf,
+    /// Force a mode for every frame (default: multi, mono for the first frame).
+    #[arg(long)]
+    pub mode: Option<Mode>,
+    /// Previous frames matched in the cost volume (the published models use 1).
+    #[arg(long, default_value_t = 1)]
+    pub matching_frames: usize,
+    /// The lookup frame of frame t is t - stride (skip frames of fast video to reach the
+    /// ~10 fps motion KITTI-trained models expect).
+    #[arg(long, default_value_t = 1)]
+    pub stride: usize,
+    /// Show each input frame above its depth.
+    #[arg(long)]
+    pub side_by_side: bool,
+    /// Also encode the colour frames as this video (ffmpeg), e.g. depth.mp4.
+    #[arg(long)]
+    pub video: Option<PathBuf>,
+    /// Also write the colour frames as this animated GIF.
+    #[arg(long)]
+    pub gif: Option<PathBuf>,
+    /// Frame rate of the video and GIF.
+    #[arg(long, default_value_t = 10.0)]
+    pub fps: f64,
+    /// Write a coloured point cloud (.ply) per frame.
+    #[arg(long)]
+    pub save_ply: bool,
+    /// Points farther than this (after scaling) are left out of the point clouds.
+    #[arg(long, default_value_t = 80.0)]
+    pub max_depth: f64,
+    /// Multiply network depth by this to get metres.
+    #[arg(long)]
+    pub metric_scale: Option<f64>,
+    /// Estimate the metric scale per frame from the ground plane, the camera being this many
+    /// metres above it (KITTI: 1.65).
+    #[arg(long, conflicts_with = "metric_scale")]
+    pub camera_height: Option<f64>,
+    #[command(flatten)]
+    pub device: DeviceArgs,
+}
+
+impl VideoArgs {
+    /// Every number in range and every output location writable, before any frame is read.
+    fn validate(&self) -> Result<()> {
+        let positive = |name: &str, v: f64| -> Result<()> {
+            if !(v.is_finite() && v > 0.0) {
+                bail!("--{name}: must be finite and positive (got {v})");
+            }
+            Ok(())
+        };
+        positive("fps", self.fps)?;
+        positive("max-depth", self.max_depth)?;
+        if let Some(s) = self.metric_scale {
+            positive("metric-scale", s)?;
+        }
+        if let Some(h) = self.camera_height {
+            positive("camera-height", h)?;
+        }
+        if self.matching_frames == 0 || self.stride == 0 {
+            bail!("--matching-frames and --stride must be at least 1");
+        }
+        check_writable(&self.out.join("probe"))?;
+        for path in self.video.iter().chain(&self.gif) {
+            check_writable(path)?;
+        }
+        if self.video.is_some() {
+            ffmpeg()?;
+        }
+        Ok(())
+    }
+}
+
+/// What was written, per frame.
+pub struct VideoSummary {
+    pub frames: usize,
+    pub seconds: f64,
+    pub files: Vec<PathBuf>,
+}
+
+struct Done {
+    stem: String,
+    disp: PathBuf,
+    source: PathBuf,
+    size: (u32, u32),
+    min: f32,
+    p95: f32,
+}
+
+/// `manydepth video`: the stream over every frame, then the summary.
+pub fn run(args: &VideoArgs) -> Result<()> {
+    args.validate()?;
+    let device = args.device.open()?;
+    let summary = run_video(args, &device)?;
+    println!(
+        "{} frames in {:.1} s ({:.2} frames/s); {} files in {}",
+        summary.frames,
+        summary.seconds,
+        summary.frames as f64 / summary.seconds.max(1e-9),
+        summary.files.len(),
+        args.out.display()
+    );
+    Ok(())
+}
+
+/// Runs the stream over every frame. A frame that cannot be read or has another size than the
+/// first ends the run with its name; the outputs of the frames before it are kept and the
+/// colour images, video and GIF are still made from them.
+fn run_video(req: &VideoArgs, device: &Device) -> Result<VideoSummary> {
+    let intrinsics = Intrinsics::from_json_file(&req.intrinsics)?;
+    let model = ManyDepth::load(&req.model, device)?;
+    let scratch = req.out.join(".frames");
+    let frames = frames_of(&req.input, &scratch)?;
+    std::fs::create_dir_all(&req.out).with_context(|| format!("creating {}", req.out.display()))?;
+
+    let (w, h) = (model.config.width, model.config.height);
+    let k = intrinsics.scaled(w as f64, h as f64);
+    let camera = Pinhole {
+        fx: k[0][0],
+        fy: k[1][1],
+        cx: k[0][2],
+        cy: k[1][2],
+    };
+    let options = StreamOptions {
+        matching_frames: req.matching_frames,
+        stride: req.stride,
+    };
+    let mut stream = DepthStream::new(&model, &intrinsics, options)?;
+    let mut bar = Bar::default();
+    bar.start("frames", frames.len() as u64);
+    let start = Instant::now();
+    let mut done: Vec<Done> = vec![];
+    let mut files = vec![];
+    let mut failure = None;
+    let mut last_scale = None;
+    let mut without_ground = vec![];
+    for path in &frames {
+        let step = (|| -> Result<()> {
+            let img = load_rgb(path)?;
+            if let Some(first) = done.first() {
+                if img.dimensions() != first.size {
+                    bail!(
+                        "{}: frame is {}x{}, the sequence's first frame {}x{}",
+                        path.display(),
+                        img.width(),
+                        img.height(),
+                        first.size.0,
+                        first.size.1
+                    );
+                }
+            }
+            let small = resize_lanczos(&img, w as u32, h as u32);
+            let pred = stream.push(to_tensor(&small, device), req.mode)?;
+            let stem = path
+                .file_stem()
+                .map(|s| s.to_string_lossy().into_owned())
+                .unwrap_or_default();
+            let disp_path = req.out.join(format!("{stem}_disp.npy"));
+            let depth_path = req.out.join(format!("{stem}_depth.npy"));
+            let disp = to_vec(pred.disp[0].clone());
+            write_npy(&disp_path, pred.disp[0].clone())?;
+            write_npy(&depth_path, pred.depth.clone())?;
+            files.extend([disp_path.clone(), depth_path]);
+            if req.save_ply {
+                let depth = to_vec(pred.depth);
+                let scale = match (req.camera_height, req.metric_scale) {
+                    // A frame whose ground is hidden keeps the last frame's scale.
+                    (Some(height), _) => {
+                        ground_plane_scale(&depth, w, &camera, height).or(last_scale)
+                    }
+                    (None, Some(s)) => Some(s),
+                    (None, None) => Some(1.0),
+                };
+                last_scale = scale;
+                match scale {
+                    Some(scale) => {
+                        let scaled: Vec<f32> = depth.iter().map(|d| d * scale as f32).collect();
+                        let ply = req.out.join(format!("{stem}.ply"));
+                        write_ply(&ply, &scaled, w, &camera, &small, req.max_depth)?;
+                        files.push(ply);
+                    }
+                    None => without_ground.push(stem.clone()),
+                }
+            }
+            done.push(Done {
+                stem,
+                disp: disp_path,
+                source: path.clone(),
+                size: img.dimensions(),
+                min: disp.iter().copied().fold(f32::INFINITY, f32::min),
+                p95: percentile(&disp, 95.0),
+            });
+            Ok(())
+        })();
+        if let Err(e) = step {
+            failure = Some(e);
+            break;
+        }
+        bar.advance(1, "");
+    }
+    bar.finish();
+    if !without_ground.is_empty() {
+        eprintln!(
+            "warning: no ground plane found in {} frame(s) before a scale was known, so no point cloud for: {}",
+            without_ground.len(),
+            without_ground.join(", ")
+        );
+    }
+    let seconds = start.elapsed().as_secs_f64();
+    files.extend(render(req, &done, device)?);
+    let _ = std::fs::remove_dir_all(&scratch);
+    if let Some(e) = failure {
+        return Err(e.context(format!(
+            "stopped after {} frames (their outputs are kept)",
+            done.len()
+        )));
+    }
+    Ok(VideoSummary {
+        frames: done.len(),
+        seconds,
+        files,
+    })
+}
+
+/// Colour images with one colour scale for the whole sequence, then the video and GIF.
+fn render(req: &VideoArgs, done: &[Done], device: &Device) -> Result<Vec<PathBuf>> {
+    if done.is_empty() {
+        return Ok(vec![]);
+    }
+    let vmin = done.iter().map(|d| d.min).fold(f32::INFINITY, f32::min);
+    let vmax = done.iter().map(|d| d.p95).fold(f32::NEG_INFINITY, f32::max);
+    let mut files = vec![];
+    let mut sequence = vec![];
+    for d in done {
+        let disp = read_npy(&d.disp)?;
+        let shape = disp.shape().to_vec();
+        let t = Tensor::<4>::from_data(
+            burn::tensor::TensorData::new(disp.into_raw_vec_and_offset().0, shape),
+            device,
+        );
+        let (ow, oh) = d.size;
+        let full = to_vec(resize_bilinear(t, oh as usize, ow as usize));
+        let mut img = colorize(&full, ow, oh, vmin, vmax, colorous::MAGMA);
+        if req.side_by_side {
+            img = stack_vertically(&load_rgb(&d.source)?, &img);
+        }
+        let path = req.out.join(format!("{}_disp.png", d.stem));
+        save_image(&img, &path)?;
+        files.push(path.clone());
+        sequence.push(path);
+    }
+    if let Some(video) = &req.video {
+        encode_video(&sequence, video, req.fps, &req.out.join(".encode"))?;
+        files.push(video.clone());
+    }
+    if let Some(gif) = &req.gif {
+        write_gif(&sequence, gif, req.fps)?;
+        files.push(gif.clone());
+    }
+    Ok(files)
+}
+
+fn stack_vertically(top: &RgbImage, bottom: &RgbImage) -> RgbImage {
+    let w = top.width().max(bottom.width());
+    let mut out = RgbImage::new(w, top.height() + bottom.height());
+    image::imageops::overlay(&mut out, top, 0, 0);
+    image::imageops::overlay(&mut out, bottom, 0, top.height() as i64);
+    out
+}
+
+/// Encodes images (all one size) to a video with ffmpeg (H.264, yuv420p when it has it).
+fn encode_video(frames: &[PathBuf], video: &Path, fps: f64, scratch: &Path) -> Result<()> {
+    let exe = ffmpeg()?;
+    std::fs::create_dir_all(scratch)?;
+    for (i, f) in frames.iter().enumerate() {
+        let link = scratch.join(format!("{i:06}.png"));
+        let _ = std::fs::remove_file(&link);
+        std::fs::copy(f, &link).with_context(|| format!("staging {}", f.display()))?;
+    }
+    let result = atomic_write_with(video, |tmp| -> Result<()> {
+        let ext = video.extension().and_then(|e| e.to_str()).unwrap_or("mp4");
+        let out = Command::new(&exe)
+            .args([
+                "-loglevel",
+                "error",
+                "-y",
+                "-framerate",
+                &fps.to_string(),
+                "-i",
+            ])
+            .arg(scratch.join("%06d.png"))
+            // Even sizes for yuv420p.
+            .args([
+                "-vf",
+                "pad=ceil(iw/2)*2:ceil(ih/2)*2",
+                "-pix_fmt",
+                "yuv420p",
+                "-f",
+            ])
+            .arg(match ext {
+                "mkv" => "matroska",
+                "mov" => "mov",
+                "avi" => "avi",
+                "webm" => "webm",
+                _ => "mp4",
+            })
+            .arg(tmp)
+            .output()
+            .context("running ffmpeg")?;
+        if !out.status.success() {
+            bail!(
+                "ffmpeg could not encode: {}",
+                String::from_utf8_lossy(&out.stderr).trim()
+            );
+        }
+        Ok(())
+    });
+    let _ = std::fs::remove_dir_all(scratch);
+    result
+}
+
+/// An animated GIF of the images, at most 640 pixels wide.
+fn write_gif(frames: &[PathBuf], path: &Path, fps: f64) -> Result<()> {
+    atomic_write_with(path, |tmp| -> Result<()> {
+        let file = std::io::BufWriter::new(std::fs::File::create(tmp)?);
+        let mut encoder = image::codecs::gif::GifEncoder::new_with_speed(file, 10);
+        encoder.set_repeat(image::codecs::gif::Repeat::Infinite)?;
+        let delay = image::Delay::from_numer_denom_ms((1000.0 / fps.max(0.1)) as u32, 1);
+        for f in frames {
+            let mut img = load_rgb(f)?;
+            if img.width() > 640 {
+                let h = (img.height() as f64 * 640.0 / img.width() as f64).round() as u32;
+                img = resize_lanczos(&img, 640, h.max(1));
+            }
+            let rgba = image::DynamicImage::ImageRgb8(img).to_rgba8();
+            encoder.encode_frame(image::Frame::from_parts(rgba, 0, 0, delay))?;
+        }
+        Ok(())
+    })
+}

@@ -1,0 +1,190 @@
+//! `manydepth infer` as a user runs it, and its errors.
+
+use std::path::{Path, PathBuf};
+use std::process::Command;
+
+use manydepth_testkit::*;
+
+struct Demo {
+    weights: PathBuf,
+    target: PathBuf,
+    source: PathBuf,
+    intrinsics: PathBuf,
+}
+
+fn demo(shared: &Path) -> Demo {
+    let seq = shared.join("data/samples/test_sequence");
+    Demo {
+        weights: reference(shared, "weights"),
+        target: seq.join("test_sequence_target.jpg"),
+        source: seq.join("test_sequence_source.jpg"),
+        intrinsics: seq.join("test_sequence_intrinsics.json"),
+    }
+}
+
+fn infer(d: &Demo, out: &Path, extra: &[&str]) -> std::process::Output {
+    Command::new(env!("CARGO_BIN_EXE_manydepth"))
+        .arg("infer")
+        .arg("--model")
+        .arg(&d.weights)
+        .arg("--target")
+        .arg(&d.target)
+        .arg("--source")
+        .arg(&d.source)
+        .arg("--intrinsics")
+        .arg(&d.intrinsics)
+        .arg("--out")
+        .arg(out)
+        .args(extra)
+        .output()
+        .expect("run manydepth")
+}
+
+#[test]
+fn demo_pair_matches_the_published_disparity() {
+    let Some(shared) = shared() else { return };
+    let d = demo(&shared);
+    let out = tempfile::tempdir().unwrap();
+    let run = infer(&d, out.path(), &[]);
+    assert_success(&run);
+    let disp = out.path().join("test_sequence_target_disp_multi.npy");
+    let want = reference(&shared, "infer/multi/disp0.npy");
+    let (gs, g) = npy(&disp);
+    let (ws, w) = npy(&want);
+    assert_eq!(gs, ws);
+    let diff = g
+        .iter()
+        .zip(&w)
+        .map(|(a, b)| (a - b).abs())
+        .fold(0.0, f32::max);
+    eprintln!("infer vs published disp0: max abs diff {diff:e}");
+    assert!(diff < 2e-3, "max abs diff {diff}");
+    for name in ["depth_multi.npy", "disp_multi.png", "cost_argmin_multi.png"] {
+        assert!(
+            out.path()
+                .join(format!("test_sequence_target_{name}"))
+                .is_file(),
+            "{name}"
+        );
+    }
+}
+
+#[test]
+fn without_source_it_runs_mono() {
+    let Some(shared) = shared() else { return };
+    let d = demo(&shared);
+    let out = tempfile::tempdir().unwrap();
+    let run = Command::new(env!("CARGO_BIN_EXE_manydepth"))
+        .args(["infer", "--model"])
+        .arg(&d.weights)
+        .arg("--target")
+        .arg(&d.target)
+        .arg("--intrinsics")
+        .arg(&d.intrinsics)
+        .arg("--out")
+        .arg(out.path())
+        .output()
+        .unwrap();
+    assert_success(&run);
+    assert!(out
+        .path()
+        .join("test_sequence_target_disp_mono.npy")
+        .is_file());
+}
+
+/// Runs with one input replaced and checks: failure, the message names it, nothing written.
+fn assert_fails(d: Demo, expect: &str) {
+    let out = tempfile::tempdir().unwrap();
+    let run = infer(&d, out.path(), &[]);
+    let err = String::from_utf8_lossy(&run.stderr);
+    assert!(!run.status.success(), "should fail");
+    assert!(
+        err.contains(expect),
+        "message {err:?} should mention {expect:?}"
+    );
+    assert_eq!(
+        std::fs::read_dir(out.path()).unwrap().count(),
+        0,
+        "no output on error"
+    );
+}
+
+#[test]
+fn bad_inputs_are_clear_errors_without_output() {
+    let Some(shared) = shared() else { return };
+    let tmp = tempfile::tempdir().unwrap();
+    let junk = tmp.path().join("junk.jpg");
+    std::fs::write(&junk, b"not an image").unwrap();
+    assert_fails(
+        Demo {
+            source: junk.clone(),
+            ..demo(&shared)
+        },
+        "junk.jpg",
+    );
+
+    let missing = tmp.path().join("missing.png");
+    assert_fails(
+        Demo {
+            target: missing,
+            ..demo(&shared)
+        },
+        "missing.png",
+    );
+
+    let bad_json = tmp.path().join("bad.json");
+    std::fs::write(&bad_json, "[[1, 0], [0, 1]]").unwrap();
+    assert_fails(
+        Demo {
+            intrinsics: bad_json,
+            ..demo(&shared)
+        },
+        "bad.json",
+    );
+
+    let singular = tmp.path().join("singular.json");
+    std::fs::write(&singular, "[[0.58, 0, 0.5], [1.16, 0, 1.0], [0, 0, 1]]").unwrap();
+    assert_fails(
+        Demo {
+            intrinsics: singular,
+            ..demo(&shared)
+        },
+        "not invertible",
+    );
+
+    let small = tmp.path().join("small.png");
+    image::RgbImage::new(64, 64).save(&small).unwrap();
+    assert_fails(
+        Demo {
+            source: small,
+            ..demo(&shared)
+        },
+        "sizes differ",
+    );
+
+    let empty_model = tmp.path().join("model");
+    std::fs::create_dir(&empty_model).unwrap();
+    assert_fails(
+        Demo {
+            weights: empty_model,
+            ..demo(&shared)
+        },
+        "encoder.pth",
+    );
+
+    // A model folder whose depth decoder is some other file.
+    let broken = tmp.path().join("broken");
+    std::fs::create_dir(&broken).unwrap();
+    let w = reference(&shared, "weights");
+    for f in ["encoder.pth", "pose_encoder.pth", "pose.pth"] {
+        std::fs::copy(w.join(f), broken.join(f)).unwrap();
+    }
+    std::fs::copy(w.join("pose.pth"), broken.join("depth.pth")).unwrap();
+    assert_fails(
+        Demo {
+            weights: broken,
+            ..demo(&shared)
+        },
+        "depth.pth: missing tensor 'decoder.",
+    );
+}

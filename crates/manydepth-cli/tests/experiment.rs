@@ -1,0 +1,47 @@
+//! The experiment end to end at a tiny size: data, training, every evaluation, and a rerun
+//! that finds everything done.
+
+use std::path::Path;
+use std::process::Command;
+
+use manydepth_testkit::assert_success;
+
+fn tiny_experiment(out: &Path) -> std::process::Output {
+    Command::new(env!("CARGO_BIN_EXE_manydepth"))
+        .args(["experiment", "--out", out.to_str().unwrap()])
+        .args(["--sequences", "4", "--frames", "5"])
+        .args(["--render-width", "64", "--render-height", "64"])
+        .args(["--width", "64", "--height", "64"])
+        .args(["--batch-size", "2", "--steps", "1"])
+        .output()
+        .unwrap()
+}
+
+#[test]
+fn the_experiment_runs_end_to_end_at_a_tiny_size() {
+    let tmp = tempfile::tempdir().unwrap();
+    let out = tmp.path().join("exp");
+    let run = tiny_experiment(&out);
+    assert_success(&run);
+    let results = std::fs::read_to_string(out.join("results.md")).unwrap();
+    for row in [
+        "| untrained | multi |",
+        "| manydepth | teacher |",
+        "| manydepth | static |",
+        "| no_motion_masking | mono |",
+        "Training helps",
+    ] {
+        assert!(
+            results.contains(row),
+            "results.md lacks {row:?}:\n{results}"
+        );
+    }
+    let json: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("results.json")).unwrap()).unwrap();
+    assert_eq!(json["rows"].as_array().unwrap().len(), 9);
+    assert!(json["rows"][1]["report"]["static_pixels"]["metrics"]["abs_rel"].is_number());
+    // Rerunning finds everything done: no training, the same table.
+    let again = tiny_experiment(&out);
+    assert_success(&again);
+    assert!(!String::from_utf8_lossy(&again.stderr).contains("training"));
+}

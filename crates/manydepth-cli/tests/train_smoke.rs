@@ -1,0 +1,400 @@
+//! `manydepth train` end to end at a tiny size: checkpoints that load, and resuming.
+
+use std::path::Path;
+use std::process::Command;
+
+use manydepth::checkpoint::{load_model, LoadOptions, Teacher};
+use manydepth_testkit::*;
+
+fn train(shared: &Path, runs: &Path, k: &Path, extra: &[&str]) -> std::process::Output {
+    Command::new(env!("CARGO_BIN_EXE_manydepth"))
+        .args([
+            "train",
+            "--dataset",
+            "video-folder",
+            "--width",
+            "96",
+            "--height",
+            "64",
+            "--batch-size",
+            "1",
+        ])
+        .arg("--data-path")
+        .arg(shared.join("data/samples/kitti_odometry_06"))
+        .arg("--intrinsics")
+        .arg(k)
+        .arg("--log-dir")
+        .arg(runs)
+        .args(["--model-name", "smoke", "--log-frequency", "1"])
+        .args(extra)
+        .output()
+        .expect("run manydepth")
+}
+
+#[test]
+fn trains_checkpoints_and_resumes() {
+    let Some(shared) = shared() else { return };
+    let tmp = tempfile::tempdir().unwrap();
+    let k = shared.join("data/samples/test_sequence/test_sequence_intrinsics.json");
+    let runs = tmp.path().join("runs");
+    let run = train(&shared, &runs, &k, &["--num-epochs", "1"]);
+    assert_success(&run);
+    let models = runs.join("smoke/models");
+    let model = load_model(
+        &models.join("weights_0"),
+        LoadOptions {
+            teacher: Teacher::Required,
+            binning: None,
+        },
+        &test_device(),
+    )
+    .unwrap();
+    assert_eq!((model.config.width, model.config.height), (96, 64));
+    assert!(std::fs::read_to_string(runs.join("smoke/log.jsonl"))
+        .unwrap()
+        .contains("\"loss\""));
+
+    let run = train(&shared, &runs, &k, &["--num-epochs", "2", "--resume"]);
+    assert_success(&run);
+    let state: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(models.join("weights_1/train_state.json")).unwrap(),
+    )
+    .unwrap();
+    assert_eq!(state["epoch"], 1);
+    assert_eq!(state["step"], 2, "resumed after the first epoch's step");
+}
+
+#[test]
+fn bad_training_setups_are_clear_errors() {
+    let Some(shared) = shared() else { return };
+    let tmp = tempfile::tempdir().unwrap();
+    let k = shared.join("data/samples/test_sequence/test_sequence_intrinsics.json");
+    let run = train(&shared, tmp.path(), &k, &["--weights-init", "pretrained"]);
+    assert!(!run.status.success());
+    assert!(String::from_utf8_lossy(&run.stderr).contains("--imagenet-weights"));
+    let run = Command::new(env!("CARGO_BIN_EXE_manydepth"))
+        .args(["train", "--data-path", "/no/such/kitti", "--log-dir"])
+        .arg(tmp.path())
+        .output()
+        .unwrap();
+    assert!(!run.status.success());
+    assert!(String::from_utf8_lossy(&run.stderr).contains("/no/such/kitti"));
+}
+
+/// A safetensors file's tensors by name (the header's order is not stable).
+fn tensors(path: &Path) -> std::collections::BTreeMap<String, Vec<u8>> {
+    let bytes = std::fs::read(path).unwrap();
+    let n = u64::from_le_bytes(bytes[..8].try_into().unwrap()) as usize;
+    let header: serde_json::Value = serde_json::from_slice(&bytes[8..8 + n]).unwrap();
+    let data = &bytes[8 + n..];
+    header
+        .as_object()
+        .unwrap()
+        .iter()
+        .filter(|(k, _)| *k != "__metadata__")
+        .map(|(k, v)| {
+            let o = v["data_offsets"].as_array().unwrap();
+            let (a, b) = (
+                o[0].as_u64().unwrap() as usize,
+                o[1].as_u64().unwrap() as usize,
+            );
+            (k.clone(), data[a..b].to_vec())
+        })
+        .collect()
+}
+
+#[test]
+fn a_resumed_run_continues_exactly() {
+    let Some(shared) = shared() else { return };
+    let tmp = tempfile::tempdir().unwrap();
+    let k = shared.join("data/samples/test_sequence/test_sequence_intrinsics.json");
+    let (straight, stopped) = (tmp.path().join("straight"), tmp.path().join("stopped"));
+    let run = train(
+        &shared,
+        &straight,
+        &k,
+        &["--num-epochs", "2", "--seed", "3"],
+    );
+    assert_success(&run);
+    // The same run killed after its first checkpoint, then resumed.
+    let run = train(&shared, &stopped, &k, &["--num-epochs", "1", "--seed", "3"]);
+    assert_success(&run);
+    let run = train(
+        &shared,
+        &stopped,
+        &k,
+        &["--num-epochs", "2", "--seed", "3", "--resume"],
+    );
+    assert_success(&run);
+    for net in [
+        "encoder",
+        "depth",
+        "pose_encoder",
+        "pose",
+        "mono_encoder",
+        "mono_depth",
+    ] {
+        let file = format!("smoke/models/weights_1/{net}.safetensors");
+        let (a, b) = (
+            tensors(&straight.join(&file)),
+            tensors(&stopped.join(&file)),
+        );
+        assert_eq!(a.len(), b.len());
+        for (name, bytes) in &a {
+            assert!(
+                b[name] == *bytes,
+                "{net}.{name}: the resumed run differs from the uninterrupted one"
+            );
+        }
+    }
+}
+
+/// `root/kitti`: a KITTI raw drive whose frames 0.. are the given odometry sample frames, and
+/// `root/splits/eigen_zhou` with those train (and val) lines.
+fn kitti_tree(shared: &Path, root: &Path, frames: &[u32], train: &[u32], val: Option<&[u32]>) {
+    let drive = "2011_09_26/2011_09_26_drive_0001_sync";
+    let images = root.join("kitti").join(drive).join("image_02/data");
+    std::fs::create_dir_all(&images).unwrap();
+    for (i, f) in frames.iter().enumerate() {
+        let src = shared.join(format!(
+            "data/samples/kitti_odometry_06/kitti06-{f}-color.png"
+        ));
+        std::fs::copy(src, images.join(format!("{i:010}.png"))).unwrap();
+    }
+    let splits = root.join("splits/eigen_zhou");
+    std::fs::create_dir_all(&splits).unwrap();
+    let lines = |ids: &[u32]| {
+        ids.iter()
+            .map(|i| format!("{drive} {i} l\n"))
+            .collect::<String>()
+    };
+    std::fs::write(splits.join("train_files.txt"), lines(train)).unwrap();
+    if let Some(val) = val {
+        std::fs::write(splits.join("val_files.txt"), lines(val)).unwrap();
+    }
+}
+
+#[test]
+fn kitti_training_logs_validation_and_tensorboard() {
+    let Some(shared) = shared() else { return };
+    let tmp = tempfile::tempdir().unwrap();
+    kitti_tree(&shared, tmp.path(), &[12, 13, 14, 13], &[1, 2], Some(&[2]));
+    let runs = tmp.path().join("runs");
+    let run = Command::new(env!("CARGO_BIN_EXE_manydepth"))
+        .args([
+            "train",
+            "--width",
+            "96",
+            "--height",
+            "64",
+            "--batch-size",
+            "1",
+            "--num-epochs",
+            "1",
+        ])
+        .args([
+            "--max-steps",
+            "1",
+            "--log-frequency",
+            "1",
+            "--model-name",
+            "kitti",
+        ])
+        .arg("--data-path")
+        .arg(tmp.path().join("kitti"))
+        .arg("--splits-dir")
+        .arg(tmp.path().join("splits"))
+        .arg("--log-dir")
+        .arg(&runs)
+        .output()
+        .unwrap();
+    assert_success(&run);
+    let log = std::fs::read_to_string(runs.join("kitti/log.jsonl")).unwrap();
+    assert!(
+        log.contains("\"val/loss\"") && log.contains("\"reproj_loss/3\""),
+        "{log}"
+    );
+    for dir in ["train", "val"] {
+        let events = std::fs::read_dir(runs.join("kitti").join(dir))
+            .unwrap()
+            .count();
+        assert_eq!(events, 1, "one TensorBoard event file in {dir}");
+    }
+}
+
+#[test]
+fn imagenet_weights_initialise_every_encoder() {
+    use burn::tensor::Tensor;
+    use manydepth::checkpoint::{save_network, IMAGENET};
+    let Some(shared) = shared() else { return };
+    let tmp = tempfile::tempdir().unwrap();
+    let device = test_device();
+    // A file in torchvision's layout: conv1.weight, bn1.weight, layer1.0.downsample.0.weight...
+    let imagenet =
+        manydepth::model::mono_encoder(manydepth::model::resnet::ResnetDepth::R18, 1, &device);
+    let file = save_network(&imagenet, tmp.path(), IMAGENET, &[]).unwrap();
+    let keys = String::from_utf8_lossy(&std::fs::read(&file).unwrap()[..4000]).to_string();
+    assert!(
+        keys.contains("\"conv1.weight\"") && keys.contains("layer2.0.downsample.0.weight"),
+        "torchvision names"
+    );
+
+    let k = shared.join("data/samples/test_sequence/test_sequence_intrinsics.json");
+    let runs = tmp.path().join("runs");
+    let f = file.to_str().unwrap();
+    // Learning rate 0: the checkpoint holds the initial weights.
+    let run = train(
+        &shared,
+        &runs,
+        &k,
+        &[
+            "--num-epochs",
+            "1",
+            "--weights-init",
+            "pretrained",
+            "--imagenet-weights",
+            f,
+            "--learning-rate",
+            "0",
+        ],
+    );
+    assert_success(&run);
+    let m = load_model(
+        &runs.join("smoke/models/weights_0"),
+        LoadOptions {
+            teacher: Teacher::Required,
+            binning: None,
+        },
+        &device,
+    )
+    .unwrap();
+    let w = imagenet.encoder.conv1.weight.val();
+    let same = |a: Tensor<4>, b: Tensor<4>| values(a).1 == values(b).1;
+    assert!(
+        same(
+            m.mono.unwrap().encoder.encoder.conv1.weight.val(),
+            w.clone()
+        ),
+        "teacher conv1"
+    );
+    assert!(
+        same(m.encoder.layer0.conv.weight.val(), w.clone()),
+        "matching encoder stem"
+    );
+    assert!(
+        same(
+            m.pose.encoder.encoder.conv1.weight.val(),
+            Tensor::cat(vec![w.clone(), w], 1).div_scalar(2.0)
+        ),
+        "pose conv1: RGB kernels repeated and halved"
+    );
+    assert!(
+        same(
+            m.encoder.layer4[1].conv2.weight.val(),
+            imagenet.encoder.layer4[1].conv2.weight.val()
+        ),
+        "matching encoder layer4"
+    );
+}
+
+#[test]
+fn a_missing_training_frame_is_named() {
+    let Some(shared) = shared() else { return };
+    let tmp = tempfile::tempdir().unwrap();
+    kitti_tree(&shared, tmp.path(), &[12, 12], &[1], None);
+    let run = Command::new(env!("CARGO_BIN_EXE_manydepth"))
+        .args([
+            "train",
+            "--width",
+            "96",
+            "--height",
+            "64",
+            "--batch-size",
+            "1",
+        ])
+        .arg("--data-path")
+        .arg(tmp.path().join("kitti"))
+        .arg("--splits-dir")
+        .arg(tmp.path().join("splits"))
+        .arg("--log-dir")
+        .arg(tmp.path().join("runs"))
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&run.stderr);
+    assert!(!run.status.success());
+    assert!(err.contains("0000000002.png"), "{err}");
+}
+
+#[test]
+fn the_teacher_and_pose_network_freeze_on_schedule() {
+    let Some(shared) = shared() else { return };
+    let tmp = tempfile::tempdir().unwrap();
+    let k = shared.join("data/samples/test_sequence/test_sequence_intrinsics.json");
+    let runs = tmp.path().join("runs");
+    let run = train(
+        &shared,
+        &runs,
+        &k,
+        &["--num-epochs", "2", "--freeze-teacher-epoch", "1"],
+    );
+    assert_success(&run);
+    let models = runs.join("smoke/models");
+    let state: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(models.join("weights_1/train_state.json")).unwrap(),
+    )
+    .unwrap();
+    assert_eq!(state["teacher_frozen"], true);
+    assert_eq!(state["lr_base_epoch"], 1);
+    // The frozen networks run as the published trainer runs them after the freeze (training
+    // mode under no_grad): their weights stay, their BatchNorm statistics keep moving.
+    let split = |net: &str, epoch: usize| {
+        let all = tensors(&models.join(format!("weights_{epoch}/{net}.safetensors")));
+        all.into_iter()
+            .partition::<std::collections::BTreeMap<_, _>, _>(|(k, _)| !k.contains("running_"))
+    };
+    for net in ["mono_encoder", "mono_depth", "pose_encoder", "pose"] {
+        let ((wa, sa), (wb, sb)) = (split(net, 0), split(net, 1));
+        assert!(wa == wb, "{net}'s weights changed after the freeze");
+        if net.ends_with("encoder") {
+            assert!(
+                sa != sb,
+                "{net}'s BatchNorm statistics stopped after the freeze"
+            );
+        }
+    }
+    let a = tensors(&models.join("weights_0/depth.safetensors"));
+    let b = tensors(&models.join("weights_1/depth.safetensors"));
+    assert!(a != b, "the student still trains");
+}
+
+#[test]
+fn a_diverging_run_stops_and_keeps_its_last_checkpoint() {
+    let Some(shared) = shared() else { return };
+    let tmp = tempfile::tempdir().unwrap();
+    let k = shared.join("data/samples/test_sequence/test_sequence_intrinsics.json");
+    let runs = tmp.path().join("runs");
+    // An absurd learning rate blows the weights up after the first step.
+    let run = train(
+        &shared,
+        &runs,
+        &k,
+        &["--num-epochs", "3", "--learning-rate", "1e30"],
+    );
+    let err = String::from_utf8_lossy(&run.stderr);
+    assert!(!run.status.success(), "the run should stop");
+    assert!(
+        err.contains("the loss became") && err.contains("at step"),
+        "{err}"
+    );
+    let last = runs.join("smoke/models/weights_0");
+    assert!(err.contains("weights_0"), "{err}");
+    load_model(
+        &last,
+        LoadOptions {
+            teacher: Teacher::Required,
+            binning: None,
+        },
+        &test_device(),
+    )
+    .expect("the last checkpoint is intact");
+}

@@ -1,0 +1,110 @@
+//! Test helpers shared by the manydepth crates: finding `../shared` (the published code's
+//! reference outputs and the sample data), reading reference arrays, comparing them.
+
+use std::path::{Path, PathBuf};
+
+use burn::tensor::{Device, Tensor, TensorData};
+use ndarray::ArrayD;
+
+/// `../shared` beside the workspace root; `None` (with a note) where it is absent, which fails
+/// under CI=true because CI always has it.
+pub fn shared() -> Option<PathBuf> {
+    let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../../shared");
+    if dir.join("reference").is_dir() {
+        return Some(dir);
+    }
+    if std::env::var("CI").is_ok_and(|v| v == "true") {
+        panic!("{} is missing: CI must provide ../shared", dir.display());
+    }
+    eprintln!("skipping: {} not found", dir.display());
+    None
+}
+
+/// A file or folder of `shared/reference`.
+pub fn reference(shared: &Path, name: &str) -> PathBuf {
+    shared.join("reference").join(name)
+}
+
+/// A float32 or uint8 `.npy` file as (shape, f32 values).
+pub fn npy(path: &Path) -> (Vec<usize>, Vec<f32>) {
+    if let Ok(a) = ndarray_npy::read_npy::<_, ArrayD<f32>>(path) {
+        return (a.shape().to_vec(), a.iter().copied().collect());
+    }
+    let a: ArrayD<u8> =
+        ndarray_npy::read_npy(path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+    (a.shape().to_vec(), a.iter().map(|&v| v as f32).collect())
+}
+
+/// A `.npy` file as a tensor.
+pub fn tensor<const D: usize>(path: &Path, device: &Device) -> Tensor<D> {
+    let (shape, data) = npy(path);
+    Tensor::from_data(TensorData::new(data, shape), device)
+}
+
+/// A tensor's shape and values.
+pub fn values<const D: usize>(t: Tensor<D>) -> (Vec<usize>, Vec<f32>) {
+    let shape = t.dims().to_vec();
+    (
+        shape,
+        t.into_data().convert::<f32>().try_to_vec::<f32>().unwrap(),
+    )
+}
+
+/// Largest absolute difference, after checking shapes agree.
+pub fn max_abs_diff<const D: usize>(name: &str, got: Tensor<D>, want: &Path) -> f32 {
+    let (gs, g) = values(got);
+    let (ws, w) = npy(want);
+    assert_eq!(gs, ws, "{name}: shape");
+    g.iter()
+        .zip(&w)
+        .map(|(a, b)| (a - b).abs())
+        .fold(0.0, f32::max)
+}
+
+/// Fails unless every value is within `tol` of the reference.
+pub fn assert_abs<const D: usize>(name: &str, got: Tensor<D>, want: &Path, tol: f32) {
+    let d = max_abs_diff(name, got, want);
+    eprintln!("{name}: max abs diff {d:e}");
+    assert!(d <= tol, "{name}: max abs diff {d:e} > {tol:e}");
+}
+
+/// Max abs difference relative to the reference tensor's largest magnitude.
+pub fn assert_rel_max<const D: usize>(name: &str, got: Tensor<D>, want: &Path, tol: f32) {
+    let (_, w) = npy(want);
+    let scale = w.iter().fold(0f32, |m, v| m.max(v.abs())).max(1e-12);
+    let d = max_abs_diff(name, got, want);
+    eprintln!("{name}: max abs diff {d:e} ({:e} of max)", d / scale);
+    assert!(
+        d / scale <= tol,
+        "{name}: max abs diff {d:e} is {:e} of max {scale:e}",
+        d / scale
+    );
+}
+
+/// Fraction of entries that are exactly equal.
+pub fn equal_fraction<const D: usize>(name: &str, got: Tensor<D>, want: &Path) -> f64 {
+    let (gs, g) = values(got);
+    let (ws, w) = npy(want);
+    assert_eq!(gs, ws, "{name}: shape");
+    g.iter().zip(&w).filter(|(a, b)| a == b).count() as f64 / g.len() as f64
+}
+
+/// The device tests run on: `MANYDEPTH_TEST_DEVICE` (e.g. `wgpu`), else the CPU.
+pub fn test_device() -> Device {
+    let name = std::env::var("MANYDEPTH_TEST_DEVICE").unwrap_or_else(|_| "cpu".into());
+    let spec: manydepth::DeviceSpec = name
+        .parse()
+        .unwrap_or_else(|e| panic!("MANYDEPTH_TEST_DEVICE: {e}"));
+    spec.open()
+        .unwrap_or_else(|e| panic!("MANYDEPTH_TEST_DEVICE: {e}"))
+}
+
+/// Fails the test with the command's stderr unless it exited successfully.
+#[track_caller]
+pub fn assert_success(run: &std::process::Output) {
+    assert!(
+        run.status.success(),
+        "{}",
+        String::from_utf8_lossy(&run.stderr)
+    );
+}

@@ -1,0 +1,350 @@
+//! Training samples: the frames of a sample from any layout, pyramids, augmentation, and
+//! batches assembled in parallel.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+use burn::tensor::{Device, Tensor};
+use image::RgbImage;
+use manydepth::image::to_tensor;
+use manydepth::Intrinsics;
+use rand::rngs::StdRng;
+use rand::{RngExt, SeedableRng};
+use rayon::prelude::*;
+
+use super::augment::ColorJitter;
+use super::batch::{camera_pyramid, Batch, FrameImages, SCALES};
+use super::cityscapes::CityscapesLine;
+use super::kitti::{KittiOdometry, KittiRaw, SplitLine};
+use super::{load_rgb, pyramid};
+use crate::error::{Error, IoContext, Result};
+
+/// Where the frames of training samples come from.
+pub trait FrameSource: Send + Sync {
+    /// The number of samples.
+    fn len(&self) -> usize;
+
+    /// Whether there is no sample.
+    fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+
+    /// The image of sample `i` at frame `offset` (None when the frame does not exist).
+    fn frame(&self, i: usize, offset: i32) -> Result<Option<RgbImage>>;
+
+    /// The sample's normalised intrinsics.
+    fn intrinsics(&self, i: usize) -> Result<Intrinsics>;
+
+    /// Where frame `offset` of sample `i` is (or would be), for messages.
+    fn describe(&self, i: usize, offset: i32) -> String;
+}
+
+fn load_if_present(path: &Path) -> Result<Option<RgbImage>> {
+    if path.is_file() {
+        load_rgb(path).map(Some)
+    } else {
+        Ok(None)
+    }
+}
+
+/// KITTI raw, `folder frame side` lines (eigen_zhou, eigen_full, benchmark).
+pub struct KittiRawSource {
+    /// The tree.
+    pub raw: KittiRaw,
+    /// The samples.
+    pub lines: Vec<SplitLine>,
+}
+
+impl FrameSource for KittiRawSource {
+    fn len(&self) -> usize {
+        self.lines.len()
+    }
+
+    fn frame(&self, i: usize, offset: i32) -> Result<Option<RgbImage>> {
+        load_if_present(&self.raw.image(&self.lines[i].offset(offset as i64)))
+    }
+
+    fn intrinsics(&self, _: usize) -> Result<Intrinsics> {
+        Ok(Intrinsics::KITTI)
+    }
+
+    fn describe(&self, i: usize, offset: i32) -> String {
+        self.raw
+            .image(&self.lines[i].offset(offset as i64))
+            .display()
+            .to_string()
+    }
+}
+
+/// KITTI odometry, `sequence frame side` lines (splits/odom).
+pub struct KittiOdomSource {
+    /// The tree.
+    pub odom: KittiOdometry,
+    /// The samples.
+    pub lines: Vec<SplitLine>,
+}
+
+impl FrameSource for KittiOdomSource {
+    fn len(&self) -> usize {
+        self.lines.len()
+    }
+
+    fn frame(&self, i: usize, offset: i32) -> Result<Option<RgbImage>> {
+        load_if_present(&self.odom.image(&self.lines[i].offset(offset as i64))?)
+    }
+
+    fn intrinsics(&self, _: usize) -> Result<Intrinsics> {
+        Ok(Intrinsics::KITTI)
+    }
+
+    fn describe(&self, i: usize, offset: i32) -> String {
+        match self.odom.image(&self.lines[i].offset(offset as i64)) {
+            Ok(p) => p.display().to_string(),
+            Err(e) => e.to_string(),
+        }
+    }
+}
+
+/// Preprocessed Cityscapes triplets: `{city}/{frame}.jpg` holds frames -1, 0, 1 side by side,
+/// `{city}/{frame}_cam.txt` the camera (fx, 0, u0, 0, fy, v0, ...) of a 1024x384 frame.
+pub struct CityscapesTriplets {
+    /// The preprocessed folder.
+    pub root: PathBuf,
+    /// The samples.
+    pub lines: Vec<CityscapesLine>,
+}
+
+impl FrameSource for CityscapesTriplets {
+    fn len(&self) -> usize {
+        self.lines.len()
+    }
+
+    fn frame(&self, i: usize, offset: i32) -> Result<Option<RgbImage>> {
+        if !(-1..=1).contains(&offset) {
+            return Ok(None);
+        }
+        let line = &self.lines[i];
+        let path = self
+            .root
+            .join(&line.city)
+            .join(format!("{}.jpg", line.frame));
+        let img = load_rgb(&path)?;
+        let w = img.width() / 3;
+        Ok(Some(
+            image::imageops::crop_imm(&img, (offset + 1) as u32 * w, 0, w, img.height()).to_image(),
+        ))
+    }
+
+    fn intrinsics(&self, i: usize) -> Result<Intrinsics> {
+        let line = &self.lines[i];
+        let path = self
+            .root
+            .join(&line.city)
+            .join(format!("{}_cam.txt", line.frame));
+        let text = std::fs::read_to_string(&path).at(&path)?;
+        parse_triplet_camera(&text).map_err(|e| Error::file(&path, e))
+    }
+
+    fn describe(&self, i: usize, offset: i32) -> String {
+        let line = &self.lines[i];
+        let file = self
+            .root
+            .join(&line.city)
+            .join(format!("{}.jpg", line.frame));
+        format!("frame {offset:+} of {}", file.display())
+    }
+}
+
+/// A user's video: a folder of frames (sorted naturally) with one intrinsics JSON, every
+/// `stride`-th frame a neighbour (10 fps is what KITTI-trained models expect).
+pub struct VideoFolderSource {
+    /// The frames in order.
+    pub frames: Vec<PathBuf>,
+    /// Neighbouring frames are this many frames apart.
+    pub stride: usize,
+    /// The camera.
+    pub intrinsics: Intrinsics,
+    /// The furthest offset a sample needs on either side, in frames of the sampling stride.
+    pub reach: usize,
+}
+
+impl VideoFolderSource {
+    fn centre(&self, i: usize) -> usize {
+        i + self.reach * self.stride
+    }
+}
+
+impl FrameSource for VideoFolderSource {
+    fn len(&self) -> usize {
+        self.frames
+            .len()
+            .saturating_sub(2 * self.reach * self.stride)
+    }
+
+    fn frame(&self, i: usize, offset: i32) -> Result<Option<RgbImage>> {
+        let idx = self.centre(i) as i64 + offset as i64 * self.stride as i64;
+        match usize::try_from(idx).ok().and_then(|j| self.frames.get(j)) {
+            Some(p) => load_rgb(p).map(Some),
+            None => Ok(None),
+        }
+    }
+
+    fn intrinsics(&self, _: usize) -> Result<Intrinsics> {
+        Ok(self.intrinsics)
+    }
+
+    fn describe(&self, i: usize, offset: i32) -> String {
+        let idx = self.centre(i) as i64 + offset as i64 * self.stride as i64;
+        match usize::try_from(idx).ok().and_then(|j| self.frames.get(j)) {
+            Some(p) => p.display().to_string(),
+            None => format!(
+                "frame {idx} of the video folder (it has {})",
+                self.frames.len()
+            ),
+        }
+    }
+}
+
+/// Turns a frame source into batches at the network's size.
+pub struct Loader {
+    /// Where the frames come from.
+    pub source: Box<dyn FrameSource>,
+    /// Network input width.
+    pub width: usize,
+    /// Network input height.
+    pub height: usize,
+    /// Frames the loss uses (must exist).
+    pub loss_ids: Vec<i32>,
+    /// Frames only matched against (black when missing).
+    pub matching_only_ids: Vec<i32>,
+    /// Colour jitter and flips (p = 0.5 each).
+    pub augment: bool,
+}
+
+/// One sample's frames: (plain pyramid, augmented full-resolution image) by offset.
+struct Sample {
+    frames: BTreeMap<i32, (Vec<RgbImage>, RgbImage)>,
+    k: Intrinsics,
+}
+
+impl Loader {
+    fn sample(&self, i: usize, seed: u64) -> Result<Sample> {
+        let mut rng = StdRng::seed_from_u64(seed);
+        let jitter =
+            (self.augment && rng.random::<f32>() > 0.5).then(|| ColorJitter::sample(&mut rng));
+        let flip = self.augment && rng.random::<f32>() > 0.5;
+        let (w, h) = (self.width as u32, self.height as u32);
+        let mut frames = BTreeMap::new();
+        let mut size = None;
+        for &f in self.loss_ids.iter().chain(&self.matching_only_ids) {
+            let img = match self.source.frame(i, f)? {
+                Some(img) => img,
+                None if self.matching_only_ids.contains(&f) => {
+                    RgbImage::new(size.map_or(w, |s: (u32, u32)| s.0), size.map_or(h, |s| s.1))
+                }
+                None => {
+                    return Err(Error::file(
+                        self.source.describe(i, f),
+                        format!("frame {f:+} of training sample {i} not found"),
+                    ))
+                }
+            };
+            size.get_or_insert(img.dimensions());
+            let img = if flip {
+                image::imageops::flip_horizontal(&img)
+            } else {
+                img
+            };
+            let levels = pyramid(&img, w, h);
+            let aug = jitter.map_or_else(|| levels[0].clone(), |j| j.apply(&levels[0]));
+            frames.insert(f, (levels, aug));
+        }
+        Ok(Sample {
+            frames,
+            k: self.source.intrinsics(i)?,
+        })
+    }
+
+    /// The batch of samples `indices`, decoded in parallel; `seed` fixes the augmentation.
+    pub fn batch(&self, indices: &[usize], seed: u64, device: &Device) -> Result<Batch> {
+        let samples = self.samples(indices, seed)?;
+        self.assemble(&samples, device)
+    }
+
+    /// The batch of samples `indices` split into one equal part per device, each on its
+    /// device; the samples are those [`Self::batch`] would make.
+    pub fn shards(&self, indices: &[usize], seed: u64, devices: &[Device]) -> Result<Vec<Batch>> {
+        let samples = self.samples(indices, seed)?;
+        let per_device = samples.len() / devices.len().max(1);
+        samples
+            .chunks(per_device.max(1))
+            .zip(devices)
+            .map(|(part, device)| self.assemble(part, device))
+            .collect()
+    }
+
+    fn samples(&self, indices: &[usize], seed: u64) -> Result<Vec<Sample>> {
+        if indices.is_empty() {
+            return Err(Error::option("batch", "a batch needs at least one sample"));
+        }
+        indices
+            .par_iter()
+            .enumerate()
+            .map(|(j, &i)| self.sample(i, seed.wrapping_mul(1_000_003).wrapping_add(j as u64)))
+            .collect()
+    }
+
+    fn assemble(&self, samples: &[Sample], device: &Device) -> Result<Batch> {
+        let Some(first) = samples.first() else {
+            return Err(Error::option("batch", "a batch needs at least one sample"));
+        };
+        let ids: Vec<i32> = first.frames.keys().copied().collect();
+        let mut frames = BTreeMap::new();
+        for f in ids {
+            let color = (0..SCALES)
+                .map(|s| {
+                    let levels: Vec<Tensor<4>> = samples
+                        .iter()
+                        .map(|x| to_tensor(&x.frames[&f].0[s], device))
+                        .collect();
+                    Tensor::cat(levels, 0)
+                })
+                .collect();
+            let augs: Vec<Tensor<4>> = samples
+                .iter()
+                .map(|x| to_tensor(&x.frames[&f].1, device))
+                .collect();
+            frames.insert(
+                f,
+                FrameImages {
+                    color,
+                    color_aug: Tensor::cat(augs, 0),
+                },
+            );
+        }
+        let cameras: Vec<Intrinsics> = samples.iter().map(|x| x.k).collect();
+        let (k, inv_k) = camera_pyramid(&cameras, self.width, self.height, device)?;
+        Ok(Batch { frames, k, inv_k })
+    }
+}
+
+/// The camera of a preprocessed Cityscapes triplet (`fx, 0, u0, 0, fy, v0, ...` of a 1024x384
+/// frame), normalised.
+pub fn parse_triplet_camera(text: &str) -> Result<Intrinsics, String> {
+    let v: Vec<f64> = text
+        .split(|c: char| c == ',' || c.is_whitespace())
+        .filter(|s| !s.is_empty())
+        .map(str::parse)
+        .collect::<Result<_, _>>()
+        .map_err(|_| "not numbers".to_string())?;
+    if v.len() < 6 {
+        return Err("expected fx, 0, u0, 0, fy, v0, ...".into());
+    }
+    let (w, h) = (1024.0, 384.0);
+    Intrinsics::new([
+        [v[0] / w, 0.0, v[2] / w],
+        [0.0, v[4] / h, v[5] / h],
+        [0.0, 0.0, 1.0],
+    ])
+    .map_err(|e| e.to_string())
+}

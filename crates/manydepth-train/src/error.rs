@@ -1,0 +1,85 @@
+//! Training and evaluation errors: each names the file, option or step it concerns.
+
+use std::path::{Path, PathBuf};
+
+/// What went wrong in training or evaluation.
+#[derive(Debug, thiserror::Error)]
+pub enum Error {
+    /// A model folder, camera or input the model crate refused.
+    #[error(transparent)]
+    Model(#[from] manydepth::Error),
+    /// A file or folder could not be read or written.
+    #[error("{}: {source}", path.display())]
+    Io {
+        /// The file or folder.
+        path: PathBuf,
+        /// What the operating system said.
+        #[source]
+        source: std::io::Error,
+    },
+    /// A data file (image, split, calibration, ground truth, poses) is missing or malformed.
+    #[error("{}: {problem}", path.display())]
+    File {
+        /// The file.
+        path: PathBuf,
+        /// What is wrong with it.
+        problem: String,
+    },
+    /// An option is out of range or contradicts another one.
+    #[error("{option}: {problem}")]
+    Option {
+        /// The option, as the command line spells it.
+        option: String,
+        /// The rule it breaks.
+        problem: String,
+    },
+    /// Training produced a non-finite loss.
+    #[error("the loss became {loss} at step {step} (epoch {epoch}); the last good checkpoint is {}",
+            last_checkpoint.as_ref().map_or("none".into(), |p| p.display().to_string()))]
+    Diverged {
+        /// The loss value.
+        loss: f64,
+        /// The step that produced it.
+        step: usize,
+        /// Its epoch.
+        epoch: usize,
+        /// The newest checkpoint written before it.
+        last_checkpoint: Option<PathBuf>,
+    },
+}
+
+/// The crate's result type.
+pub type Result<T, E = Error> = std::result::Result<T, E>;
+
+impl Error {
+    /// A problem with the data file `path`.
+    pub fn file(path: impl AsRef<Path>, problem: impl Into<String>) -> Self {
+        Error::File {
+            path: path.as_ref().to_path_buf(),
+            problem: problem.into(),
+        }
+    }
+
+    /// An option that breaks a rule.
+    pub fn option(option: impl Into<String>, problem: impl Into<String>) -> Self {
+        Error::Option {
+            option: option.into(),
+            problem: problem.into(),
+        }
+    }
+}
+
+/// Attaches the path to an I/O error.
+pub(crate) trait IoContext<T> {
+    /// The error as [`Error::Io`] on `path`.
+    fn at(self, path: &Path) -> Result<T>;
+}
+
+impl<T> IoContext<T> for std::io::Result<T> {
+    fn at(self, path: &Path) -> Result<T> {
+        self.map_err(|source| Error::Io {
+            path: path.to_path_buf(),
+            source,
+        })
+    }
+}

@@ -1,0 +1,713 @@
+//! `manydepth export-gt` and `manydepth eval`: the standard depth benchmarks.
+
+pub mod gt;
+pub mod metrics;
+pub mod pose;
+pub mod ttr;
+
+use std::path::{Path, PathBuf};
+
+use burn::tensor::{Device, Tensor};
+use manydepth::checkpoint::{load_model, LoadOptions, Teacher};
+use manydepth::image::{resize_bilinear, resize_lanczos};
+use manydepth::{DepthRange, Intrinsics, Mode};
+use ndarray::Array2;
+
+use crate::data::cityscapes::{self, crop_ego_car, Cityscapes, CityscapesLine};
+use crate::data::kitti::{read_split, KittiOdometry, KittiRaw, SplitLine};
+use crate::data::load_rgb;
+use crate::error::{Error, IoContext, Result};
+use crate::progress::Progress;
+use crate::viz::{colorize, colorize_disparity, save_image, to_vec};
+use gt::{read_depth_png, read_gt, read_velodyne, write_gt, VeloToImage};
+use metrics::{evaluate_frame, format_table, ratio_summary, DepthMetrics, Protocol, Scaling};
+
+/// The benchmark splits.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize)]
+#[cfg_attr(feature = "clap", derive(clap::ValueEnum))]
+#[serde(rename_all = "snake_case")]
+pub enum EvalSplit {
+    /// The 697 Eigen test frames against projected Velodyne scans.
+    Eigen,
+    /// The 652 of them with the improved (annotated) KITTI ground truth.
+    EigenBenchmark,
+    /// Pose: trajectory error on KITTI odometry sequence 09.
+    #[cfg_attr(feature = "clap", value(name = "odom_9"))]
+    #[serde(rename = "odom_9")]
+    Odom9,
+    /// Pose: trajectory error on KITTI odometry sequence 10.
+    #[cfg_attr(feature = "clap", value(name = "odom_10"))]
+    #[serde(rename = "odom_10")]
+    Odom10,
+    /// The 1525 Cityscapes test frames, ground truth from their disparity.
+    Cityscapes,
+}
+
+impl EvalSplit {
+    fn protocol(self) -> Protocol {
+        match self {
+            EvalSplit::Eigen => Protocol::Eigen,
+            EvalSplit::Cityscapes => Protocol::Cityscapes,
+            _ => Protocol::Benchmark,
+        }
+    }
+}
+
+/// Where a split's files are: `--split-file` or the published place under `<splits-dir>`.
+pub fn split_file(splits_dir: &Path, split: EvalSplit, file: Option<&Path>) -> PathBuf {
+    file.map(Path::to_path_buf).unwrap_or_else(|| match split {
+        EvalSplit::Eigen => splits_dir.join("eigen/test_files.txt"),
+        EvalSplit::EigenBenchmark => splits_dir.join("eigen_benchmark/test_files.txt"),
+        EvalSplit::Odom9 => splits_dir.join("odom/test_files_09.txt"),
+        EvalSplit::Odom10 => splits_dir.join("odom/test_files_10.txt"),
+        EvalSplit::Cityscapes => splits_dir.join("cityscapes/test_files.txt"),
+    })
+}
+
+/// Writes the ground truth of every line of the split: projected Velodyne points (eigen) or the
+/// improved ground-truth PNGs (eigen_benchmark). Nothing is written unless every frame's ground
+/// truth was read.
+pub fn export_gt(
+    data_path: &Path,
+    split: EvalSplit,
+    lines_file: &Path,
+    out: &Path,
+    progress: &mut dyn Progress,
+) -> Result<usize> {
+    if matches!(split, EvalSplit::Odom9 | EvalSplit::Odom10) {
+        return Err(Error::option(
+            "--split",
+            "the odometry splits are scored against poses/NN.txt, which eval reads directly",
+        ));
+    }
+    if !data_path.is_dir() {
+        return Err(Error::file(data_path, "data path not found"));
+    }
+    if split == EvalSplit::Cityscapes {
+        return export_cityscapes_gt(data_path, lines_file, out, progress);
+    }
+    let lines = read_split(lines_file)?;
+    let raw = KittiRaw {
+        root: data_path.to_path_buf(),
+    };
+    progress.start("frames", lines.len() as u64);
+    let mut projections: std::collections::HashMap<PathBuf, VeloToImage> = Default::default();
+    let mut maps = Vec::with_capacity(lines.len());
+    for line in &lines {
+        let (h, w, depth) = match split {
+            EvalSplit::Eigen => {
+                let dir = raw.calib_dir(line);
+                if !projections.contains_key(&dir) {
+                    projections.insert(dir.clone(), VeloToImage::from_calib_dir(&dir, 2)?);
+                }
+                let proj = &projections[&dir];
+                let points = read_velodyne(&raw.velodyne(line))?;
+                (proj.size.0, proj.size.1, proj.depth_map(&points))
+            }
+            _ => read_depth_png(&raw.improved_gt(line))?,
+        };
+        maps.push(depth_map(h, w, depth, line)?);
+        progress.advance(1, "");
+    }
+    progress.finish();
+    write_gt(out, &maps)?;
+    Ok(maps.len())
+}
+
+fn depth_map(
+    h: usize,
+    w: usize,
+    depth: Vec<f32>,
+    what: &impl std::fmt::Debug,
+) -> Result<Array2<f32>> {
+    Array2::from_shape_vec((h, w), depth)
+        .map_err(|e| Error::option("ground truth", format!("{what:?}: {e}")))
+}
+
+/// Cityscapes ground truth from the disparity maps, without the ego car's bottom quarter.
+fn export_cityscapes_gt(
+    data_path: &Path,
+    lines_file: &Path,
+    out: &Path,
+    progress: &mut dyn Progress,
+) -> Result<usize> {
+    let cs = Cityscapes {
+        root: data_path.to_path_buf(),
+        split: "test".into(),
+    };
+    let lines = cityscapes::read_split(lines_file)?;
+    progress.start("frames", lines.len() as u64);
+    let mut maps = Vec::with_capacity(lines.len());
+    for line in &lines {
+        let (_, fx, baseline) = cs.read_camera(line)?;
+        let (h, w, depth) = cityscapes::depth_from_disparity(&cs.disparity(line), fx, baseline)?;
+        let rows = (h as f64 * 0.75).round() as usize;
+        maps.push(depth_map(rows, w, depth[..rows * w].to_vec(), line)?);
+        progress.advance(1, "");
+    }
+    progress.finish();
+    write_gt(out, &maps)?;
+    Ok(maps.len())
+}
+
+/// What `eval` is asked to do.
+#[derive(Debug, Clone)]
+pub struct EvalRequest {
+    /// The model folder.
+    pub model: PathBuf,
+    /// The data set's folder.
+    pub data_path: PathBuf,
+    /// The benchmark.
+    pub split: EvalSplit,
+    /// Its split file.
+    pub lines_file: PathBuf,
+    /// Ground truth written by `export_gt` (not used by the odometry splits).
+    pub gt: PathBuf,
+    /// How the cost volume is built.
+    pub mode: Mode,
+    /// Predict frames without a previous frame in mono mode instead of against a black image.
+    pub mono_at_start: bool,
+    /// Score the single-frame teacher instead.
+    pub eval_teacher: bool,
+    /// Median scaling and a fixed factor.
+    pub scaling: Scaling,
+    /// Write the predicted disparities here (`.npz`).
+    pub save_pred_disps: Option<PathBuf>,
+    /// Write error maps into this folder.
+    pub save_error_maps: Option<PathBuf>,
+    /// How many frames get an error map.
+    pub error_maps: usize,
+    /// Write the report as JSON here.
+    pub json: Option<PathBuf>,
+    /// Test-time refinement steps per frame (0: none; the paper uses 50).
+    pub ttr_steps: usize,
+    /// Also score moving-object and static pixels apart, from the `moving_mask/` PNGs that
+    /// `synth` writes beside each frame.
+    pub moving_masks: bool,
+}
+
+/// Metrics over one kind of pixel (on moving objects, or off them), averaged over the frames
+/// with at least [`MIN_REGION_PIXELS`] such pixels with ground truth.
+#[derive(Debug, Clone, Copy, serde::Serialize)]
+pub struct RegionMetrics {
+    /// Frames that had enough such pixels.
+    pub frames: usize,
+    /// Their mean metrics.
+    pub metrics: DepthMetrics,
+}
+
+/// A region counts in a frame from this many ground-truth pixels.
+pub const MIN_REGION_PIXELS: usize = 20;
+
+/// The result of an evaluation.
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct EvalReport {
+    /// The benchmark.
+    pub split: EvalSplit,
+    /// Test-time refinement steps per frame.
+    pub ttr_steps: usize,
+    /// The mode predicted in.
+    pub mode: Mode,
+    /// Whether the teacher was scored.
+    pub eval_teacher: bool,
+    /// Frames scored.
+    pub frames: usize,
+    /// Whether each frame was median scaled.
+    pub median_scaling: bool,
+    /// The fixed factor.
+    pub scale_factor: f64,
+    /// Median of the median-scaling ratios.
+    pub ratio_median: Option<f64>,
+    /// Their spread relative to the median.
+    pub ratio_std: Option<f64>,
+    /// The depth metrics (depth splits).
+    pub metrics: Option<DepthMetrics>,
+    /// With `moving_masks`: pixels on moving objects.
+    pub moving: Option<RegionMetrics>,
+    /// With `moving_masks`: all other pixels.
+    pub static_pixels: Option<RegionMetrics>,
+    /// The odometry splits' trajectory error.
+    pub trajectory_error: Option<TrajectoryError>,
+}
+
+impl std::fmt::Display for EvalReport {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        if let (Some(m), Some(s)) = (self.ratio_median, self.ratio_std) {
+            writeln!(f, " Scaling ratios | med: {m:0.3} | std: {s:0.3}")?;
+        }
+        if let Some(m) = &self.metrics {
+            write!(f, "{}", format_table(m))?;
+        }
+        for (name, region) in [
+            ("moving objects", &self.moving),
+            ("static pixels", &self.static_pixels),
+        ] {
+            if let Some(r) = region {
+                write!(
+                    f,
+                    "\n\n {name} ({} frames):{}",
+                    r.frames,
+                    format_table(&r.metrics)
+                )?;
+            }
+        }
+        if let Some(t) = &self.trajectory_error {
+            write!(
+                f,
+                "\n   Trajectory error: {:0.3}, std: {:0.3}\n",
+                t.mean, t.std
+            )?;
+        }
+        Ok(())
+    }
+}
+
+/// The frames of a depth split: where each frame, its lookup frame and its camera come from.
+enum Frames {
+    Kitti {
+        raw: KittiRaw,
+        lines: Vec<SplitLine>,
+    },
+    Cityscapes {
+        cs: Cityscapes,
+        lines: Vec<CityscapesLine>,
+    },
+}
+
+impl Frames {
+    fn len(&self) -> usize {
+        match self {
+            Frames::Kitti { lines, .. } => lines.len(),
+            Frames::Cityscapes { lines, .. } => lines.len(),
+        }
+    }
+
+    fn target_path(&self, i: usize) -> PathBuf {
+        match self {
+            Frames::Kitti { raw, lines } => raw.image(&lines[i]),
+            Frames::Cityscapes { cs, lines } => cs.image(&lines[i]),
+        }
+    }
+
+    /// The frame as the network sees it (Cityscapes without the ego car).
+    fn target(&self, i: usize) -> Result<image::RgbImage> {
+        let img = load_rgb(&self.target_path(i))?;
+        Ok(match self {
+            Frames::Kitti { .. } => img,
+            Frames::Cityscapes { .. } => crop_ego_car(&img),
+        })
+    }
+
+    /// The lookup frame: the previous KITTI frame, or the Cityscapes frame two before (as
+    /// published); `None` where the sequence has none.
+    fn previous(&self, i: usize) -> Result<Option<image::RgbImage>> {
+        let path = match self {
+            Frames::Kitti { raw, lines } => raw.image(&lines[i].offset(-1)),
+            Frames::Cityscapes { cs, lines } => {
+                let previous = lines[i]
+                    .offset(-2)
+                    .map_err(|e| Error::file(self.target_path(i), e))?;
+                cs.sequence_image(&lines[i].city, &previous)
+            }
+        };
+        if !path.is_file() {
+            return Ok(None);
+        }
+        let img = load_rgb(&path)?;
+        Ok(Some(match self {
+            Frames::Kitti { .. } => img,
+            Frames::Cityscapes { .. } => crop_ego_car(&img),
+        }))
+    }
+
+    /// The moving-object mask of a frame (`synth`'s `moving_mask/` beside `image_0X/`), which
+    /// must be `w` x `h` like its ground truth.
+    fn moving_mask(&self, i: usize, w: usize, h: usize) -> Result<Vec<bool>> {
+        let Frames::Kitti { raw, lines } = self else {
+            return Err(Error::option(
+                "--moving-masks",
+                "moving-object masks exist for KITTI-layout data (manydepth synth) only",
+            ));
+        };
+        let line = &lines[i];
+        let path = raw
+            .root
+            .join(&line.folder)
+            .join(format!("moving_mask/image_0{}", line.camera()))
+            .join(format!("{:010}.png", line.frame));
+        let mask = image::open(&path)
+            .map_err(|e| Error::file(&path, format!("cannot read moving-object mask: {e}")))?
+            .to_luma8();
+        if mask.dimensions() != (w as u32, h as u32) {
+            return Err(Error::file(
+                &path,
+                format!(
+                    "mask is {}x{}, its ground truth {w}x{h}",
+                    mask.width(),
+                    mask.height()
+                ),
+            ));
+        }
+        Ok(mask.pixels().map(|p| p[0] > 127).collect())
+    }
+
+    fn intrinsics(&self, i: usize) -> Result<Intrinsics> {
+        match self {
+            Frames::Kitti { .. } => Ok(Intrinsics::KITTI),
+            Frames::Cityscapes { cs, lines } => Ok(cs.read_camera(&lines[i])?.0),
+        }
+    }
+}
+
+/// Scores a model on a split: depth metrics, or trajectory error for the odometry splits.
+pub fn run_eval(
+    req: &EvalRequest,
+    device: &Device,
+    progress: &mut dyn Progress,
+) -> Result<EvalReport> {
+    req.scaling.validate()?;
+    let report = match req.split {
+        EvalSplit::Odom9 => run_pose_eval(req, 9, device, progress),
+        EvalSplit::Odom10 => run_pose_eval(req, 10, device, progress),
+        _ => run_depth_eval(req, device, progress),
+    }?;
+    if let Some(path) = &req.json {
+        let json = serde_json::to_string_pretty(&report).expect("a report serialises");
+        manydepth::io::atomic_write(path, json.as_bytes())?;
+    }
+    Ok(report)
+}
+
+fn run_depth_eval(
+    req: &EvalRequest,
+    device: &Device,
+    progress: &mut dyn Progress,
+) -> Result<EvalReport> {
+    let frames = if req.split == EvalSplit::Cityscapes {
+        let lines = cityscapes::read_split(&req.lines_file)?;
+        Frames::Cityscapes {
+            cs: Cityscapes {
+                root: req.data_path.clone(),
+                split: "test".into(),
+            },
+            lines,
+        }
+    } else {
+        Frames::Kitti {
+            raw: KittiRaw {
+                root: req.data_path.clone(),
+            },
+            lines: read_split(&req.lines_file)?,
+        }
+    };
+    let gts = read_gt(&req.gt)?;
+    if gts.len() != frames.len() {
+        return Err(Error::file(
+            &req.gt,
+            format!(
+                "{} ground-truth maps for {} frames in {}",
+                gts.len(),
+                frames.len(),
+                req.lines_file.display()
+            ),
+        ));
+    }
+    for i in 0..frames.len() {
+        let p = frames.target_path(i);
+        if !p.is_file() {
+            return Err(Error::file(
+                &p,
+                format!("frame {i} of {} not found", req.lines_file.display()),
+            ));
+        }
+    }
+    if req.ttr_steps > 0 && !matches!(frames, Frames::Kitti { .. }) {
+        return Err(Error::option(
+            "--ttr-steps",
+            "is implemented for the KITTI splits",
+        ));
+    }
+    let teacher = if req.eval_teacher {
+        Teacher::Required
+    } else {
+        Teacher::Skip
+    };
+    let options = LoadOptions {
+        teacher,
+        binning: None,
+    };
+    let model = load_model(&req.model, options, device)?;
+    let mut pred_writer = match &req.save_pred_disps {
+        Some(p) => Some(PredWriter::new(p)?),
+        None => None,
+    };
+    let mut refiner = match req.ttr_steps {
+        0 => None,
+        steps => Some(ttr::Refiner::new(&req.model, steps, 1e-4, device)?),
+    };
+    progress.start("frames", frames.len() as u64);
+    let mut results = vec![];
+    let mut regions: [Vec<DepthMetrics>; 2] = [vec![], vec![]];
+    let mut ratios = vec![];
+    for (i, gt) in gts.iter().enumerate() {
+        let rgb = frames.target(i)?;
+        if gt.dim() != (rgb.height() as usize, rgb.width() as usize) {
+            return Err(Error::file(
+                &req.gt,
+                format!(
+                    "ground truth {i} is {}x{}, but its frame {} is {}x{}",
+                    gt.dim().1,
+                    gt.dim().0,
+                    frames.target_path(i).display(),
+                    rgb.width(),
+                    rgb.height()
+                ),
+            ));
+        }
+        let target = model.prepare(&rgb);
+        let disp = if let (true, Some(teacher)) = (req.eval_teacher, &model.mono) {
+            teacher.forward(target)[0].clone()
+        } else {
+            let k = model.matching_intrinsics(&frames.intrinsics(i)?, 1)?;
+            // Without a previous frame the published evaluation matches against a black image.
+            let (source, mode) = match (frames.previous(i)?, req.mono_at_start) {
+                // A static camera, as published: every input frame is the current one.
+                _ if req.mode == Mode::Static => (Some(target.clone()), Mode::Static),
+                (Some(prev), _) => (Some(model.prepare(&prev)), req.mode),
+                (None, true) => (None, Mode::Mono),
+                (None, false) => (Some(target.zeros_like()), req.mode),
+            };
+            let active = match (refiner.as_mut(), &frames) {
+                (Some(r), Frames::Kitti { raw, lines }) => r.refine(raw, &lines[i])?,
+                _ => &model,
+            };
+            active.predict_tensors(target, source, &k, mode)?.disp[0].clone()
+        };
+        let (scaled, _) = DepthRange::OUTPUT.disp_to_depth(disp);
+        let (gh, gw) = gt.dim();
+        let pred_disp = to_vec(resize_bilinear(scaled.clone(), gh, gw));
+        let pred_depth: Vec<f32> = pred_disp.iter().map(|d| 1.0 / d).collect();
+        let gt_values: Vec<f32> = gt.iter().copied().collect();
+        if let Some(wr) = pred_writer.as_mut() {
+            wr.add(i, scaled)?;
+        }
+        let Some(r) = evaluate_frame(
+            &gt_values,
+            &pred_depth,
+            gw,
+            gh,
+            req.split.protocol(),
+            req.scaling,
+        ) else {
+            return Err(Error::file(
+                &req.gt,
+                format!("ground truth {i} has no valid pixel"),
+            ));
+        };
+        if let (Some(dir), true) = (&req.save_error_maps, i < req.error_maps) {
+            let scale = r.ratio.unwrap_or(1.0) * req.scaling.factor;
+            save_error_map(
+                &dir.join(format!("{i:04}.png")),
+                &rgb,
+                &pred_disp,
+                &gt_values,
+                gw,
+                gh,
+                scale,
+            )?;
+        }
+        if req.moving_masks {
+            let mask = frames.moving_mask(i, gw, gh)?;
+            // The image's own scale, so that each region is judged as part of the whole.
+            let fixed = Scaling {
+                median: false,
+                factor: r.ratio.unwrap_or(1.0) * req.scaling.factor,
+            };
+            for (moving, acc) in [true, false].into_iter().zip(regions.iter_mut()) {
+                let region: Vec<f32> = (gt_values.iter().zip(&mask))
+                    .map(|(&g, &m)| if m == moving { g } else { 0.0 })
+                    .collect();
+                let valid = region.iter().filter(|&&g| g > 0.0).count();
+                if valid >= MIN_REGION_PIXELS {
+                    let protocol = req.split.protocol();
+                    acc.extend(
+                        evaluate_frame(&region, &pred_depth, gw, gh, protocol, fixed)
+                            .map(|r| r.metrics),
+                    );
+                }
+            }
+        }
+        ratios.extend(r.ratio);
+        results.push(r.metrics);
+        progress.advance(1, "");
+    }
+    progress.finish();
+    if let Some(wr) = pred_writer {
+        wr.finish()?;
+    }
+    let summary = (!ratios.is_empty()).then(|| ratio_summary(&ratios));
+    let report = EvalReport {
+        split: req.split,
+        ttr_steps: req.ttr_steps,
+        mode: req.mode,
+        eval_teacher: req.eval_teacher,
+        frames: results.len(),
+        median_scaling: req.scaling.median,
+        scale_factor: req.scaling.factor,
+        ratio_median: summary.map(|s| s.0),
+        ratio_std: summary.map(|s| s.1),
+        metrics: Some(DepthMetrics::mean(&results)),
+        moving: region_metrics(&regions[0], req.moving_masks),
+        static_pixels: region_metrics(&regions[1], req.moving_masks),
+        trajectory_error: None,
+    };
+    Ok(report)
+}
+
+fn region_metrics(frames: &[DepthMetrics], wanted: bool) -> Option<RegionMetrics> {
+    (wanted && !frames.is_empty()).then(|| RegionMetrics {
+        frames: frames.len(),
+        metrics: DepthMetrics::mean(frames),
+    })
+}
+
+/// The odometry evaluation: the pose network on consecutive frames (cat[I_i, I_i+1]) against
+/// `poses/NN.txt`, as ATE over 5-frame snippets.
+fn run_pose_eval(
+    req: &EvalRequest,
+    sequence: u32,
+    device: &Device,
+    progress: &mut dyn Progress,
+) -> Result<EvalReport> {
+    let lines = read_split(&req.lines_file)?;
+    let odom = KittiOdometry {
+        root: req.data_path.clone(),
+    };
+    let poses_path = req.data_path.join(format!("poses/{sequence:02}.txt"));
+    let gt = pose::read_poses(&poses_path)?;
+    let first = lines[0].frame.max(0) as usize;
+    let last = first + lines.len();
+    if gt.len() <= last {
+        return Err(Error::file(
+            &poses_path,
+            format!(
+                "{} poses, the split needs frames {first}..={last}",
+                gt.len()
+            ),
+        ));
+    }
+    let model = load_model(&req.model, LoadOptions::default(), device)?;
+    let load = |line: &SplitLine| -> Result<Tensor<4>> {
+        let path = odom.image(line)?;
+        Ok(model.prepare(&load_rgb(&path)?))
+    };
+    progress.start("pairs", lines.len() as u64);
+    let mut pred = Vec::with_capacity(lines.len());
+    for line in &lines {
+        let out = model.pose.forward(load(line)?, load(&line.offset(1))?);
+        let m = to_vec(manydepth::model::pose_matrix(&out, false));
+        pred.push(std::array::from_fn(|r| {
+            std::array::from_fn(|c| m[r * 4 + c] as f64)
+        }));
+        progress.advance(1, "");
+    }
+    progress.finish();
+    let (mean, std) = pose::trajectory_error(&pred, &gt[first..=last]);
+    let report = EvalReport {
+        split: req.split,
+        ttr_steps: 0,
+        mode: Mode::Multi,
+        eval_teacher: false,
+        frames: pred.len(),
+        median_scaling: false,
+        scale_factor: 1.0,
+        ratio_median: None,
+        ratio_std: None,
+        metrics: None,
+        moving: None,
+        static_pixels: None,
+        trajectory_error: Some(TrajectoryError { mean, std }),
+    };
+    Ok(report)
+}
+
+/// Absolute trajectory error over 5-frame snippets.
+#[derive(Debug, Clone, Copy, serde::Serialize)]
+pub struct TrajectoryError {
+    /// The mean.
+    pub mean: f64,
+    /// The standard deviation.
+    pub std: f64,
+}
+
+/// Streams predicted disparities (scaled, network resolution) into one compressed `.npz`.
+struct PredWriter {
+    path: PathBuf,
+    tmp: PathBuf,
+    npz: ndarray_npy::NpzWriter<std::fs::File>,
+}
+
+impl PredWriter {
+    fn new(path: &Path) -> Result<Self> {
+        let tmp = path.with_extension("npz.partial");
+        let file = std::fs::File::create(&tmp).at(&tmp)?;
+        Ok(Self {
+            path: path.to_path_buf(),
+            tmp,
+            npz: ndarray_npy::NpzWriter::new_compressed(file),
+        })
+    }
+
+    fn add(&mut self, i: usize, disp: Tensor<4>) -> Result<()> {
+        let [_, _, h, w] = disp.dims();
+        let a = depth_map(h, w, to_vec(disp), &i)?;
+        self.npz
+            .add_array(format!("{i:04}"), &a)
+            .map_err(|e| Error::file(&self.tmp, e.to_string()))
+    }
+
+    fn finish(self) -> Result<()> {
+        self.npz
+            .finish()
+            .map_err(|e| Error::file(&self.tmp, e.to_string()))?;
+        std::fs::rename(&self.tmp, &self.path).at(&self.path)
+    }
+}
+
+/// The paper's error map: abs-rel error at ground-truth pixels, blue (0) to red (0.2), under the
+/// input and the predicted disparity.
+fn save_error_map(
+    path: &Path,
+    rgb: &image::RgbImage,
+    disp: &[f32],
+    gt: &[f32],
+    w: usize,
+    h: usize,
+    scale: f64,
+) -> Result<()> {
+    let errors: Vec<f32> = gt
+        .iter()
+        .zip(disp)
+        .map(|(&g, &d)| {
+            if g > 0.0 {
+                let pred = ((1.0 / d) as f64 * scale).clamp(1e-3, 80.0);
+                ((pred - g as f64).abs() / g as f64) as f32
+            } else {
+                f32::NAN
+            }
+        })
+        .collect();
+    let mut err_img = colorize(&errors, w as u32, h as u32, 0.0, 0.2, colorous::TURBO);
+    for (px, e) in err_img.pixels_mut().zip(&errors) {
+        if e.is_nan() {
+            *px = image::Rgb([0, 0, 0]);
+        }
+    }
+    let disp_img = colorize_disparity(disp, w as u32, h as u32);
+    let rgb = resize_lanczos(rgb, w as u32, h as u32);
+    let mut out = image::RgbImage::new(w as u32, 3 * h as u32);
+    image::imageops::overlay(&mut out, &rgb, 0, 0);
+    image::imageops::overlay(&mut out, &disp_img, 0, h as i64);
+    image::imageops::overlay(&mut out, &err_img, 0, 2 * h as i64);
+    save_image(&out, path)
+}

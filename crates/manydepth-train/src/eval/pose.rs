@@ -1,0 +1,144 @@
+//! Odometry evaluation: absolute trajectory error on 5-frame snippets, scale aligned, as the
+//! published pose evaluation computes it.
+
+use std::path::Path;
+
+use manydepth::geometry::{mat4_mul as mul, Mat4};
+
+use crate::error::{Error, IoContext, Result};
+
+/// The camera positions along chained relative transforms, starting at the origin.
+pub fn dump_xyz(steps: &[Mat4]) -> Vec<[f64; 3]> {
+    let mut cam_to_world = [[0.0; 4]; 4];
+    for (i, row) in cam_to_world.iter_mut().enumerate() {
+        row[i] = 1.0;
+    }
+    let mut xyz = vec![[0.0; 3]];
+    for s in steps {
+        cam_to_world = mul(&cam_to_world, s);
+        xyz.push([cam_to_world[0][3], cam_to_world[1][3], cam_to_world[2][3]]);
+    }
+    xyz
+}
+
+/// ATE of one snippet: first positions aligned, then the least-squares scale.
+pub fn compute_ate(gt: &[[f64; 3]], pred: &[[f64; 3]]) -> f64 {
+    let offset: Vec<f64> = (0..3).map(|i| gt[0][i] - pred[0][i]).collect();
+    let p: Vec<[f64; 3]> = pred
+        .iter()
+        .map(|q| [q[0] + offset[0], q[1] + offset[1], q[2] + offset[2]])
+        .collect();
+    let num: f64 = gt
+        .iter()
+        .zip(&p)
+        .map(|(g, q)| g[0] * q[0] + g[1] * q[1] + g[2] * q[2])
+        .sum();
+    let den: f64 = p
+        .iter()
+        .map(|q| q[0] * q[0] + q[1] * q[1] + q[2] * q[2])
+        .sum();
+    let scale = if den > 0.0 { num / den } else { 0.0 };
+    let err: f64 = gt
+        .iter()
+        .zip(&p)
+        .map(|(g, q)| (0..3).map(|i| (q[i] * scale - g[i]).powi(2)).sum::<f64>())
+        .sum();
+    err.sqrt() / gt.len() as f64
+}
+
+/// Inverse of a rigid 4x4 transform: [Rᵀ | -Rᵀt].
+pub fn invert_rigid(m: &Mat4) -> Mat4 {
+    let mut inv = [[0.0; 4]; 4];
+    for r in 0..3 {
+        for c in 0..3 {
+            inv[r][c] = m[c][r];
+        }
+        inv[r][3] = -(0..3).map(|i| m[i][r] * m[i][3]).sum::<f64>();
+    }
+    inv[3][3] = 1.0;
+    inv
+}
+
+/// Mean and std of the ATE over every 5-frame snippet, from predicted relative poses (frame i to
+/// i+1, as the pose network gives them for cat[I_i, I_i+1]) and ground-truth global poses.
+pub fn trajectory_error(pred: &[Mat4], gt_global: &[Mat4]) -> (f64, f64) {
+    let gt_local: Vec<Mat4> = gt_global
+        .windows(2)
+        .map(|w| invert_rigid(&mul(&invert_rigid(&w[0]), &w[1])))
+        .collect();
+    let track = 5;
+    let ates: Vec<f64> = (0..gt_global.len().saturating_sub(1))
+        .map(|i| {
+            let end = (i + track - 1).min(pred.len());
+            let gend = (i + track - 1).min(gt_local.len());
+            compute_ate(&dump_xyz(&gt_local[i..gend]), &dump_xyz(&pred[i..end]))
+        })
+        .collect();
+    let n = ates.len().max(1) as f64;
+    let mean = ates.iter().sum::<f64>() / n;
+    let std = (ates.iter().map(|a| (a - mean).powi(2)).sum::<f64>() / n).sqrt();
+    (mean, std)
+}
+
+/// KITTI odometry poses: one 3x4 row-major matrix per line.
+pub fn read_poses(path: &Path) -> Result<Vec<Mat4>> {
+    let text = std::fs::read_to_string(path).at(path)?;
+    parse_poses(&text).map_err(|e| Error::file(path, e))
+}
+
+/// Parses pose lines (12 finite numbers each), numbering errors from line 1.
+pub fn parse_poses(text: &str) -> Result<Vec<Mat4>, String> {
+    text.lines()
+        .enumerate()
+        .filter(|(_, l)| !l.trim().is_empty())
+        .map(|(i, l)| {
+            let v: Vec<f64> = l
+                .split_whitespace()
+                .map(str::parse)
+                .collect::<Result<_, _>>()
+                .map_err(|_| format!("line {}: not numbers", i + 1))?;
+            if v.len() != 12 || v.iter().any(|x| !x.is_finite()) {
+                return Err(format!(
+                    "line {}: expected 12 finite numbers, got {}",
+                    i + 1,
+                    v.len()
+                ));
+            }
+            let mut m = [[0.0; 4]; 4];
+            for r in 0..3 {
+                m[r].copy_from_slice(&v[r * 4..r * 4 + 4]);
+            }
+            m[3][3] = 1.0;
+            Ok(m)
+        })
+        .collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn translation(x: f64) -> Mat4 {
+        [
+            [1.0, 0.0, 0.0, 0.0],
+            [0.0, 1.0, 0.0, 0.0],
+            [0.0, 0.0, 1.0, x],
+            [0.0, 0.0, 0.0, 1.0],
+        ]
+    }
+
+    #[test]
+    fn a_scaled_copy_of_the_trajectory_has_no_error() {
+        let gt: Vec<_> = (0..10).map(|i| translation(i as f64)).collect();
+        // Relative poses a third of the true motion: scale alignment removes it.
+        let pred: Vec<_> = (0..9)
+            .map(|_| invert_rigid(&translation(1.0 / 3.0)))
+            .collect();
+        let (mean, _) = trajectory_error(&pred, &gt);
+        assert!(mean < 1e-9, "{mean}");
+        let wrong: Vec<_> = (0..9)
+            .map(|i| invert_rigid(&translation(if i % 2 == 0 { 1.0 } else { 0.0 })))
+            .collect();
+        assert!(trajectory_error(&wrong, &gt).0 > 1e-3);
+    }
+}

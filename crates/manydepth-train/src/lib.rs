@@ -1,0 +1,23 @@
+//! Self-supervised training of ManyDepth from monocular video, the standard benchmarks, and
+//! test-time refinement.
+//!
+//! Data flows one way: [`data`] reads frames into [`data::batch::Batch`]es, [`step`] runs the
+//! networks and [`loss`]es on them, and [`trainer`] drives the optimiser, the schedule, the logs
+//! and the checkpoints. [`eval`] scores trained models. Long work reports through [`Progress`]
+//! rather than drawing anything itself.
+#![warn(missing_docs)]
+
+pub mod data;
+pub mod error;
+pub mod eval;
+pub mod loss;
+pub mod progress;
+pub mod step;
+pub mod trainer;
+pub mod viz;
+
+pub use error::{Error, Result};
+pub use progress::{Progress, Silent};
+pub use step::{StepConfig, TrainModels};
+pub use trainer::options::TrainOptions;
+pub use trainer::{run_train, TrainSummary, Trainer};

@@ -1,0 +1,664 @@
+//! One ManyDepth training step: poses, the teacher and its loss, the student with its cost
+//! volume and consistency loss, and the adaptive depth-bin update. No global state: the same
+//! function can be wrapped by a multi-device or data-parallel strategy.
+
+use std::collections::BTreeMap;
+
+use burn::module::{Module, ModuleVisitor, Param};
+use burn::tensor::module::interpolate;
+use burn::tensor::ops::{InterpolateMode, InterpolateOptions};
+use burn::tensor::{Device, Gradients, Tensor, TensorData};
+use manydepth::checkpoint::{
+    official_name, NetworkFile, DEPTH, ENCODER, MONO_DEPTH, MONO_ENCODER, POSE, POSE_ENCODER,
+};
+use manydepth::geometry::{backproject, grid_sample_border, project, DepthRange};
+use manydepth::image::resize_bilinear;
+use manydepth::model::depth_decoder::DepthDecoder;
+use manydepth::model::matching_encoder::{
+    depth_bins, DepthBinning, Lookup, MatchingIntrinsics, ResnetEncoderMatching,
+};
+use manydepth::model::{pose_matrix, MonoDepth, PoseNet};
+use manydepth::{ManyDepth, ModelConfig};
+
+use rand::rngs::StdRng;
+use rand::{RngExt, SeedableRng};
+use rand_distr::StandardNormal;
+
+use crate::data::batch::{Batch, SCALES};
+use crate::error::{Error, Result};
+use crate::loss::{
+    automask, combine_sources, matching_mask, mean_normalised, reprojection_loss, smooth_loss,
+};
+
+/// What one step computes and how: the published trainer's loss options.
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct StepConfig {
+    /// Loss scales, each in 0..4 (the published 0, 1, 2, 3).
+    pub scales: Vec<usize>,
+    /// Frames the loss reconstructs the current one from, after 0 (the published -1, 1).
+    pub source_ids: Vec<i32>,
+    /// Previous (negative) and, with the future frame, next frames in the cost volume.
+    pub lookup_ids: Vec<i32>,
+    /// The range the sigmoid disparity maps to for the losses.
+    pub depth: DepthRange,
+    /// Cost-volume planes.
+    pub num_depth_bins: usize,
+    /// How they are spaced.
+    pub binning: DepthBinning,
+    /// Weight of the edge-aware smoothness at scale 0 (halved per scale).
+    pub disparity_smoothness: f64,
+    /// Losses at each scale's own resolution (Monodepth v1) instead of upsampled.
+    pub v1_multiscale: bool,
+    /// Average the reprojection over sources instead of the minimum.
+    pub avg_reprojection: bool,
+    /// The teacher's automasking of static pixels.
+    pub automasking: bool,
+    /// SSIM in the photometric error (else L1 alone).
+    pub ssim: bool,
+    /// The consistency mask that distrusts the cost volume where the teacher disagrees.
+    pub motion_masking: bool,
+    /// Mask out augmented samples from the student's reprojection loss.
+    pub matching_augmentation: bool,
+}
+
+impl Default for StepConfig {
+    /// The published defaults.
+    fn default() -> Self {
+        StepConfig {
+            scales: vec![0, 1, 2, 3],
+            source_ids: vec![-1, 1],
+            lookup_ids: vec![-1],
+            depth: DepthRange::OUTPUT,
+            num_depth_bins: 96,
+            binning: DepthBinning::Linear,
+            disparity_smoothness: 1e-3,
+            v1_multiscale: false,
+            avg_reprojection: false,
+            automasking: true,
+            ssim: true,
+            motion_masking: true,
+            matching_augmentation: true,
+        }
+    }
+}
+
+impl StepConfig {
+    /// Every frame a sample needs, current first: the loss sources, then lookup frames not
+    /// among them.
+    pub fn frame_ids(&self) -> Vec<i32> {
+        let mut ids = vec![0];
+        for &id in self.source_ids.iter().chain(&self.lookup_ids) {
+            if !ids.contains(&id) {
+                ids.push(id);
+            }
+        }
+        ids
+    }
+
+    /// Checks what the step's indexing relies on.
+    pub fn validate(&self) -> Result<()> {
+        if self.scales.is_empty() || self.scales.iter().any(|&s| s >= SCALES) {
+            return Err(Error::option(
+                "--scales",
+                format!(
+                    "each scale must be in 0..{SCALES}, and one at least (got {:?})",
+                    self.scales
+                ),
+            ));
+        }
+        if self.source_ids.is_empty() || self.source_ids.contains(&0) {
+            return Err(Error::option(
+                "--frame-ids",
+                "0 (the current frame) first, then at least one other frame to reconstruct it from",
+            ));
+        }
+        if self.lookup_ids.is_empty() || self.lookup_ids.contains(&0) {
+            return Err(Error::option("--num-matching-frames", "must be at least 1"));
+        }
+        let DepthRange { min, max } = self.depth;
+        if !(min.is_finite() && max.is_finite() && min > 0.0 && min < max) {
+            return Err(Error::option(
+                "--min-depth/--max-depth",
+                format!("must be finite with 0 < min < max (got {min}, {max})"),
+            ));
+        }
+        if self.num_depth_bins == 0 {
+            return Err(Error::option("--num-depth-bins", "must be at least 1"));
+        }
+        if !(self.disparity_smoothness.is_finite() && self.disparity_smoothness >= 0.0) {
+            return Err(Error::option(
+                "--disparity-smoothness",
+                "must be finite and not negative",
+            ));
+        }
+        Ok(())
+    }
+}
+
+/// The networks being trained: the student (matching encoder and depth decoder), the pose
+/// network and the single-frame teacher.
+#[derive(burn::module::Module, Debug)]
+pub struct TrainModels {
+    /// The student's matching encoder.
+    pub encoder: ResnetEncoderMatching,
+    /// The student's depth decoder.
+    pub depth: DepthDecoder,
+    /// The pose network.
+    pub pose: PoseNet,
+    /// The teacher.
+    pub mono: MonoDepth,
+}
+
+impl TrainModels {
+    /// Freshly initialised networks of a model configuration.
+    pub fn new(config: ModelConfig, device: &Device) -> Self {
+        Self::from_model(ManyDepth::new(config, true, device)).expect("built with its teacher")
+    }
+
+    /// The networks of a loaded model, which must have its teacher.
+    pub fn from_model(model: ManyDepth) -> Option<Self> {
+        Some(TrainModels {
+            encoder: model.encoder,
+            depth: model.depth,
+            pose: model.pose,
+            mono: model.mono?,
+        })
+    }
+
+    /// The networks as the model `infer` and `eval` use (no autodiff), with the cost volume's
+    /// learned range in `config`.
+    pub fn to_model(&self, config: ModelConfig) -> ManyDepth {
+        let encoder = self.encoder.valid();
+        let device = encoder.devices().into_iter().next().unwrap_or_default();
+        ManyDepth {
+            config,
+            encoder,
+            depth: self.depth.valid(),
+            pose: self.pose.valid(),
+            mono: Some(self.mono.valid()),
+            device,
+        }
+    }
+}
+
+/// Per-sample matching augmentation (p = 0.25 each in training).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum MatchingAugmentation {
+    /// The sample as it is.
+    None,
+    /// The lookup frames are replaced by the plain current frame; the estimated pose is kept.
+    StaticCamera,
+    /// All poses zero: no cost volume.
+    ZeroCostVolume,
+}
+
+/// Loss terms of one scale, teacher and student summed as the published trainer logs them.
+#[derive(Debug, Clone)]
+pub struct ScaleLosses {
+    /// The masked photometric reprojection loss.
+    pub reprojection: Tensor<1>,
+    /// The student's consistency loss.
+    pub consistency: Tensor<1>,
+    /// Their sum with the scale's smoothness term.
+    pub loss: Tensor<1>,
+}
+
+/// A step's losses, per scale and averaged over the scales.
+#[derive(Debug, Clone)]
+pub struct Losses {
+    /// One entry per loss scale.
+    pub scales: Vec<ScaleLosses>,
+    /// What is differentiated, `[1]`.
+    pub total: Tensor<1>,
+}
+
+/// What a step produced besides its losses.
+pub struct StepOutputs {
+    /// The losses.
+    pub losses: Losses,
+    /// While the teacher trains: the batch means of its per-image nearest and farthest depth,
+    /// `[2]`, which [`update_trackers`] moves the cost volume's range towards.
+    pub bin_targets: Option<Tensor<1>>,
+    /// Student disparities, 4 scales, `[batch, 1, h, w]` each.
+    pub disp: [Tensor<4>; 4],
+    /// Teacher disparities, likewise.
+    pub mono_disp: [Tensor<4>; 4],
+    /// The loss's poses by source frame, `[batch, 4, 4]`.
+    pub cam_t_cam: BTreeMap<i32, Tensor<3>>,
+    /// The no-gradient poses the cost volume used, `[batch, 4, 4]`, by lookup frame.
+    pub relative_poses: BTreeMap<i32, Tensor<3>>,
+    /// The cost volume's lowest-cost disparity at full resolution, `[batch, height, width]`.
+    pub lowest_cost: Tensor<3>,
+    /// Where the student's reprojection loss applies, `[batch, height, width]`.
+    pub consistency_mask: Tensor<3>,
+}
+
+/// Per-scale depth and warped sources of one network's disparities.
+struct Reconstruction {
+    depth: Vec<Tensor<4>>,
+    /// warped[scale][i] for the i-th loss source frame.
+    warped: Vec<Vec<Tensor<4>>>,
+}
+
+/// How the losses of one network treat pixels.
+#[allow(clippy::large_enum_variant)] // built once per loss call
+enum Masking<'a> {
+    /// The teacher: automasking against the unwarped sources (unless disabled), ties broken by
+    /// noise from each sample's seed.
+    Teacher { noise_seeds: &'a [u64] },
+    /// The student: the reprojection where the cost volume is trusted and no augmentation was
+    /// applied, the consistency loss to the teacher's depth elsewhere.
+    Student {
+        consistency_mask: Tensor<4>,
+        augmentation: Tensor<4>,
+        mono_depth: &'a [Tensor<4>],
+    },
+}
+
+/// What a step needs besides the batch.
+pub struct StepContext<'a> {
+    /// The loss options.
+    pub config: &'a StepConfig,
+    /// The cost volume's current range.
+    pub trackers: DepthRange,
+    /// False once the teacher and pose networks are frozen.
+    pub train_teacher_and_pose: bool,
+    /// One per sample.
+    pub augmentation: &'a [MatchingAugmentation],
+    /// One per sample: the seed of its automasking tie-break noise.
+    pub noise_seeds: &'a [u64],
+}
+
+impl TrainModels {
+    /// Runs the step; the caller does `losses.total.backward()` and the optimiser.
+    ///
+    /// After the freeze the teacher and pose network still run as the published trainer runs
+    /// them (in training mode under `no_grad`): BatchNorm on batch statistics, its running
+    /// statistics updated, no gradient reaching their weights.
+    pub fn step(&self, batch: &Batch, ctx: &StepContext) -> StepOutputs {
+        let opts = ctx.config;
+        let aug = |f: i32| batch.frames[&f].color_aug.clone();
+        let detach_unless_training = |t: Tensor<3>| {
+            if ctx.train_teacher_and_pose {
+                t
+            } else {
+                t.detach()
+            }
+        };
+
+        // Poses for the loss, in temporal order: cat[I-1, I0] inverted, cat[I0, I1].
+        let mut cam_t_cam = BTreeMap::new();
+        for &f in &opts.source_ids {
+            let out = if f < 0 {
+                self.pose.forward(aug(f), aug(0))
+            } else {
+                self.pose.forward(aug(0), aug(f))
+            };
+            cam_t_cam.insert(f, detach_unless_training(pose_matrix(&out, f < 0)));
+        }
+
+        // Poses for matching, without gradients, chained 0 -> -1 -> -2; zero where the lookup
+        // image is black (a missing frame).
+        let mut relative_poses: BTreeMap<i32, Tensor<3>> = BTreeMap::new();
+        for &fi in &opts.lookup_ids {
+            let (step, link) = if fi < 0 {
+                (
+                    pose_matrix(&self.pose.forward(aug(fi), aug(fi + 1)), true),
+                    fi + 1,
+                )
+            } else {
+                (
+                    pose_matrix(&self.pose.forward(aug(fi - 1), aug(fi)), false),
+                    fi - 1,
+                )
+            };
+            let pose = match relative_poses.get(&link) {
+                Some(prev) if link != 0 => step.matmul(prev.clone()),
+                _ => step,
+            };
+            let present = aug(fi)
+                .sum_dim(3)
+                .sum_dim(2)
+                .sum_dim(1)
+                .not_equal_elem(0.0)
+                .float(); // (B,1,1,1)
+            let [b, _, _, _] = present.dims();
+            relative_poses.insert(fi, (pose * present.reshape([b, 1, 1])).detach());
+        }
+
+        // The teacher.
+        let mono_disp = self.mono.forward(aug(0));
+        let mono_disp = if ctx.train_teacher_and_pose {
+            mono_disp
+        } else {
+            mono_disp.map(|d| d.detach())
+        };
+        let mono = self.reconstruct(batch, &mono_disp, &cam_t_cam, false, opts);
+        let teacher = Masking::Teacher {
+            noise_seeds: ctx.noise_seeds,
+        };
+        let mono_losses = self.losses(batch, &mono_disp, &mono, teacher, opts);
+
+        // Matching augmentation, then the student.
+        let current = batch.frames[&0].color[0].clone();
+        let device = current.device();
+        let [b, _, h, w] = current.dims();
+        let flags = |which: MatchingAugmentation| {
+            let v: Vec<f32> = ctx
+                .augmentation
+                .iter()
+                .map(|&a| if a == which { 1.0 } else { 0.0 })
+                .collect();
+            Tensor::<1>::from_floats(v.as_slice(), &device)
+        };
+        let (static_cam, zero_cv) = (
+            flags(MatchingAugmentation::StaticCamera),
+            flags(MatchingAugmentation::ZeroCostVolume),
+        );
+        let lookup_ids = &opts.lookup_ids;
+        let n = lookup_ids.len();
+        let images = Tensor::stack::<5>(lookup_ids.iter().map(|&f| aug(f)).collect(), 1);
+        let s5 = static_cam.clone().reshape([b, 1, 1, 1, 1]);
+        let images = images * s5.clone().neg().add_scalar(1.0)
+            + current.clone().unsqueeze_dim::<5>(1).repeat_dim(1, n) * s5;
+        let poses = Tensor::stack::<4>(
+            lookup_ids
+                .iter()
+                .map(|f| relative_poses[f].clone())
+                .collect(),
+            1,
+        );
+        let poses = poses * zero_cv.clone().reshape([b, 1, 1, 1]).neg().add_scalar(1.0);
+        let augmentation = (static_cam + zero_cv).reshape([b, 1, 1, 1]);
+
+        let bins = depth_bins(ctx.trackers, opts.num_depth_bins, opts.binning);
+        let intrinsics = MatchingIntrinsics {
+            k: batch.k[2].clone(),
+            inv_k: batch.inv_k[2].clone(),
+        };
+        let matching =
+            self.encoder
+                .forward(aug(0), Some(Lookup { images, poses }), &intrinsics, &bins);
+        let disp = self.depth.forward(&matching.features);
+
+        let nearest = |t: Tensor<3>| {
+            interpolate(
+                t.unsqueeze_dim::<4>(1),
+                InterpolateOptions::new(InterpolateMode::Nearest)
+                    .with_align_corners(false)
+                    .with_output_size([h, w]),
+            )
+        };
+        let lowest_cost = nearest(matching.lowest_cost.clone());
+        let mut consistency_mask = nearest(matching.confidence.clone());
+        if opts.motion_masking {
+            consistency_mask =
+                consistency_mask * matching_mask(mono.depth[0].clone(), lowest_cost.clone());
+        }
+        let student = self.reconstruct(batch, &disp, &cam_t_cam, true, opts);
+        let student_losses = self.losses(
+            batch,
+            &disp,
+            &student,
+            Masking::Student {
+                consistency_mask: consistency_mask.clone(),
+                augmentation,
+                mono_depth: &mono.depth,
+            },
+            opts,
+        );
+
+        let losses = if ctx.train_teacher_and_pose {
+            student_losses.plus(mono_losses)
+        } else {
+            student_losses
+        };
+        let bin_targets = ctx
+            .train_teacher_and_pose
+            .then(|| depth_extremes(&mono.depth[0]));
+        StepOutputs {
+            losses,
+            bin_targets,
+            disp,
+            mono_disp,
+            cam_t_cam,
+            relative_poses,
+            lowest_cost: lowest_cost.squeeze_dim::<3>(1),
+            consistency_mask: consistency_mask.squeeze_dim::<3>(1),
+        }
+    }
+
+    /// Depth at each scale and the sources warped into the current frame with it.
+    fn reconstruct(
+        &self,
+        batch: &Batch,
+        disp: &[Tensor<4>; 4],
+        cam_t_cam: &BTreeMap<i32, Tensor<3>>,
+        student: bool,
+        opts: &StepConfig,
+    ) -> Reconstruction {
+        let [_, _, h, w] = batch.frames[&0].color[0].dims();
+        let mut depth = vec![];
+        let mut warped = vec![];
+        for &scale in &opts.scales {
+            let (d, source_scale) = if opts.v1_multiscale {
+                (disp[scale].clone(), scale)
+            } else {
+                (resize_bilinear(disp[scale].clone(), h, w), 0)
+            };
+            let (_, d) = opts.depth.disp_to_depth(d);
+            let [_, _, sh, sw] = d.dims();
+            let points = backproject(d.clone(), batch.inv_k[source_scale].clone());
+            let frames = opts
+                .source_ids
+                .iter()
+                .map(|f| {
+                    // The student's loss does not train the pose network.
+                    let t = if student {
+                        cam_t_cam[f].clone().detach()
+                    } else {
+                        cam_t_cam[f].clone()
+                    };
+                    let grid = project(points.clone(), batch.k[source_scale].clone(), t, sh, sw);
+                    grid_sample_border(batch.frames[f].color[source_scale].clone(), grid)
+                })
+                .collect();
+            depth.push(d);
+            warped.push(frames);
+        }
+        Reconstruction { depth, warped }
+    }
+
+    fn losses(
+        &self,
+        batch: &Batch,
+        disp: &[Tensor<4>; 4],
+        rec: &Reconstruction,
+        masking: Masking,
+        opts: &StepConfig,
+    ) -> Losses {
+        let mut scales = vec![];
+        let mut total: Option<Tensor<1>> = None;
+        for (i, &scale) in opts.scales.iter().enumerate() {
+            let source_scale = if opts.v1_multiscale { scale } else { 0 };
+            let target = batch.frames[&0].color[source_scale].clone();
+            let per_source = rec.warped[i]
+                .iter()
+                .map(|p| reprojection_loss(p.clone(), target.clone(), opts.ssim))
+                .collect();
+            let reprojection = combine_sources(per_source, opts.avg_reprojection);
+            let device = target.device();
+            let (mask, consistency) = match &masking {
+                Masking::Teacher { noise_seeds } if opts.automasking => {
+                    let identity = opts
+                        .source_ids
+                        .iter()
+                        .map(|f| {
+                            reprojection_loss(
+                                batch.frames[f].color[source_scale].clone(),
+                                target.clone(),
+                                opts.ssim,
+                            )
+                        })
+                        .collect();
+                    let identity = combine_sources(identity, opts.avg_reprojection);
+                    // Noise breaks ties between equal losses (e.g. black borders).
+                    let noise = tie_break_noise(noise_seeds, scale, identity.dims(), &device);
+                    (automask(reprojection.clone(), identity + noise), None)
+                }
+                Masking::Teacher { .. } => (reprojection.ones_like(), None),
+                Masking::Student {
+                    consistency_mask,
+                    augmentation,
+                    mono_depth,
+                } => {
+                    let mut mask = reprojection.ones_like();
+                    if opts.motion_masking {
+                        mask = mask * consistency_mask.clone();
+                    }
+                    if opts.matching_augmentation {
+                        mask = mask * augmentation.clone().neg().add_scalar(1.0);
+                    }
+                    let elsewhere = mask.clone().neg().add_scalar(1.0);
+                    let gap = (rec.depth[i].clone() - mono_depth[i].clone().detach()).abs();
+                    (mask, Some((gap * elsewhere).mean()))
+                }
+            };
+            let reproj = (reprojection * mask.clone()).sum() / mask.sum().add_scalar(1e-7);
+            let consistency = consistency.unwrap_or_else(|| Tensor::zeros([1], &device));
+            let smooth = smooth_loss(
+                mean_normalised(disp[scale].clone()),
+                batch.frames[&0].color[scale].clone(),
+            );
+            let loss = reproj.clone()
+                + consistency.clone()
+                + smooth.mul_scalar(opts.disparity_smoothness / (1 << scale) as f64);
+            total = Some(match total {
+                Some(t) => t + loss.clone(),
+                None => loss.clone(),
+            });
+            scales.push(ScaleLosses {
+                reprojection: reproj,
+                consistency,
+                loss,
+            });
+        }
+        let total = total
+            .expect("at least one scale")
+            .div_scalar(opts.scales.len() as f64);
+        Losses { scales, total }
+    }
+}
+
+impl Losses {
+    /// Term-by-term sum (the student's and the teacher's).
+    fn plus(self, other: Losses) -> Losses {
+        Losses {
+            scales: self
+                .scales
+                .into_iter()
+                .zip(other.scales)
+                .map(|(a, b)| ScaleLosses {
+                    reprojection: a.reprojection + b.reprojection,
+                    consistency: a.consistency + b.consistency,
+                    loss: a.loss + b.loss,
+                })
+                .collect(),
+            total: self.total + other.total,
+        }
+    }
+}
+
+/// The batch means of the per-image minimum and maximum depth, `[2]`.
+fn depth_extremes(depth: &Tensor<4>) -> Tensor<1> {
+    let d = depth.clone().detach();
+    let [b, _, _, _] = d.dims();
+    let flat = d.reshape([b as i32, -1]);
+    Tensor::cat(
+        vec![
+            flat.clone().min_dim(1).mean().reshape([1]),
+            flat.max_dim(1).mean().reshape([1]),
+        ],
+        0,
+    )
+}
+
+/// The published adaptive bins: the EMA (momentum 0.99) of the teacher's batch-mean per-image
+/// minimum (x0.9, floored at the output range's minimum) and maximum (x1.1) depth, `extremes`
+/// as [`StepOutputs::bin_targets`] holds them.
+pub fn update_trackers(trackers: DepthRange, extremes: [f64; 2]) -> DepthRange {
+    let lo = (extremes[0] * 0.9).max(DepthRange::OUTPUT.min);
+    let hi = extremes[1] * 1.1;
+    DepthRange {
+        min: trackers.min * 0.99 + lo * 0.01,
+        max: trackers.max * 0.99 + hi * 0.01,
+    }
+}
+
+/// N(0, 1e-5) noise of one loss scale, each sample's drawn from its own seed, so that the draw
+/// does not depend on how a batch is split or on the device.
+///
+/// # Shapes
+/// - output: `dims`, `[batch, 1, h, w]`
+fn tie_break_noise(seeds: &[u64], scale: usize, dims: [usize; 4], device: &Device) -> Tensor<4> {
+    let per_sample = dims[1] * dims[2] * dims[3];
+    let mut values = Vec::with_capacity(seeds.len() * per_sample);
+    for &seed in seeds {
+        let mut rng = StdRng::seed_from_u64(seed ^ (scale as u64).wrapping_mul(0x51_7cc1_b727));
+        values.extend((0..per_sample).map(|_| rng.sample::<f32, _>(StandardNormal) * 1e-5));
+    }
+    Tensor::from_data(TensorData::new(values, dims), device)
+}
+
+/// Collects the L2 norm of each parameter's gradient under its official name.
+struct GradNorms<'a> {
+    grads: &'a Gradients,
+    net: NetworkFile,
+    path: Vec<String>,
+    out: BTreeMap<String, f64>,
+}
+
+impl ModuleVisitor for GradNorms<'_> {
+    fn enter_module(&mut self, name: &str, _container_type: &str) {
+        self.path.push(name.to_string());
+    }
+
+    fn exit_module(&mut self, _name: &str, _container_type: &str) {
+        self.path.pop();
+    }
+
+    fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
+        if let Some(grad) = param.val().grad(self.grads) {
+            let norm: f32 = grad.powi_scalar(2).sum().sqrt().into_scalar();
+            let name = format!(
+                "{}.{}",
+                self.net.stem,
+                official_name(&self.path.join("."), self.net)
+            );
+            self.out.insert(name, norm as f64);
+        }
+    }
+}
+
+/// The gradient norm of every trained parameter, keyed `network.official.key` (e.g.
+/// `mono_encoder.encoder.conv1.weight`), as the published trainer's parameters are named.
+pub fn grad_norms(models: &TrainModels, grads: &Gradients) -> BTreeMap<String, f64> {
+    let mut out = BTreeMap::new();
+    let mut visit = |module: &dyn Fn(&mut GradNorms), net: NetworkFile| {
+        let mut v = GradNorms {
+            grads,
+            net,
+            path: vec![],
+            out: BTreeMap::new(),
+        };
+        module(&mut v);
+        out.extend(v.out);
+    };
+    visit(&|v| models.encoder.visit(v), ENCODER);
+    visit(&|v| models.depth.visit(v), DEPTH);
+    visit(&|v| models.pose.encoder.visit(v), POSE_ENCODER);
+    visit(&|v| models.pose.decoder.visit(v), POSE);
+    visit(&|v| models.mono.encoder.visit(v), MONO_ENCODER);
+    visit(&|v| models.mono.decoder.visit(v), MONO_DEPTH);
+    out
+}

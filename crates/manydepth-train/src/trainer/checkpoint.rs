@@ -1,0 +1,146 @@
+//! A run's checkpoints: `weights_N/` holds the networks under the official names (loadable by
+//! `infer`, `eval` and `--load-weights-folder`), `train_state.json`, and `resume/` (the networks
+//! with their parameter ids and the optimiser's moments), written under a temporary name and
+//! renamed, so that a killed run leaves only complete checkpoints.
+
+use std::path::{Path, PathBuf};
+
+use burn::optim::ModuleOptimizer;
+use burn::store::{BurnpackStore, ModuleSnapshot};
+use manydepth::geometry::DepthRange;
+use manydepth::io::atomic_write;
+use manydepth::{ManyDepth, ModelConfig};
+
+use super::options::TrainOptions;
+use crate::error::{Error, IoContext, Result};
+use crate::step::TrainModels;
+
+/// What a run remembers between checkpoints.
+#[derive(Debug, Clone, serde::Serialize, serde::Deserialize)]
+pub struct TrainState {
+    /// The epoch of the checkpoint (the next run continues with the one after).
+    pub epoch: usize,
+    /// Steps taken so far.
+    pub step: usize,
+    /// The cost volume's learned range.
+    pub trackers: DepthRange,
+    /// Whether the teacher and pose network are frozen.
+    pub teacher_frozen: bool,
+    /// The step at which they froze.
+    pub teacher_frozen_at: Option<usize>,
+    /// The epoch the learning-rate schedule counts from (the freeze restarts it).
+    pub lr_base_epoch: usize,
+    /// The options the run was started with.
+    pub options: TrainOptions,
+}
+
+impl TrainState {
+    /// The state of a run about to start.
+    pub fn fresh(options: &TrainOptions) -> Self {
+        TrainState {
+            epoch: 0,
+            step: 0,
+            trackers: DepthRange::INITIAL_BINS,
+            teacher_frozen: options.freeze_teacher_and_pose,
+            teacher_frozen_at: options.freeze_teacher_and_pose.then_some(0),
+            lr_base_epoch: 0,
+            options: options.clone(),
+        }
+    }
+
+    /// Reads `train_state.json` of a checkpoint.
+    pub fn read(checkpoint: &Path) -> Result<Self> {
+        let path = checkpoint.join(STATE_FILE);
+        let text = std::fs::read_to_string(&path).at(&path)?;
+        serde_json::from_str(&text).map_err(|e| Error::file(&path, format!("bad train state: {e}")))
+    }
+}
+
+const STATE_FILE: &str = "train_state.json";
+const RESUME_MODELS: &str = "resume/train_models.bpk";
+const RESUME_OPTIMIZER: &str = "resume/optimizer.bpk";
+
+/// The newest complete `weights_N` folder of a run, if any.
+pub fn last_checkpoint(models_dir: &Path) -> Option<(usize, PathBuf)> {
+    std::fs::read_dir(models_dir)
+        .ok()?
+        .filter_map(|e| e.ok())
+        .filter_map(|e| {
+            let n: usize = e
+                .file_name()
+                .to_str()?
+                .strip_prefix("weights_")?
+                .parse()
+                .ok()?;
+            e.path().join(STATE_FILE).is_file().then(|| (n, e.path()))
+        })
+        .max_by_key(|(n, _)| *n)
+}
+
+/// Writes a model folder atomically: into a temporary sibling, renamed into place.
+pub fn save_folder_atomically(dir: &Path, fill: impl FnOnce(&Path) -> Result<()>) -> Result<()> {
+    let name = dir
+        .file_name()
+        .map(|n| n.to_string_lossy().into_owned())
+        .unwrap_or_default();
+    let tmp = dir.with_file_name(format!(".{name}.partial{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&tmp);
+    if let Err(e) = fill(&tmp) {
+        let _ = std::fs::remove_dir_all(&tmp);
+        return Err(e);
+    }
+    let _ = std::fs::remove_dir_all(dir);
+    std::fs::rename(&tmp, dir).at(dir)
+}
+
+/// Saves `weights_{epoch}`: the inference model, the exact training state and the optimiser.
+pub fn save_checkpoint(
+    models: &TrainModels,
+    config: ModelConfig,
+    optim: &ModuleOptimizer,
+    state: &TrainState,
+    models_dir: &Path,
+) -> Result<PathBuf> {
+    let dir = models_dir.join(format!("weights_{}", state.epoch));
+    save_folder_atomically(&dir, |tmp| {
+        models.to_model(config).save(tmp)?;
+        std::fs::create_dir_all(tmp.join("resume")).at(tmp)?;
+        let mut store = BurnpackStore::from_file(tmp.join(RESUME_MODELS));
+        models
+            .save_into(&mut store)
+            .map_err(|e| Error::file(tmp.join(RESUME_MODELS), format!("cannot save: {e}")))?;
+        optim
+            .save(tmp.join(RESUME_OPTIMIZER))
+            .map_err(|e| Error::file(tmp.join(RESUME_OPTIMIZER), format!("cannot save: {e:?}")))?;
+        let json = serde_json::to_string_pretty(state).expect("a train state serialises");
+        atomic_write(&tmp.join(STATE_FILE), json.as_bytes())?;
+        Ok(())
+    })?;
+    Ok(dir)
+}
+
+/// Restores the networks (with their parameter ids) and the optimiser of a checkpoint.
+pub fn restore(
+    models: TrainModels,
+    optim: ModuleOptimizer,
+    checkpoint: &Path,
+) -> Result<(TrainModels, ModuleOptimizer)> {
+    let mut models = models;
+    let path = checkpoint.join(RESUME_MODELS);
+    let mut store = BurnpackStore::from_file(&path);
+    models
+        .load_from(&mut store)
+        .map_err(|e| Error::file(&path, format!("unreadable training state: {e}")))?;
+    let path = checkpoint.join(RESUME_OPTIMIZER);
+    let optim = optim
+        .load(&path)
+        .map_err(|e| Error::file(&path, format!("unreadable optimiser state: {e:?}")))?;
+    Ok((models, optim))
+}
+
+/// Saves the untrained networks of a configuration as a model folder (the baseline training is
+/// compared with).
+pub fn save_untrained(models: &TrainModels, config: ModelConfig, dir: &Path) -> Result<()> {
+    let model: ManyDepth = models.to_model(config);
+    save_folder_atomically(dir, |tmp| Ok(model.save(tmp)?))
+}

@@ -1,0 +1,699 @@
+//! The training program: data, the epoch loop with the published schedule (Adam 1e-4,
+//! StepLR(15, 0.1), freezing of teacher, pose and trackers with a fresh optimiser), logging,
+//! and checkpoints that `infer` loads and `--resume` continues from exactly.
+//!
+//! A [`Trainer`] is built in one phase that checks everything and writes nothing
+//! ([`Trainer::new`]), then [`Trainer::run`] goes through the epochs; each step is
+//! [`Trainer::train_step`], the freeze is [`Trainer::freeze_teacher`], logging and
+//! checkpointing have their own methods. With several devices each step's batch is split
+//! between them, their gradients are summed on the first device by burn's gradient
+//! accumulator, and one optimiser updates the one copy of the networks there.
+
+pub mod checkpoint;
+pub mod options;
+pub mod tensorboard;
+
+use std::fs::File;
+use std::io::Write;
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::time::Instant;
+
+use burn::module::Module;
+use burn::optim::{AdamConfig, GradientsAccumulator, GradientsParams, ModuleOptimizer};
+use burn::tensor::{Device, Tensor};
+use manydepth::checkpoint::{load_imagenet, load_model, LoadOptions, Teacher};
+use manydepth::geometry::DepthRange;
+use manydepth::model::resnet::ResnetDepth;
+use manydepth::{Intrinsics, ModelConfig};
+use rand::rngs::StdRng;
+use rand::seq::SliceRandom;
+use rand::{RngExt, SeedableRng};
+
+use crate::data::batch::Batch;
+use crate::data::dataset::{
+    CityscapesTriplets, FrameSource, KittiOdomSource, KittiRawSource, Loader, VideoFolderSource,
+};
+use crate::data::frames::list_frames;
+use crate::data::kitti::{read_split, KittiOdometry, KittiRaw};
+use crate::error::{Error, IoContext, Result};
+use crate::progress::Progress;
+use crate::step::{
+    update_trackers, Losses, MatchingAugmentation, StepConfig, StepContext, TrainModels,
+};
+use crate::viz::to_vec;
+use checkpoint::{last_checkpoint, restore, save_checkpoint, TrainState};
+use options::{Dataset, Network, TrainOptions, WeightsInit};
+use tensorboard::EventWriter;
+
+/// The training frames of the options' data set.
+pub fn frame_source(opts: &TrainOptions) -> Result<Box<dyn FrameSource>> {
+    source_from(opts, "train_files.txt")
+}
+
+/// The validation frames (`val_files.txt` of the split), where the data set has them.
+pub fn validation_source(opts: &TrainOptions) -> Result<Option<Box<dyn FrameSource>>> {
+    let file = opts
+        .splits_dir
+        .join(opts.split.folder())
+        .join("val_files.txt");
+    if opts.dataset == Dataset::VideoFolder || !file.is_file() {
+        return Ok(None);
+    }
+    source_from(opts, "val_files.txt").map(Some)
+}
+
+fn source_from(opts: &TrainOptions, file: &str) -> Result<Box<dyn FrameSource>> {
+    let data = opts
+        .data_path
+        .clone()
+        .ok_or_else(|| Error::option("--data-path", "is required"))?;
+    if !data.exists() {
+        return Err(Error::file(&data, "data path not found"));
+    }
+    let split_file = opts.splits_dir.join(opts.split.folder()).join(file);
+    Ok(match opts.dataset {
+        Dataset::Kitti => Box::new(KittiRawSource {
+            raw: KittiRaw { root: data },
+            lines: read_split(&split_file)?,
+        }),
+        Dataset::KittiOdom => Box::new(KittiOdomSource {
+            odom: KittiOdometry { root: data },
+            lines: read_split(&split_file)?,
+        }),
+        Dataset::CityscapesPreprocessed => Box::new(CityscapesTriplets {
+            root: data,
+            lines: crate::data::cityscapes::read_split(&split_file)?,
+        }),
+        Dataset::VideoFolder => {
+            let k = opts.intrinsics.as_deref().ok_or_else(|| {
+                Error::option("--dataset video-folder", "needs --intrinsics JSON")
+            })?;
+            let input = data
+                .to_str()
+                .ok_or_else(|| Error::file(&data, "not a UTF-8 path"))?;
+            let reach = opts
+                .frame_ids
+                .iter()
+                .map(|f| f.unsigned_abs() as usize)
+                .chain([opts.num_matching_frames])
+                .max()
+                .unwrap_or(1);
+            let source = VideoFolderSource {
+                frames: list_frames(input)?,
+                stride: opts.frame_stride,
+                intrinsics: Intrinsics::from_json_file(k)?,
+                reach,
+            };
+            if source.is_empty() {
+                return Err(Error::file(
+                    &data,
+                    format!(
+                        "too few frames for offsets up to {reach} at stride {}",
+                        source.stride
+                    ),
+                ));
+            }
+            Box::new(source)
+        }
+    })
+}
+
+/// The model configuration the options describe, with the cost volume's range.
+pub fn model_config(opts: &TrainOptions, bins: DepthRange) -> Result<ModelConfig> {
+    Ok(ModelConfig {
+        resnet: opts.resnet()?,
+        height: opts.height,
+        width: opts.width,
+        num_depth_bins: opts.num_depth_bins,
+        binning: opts.depth_binning,
+        bins,
+    })
+}
+
+/// The networks a run starts from: fresh (following `--seed`), ImageNet-initialised, and with
+/// the networks `--models-to-load` names from `--load-weights-folder` and the teacher of
+/// `--mono-weights-folder`. Returns them with the cost volume's range to start from.
+pub fn initial_models(opts: &TrainOptions, device: &Device) -> Result<(TrainModels, DepthRange)> {
+    device.seed(opts.seed.unwrap_or(0));
+    let config = model_config(opts, DepthRange::INITIAL_BINS)?;
+    let mut models = TrainModels::new(config, device);
+    if opts.weights_init == WeightsInit::Pretrained {
+        let file = opts.imagenet_weights.as_deref().ok_or_else(|| {
+            Error::option("--weights-init pretrained", "needs --imagenet-weights")
+        })?;
+        init_from_imagenet(&mut models, file, config.resnet, device)?;
+    }
+    let mut bins = DepthRange::INITIAL_BINS;
+    let load = |dir: &Path, teacher| {
+        let options = LoadOptions {
+            teacher,
+            binning: Some(opts.depth_binning),
+        };
+        load_model(dir, options, device)
+    };
+    if let Some(dir) = &opts.load_weights_folder {
+        let m = load(dir, Teacher::IfPresent)?;
+        let wanted = |n: Network| opts.models_to_load.contains(&n);
+        bins = m.config.bins;
+        if wanted(Network::Encoder) {
+            models.encoder = m.encoder;
+        }
+        if wanted(Network::Depth) {
+            models.depth = m.depth;
+        }
+        if wanted(Network::PoseEncoder) {
+            models.pose.encoder = m.pose.encoder;
+        }
+        if wanted(Network::Pose) {
+            models.pose.decoder = m.pose.decoder;
+        }
+        if let Some(mono) = m.mono {
+            if wanted(Network::MonoEncoder) {
+                models.mono.encoder = mono.encoder;
+            }
+            if wanted(Network::MonoDepth) {
+                models.mono.decoder = mono.decoder;
+            }
+        }
+    }
+    if let Some(dir) = &opts.mono_weights_folder {
+        if let Some(mono) = load(dir, Teacher::Required)?.mono {
+            models.mono = mono;
+        }
+    }
+    Ok((models, bins))
+}
+
+/// ImageNet weights in every encoder, as the published code builds them: the teacher's as they
+/// are, the pose encoder's 6-channel conv1 from the RGB kernels repeated and halved, and the
+/// matching encoder's stem and stages (its reduce_conv stays random). Each network loads its
+/// own copy, so parameter ids (and optimiser states) stay distinct.
+fn init_from_imagenet(
+    models: &mut TrainModels,
+    file: &Path,
+    depth: ResnetDepth,
+    device: &Device,
+) -> Result<()> {
+    models.mono.encoder = load_imagenet(file, depth, device)?;
+    let mut pose = load_imagenet(file, depth, device)?;
+    pose.encoder.conv1.weight = pose
+        .encoder
+        .conv1
+        .weight
+        .map(|w| Tensor::cat(vec![w.clone(), w], 1).div_scalar(2.0));
+    models.pose.encoder = pose;
+    let tv = load_imagenet(file, depth, device)?.encoder;
+    let m = &mut models.encoder;
+    m.layer0.conv = tv.conv1;
+    m.layer0.bn = tv.bn1;
+    m.layer1 = tv.layer1;
+    m.layer2 = tv.layer2;
+    m.layer3 = tv.layer3;
+    m.layer4 = tv.layer4;
+    Ok(())
+}
+
+/// How a run ended.
+#[derive(Debug, Clone)]
+pub struct TrainSummary {
+    /// Steps taken, over every invocation of the run.
+    pub steps: usize,
+    /// The newest checkpoint.
+    pub last_checkpoint: Option<PathBuf>,
+    /// The last step's loss (none when this invocation took no step).
+    pub final_loss: Option<f64>,
+}
+
+/// Per-sample random draws of one step, derived from the seed and the step alone so that a
+/// resumed run, or one on more devices, draws what an uninterrupted single-device run would.
+fn sample_draws(opts: &TrainOptions, step: usize) -> (Vec<MatchingAugmentation>, Vec<u64>) {
+    let seed = opts.seed.unwrap_or(0);
+    let batch_seed = batch_seed(seed, step);
+    let mut rng = StdRng::seed_from_u64(batch_seed ^ 0x5bd1_e995);
+    let augmentation = (0..opts.batch_size)
+        .map(
+            |_| match (opts.no_matching_augmentation, rng.random::<f32>()) {
+                (true, _) => MatchingAugmentation::None,
+                (false, r) if r < 0.25 => MatchingAugmentation::StaticCamera,
+                (false, r) if r < 0.5 => MatchingAugmentation::ZeroCostVolume,
+                _ => MatchingAugmentation::None,
+            },
+        )
+        .collect();
+    let noise = (0..opts.batch_size as u64)
+        .map(|j| {
+            seed ^ (step as u64).wrapping_mul(0x2545_f491) ^ j.wrapping_mul(0x9e37_79b9_7f4a_7c15)
+        })
+        .collect();
+    (augmentation, noise)
+}
+
+/// The seed of step `step`'s colour jitter and flips.
+fn batch_seed(seed: u64, step: usize) -> u64 {
+    seed.wrapping_add((step as u64).wrapping_mul(7919))
+}
+
+/// The log files of a run: TensorBoard events for training and validation, and `log.jsonl`.
+struct Logs {
+    train: EventWriter,
+    val: EventWriter,
+    jsonl: File,
+    jsonl_path: PathBuf,
+}
+
+impl Logs {
+    fn open(run_dir: &Path) -> Result<Self> {
+        let jsonl_path = run_dir.join("log.jsonl");
+        let jsonl = std::fs::OpenOptions::new()
+            .create(true)
+            .append(true)
+            .open(&jsonl_path)
+            .at(&jsonl_path)?;
+        Ok(Logs {
+            train: EventWriter::create(&run_dir.join("train"))?,
+            val: EventWriter::create(&run_dir.join("val"))?,
+            jsonl,
+            jsonl_path,
+        })
+    }
+}
+
+/// What one step produced, read back from the devices.
+struct StepResult {
+    loss: f64,
+    /// The per-term losses, where asked for (log steps).
+    scalars: Option<Vec<(String, f64)>>,
+}
+
+/// A training run: the networks, the optimiser, the data and the run's state.
+pub struct Trainer {
+    options: TrainOptions,
+    config: StepConfig,
+    /// Autodiff devices; the networks and the optimiser live on the first.
+    devices: Vec<Device>,
+    models: TrainModels,
+    optim: ModuleOptimizer,
+    state: TrainState,
+    loader: Arc<Loader>,
+    validation: Option<Loader>,
+    run_dir: PathBuf,
+    last_checkpoint: Option<PathBuf>,
+}
+
+impl Trainer {
+    /// Checks the options, the data and (with `--resume`) the checkpoint, and builds the
+    /// networks on `devices` (each step's batch is split between them). Nothing is written.
+    pub fn new(options: TrainOptions, devices: &[Device]) -> Result<Self> {
+        options.validate()?;
+        if devices.is_empty() {
+            return Err(Error::option("--devices", "at least one device"));
+        }
+        if !options.batch_size.is_multiple_of(devices.len()) {
+            return Err(Error::option(
+                "--batch-size",
+                format!(
+                    "{} does not split evenly over {} devices",
+                    options.batch_size,
+                    devices.len()
+                ),
+            ));
+        }
+        let devices: Vec<Device> = devices.iter().map(|d| d.clone().autodiff()).collect();
+        let run_dir = options.log_dir.join(&options.model_name);
+        let models_dir = run_dir.join("models");
+        let resume = match (options.resume, last_checkpoint(&models_dir)) {
+            (false, _) => None,
+            (true, Some((_, dir))) => Some(dir),
+            (true, None) => {
+                return Err(Error::option(
+                    "--resume",
+                    format!("no checkpoint to resume in {}", models_dir.display()),
+                ))
+            }
+        };
+        let state = match &resume {
+            Some(dir) => {
+                let mut s = TrainState::read(dir)?;
+                s.epoch += 1;
+                s
+            }
+            None => TrainState::fresh(&options),
+        };
+        let source = frame_source(&options)?;
+        let config = options.step_config();
+        let frame_ids = config.frame_ids();
+        let loss_ids: Vec<i32> = frame_ids[..=config.source_ids.len()].to_vec();
+        let matching_only_ids = frame_ids[loss_ids.len()..].to_vec();
+        let loader = Arc::new(Loader {
+            source,
+            width: options.width,
+            height: options.height,
+            loss_ids,
+            matching_only_ids,
+            augment: true,
+        });
+        let n = loader.source.len();
+        if n < options.batch_size {
+            return Err(Error::option(
+                "--batch-size",
+                format!(
+                    "{n} training samples, fewer than one batch of {}",
+                    options.batch_size
+                ),
+            ));
+        }
+        let validation = validation_source(&options)?.map(|source| Loader {
+            source,
+            width: options.width,
+            height: options.height,
+            loss_ids: loader.loss_ids.clone(),
+            matching_only_ids: loader.matching_only_ids.clone(),
+            augment: false,
+        });
+        let mut state = state;
+        let (models, bins) = initial_models(&options, &devices[0])?;
+        let (models, optim) = match &resume {
+            Some(dir) => restore(models, AdamConfig::new().init(), dir)?,
+            None => {
+                state.trackers = bins;
+                (models, AdamConfig::new().init())
+            }
+        };
+        Ok(Trainer {
+            options,
+            config,
+            devices,
+            models,
+            optim,
+            state,
+            loader,
+            validation,
+            run_dir,
+            last_checkpoint: resume,
+        })
+    }
+
+    /// Runs the remaining epochs (or steps), reporting each epoch's progress.
+    pub fn run(mut self, progress: &mut dyn Progress) -> Result<TrainSummary> {
+        std::fs::create_dir_all(self.models_dir()).at(&self.models_dir())?;
+        let mut logs = Logs::open(&self.run_dir)?;
+        let mut final_loss = None;
+        for epoch in self.state.epoch..self.options.num_epochs {
+            self.state.epoch = epoch;
+            let by_epoch = self.options.freeze_teacher_step.is_none()
+                && epoch >= self.options.freeze_teacher_epoch;
+            if by_epoch && !self.state.teacher_frozen {
+                self.freeze_teacher();
+            }
+            if let Some(loss) = self.run_epoch(&mut logs, progress)? {
+                final_loss = Some(loss);
+            }
+            let done = self.steps_done();
+            let last = epoch + 1 == self.options.num_epochs || done;
+            if (epoch + 1) % self.options.save_frequency == 0 || last {
+                self.last_checkpoint = Some(self.save_checkpoint()?);
+            }
+            if done {
+                break;
+            }
+        }
+        Ok(TrainSummary {
+            steps: self.state.step,
+            last_checkpoint: self.last_checkpoint,
+            final_loss,
+        })
+    }
+
+    fn models_dir(&self) -> PathBuf {
+        self.run_dir.join("models")
+    }
+
+    fn steps_done(&self) -> bool {
+        self.options.max_steps.is_some_and(|m| self.state.step >= m)
+    }
+
+    /// The learning rate of the current epoch: StepLR from the schedule's origin.
+    fn learning_rate(&self) -> f64 {
+        let epochs = self.state.epoch - self.state.lr_base_epoch;
+        self.options.learning_rate * 0.1f64.powi((epochs / self.options.scheduler_step_size) as i32)
+    }
+
+    /// The published freeze: teacher, pose network and bins fixed from now on, and a fresh Adam
+    /// for the student whose learning-rate schedule starts again. The frozen networks keep
+    /// running in training mode (batch statistics) as the published trainer's do.
+    pub fn freeze_teacher(&mut self) {
+        self.state.teacher_frozen = true;
+        self.state.teacher_frozen_at = Some(self.state.step);
+        self.state.lr_base_epoch = self.state.epoch;
+        self.optim = AdamConfig::new().init();
+    }
+
+    /// One epoch: batches decoded on another thread, two ahead, while the steps run.
+    fn run_epoch(&mut self, logs: &mut Logs, progress: &mut dyn Progress) -> Result<Option<f64>> {
+        let opts = &self.options;
+        let n = self.loader.source.len();
+        let seed = opts.seed.unwrap_or(0);
+        let mut order: Vec<usize> = (0..n).collect();
+        order.shuffle(&mut StdRng::seed_from_u64(
+            seed ^ (self.state.epoch as u64).wrapping_mul(0x9e37_79b9),
+        ));
+        let chunks: Vec<Vec<usize>> = order
+            .chunks_exact(opts.batch_size)
+            .map(<[usize]>::to_vec)
+            .collect();
+        progress.start(
+            &format!("epoch {}", self.state.epoch),
+            (chunks.len() * opts.batch_size) as u64,
+        );
+        let (tx, rx) = std::sync::mpsc::sync_channel::<Result<Vec<Batch>>>(2);
+        let (producer, devices, step0) =
+            (self.loader.clone(), self.devices.clone(), self.state.step);
+        std::thread::spawn(move || {
+            for (b, chunk) in chunks.iter().enumerate() {
+                let shards = producer.shards(chunk, batch_seed(seed, step0 + b), &devices);
+                // A closed channel means the epoch ended early: stop decoding.
+                if tx.send(shards).is_err() {
+                    break;
+                }
+            }
+        });
+        let mut last = None;
+        for (b, shards) in rx.iter().enumerate() {
+            let start = Instant::now();
+            // The published schedule: every log_frequency batches early on, then every 2000.
+            let step = self.state.step + 1;
+            let log_now =
+                (b % self.options.log_frequency == 0 && step < 2000) || step.is_multiple_of(2000);
+            let result = self.train_step(shards?, log_now)?;
+            if let Some(scalars) = result.scalars {
+                self.log(logs, scalars, start.elapsed().as_secs_f64())?;
+            }
+            progress.advance(
+                self.options.batch_size as u64,
+                &format!("loss {:.4}", result.loss),
+            );
+            last = Some(result.loss);
+            if self.steps_done() {
+                break;
+            }
+        }
+        progress.finish();
+        Ok(last)
+    }
+
+    /// Forward, backward and the Adam update of one batch (split over the devices), then the
+    /// trackers' update and the step-based freeze.
+    fn train_step(&mut self, shards: Vec<Batch>, log_now: bool) -> Result<StepResult> {
+        let (augmentation, noise) = sample_draws(&self.options, self.state.step);
+        let per_device = self.options.batch_size / self.devices.len();
+        let scale = 1.0 / self.devices.len() as f64;
+        let train_teacher = !self.state.teacher_frozen;
+        let (config, trackers, models) = (&self.config, self.state.trackers, &self.models);
+        let main = &self.devices[0];
+        let run_shard = |i: usize, batch: Batch, device: &Device| {
+            let range = i * per_device..(i + 1) * per_device;
+            let ctx = StepContext {
+                config,
+                trackers,
+                train_teacher_and_pose: train_teacher,
+                augmentation: &augmentation[range.clone()],
+                noise_seeds: &noise[range],
+            };
+            // Each other device works on its own copy, with its own autodiff leaves.
+            let forked;
+            let models = if i == 0 {
+                models
+            } else {
+                forked = models.clone().fork(device);
+                &forked
+            };
+            let out = models.step(&batch, &ctx);
+            let mut read = vec![out.losses.total.clone()];
+            read.extend(out.bin_targets.clone());
+            let values: Vec<f64> = to_vec(Tensor::cat(read, 0))
+                .into_iter()
+                .map(f64::from)
+                .collect();
+            let scalars = log_now.then(|| loss_scalars(&out.losses));
+            let grads = out.losses.total.mul_scalar(scale).backward();
+            let grads = GradientsParams::from_grads(grads, models).to_device(main, models);
+            (grads, values, scalars)
+        };
+        let results: Vec<_> = if self.devices.len() == 1 {
+            shards
+                .into_iter()
+                .map(|batch| run_shard(0, batch, main))
+                .collect()
+        } else {
+            std::thread::scope(|s| {
+                let handles: Vec<_> = shards
+                    .into_iter()
+                    .zip(&self.devices)
+                    .enumerate()
+                    .map(|(i, (batch, device))| s.spawn(move || run_shard(i, batch, device)))
+                    .collect();
+                handles
+                    .into_iter()
+                    .map(|h| h.join().expect("a device's step panicked"))
+                    .collect()
+            })
+        };
+        let mut accumulator = GradientsAccumulator::new();
+        let mut sums = [0.0; 3];
+        let mut scalars: Option<Vec<(String, f64)>> = None;
+        for (grads, values, shard_scalars) in results {
+            accumulator.accumulate(&self.models, grads);
+            for (s, v) in sums.iter_mut().zip(&values) {
+                *s += v * scale;
+            }
+            if let Some(shard) = shard_scalars {
+                let merged = scalars
+                    .get_or_insert_with(|| shard.iter().map(|(k, _)| (k.clone(), 0.0)).collect());
+                for ((_, m), (_, v)) in merged.iter_mut().zip(shard) {
+                    *m += v * scale;
+                }
+            }
+        }
+        let loss = sums[0];
+        if !loss.is_finite() {
+            return Err(Error::Diverged {
+                loss,
+                step: self.state.step,
+                epoch: self.state.epoch,
+                last_checkpoint: self.last_checkpoint.clone(),
+            });
+        }
+        let lr = self.learning_rate();
+        let models = self.models.clone();
+        self.models = self.optim.step(lr, models, accumulator.grads());
+        if train_teacher {
+            self.state.trackers = update_trackers(self.state.trackers, [sums[1], sums[2]]);
+        }
+        self.state.step += 1;
+        if self
+            .options
+            .freeze_teacher_step
+            .is_some_and(|s| !self.state.teacher_frozen && self.state.step >= s)
+        {
+            self.freeze_teacher();
+        }
+        Ok(StepResult { loss, scalars })
+    }
+
+    /// One log line: the losses, trackers, learning rate and speed to `log.jsonl` and
+    /// TensorBoard, with a validation batch where the split has one.
+    fn log(
+        &mut self,
+        logs: &mut Logs,
+        mut scalars: Vec<(String, f64)>,
+        seconds: f64,
+    ) -> Result<()> {
+        scalars.push(("min_depth_tracker".into(), self.state.trackers.min));
+        scalars.push(("max_depth_tracker".into(), self.state.trackers.max));
+        scalars.push(("learning_rate".into(), self.learning_rate()));
+        scalars.push((
+            "examples_per_s".into(),
+            self.options.batch_size as f64 / seconds.max(1e-9),
+        ));
+        let mut line: serde_json::Map<String, serde_json::Value> = scalars
+            .iter()
+            .map(|(k, v)| (k.clone(), serde_json::json!(v)))
+            .collect();
+        line.insert("step".into(), self.state.step.into());
+        line.insert("epoch".into(), self.state.epoch.into());
+        logs.train.scalars(self.state.step, &scalars)?;
+        if let Some(val) = self.validate()? {
+            for (k, v) in &val {
+                line.insert(format!("val/{k}"), serde_json::json!(v));
+            }
+            logs.val.scalars(self.state.step, &val)?;
+        }
+        writeln!(logs.jsonl, "{}", serde_json::Value::Object(line)).at(&logs.jsonl_path)
+    }
+
+    /// The losses of one validation batch, networks in evaluation mode and without gradients.
+    fn validate(&self) -> Result<Option<Vec<(String, f64)>>> {
+        let Some(loader) = &self.validation else {
+            return Ok(None);
+        };
+        let n = loader.source.len();
+        let indices: Vec<usize> = (0..self.options.batch_size.min(n))
+            .map(|i| (self.state.step * self.options.batch_size + i) % n)
+            .collect();
+        let plain = self.devices[0].clone().without_autodiff();
+        let batch = loader.batch(&indices, self.state.step as u64, &plain)?;
+        let augmentation = vec![MatchingAugmentation::None; indices.len()];
+        let noise: Vec<u64> = (0..indices.len() as u64).collect();
+        let ctx = StepContext {
+            config: &self.config,
+            trackers: self.state.trackers,
+            train_teacher_and_pose: true,
+            augmentation: &augmentation,
+            noise_seeds: &noise,
+        };
+        Ok(Some(loss_scalars(
+            &self.models.valid().step(&batch, &ctx).losses,
+        )))
+    }
+
+    /// Saves `weights_{epoch}`.
+    fn save_checkpoint(&self) -> Result<PathBuf> {
+        let config = model_config(&self.options, self.state.trackers)?;
+        save_checkpoint(
+            &self.models,
+            config,
+            &self.optim,
+            &self.state,
+            &self.models_dir(),
+        )
+    }
+}
+
+/// Loss terms under the published names (`loss`, `loss/0`, `reproj_loss/0`, ...).
+fn loss_scalars(losses: &Losses) -> Vec<(String, f64)> {
+    let mut tensors = vec![("loss".to_string(), losses.total.clone())];
+    for (s, l) in losses.scales.iter().enumerate() {
+        tensors.push((format!("loss/{s}"), l.loss.clone()));
+        tensors.push((format!("reproj_loss/{s}"), l.reprojection.clone()));
+        tensors.push((format!("consistency_loss/{s}"), l.consistency.clone()));
+    }
+    let values = to_vec(Tensor::cat(
+        tensors.iter().map(|(_, t)| t.clone()).collect(),
+        0,
+    ));
+    tensors
+        .into_iter()
+        .zip(values)
+        .map(|((k, _), v)| (k, v as f64))
+        .collect()
+}
+
+/// Runs (or resumes) training as the options say, on `devices`.
+pub fn run_train(
+    options: &TrainOptions,
+    devices: &[Device],
+    progress: &mut dyn Progress,
+) -> Result<TrainSummary> {
+    Trainer::new(options.clone(), devices)?.run(progress)
+}

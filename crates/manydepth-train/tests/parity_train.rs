@@ -1,0 +1,344 @@
+//! Parity with one training step of the published trainer (`../shared/reference/train`).
+
+use std::collections::BTreeMap;
+use std::path::Path;
+
+use burn::tensor::{Device, Tensor};
+use manydepth::checkpoint::{load_model, LoadOptions, Teacher};
+use manydepth::geometry::{invert4, matrix_tensor, DepthRange, Mat4};
+use manydepth_testkit::*;
+use manydepth_train::data::batch::{Batch, FrameImages};
+use manydepth_train::step::{
+    grad_norms, update_trackers, MatchingAugmentation, StepConfig, StepContext, StepOutputs,
+    TrainModels,
+};
+
+fn models(shared: &Path, device: &Device) -> TrainModels {
+    let options = LoadOptions {
+        teacher: Teacher::Required,
+        binning: None,
+    };
+    let m = load_model(&reference(shared, "weights"), options, device).unwrap();
+    TrainModels::from_model(m).unwrap()
+}
+
+/// The reference step's cost-volume range before the step.
+const TRACKERS: DepthRange = DepthRange {
+    min: 0.6,
+    max: 14.0,
+};
+
+fn batch(shared: &Path, device: &Device) -> Batch {
+    let r = |n: &str| reference(shared, &format!("train/{n}.npy"));
+    let frames = [-1, 0, 1]
+        .into_iter()
+        .map(|f| {
+            let color: Vec<Tensor<4>> = (0..4)
+                .map(|s| tensor(&r(&format!("color_{f}_{s}")), device))
+                .collect();
+            let color_aug = color[0].clone();
+            (f, FrameImages { color, color_aug })
+        })
+        .collect();
+    let mut k = vec![];
+    let mut inv_k = vec![];
+    for s in 0..4 {
+        let (_, v) = npy(&r(&format!("K_{s}")));
+        let mats: Vec<Mat4> = v
+            .chunks(16)
+            .map(|m| std::array::from_fn(|i| std::array::from_fn(|j| m[i * 4 + j] as f64)))
+            .collect();
+        let stack = |ms: Vec<Mat4>| {
+            Tensor::cat(ms.iter().map(|m| matrix_tensor(m, 1, device)).collect(), 0)
+        };
+        inv_k.push(stack(mats.iter().map(|m| invert4(*m).unwrap()).collect()));
+        k.push(stack(mats));
+    }
+    Batch { frames, k, inv_k }
+}
+
+/// One step's outputs, gradient norms, the models after it, the manifest and `../shared`.
+struct Run {
+    out: StepOutputs,
+    norms: BTreeMap<String, f64>,
+    models: TrainModels,
+    manifest: serde_json::Value,
+    shared: std::path::PathBuf,
+}
+
+fn run(augmentation: &[MatchingAugmentation]) -> Option<Run> {
+    let shared = shared()?;
+    let device = test_device().autodiff();
+    let models = models(&shared, &device);
+    let batch = batch(&shared, &device);
+    let config = StepConfig::default();
+    let ctx = StepContext {
+        config: &config,
+        trackers: TRACKERS,
+        train_teacher_and_pose: true,
+        augmentation,
+        noise_seeds: &[7, 8],
+    };
+    let out = models.step(&batch, &ctx);
+    let grads = out.losses.total.backward();
+    let norms = grad_norms(&models, &grads);
+    let manifest: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(reference(&shared, "manifest.json")).unwrap(),
+    )
+    .unwrap();
+    Some(Run {
+        out,
+        norms,
+        models,
+        manifest,
+        shared,
+    })
+}
+
+fn scalar(t: &Tensor<1>) -> f64 {
+    t.clone().into_scalar::<f32>() as f64
+}
+
+fn check_losses(out: &StepOutputs, expected: &serde_json::Value) {
+    let mut ours = BTreeMap::new();
+    for (s, l) in out.losses.scales.iter().enumerate() {
+        ours.insert(format!("reproj_loss/{s}"), scalar(&l.reprojection));
+        ours.insert(format!("consistency_loss/{s}"), scalar(&l.consistency));
+        ours.insert(format!("loss/{s}"), scalar(&l.loss));
+    }
+    ours.insert("loss".into(), scalar(&out.losses.total));
+    let mut bad = vec![];
+    for (k, v) in expected.as_object().unwrap() {
+        let want = v.as_f64().unwrap();
+        let got = ours[k];
+        let rel = (got - want).abs() / want.abs().max(1e-12);
+        eprintln!("{k}: ours {got:.7} published {want:.7} (rel {rel:.1e})");
+        // The consistency terms are deterministic. The others include the teacher's
+        // reprojection, whose automasking breaks ties with N(0, 1e-5) noise: with these random
+        // weights many pixels tie, and repeated runs of either implementation spread by up to
+        // 2.3e-3 relative (measured here over seeds).
+        let tol = if k.starts_with("consistency") {
+            1e-5
+        } else {
+            3e-3
+        };
+        if rel >= tol {
+            bad.push(k.clone());
+        }
+    }
+    assert!(bad.is_empty(), "losses off: {bad:?}");
+}
+
+fn check_grads(norms: &BTreeMap<String, f64>, expected: &serde_json::Value) {
+    let expected = expected.as_object().unwrap();
+    let mut errs: Vec<(f64, String, f64, f64)> = expected
+        .iter()
+        .map(|(k, v)| {
+            let want = v.as_f64().unwrap();
+            let got = *norms
+                .get(k)
+                .unwrap_or_else(|| panic!("no gradient for {k}"));
+            (
+                (got - want).abs() / want.abs().max(1e-6),
+                k.clone(),
+                got,
+                want,
+            )
+        })
+        .collect();
+    errs.sort_by(|a, b| b.0.total_cmp(&a.0));
+    for (e, k, g, w) in errs.iter().take(12) {
+        eprintln!("grad {k}: {g:.6e} vs {w:.6e} (rel {e:.1e})");
+    }
+    let median = errs[errs.len() / 2].0;
+    let over = errs.iter().filter(|e| e.0 > 1e-3).count();
+    eprintln!(
+        "grad norms: median relative error {median:.1e}, {over} of {} above 1e-3",
+        errs.len()
+    );
+    assert_eq!(
+        norms.len(),
+        expected.len(),
+        "the same parameters have gradients"
+    );
+    // Most norms agree to a few 1e-4. A few small bias gradients (sums over every pixel with
+    // heavy cancellation) differ by up to 1e-2: the same step with the batch in the other order
+    // moves them as much (see `bias_gradients_depend_on_summation_order`). The teacher's and
+    // pose network's also carry the automasking noise: up to ~4e-2 between seeds.
+    assert!(median < 5e-4, "median relative error {median:e}");
+    for (err, k, got, want) in &errs {
+        let noisy = k.starts_with("mono_") || k.starts_with("pose");
+        let tol = if noisy { 6e-2 } else { 1.5e-2 };
+        assert!(
+            *err < tol,
+            "{k}: grad norm {got} vs {want}, relative error {err:e}"
+        );
+    }
+}
+
+#[test]
+fn training_step_matches() {
+    let Some(Run {
+        out,
+        norms,
+        models,
+        manifest,
+        shared,
+    }) = run(&[MatchingAugmentation::None; 2])
+    else {
+        return;
+    };
+    let m = &manifest["train"];
+    let r = |n: &str| reference(&shared, &format!("train/{n}.npy"));
+    assert_abs(
+        "cam_T_cam_-1",
+        out.cam_t_cam[&-1].clone(),
+        &r("cam_T_cam_-1"),
+        1e-5,
+    );
+    assert_abs(
+        "cam_T_cam_1",
+        out.cam_t_cam[&1].clone(),
+        &r("cam_T_cam_1"),
+        1e-5,
+    );
+    assert_abs(
+        "relative_pose_-1",
+        out.relative_poses[&-1].clone(),
+        &r("relative_pose_-1"),
+        1e-5,
+    );
+    for i in 0..4 {
+        assert_abs(
+            &format!("mono_disp{i}"),
+            out.mono_disp[i].clone(),
+            &r(&format!("mono_disp{i}")),
+            1e-4,
+        );
+        assert_abs(
+            &format!("disp{i}"),
+            out.disp[i].clone(),
+            &r(&format!("disp{i}")),
+            1e-4,
+        );
+    }
+    let lowest = equal_fraction("lowest_cost", out.lowest_cost.clone(), &r("lowest_cost"));
+    let cmask = equal_fraction(
+        "consistency_mask",
+        out.consistency_mask.clone(),
+        &r("consistency_mask"),
+    );
+    eprintln!("lowest_cost equal on {lowest}, consistency mask on {cmask}");
+    assert!(lowest >= 0.995 && cmask >= 0.995);
+    check_losses(&out, &m["losses"]);
+    let (_, targets) = values(out.bin_targets.clone().expect("the teacher trains"));
+    let t = update_trackers(TRACKERS, [targets[0] as f64, targets[1] as f64]);
+    eprintln!("trackers {t:?}");
+    assert!((t.min - m["min_depth_tracker_after"].as_f64().unwrap()).abs() < 1e-5);
+    assert!((t.max - m["max_depth_tracker_after"].as_f64().unwrap()).abs() < 1e-3);
+    check_grads(&norms, &m["grad_norms"]);
+    let bn = &models.mono.encoder.encoder.bn1;
+    for (name, state) in [
+        ("running_mean", &bn.running_mean),
+        ("running_var", &bn.running_var),
+    ] {
+        let (_, got) = values(state.value_sync());
+        let want = m[format!("mono_encoder.encoder.bn1.{name}[:4]")]
+            .as_array()
+            .unwrap();
+        for (g, w) in got.iter().zip(want) {
+            let w = w.as_f64().unwrap() as f32;
+            assert!(
+                (g - w).abs() < 1e-4 * w.abs().max(1.0),
+                "{name}: {g} vs {w}"
+            );
+        }
+    }
+}
+
+#[test]
+fn augmented_training_step_matches() {
+    let aug = [
+        MatchingAugmentation::StaticCamera,
+        MatchingAugmentation::ZeroCostVolume,
+    ];
+    let Some(Run {
+        out,
+        norms,
+        manifest,
+        shared,
+        ..
+    }) = run(&aug)
+    else {
+        return;
+    };
+    let m = &manifest["train_augmented"];
+    let r = |n: &str| reference(&shared, &format!("train/{n}.npy"));
+    assert_abs(
+        "augmented_disp0",
+        out.disp[0].clone(),
+        &r("augmented_disp0"),
+        1e-4,
+    );
+    let lowest = equal_fraction(
+        "lowest_cost",
+        out.lowest_cost.clone(),
+        &r("augmented_lowest_cost"),
+    );
+    let cmask = equal_fraction(
+        "consistency_mask",
+        out.consistency_mask.clone(),
+        &r("augmented_consistency_mask"),
+    );
+    eprintln!("augmented: lowest_cost equal on {lowest}, consistency mask on {cmask}");
+    assert!(lowest >= 0.995 && cmask >= 0.995);
+    check_losses(&out, &m["losses"]);
+    check_grads(&norms, &m["grad_norms"]);
+}
+
+/// The measurement behind the gradient tolerances: the same step on the same two samples in the
+/// other batch order (the same gradient mathematically) moves some bias-gradient norms by as
+/// much as they differ from the published ones. `cargo test --test parity_train -- --ignored`.
+#[test]
+#[ignore]
+fn bias_gradients_depend_on_summation_order() {
+    let Some(shared) = shared() else { return };
+    let device = test_device().autodiff();
+    let config = StepConfig::default();
+    let swap4 = |t: Tensor<4>| Tensor::cat(vec![t.clone().narrow(0, 1, 1), t.narrow(0, 0, 1)], 0);
+    let swap3 = |t: Tensor<3>| Tensor::cat(vec![t.clone().narrow(0, 1, 1), t.narrow(0, 0, 1)], 0);
+    let mut norms = vec![];
+    for reversed in [false, true] {
+        let models = models(&shared, &device);
+        let mut b = batch(&shared, &device);
+        if reversed {
+            for f in b.frames.values_mut() {
+                f.color = f.color.iter().cloned().map(swap4).collect();
+                f.color_aug = swap4(f.color_aug.clone());
+            }
+            b.k = b.k.into_iter().map(swap3).collect();
+            b.inv_k = b.inv_k.into_iter().map(swap3).collect();
+        }
+        let seeds = if reversed { [8, 7] } else { [7, 8] };
+        let ctx = StepContext {
+            config: &config,
+            trackers: TRACKERS,
+            train_teacher_and_pose: true,
+            augmentation: &[MatchingAugmentation::None; 2],
+            noise_seeds: &seeds,
+        };
+        let out = models.step(&b, &ctx);
+        norms.push(grad_norms(&models, &out.losses.total.backward()));
+    }
+    for k in [
+        "depth.decoder.12.conv.bias",
+        "depth.decoder.12.conv.weight",
+        "depth.decoder.10.conv.bias",
+    ] {
+        let rel = (norms[0][k] - norms[1][k]).abs() / norms[0][k];
+        eprintln!(
+            "{k}: {:.6e} vs {:.6e} in the other order (rel {rel:.1e})",
+            norms[0][k], norms[1][k]
+        );
+    }
+}

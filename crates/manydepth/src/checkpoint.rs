@@ -1,0 +1,586 @@
+//! Model folders: the official PyTorch layout (`encoder.pth`, `depth.pth`, ...) on load, and
+//! the same names as safetensors on save, so that either loads wherever the other does.
+
+use std::collections::HashMap;
+use std::path::{Path, PathBuf};
+
+use burn::module::{Module, ModuleVisitor, Param};
+use burn::store::{
+    ApplyError, ApplyResult, BurnToPyTorchAdapter, KeyRemapper, ModuleSnapshot,
+    PyTorchToBurnAdapter, SafetensorsStore,
+};
+use burn::tensor::{Device, Tensor};
+
+use crate::error::{CheckpointProblem, Error, Result};
+use crate::geometry::DepthRange;
+use crate::io::atomic_write;
+use crate::model::depth_decoder::DEPTH_KEYS;
+use crate::model::matching_encoder::{DepthBinning, MATCHING_KEYS};
+use crate::model::resnet::{ResnetDepth, ResnetEncoder, RESNET_KEYS};
+use crate::model::{mono_encoder, ManyDepth, ModelConfig, MonoDepth, PoseNet};
+
+/// How one network's official key names map onto this crate's module paths. Each rule is a
+/// literal fragment pair (official, ours); a leading `^` anchors it at the start of the key.
+pub type KeyRules = &'static [(&'static str, &'static str)];
+
+/// One network file of a model folder.
+#[derive(Debug, Clone, Copy)]
+pub struct NetworkFile {
+    /// The file name without its extension.
+    pub stem: &'static str,
+    /// The key rules between its official names and the module's.
+    pub rules: &'static [KeyRules],
+}
+
+/// The multi-frame encoder, `encoder.pth`.
+pub const ENCODER: NetworkFile = NetworkFile {
+    stem: "encoder",
+    rules: &[MATCHING_KEYS, RESNET_KEYS],
+};
+/// The multi-frame depth decoder, `depth.pth`.
+pub const DEPTH: NetworkFile = NetworkFile {
+    stem: "depth",
+    rules: &[DEPTH_KEYS],
+};
+/// The pose network's encoder, `pose_encoder.pth`.
+pub const POSE_ENCODER: NetworkFile = NetworkFile {
+    stem: "pose_encoder",
+    rules: &[RESNET_KEYS],
+};
+/// The pose decoder, `pose.pth`.
+pub const POSE: NetworkFile = NetworkFile {
+    stem: "pose",
+    rules: &[],
+};
+/// The teacher's encoder, `mono_encoder.pth`.
+pub const MONO_ENCODER: NetworkFile = NetworkFile {
+    stem: "mono_encoder",
+    rules: &[RESNET_KEYS],
+};
+/// The teacher's decoder, `mono_depth.pth`.
+pub const MONO_DEPTH: NetworkFile = NetworkFile {
+    stem: "mono_depth",
+    rules: &[DEPTH_KEYS],
+};
+
+/// torchvision's ResNet keys (`conv1.weight`, `layer1.0.bn1.weight`, ...) onto a
+/// `ResnetEncoder` (`encoder.` + the same).
+const TORCHVISION_KEYS: KeyRules = &[("^", "^encoder.")];
+
+/// A torchvision ImageNet ResNet file.
+pub const IMAGENET: NetworkFile = NetworkFile {
+    stem: "imagenet",
+    rules: &[TORCHVISION_KEYS, RESNET_KEYS],
+};
+
+/// The rule pairs in one direction: official to ours (`load`) or back, each as (anchored,
+/// from, to).
+fn directed(
+    rules: &[KeyRules],
+    load: bool,
+) -> impl Iterator<Item = (bool, &'static str, &'static str)> + '_ {
+    rules
+        .iter()
+        .flat_map(|r| r.iter())
+        .map(move |&(official, ours)| {
+            let (from, to) = if load {
+                (official, ours)
+            } else {
+                (ours, official)
+            };
+            (
+                from.starts_with('^'),
+                from.trim_start_matches('^'),
+                to.trim_start_matches('^'),
+            )
+        })
+}
+
+/// The rules as burn-store's regex remapper takes them (the fragments are literal).
+fn remapper(rules: &[KeyRules], load: bool) -> KeyRemapper {
+    let escape = |s: &str| {
+        s.chars().fold(String::new(), |mut out, c| {
+            if !c.is_ascii_alphanumeric() && c != '_' {
+                out.push('\\');
+            }
+            out.push(c);
+            out
+        })
+    };
+    let patterns = directed(rules, load)
+        .map(|(anchored, from, to)| {
+            let anchor = if anchored { "^" } else { "" };
+            (format!("{anchor}{}", escape(from)), to.to_string())
+        })
+        .collect();
+    KeyRemapper::from_patterns(patterns).expect("escaped literal fragments are valid regexes")
+}
+
+/// The file of `net` in `dir`: `.safetensors` if present, else `.pth`.
+pub fn network_path(dir: &Path, net: NetworkFile) -> Option<PathBuf> {
+    ["safetensors", "pth"]
+        .iter()
+        .map(|ext| dir.join(format!("{}.{ext}", net.stem)))
+        .find(|p| p.is_file())
+}
+
+fn is_safetensors(path: &Path) -> bool {
+    path.extension().is_some_and(|e| e == "safetensors")
+}
+
+/// Loads one network's weights into `module`, failing with the file and key on any tensor that
+/// is missing, has the wrong shape or holds non-finite values. Entries the module has no place
+/// for (torchvision's `fc`, the encoder's geometry buffers) are ignored.
+pub fn load_network<M: Module>(module: M, path: &Path, net: NetworkFile) -> Result<M> {
+    let mut module = module;
+    let problem = |problem| Error::checkpoint(path, problem);
+    let result: ApplyResult = if is_safetensors(path) {
+        let mut store = SafetensorsStore::from_file(path)
+            .with_from_adapter(PyTorchToBurnAdapter)
+            .allow_partial(true)
+            .validate(false)
+            .map_indices_contiguous(false)
+            .remap(remapper(net.rules, true));
+        module.load_from(&mut store).map_err(|e| {
+            problem(CheckpointProblem::Unreadable {
+                format: "safetensors",
+                detail: e.to_string(),
+            })
+        })?
+    } else {
+        load_pth(&mut module, path, net)?
+    };
+    if let Some(err) = result.errors.first() {
+        return Err(problem(match err {
+            ApplyError::ShapeMismatch {
+                path: key,
+                expected,
+                found,
+            } => CheckpointProblem::WrongShape {
+                name: official_name(key, net),
+                found: found.to_vec(),
+                expected: expected.to_vec(),
+            },
+            other => CheckpointProblem::Unreadable {
+                format: "checkpoint",
+                detail: other.to_string(),
+            },
+        }));
+    }
+    if let Some((key, _)) = result.missing.first() {
+        return Err(problem(CheckpointProblem::MissingTensor {
+            name: official_name(key, net),
+            count: result.missing.len(),
+        }));
+    }
+    if let Some(key) = first_non_finite(&module) {
+        return Err(problem(CheckpointProblem::NonFinite {
+            name: official_name(&key, net),
+        }));
+    }
+    Ok(module)
+}
+
+#[cfg(feature = "pytorch")]
+fn load_pth<M: Module>(module: &mut M, path: &Path, net: NetworkFile) -> Result<ApplyResult> {
+    let mut store = burn::store::PytorchStore::from_file(path)
+        .allow_partial(true)
+        .validate(false)
+        .map_indices_contiguous(false)
+        .remap(remapper(net.rules, true));
+    module.load_from(&mut store).map_err(|e| {
+        Error::checkpoint(
+            path,
+            CheckpointProblem::Unreadable {
+                format: "PyTorch checkpoint",
+                detail: e.to_string(),
+            },
+        )
+    })
+}
+
+#[cfg(not(feature = "pytorch"))]
+fn load_pth<M: Module>(_: &mut M, path: &Path, _: NetworkFile) -> Result<ApplyResult> {
+    Err(Error::checkpoint(path, CheckpointProblem::PytorchDisabled))
+}
+
+/// The module path of the first parameter or running statistic with a NaN or infinity.
+fn first_non_finite<M: Module>(module: &M) -> Option<String> {
+    #[derive(Default)]
+    struct Finder {
+        path: Vec<String>,
+        found: Option<String>,
+    }
+    impl ModuleVisitor for Finder {
+        fn enter_module(&mut self, name: &str, _: &str) {
+            self.path.push(name.to_string());
+        }
+        fn exit_module(&mut self, _: &str, _: &str) {
+            self.path.pop();
+        }
+        fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
+            if self.found.is_none() && !param.val().is_finite().all().into_scalar::<bool>() {
+                self.found = Some(self.path.join("."));
+            }
+        }
+    }
+    let mut finder = Finder::default();
+    module.visit(&mut finder);
+    finder.found
+}
+
+/// The official name of one of our module paths (for messages).
+pub fn official_name(key: &str, net: NetworkFile) -> String {
+    let key = key.replace(".gamma", ".weight").replace(".beta", ".bias");
+    directed(net.rules, false).fold(key, |k, (anchored, from, to)| match anchored {
+        true => match k.strip_prefix(from) {
+            Some(rest) => format!("{to}{rest}"),
+            None => k,
+        },
+        false => k.replacen(from, to, 1),
+    })
+}
+
+/// Saves one network as `<stem>.safetensors` under the official key names, atomically.
+pub fn save_network<M: Module>(
+    module: &M,
+    dir: &Path,
+    net: NetworkFile,
+    metadata: &[(&str, String)],
+) -> Result<PathBuf> {
+    let path = dir.join(format!("{}.safetensors", net.stem));
+    let mut store = SafetensorsStore::from_bytes(None)
+        .with_to_adapter(BurnToPyTorchAdapter)
+        .remap(remapper(net.rules, false));
+    for (k, v) in metadata {
+        store = store.metadata(*k, v.clone());
+    }
+    let unwritable = |e: String| {
+        Error::checkpoint(
+            &path,
+            CheckpointProblem::Unreadable {
+                format: "safetensors",
+                detail: format!("cannot serialise: {e}"),
+            },
+        )
+    };
+    module
+        .save_into(&mut store)
+        .map_err(|e| unwritable(e.to_string()))?;
+    let bytes = store.get_bytes().map_err(|e| unwritable(e.to_string()))?;
+    atomic_write(&path, &bytes)?;
+    Ok(path)
+}
+
+/// Metadata key of the full model configuration in our `encoder.safetensors`.
+const CONFIG_KEY: &str = "manydepth_config";
+
+/// A safetensors header is 8 bytes of length, then that much JSON; longer than this is not one.
+const MAX_SAFETENSORS_HEADER: u64 = 100 << 20;
+
+/// Reads the `__metadata__` map of a safetensors header (`bytes` starts with the file's
+/// first bytes; the header must lie within them).
+pub fn safetensors_metadata(bytes: &[u8]) -> Result<HashMap<String, String>, String> {
+    let len = bytes
+        .get(..8)
+        .ok_or("not a safetensors file (shorter than its length field)")?;
+    let len = u64::from_le_bytes(len.try_into().expect("eight bytes"));
+    if len > MAX_SAFETENSORS_HEADER {
+        return Err(format!("not a safetensors file (header of {len} bytes)"));
+    }
+    let header = bytes
+        .get(8..8 + len as usize)
+        .ok_or("truncated safetensors header")?;
+    let header: serde_json::Value = serde_json::from_slice(header)
+        .map_err(|e| format!("not a safetensors file (bad header: {e})"))?;
+    Ok(header
+        .get("__metadata__")
+        .and_then(|m| serde_json::from_value(m.clone()).ok())
+        .unwrap_or_default())
+}
+
+/// The header part of a safetensors file.
+fn read_safetensors_header(path: &Path) -> Result<Vec<u8>> {
+    use std::io::Read;
+    let io = |e| Error::io(path, e);
+    let mut f = std::fs::File::open(path).map_err(io)?;
+    let mut len = [0u8; 8];
+    let mut head = vec![];
+    if f.read_exact(&mut len).is_ok() {
+        head.extend_from_slice(&len);
+        let n = u64::from_le_bytes(len).min(MAX_SAFETENSORS_HEADER + 1);
+        f.take(n).read_to_end(&mut head).map_err(io)?;
+    }
+    Ok(head)
+}
+
+/// Works out the model configuration of a folder from its encoder file.
+pub fn read_config(dir: &Path, binning: Option<DepthBinning>) -> Result<ModelConfig> {
+    let path = network_path(dir, ENCODER).ok_or_else(|| {
+        Error::checkpoint(
+            dir,
+            CheckpointProblem::MissingNetwork { stem: ENCODER.stem },
+        )
+    })?;
+    let metadata = |m: String| Error::checkpoint(&path, CheckpointProblem::Metadata(m));
+    let config = if is_safetensors(&path) {
+        let meta = safetensors_metadata(&read_safetensors_header(&path)?).map_err(|e| {
+            Error::checkpoint(
+                &path,
+                CheckpointProblem::Unreadable {
+                    format: "safetensors",
+                    detail: e,
+                },
+            )
+        })?;
+        let json = meta
+            .get(CONFIG_KEY)
+            .ok_or_else(|| metadata(format!("no '{CONFIG_KEY}' metadata")))?;
+        let mut config: ModelConfig = serde_json::from_str(json)
+            .map_err(|e| metadata(format!("bad '{CONFIG_KEY}' metadata: {e}")))?;
+        if let Some(b) = binning {
+            config.binning = b;
+        }
+        config
+    } else {
+        pth_config(&path, binning)?
+    };
+    config.validate().map_err(|e| metadata(e.to_string()))?;
+    Ok(config)
+}
+
+/// The configuration of an official `encoder.pth`: its extra entries and the shapes of its
+/// tensors.
+#[cfg(feature = "pytorch")]
+fn pth_config(path: &Path, binning: Option<DepthBinning>) -> Result<ModelConfig> {
+    use burn::store::pytorch_reader::PytorchReader;
+
+    /// The extra entries the published trainer stores in `encoder.pth`.
+    #[derive(Debug, serde::Deserialize)]
+    struct EncoderMeta {
+        height: usize,
+        width: usize,
+        min_depth_bin: f64,
+        max_depth_bin: f64,
+    }
+
+    let metadata = |m: String| Error::checkpoint(path, CheckpointProblem::Metadata(m));
+    let meta: EncoderMeta = PytorchReader::load_config(path, None).map_err(|e| {
+        metadata(format!(
+            "not a ManyDepth encoder checkpoint (height/width/min_depth_bin/max_depth_bin): {e}"
+        ))
+    })?;
+    let reader = PytorchReader::new(path).map_err(|e| {
+        Error::checkpoint(
+            path,
+            CheckpointProblem::Unreadable {
+                format: "PyTorch checkpoint",
+                detail: e.to_string(),
+            },
+        )
+    })?;
+    let has = |k: &str| reader.get(k).is_some();
+    let count = |stage: &str| {
+        (0..64)
+            .take_while(|i| has(&format!("{stage}.{i}.conv1.weight")))
+            .count()
+    };
+    let resnet = match (has("layer1.1.0.conv3.weight"), count("layer3")) {
+        (false, 2) => ResnetDepth::R18,
+        (false, 6) => ResnetDepth::R34,
+        (true, 6) => ResnetDepth::R50,
+        (true, 23) => ResnetDepth::R101,
+        (true, 36) => ResnetDepth::R152,
+        (_, n) => {
+            return Err(metadata(format!(
+                "unrecognised ResNet ({n} blocks in layer3)"
+            )))
+        }
+    };
+    let reduce = reader.get("reduce_conv.0.weight").ok_or_else(|| {
+        Error::checkpoint(
+            path,
+            CheckpointProblem::MissingTensor {
+                name: "reduce_conv.0.weight".into(),
+                count: 1,
+            },
+        )
+    })?;
+    let bins = reduce
+        .shape()
+        .get(1)
+        .and_then(|c| c.checked_sub(resnet.channels()[1]))
+        .filter(|&b| b > 0)
+        .ok_or_else(|| metadata("'reduce_conv.0.weight' has an unexpected shape".into()))?;
+    Ok(ModelConfig {
+        resnet,
+        height: meta.height,
+        width: meta.width,
+        num_depth_bins: bins,
+        binning: binning.unwrap_or(DepthBinning::Linear),
+        bins: DepthRange {
+            min: meta.min_depth_bin,
+            max: meta.max_depth_bin,
+        },
+    })
+}
+
+#[cfg(not(feature = "pytorch"))]
+fn pth_config(path: &Path, _: Option<DepthBinning>) -> Result<ModelConfig> {
+    Err(Error::checkpoint(path, CheckpointProblem::PytorchDisabled))
+}
+
+/// Whether to load the single-frame teacher (`mono_encoder`, `mono_depth`) of a folder.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum Teacher {
+    /// Leave it out (inference does not need it).
+    #[default]
+    Skip,
+    /// Load it if both files are there.
+    IfPresent,
+    /// Load it, failing if it is not there.
+    Required,
+}
+
+/// How to load a model folder.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub struct LoadOptions {
+    /// Whether to load the teacher.
+    pub teacher: Teacher,
+    /// Override the depth-bin spacing (official `.pth` files do not record it; linear
+    /// otherwise).
+    pub binning: Option<DepthBinning>,
+}
+
+/// Loads a model folder (official `.pth` files or our `.safetensors`).
+pub fn load_model(dir: &Path, options: LoadOptions, device: &Device) -> Result<ManyDepth> {
+    if !dir.is_dir() {
+        return Err(Error::checkpoint(dir, CheckpointProblem::FolderNotFound));
+    }
+    let config = read_config(dir, options.binning)?;
+    let require = |net: NetworkFile| {
+        network_path(dir, net).ok_or_else(|| {
+            Error::checkpoint(dir, CheckpointProblem::MissingNetwork { stem: net.stem })
+        })
+    };
+    let fresh = ManyDepth::new(config, false, device);
+    let encoder = load_network(fresh.encoder, &require(ENCODER)?, ENCODER)?;
+    let depth = load_network(fresh.depth, &require(DEPTH)?, DEPTH)?;
+    let pose = PoseNet {
+        encoder: load_network(fresh.pose.encoder, &require(POSE_ENCODER)?, POSE_ENCODER)?,
+        decoder: load_network(fresh.pose.decoder, &require(POSE)?, POSE)?,
+    };
+    let present =
+        network_path(dir, MONO_ENCODER).is_some() && network_path(dir, MONO_DEPTH).is_some();
+    let mono = match options.teacher {
+        Teacher::Skip => None,
+        Teacher::IfPresent if !present => None,
+        _ => {
+            let m = MonoDepth::new(config.resnet, device);
+            Some(MonoDepth {
+                encoder: load_network(m.encoder, &require(MONO_ENCODER)?, MONO_ENCODER)?,
+                decoder: load_network(m.decoder, &require(MONO_DEPTH)?, MONO_DEPTH)?,
+            })
+        }
+    };
+    Ok(ManyDepth {
+        config,
+        encoder,
+        depth,
+        pose,
+        mono,
+        device: device.clone(),
+    })
+}
+
+/// Saves every network of `model` into `dir` as safetensors under the official names; the
+/// encoder carries the resolution and depth-bin range like the published `encoder.pth`.
+pub fn save_model(model: &ManyDepth, dir: &Path) -> Result<()> {
+    std::fs::create_dir_all(dir).map_err(|e| Error::io(dir, e))?;
+    let c = &model.config;
+    let config = serde_json::to_string(c).expect("a model configuration serialises");
+    let meta = [
+        (CONFIG_KEY, config),
+        ("height", c.height.to_string()),
+        ("width", c.width.to_string()),
+        ("min_depth_bin", c.bins.min.to_string()),
+        ("max_depth_bin", c.bins.max.to_string()),
+    ];
+    save_network(&model.encoder, dir, ENCODER, &meta)?;
+    save_network(&model.depth, dir, DEPTH, &[])?;
+    save_network(&model.pose.encoder, dir, POSE_ENCODER, &[])?;
+    save_network(&model.pose.decoder, dir, POSE, &[])?;
+    if let Some(m) = &model.mono {
+        save_network(&m.encoder, dir, MONO_ENCODER, &[])?;
+        save_network(&m.decoder, dir, MONO_DEPTH, &[])?;
+    }
+    Ok(())
+}
+
+/// Loads torchvision's ImageNet checkpoint (e.g. `resnet18-f37072fd.pth`, or the same keys as
+/// safetensors) into a fresh single-image encoder; its `fc` is ignored.
+pub fn load_imagenet(path: &Path, depth: ResnetDepth, device: &Device) -> Result<ResnetEncoder> {
+    if !path.is_file() {
+        return Err(Error::checkpoint(
+            path,
+            CheckpointProblem::Unreadable {
+                format: "ImageNet weights",
+                detail: "not found (torchvision publishes resnet18-f37072fd.pth and friends)"
+                    .into(),
+            },
+        ));
+    }
+    load_network(mono_encoder(depth, 1, device), path, IMAGENET)
+}
+
+impl ManyDepth {
+    /// Loads a model folder for prediction (without the teacher), official `.pth` files or
+    /// this crate's `.safetensors`.
+    pub fn load(dir: impl AsRef<Path>, device: &Device) -> Result<ManyDepth> {
+        load_model(dir.as_ref(), LoadOptions::default(), device)
+    }
+
+    /// Saves the model as a folder that [`ManyDepth::load`] and the published code's layout
+    /// agree on.
+    pub fn save(&self, dir: impl AsRef<Path>) -> Result<()> {
+        save_model(self, dir.as_ref())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn official_names_undo_the_key_rules() {
+        assert_eq!(
+            official_name("layer0.conv.weight", ENCODER),
+            "layer0.0.weight"
+        );
+        assert_eq!(
+            official_name("layer1.0.downsample.bn.gamma", ENCODER),
+            "layer1.1.0.downsample.1.weight"
+        );
+        assert_eq!(
+            official_name("dispconv.2.conv.bias", DEPTH),
+            "decoder.12.conv.bias"
+        );
+        assert_eq!(
+            official_name("encoder.conv1.weight", IMAGENET),
+            "conv1.weight"
+        );
+    }
+
+    #[test]
+    fn safetensors_headers_are_checked() {
+        assert!(safetensors_metadata(b"short").is_err());
+        let mut huge = u64::MAX.to_le_bytes().to_vec();
+        huge.extend_from_slice(b"{}");
+        assert!(safetensors_metadata(&huge).is_err());
+        let json = br#"{"__metadata__":{"a":"b"}}"#;
+        let mut ok = (json.len() as u64).to_le_bytes().to_vec();
+        ok.extend_from_slice(json);
+        assert_eq!(safetensors_metadata(&ok).unwrap()["a"], "b");
+        assert!(safetensors_metadata(&ok[..ok.len() - 1]).is_err());
+    }
+}

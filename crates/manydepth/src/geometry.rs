@@ -1,0 +1,475 @@
+//! Camera geometry: back-projection, projection, axis-angle rotations and pose matrices.
+//!
+//! Poses are 4x4 matrices that map points of the current camera into another camera. Intrinsics
+//! are 4x4 too (K padded with an identity row and column), as the published code keeps them.
+
+use std::path::Path;
+
+use burn::tensor::{Device, Tensor, TensorData};
+
+use crate::error::IntrinsicsProblem;
+
+/// A depth interval: the network's output range, or the cost volume's learned plane range.
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct DepthRange {
+    /// The nearest depth.
+    pub min: f64,
+    /// The farthest depth.
+    pub max: f64,
+}
+
+impl DepthRange {
+    /// The range every published network maps its sigmoid output to.
+    pub const OUTPUT: DepthRange = DepthRange {
+        min: 0.1,
+        max: 100.0,
+    };
+
+    /// The cost volume's range before training has learned one (the published trackers' start).
+    pub const INITIAL_BINS: DepthRange = DepthRange {
+        min: 0.1,
+        max: 10.0,
+    };
+
+    /// Converts a sigmoid output to (scaled disparity, depth) in this range.
+    ///
+    /// # Shapes
+    /// - `disp`: any; both outputs have its shape.
+    pub fn disp_to_depth<const D: usize>(&self, disp: Tensor<D>) -> (Tensor<D>, Tensor<D>) {
+        let (min_disp, max_disp) = (1.0 / self.max, 1.0 / self.min);
+        let scaled = disp.mul_scalar(max_disp - min_disp).add_scalar(min_disp);
+        let depth = scaled.clone().recip();
+        (scaled, depth)
+    }
+}
+
+/// Rotation matrices from axis-angle vectors: Rodrigues' formula.
+///
+/// # Shapes
+/// - `vec`: `[batch, 3]`
+/// - output: `[batch, 4, 4]`
+pub fn rot_from_axisangle(vec: Tensor<2>) -> Tensor<3> {
+    let angle = vec.clone().powi_scalar(2).sum_dim(1).sqrt(); // (B,1)
+    let axis = vec.div(angle.clone().add_scalar(1e-7));
+    let (ca, sa) = (angle.clone().cos(), angle.sin());
+    let c = ca.clone().neg().add_scalar(1.0);
+    let comp = |i: usize| axis.clone().narrow(1, i, 1);
+    let (x, y, z) = (comp(0), comp(1), comp(2));
+    let (xs, ys, zs) = (
+        x.clone() * sa.clone(),
+        y.clone() * sa.clone(),
+        z.clone() * sa,
+    );
+    let (xc, yc, zc) = (x.clone() * c.clone(), y.clone() * c.clone(), z.clone() * c);
+    let (xyc, yzc, zxc) = (
+        x.clone() * yc.clone(),
+        y.clone() * zc.clone(),
+        z.clone() * xc.clone(),
+    );
+    let zero = x.zeros_like();
+    let one = zero.ones_like();
+    let entries = vec![
+        x * xc + ca.clone(),
+        xyc.clone() - zs.clone(),
+        zxc.clone() + ys.clone(),
+        zero.clone(),
+        xyc + zs,
+        y * yc + ca.clone(),
+        yzc.clone() - xs.clone(),
+        zero.clone(),
+        zxc - ys,
+        yzc + xs,
+        z * zc + ca,
+        zero.clone(),
+        zero.clone(),
+        zero.clone(),
+        zero,
+        one,
+    ];
+    let batch = entries[0].dims()[0];
+    Tensor::cat(entries, 1).reshape([batch, 4, 4])
+}
+
+/// Translation matrices from translation vectors.
+///
+/// # Shapes
+/// - `t`: `[batch, 3]`
+/// - output: `[batch, 4, 4]`
+pub fn translation_matrix(t: Tensor<2>) -> Tensor<3> {
+    let comp = |i: usize| t.clone().narrow(1, i, 1);
+    let zero = comp(0).zeros_like();
+    let one = zero.ones_like();
+    let (o, z) = (|| one.clone(), || zero.clone());
+    let entries = vec![
+        o(),
+        z(),
+        z(),
+        comp(0),
+        z(),
+        o(),
+        z(),
+        comp(1),
+        z(),
+        z(),
+        o(),
+        comp(2),
+        z(),
+        z(),
+        z(),
+        o(),
+    ];
+    let batch = zero.dims()[0];
+    Tensor::cat(entries, 1).reshape([batch, 4, 4])
+}
+
+/// The 4x4 transform from the pose network's axis-angle and translation: T·R, or with
+/// `invert` the inverse rigid transform R^T·T(-t).
+///
+/// # Shapes
+/// - `axisangle`, `translation`: `[batch, 3]`
+/// - output: `[batch, 4, 4]`
+pub fn transformation_from_parameters(
+    axisangle: Tensor<2>,
+    translation: Tensor<2>,
+    invert: bool,
+) -> Tensor<3> {
+    let r = rot_from_axisangle(axisangle);
+    if invert {
+        r.swap_dims(1, 2)
+            .matmul(translation_matrix(translation.neg()))
+    } else {
+        translation_matrix(translation).matmul(r)
+    }
+}
+
+/// Homogeneous camera points of pixel centres at the given depths.
+///
+/// # Shapes
+/// - `depth`: `[batch, 1, height, width]`
+/// - `inv_k`: `[batch, 4, 4]`
+/// - output: `[batch, 4, height * width]`
+pub fn backproject(depth: Tensor<4>, inv_k: Tensor<3>) -> Tensor<3> {
+    let [batch, _, height, width] = depth.dims();
+    let device = depth.device();
+    let pix = pixel_grid(batch, height, width, &device);
+    let rays = inv_k.narrow(1, 0, 3).narrow(2, 0, 3).matmul(pix); // (B,3,HW)
+    let cam = depth.reshape([batch, 1, height * width]) * rays;
+    Tensor::cat(
+        vec![cam, Tensor::ones([batch, 1, height * width], &device)],
+        1,
+    )
+}
+
+/// Projects camera points by K·T into normalised sampling coordinates in [-1, 1]
+/// (corner-aligned), as `grid_sample(align_corners=True)` reads them.
+///
+/// # Shapes
+/// - `points`: `[batch, 4, height * width]`
+/// - `k`, `t`: `[batch, 4, 4]`
+/// - output: `[batch, height, width, 2]`
+pub fn project(
+    points: Tensor<3>,
+    k: Tensor<3>,
+    t: Tensor<3>,
+    height: usize,
+    width: usize,
+) -> Tensor<4> {
+    let [batch, _, _] = points.dims();
+    let p = k.matmul(t).narrow(1, 0, 3);
+    let cam = p.matmul(points); // (B,3,N)
+    let z = cam.clone().narrow(1, 2, 1).add_scalar(1e-7);
+    let xy = cam.narrow(1, 0, 2).div(z); // (B,2,N)
+    let xy = xy.reshape([batch, 2, height, width]).permute([0, 2, 3, 1]);
+    let scale = Tensor::<1>::from_data(
+        TensorData::new(
+            vec![1.0 / (width - 1) as f32, 1.0 / (height - 1) as f32],
+            [2],
+        ),
+        &xy.device(),
+    )
+    .reshape([1, 1, 1, 2]);
+    (xy * scale).sub_scalar(0.5).mul_scalar(2.0)
+}
+
+/// Bilinear sampling of `image` at `grid` in [-1, 1] (corner-aligned), with border padding:
+/// `grid_sample(padding_mode="border", align_corners=True)`.
+///
+/// Written with gathers so that its gradients are PyTorch's: to the image through the four
+/// corner weights, to the grid through the weights, and zero where a coordinate was clamped to
+/// the border.
+///
+/// # Shapes
+/// - `image`: `[batch, channels, height, width]`
+/// - `grid`: `[batch, h, w, 2]`
+/// - output: `[batch, channels, h, w]`
+pub fn grid_sample_border(image: Tensor<4>, grid: Tensor<4>) -> Tensor<4> {
+    let [b, c, h, w] = image.dims();
+    let [_, gh, gw, _] = grid.dims();
+    let n = gh * gw;
+    let coord = |i: usize, size: usize| {
+        let g = grid.clone().narrow(3, i, 1).reshape([b, n]);
+        g.add_scalar(1.0)
+            .mul_scalar((size - 1) as f64 / 2.0)
+            .clamp(0.0, (size - 1) as f64)
+    };
+    let (ix, iy) = (coord(0, w), coord(1, h));
+    let (x0, y0) = (ix.clone().floor().detach(), iy.clone().floor().detach());
+    let (fx, fy) = (ix - x0.clone(), iy - y0.clone());
+    let x1 = x0.clone().add_scalar(1.0).clamp_max((w - 1) as f64);
+    let y1 = y0.clone().add_scalar(1.0).clamp_max((h - 1) as f64);
+    let flat = image.reshape([b, c, h * w]);
+    let corner = |x: Tensor<2>, y: Tensor<2>| {
+        let idx = (y.mul_scalar(w as f64) + x)
+            .int()
+            .unsqueeze_dim::<3>(1)
+            .repeat_dim(1, c);
+        flat.clone().gather(2, idx)
+    };
+    let weight = |t: Tensor<2>| t.unsqueeze_dim::<3>(1);
+    let (gx, gy) = (
+        fx.clone().neg().add_scalar(1.0),
+        fy.clone().neg().add_scalar(1.0),
+    );
+    let out = corner(x0.clone(), y0.clone()) * weight(gx.clone() * gy.clone())
+        + corner(x1.clone(), y0) * weight(fx.clone() * gy)
+        + corner(x0, y1.clone()) * weight(gx * fy.clone())
+        + corner(x1, y1) * weight(fx * fy);
+    out.reshape([b, c, gh, gw])
+}
+
+/// Pixel centres [x, y, 1] (B,3,H*W), row-major.
+fn pixel_grid(batch: usize, height: usize, width: usize, device: &Device) -> Tensor<3> {
+    let n = height * width;
+    let mut data = Vec::with_capacity(3 * n);
+    data.extend((0..n).map(|i| (i % width) as f32));
+    data.extend((0..n).map(|i| (i / width) as f32));
+    data.extend(std::iter::repeat_n(1f32, n));
+    Tensor::<2>::from_data(TensorData::new(data, [3, n]), device)
+        .unsqueeze_dim::<3>(0)
+        .repeat_dim(0, batch)
+}
+
+/// A 4x4 matrix on the host, row-major.
+pub type Mat4 = [[f64; 4]; 4];
+
+/// Camera intrinsics on the host: a 3x3 matrix normalised by image size (row 0 divided by the
+/// width, row 1 by the height), as the published demo's JSON holds it.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Intrinsics {
+    /// The normalised 3x3 matrix.
+    pub k: [[f64; 3]; 3],
+}
+
+impl Intrinsics {
+    /// The fixed normalised KITTI intrinsics used by the published loaders.
+    pub const KITTI: Intrinsics = Intrinsics {
+        k: [[0.58, 0.0, 0.5], [0.0, 1.92, 0.5], [0.0, 0.0, 1.0]],
+    };
+
+    /// Checks that the matrix is finite and invertible.
+    pub fn new(k: [[f64; 3]; 3]) -> Result<Self, IntrinsicsProblem> {
+        let intrinsics = Intrinsics { k };
+        if k.iter().flatten().any(|v| !v.is_finite()) {
+            return Err(IntrinsicsProblem::NonFinite);
+        }
+        if invert4(intrinsics.scaled(1.0, 1.0)).is_none() {
+            return Err(IntrinsicsProblem::Singular);
+        }
+        Ok(intrinsics)
+    }
+
+    /// Parses the published demo's format: a 3x3 JSON array of arrays of numbers.
+    pub fn from_json(text: &str) -> Result<Self, IntrinsicsProblem> {
+        let k: [[f64; 3]; 3] =
+            serde_json::from_str(text).map_err(|e| IntrinsicsProblem::Parse(e.to_string()))?;
+        Self::new(k)
+    }
+
+    /// Reads [`Intrinsics::from_json`]'s format from a file.
+    pub fn from_json_file(path: &Path) -> crate::Result<Self> {
+        let text = std::fs::read_to_string(path).map_err(|e| crate::Error::io(path, e))?;
+        Self::from_json(&text).map_err(|problem| crate::Error::Intrinsics {
+            path: Some(path.to_path_buf()),
+            problem,
+        })
+    }
+
+    /// The 4x4 K for an image of `width` x `height` pixels (rows 0 and 1 scaled).
+    pub fn scaled(&self, width: f64, height: f64) -> Mat4 {
+        let mut m = [[0.0; 4]; 4];
+        for (row, k) in m.iter_mut().zip(&self.k) {
+            row[..3].copy_from_slice(k);
+        }
+        m[3][3] = 1.0;
+        for v in &mut m[0] {
+            *v *= width;
+        }
+        for v in &mut m[1] {
+            *v *= height;
+        }
+        m
+    }
+}
+
+/// The product `a · b` of two 4x4 matrices.
+pub fn mat4_mul(a: &Mat4, b: &Mat4) -> Mat4 {
+    std::array::from_fn(|r| std::array::from_fn(|c| (0..4).map(|i| a[r][i] * b[i][c]).sum()))
+}
+
+/// Inverse of a 4x4 matrix by Gauss-Jordan elimination; `None` when it is singular.
+pub fn invert4(m: Mat4) -> Option<Mat4> {
+    let mut a = m;
+    let mut inv = [[0.0; 4]; 4];
+    for (i, row) in inv.iter_mut().enumerate() {
+        row[i] = 1.0;
+    }
+    for col in 0..4 {
+        let pivot = (col..4).max_by(|&x, &y| a[x][col].abs().total_cmp(&a[y][col].abs()))?;
+        if a[pivot][col].abs() < 1e-12 {
+            return None;
+        }
+        a.swap(col, pivot);
+        inv.swap(col, pivot);
+        let p = a[col][col];
+        for c in 0..4 {
+            a[col][c] /= p;
+            inv[col][c] /= p;
+        }
+        for r in 0..4 {
+            if r != col {
+                let f = a[r][col];
+                for c in 0..4 {
+                    a[r][c] -= f * a[col][c];
+                    inv[r][c] -= f * inv[col][c];
+                }
+            }
+        }
+    }
+    inv.iter().flatten().all(|v| v.is_finite()).then_some(inv)
+}
+
+/// A batch of identical 4x4 matrices as a tensor.
+///
+/// # Shapes
+/// - output: `[batch, 4, 4]`
+pub fn matrix_tensor(m: &Mat4, batch: usize, device: &Device) -> Tensor<3> {
+    let data: Vec<f32> = m.iter().flatten().map(|&v| v as f32).collect();
+    Tensor::<3>::from_data(TensorData::new(data, [1, 4, 4]), device).repeat_dim(0, batch)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn dev() -> Device {
+        Device::flex()
+    }
+
+    fn vals<const D: usize>(t: Tensor<D>) -> Vec<f32> {
+        t.into_data().convert::<f32>().try_to_vec::<f32>().unwrap()
+    }
+
+    #[test]
+    fn quarter_turn_about_z() {
+        let v = Tensor::<2>::from_floats([[0.0, 0.0, std::f32::consts::FRAC_PI_2]], &dev());
+        let r = vals(rot_from_axisangle(v));
+        let want = [
+            0., -1., 0., 0., 1., 0., 0., 0., 0., 0., 1., 0., 0., 0., 0., 1.,
+        ];
+        for (g, w) in r.iter().zip(want) {
+            assert!((g - w).abs() < 1e-5, "{r:?}");
+        }
+    }
+
+    #[test]
+    fn inverted_transform_undoes_the_forward_one() {
+        let a = Tensor::<2>::from_floats([[0.1, -0.2, 0.05]], &dev());
+        let t = Tensor::<2>::from_floats([[0.3, 0.1, -1.2]], &dev());
+        let fwd = transformation_from_parameters(a.clone(), t.clone(), false);
+        let inv = transformation_from_parameters(a, t, true);
+        let id = vals(fwd.matmul(inv));
+        for (i, v) in id.iter().enumerate() {
+            let want = if i % 5 == 0 { 1.0 } else { 0.0 };
+            assert!((v - want).abs() < 1e-5, "{id:?}");
+        }
+    }
+
+    #[test]
+    fn backprojected_points_project_back_to_their_pixels() {
+        let (h, w) = (6, 8);
+        let k = Intrinsics::KITTI.scaled(w as f64, h as f64);
+        let inv = invert4(k).unwrap();
+        let depth = Tensor::<4>::full([1, 1, h, w], 7.5, &dev());
+        let points = backproject(depth, matrix_tensor(&inv, 1, &dev()));
+        let eye = matrix_tensor(
+            &invert4([
+                [1.0, 0., 0., 0.],
+                [0., 1., 0., 0.],
+                [0., 0., 1., 0.],
+                [0., 0., 0., 1.],
+            ])
+            .unwrap(),
+            1,
+            &dev(),
+        );
+        let grid = vals(project(points, matrix_tensor(&k, 1, &dev()), eye, h, w));
+        for y in 0..h {
+            for x in 0..w {
+                let i = 2 * (y * w + x);
+                let gx = (grid[i] + 1.0) / 2.0 * (w - 1) as f32;
+                let gy = (grid[i + 1] + 1.0) / 2.0 * (h - 1) as f32;
+                assert!((gx - x as f32).abs() < 1e-4 && (gy - y as f32).abs() < 1e-4);
+            }
+        }
+    }
+
+    #[test]
+    fn disp_to_depth_spans_the_range() {
+        let d = Tensor::<1>::from_floats([0.0, 1.0], &dev());
+        let (_, depth) = DepthRange::OUTPUT.disp_to_depth(d);
+        let v = vals(depth);
+        assert!((v[0] - 100.0).abs() < 1e-3 && (v[1] - 0.1).abs() < 1e-6);
+    }
+
+    #[test]
+    fn intrinsics_files_are_checked() {
+        assert_eq!(
+            Intrinsics::from_json("[[1, 0, 0.5], [0, 1, 0.5], [0, 0, 1]]").map(|i| i.k[0][2]),
+            Ok(0.5)
+        );
+        assert!(matches!(
+            Intrinsics::from_json("[[1, 0], [0, 1]]"),
+            Err(IntrinsicsProblem::Parse(_))
+        ));
+        assert_eq!(
+            Intrinsics::from_json("[[0, 0, 0.5], [0, 1, 0.5], [0, 0, 1]]"),
+            Err(IntrinsicsProblem::Singular)
+        );
+        assert_eq!(
+            Intrinsics::new([[f64::NAN, 0., 0.5], [0., 1., 0.5], [0., 0., 1.]]),
+            Err(IntrinsicsProblem::NonFinite)
+        );
+    }
+
+    #[test]
+    fn matrix_products_compose_translations() {
+        let t = |x: f64| {
+            let mut m = [[0.0; 4]; 4];
+            (0..4).for_each(|i| m[i][i] = 1.0);
+            m[0][3] = x;
+            m
+        };
+        assert_eq!(mat4_mul(&t(1.5), &t(2.0))[0][3], 3.5);
+    }
+
+    #[test]
+    fn singular_matrices_do_not_invert() {
+        assert!(invert4([
+            [1.0, 2., 0., 0.],
+            [2., 4., 0., 0.],
+            [0., 0., 1., 0.],
+            [0., 0., 0., 1.]
+        ])
+        .is_none());
+    }
+}

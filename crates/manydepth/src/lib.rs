@@ -1,0 +1,48 @@
+//! ManyDepth (Watson et al., CVPR 2021): self-supervised multi-frame monocular depth, on burn.
+//!
+//! The model predicts dense depth for a video frame from the frame itself and, when there is
+//! one, the frame before it: their features are matched in an adaptive cost volume of depth
+//! planes. It loads the authors' checkpoints (`encoder.pth`, `depth.pth`, `pose_encoder.pth`,
+//! `pose.pth`) and gives their depth.
+//!
+//! ```no_run
+//! use manydepth::{DeviceSpec, Intrinsics, ManyDepth};
+//!
+//! # fn main() -> Result<(), Box<dyn std::error::Error>> {
+//! let device = DeviceSpec::Cpu.open()?;
+//! let model = ManyDepth::load("KITTI_MR_640_192", &device)?;
+//! let k = Intrinsics::from_json_file("intrinsics.json".as_ref())?;
+//! # let (previous, current) = (image::RgbImage::new(640, 192), image::RgbImage::new(640, 192));
+//! let prediction = model.predict(&current, Some(&previous), &k)?;
+//! println!("depth map {:?}", prediction.depth.dims());
+//! # Ok(())
+//! # }
+//! ```
+//!
+//! For a video, [`DepthStream`] keeps what the next frame needs, so that each frame costs one
+//! feature extraction, one pose pass and one cost volume.
+//!
+//! The networks live in [`model`], the cost volume in [`ops`], camera maths in [`geometry`],
+//! model folders in [`checkpoint`]. Backends are cargo features (`flex`, the default CPU
+//! backend; `cuda`, `wgpu`, `vulkan`) and [`DeviceSpec`] picks one at run time.
+#![warn(missing_docs)]
+
+pub mod checkpoint;
+pub mod device;
+pub mod error;
+pub mod geometry;
+pub mod image;
+pub mod io;
+pub mod model;
+pub mod ops;
+pub mod predict;
+pub mod stream;
+
+pub use burn::tensor::{Device, Tensor};
+pub use checkpoint::{LoadOptions, Teacher};
+pub use device::DeviceSpec;
+pub use error::{Error, Result};
+pub use geometry::{DepthRange, Intrinsics};
+pub use model::{ManyDepth, ModelConfig};
+pub use predict::{Mode, PoseTrace, Prediction};
+pub use stream::{DepthStream, StreamOptions};

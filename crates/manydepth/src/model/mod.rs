@@ -1,0 +1,241 @@
+//! The ManyDepth networks and the bundle that runs them together.
+
+pub mod batch_norm;
+pub mod depth_decoder;
+pub mod matching_encoder;
+pub mod pose;
+pub mod resnet;
+
+use burn::tensor::{Device, Tensor};
+
+use crate::geometry::{transformation_from_parameters, DepthRange};
+use depth_decoder::{DepthDecoder, DepthDecoderConfig};
+use matching_encoder::{DepthBinning, MatchingConfig, ResnetEncoderMatching};
+use pose::{PoseDecoder, PoseDecoderConfig, PoseOutput};
+use resnet::{ResnetDepth, ResnetEncoder, ResnetEncoderConfig};
+
+/// Everything that fixes the shapes of a ManyDepth model, stored beside its weights.
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(from = "ModelConfigRecord", into = "ModelConfigRecord")]
+pub struct ModelConfig {
+    /// The ResNet of every encoder.
+    pub resnet: ResnetDepth,
+    /// Input height in pixels (a multiple of 32).
+    pub height: usize,
+    /// Input width in pixels (a multiple of 32).
+    pub width: usize,
+    /// Depth planes of the cost volume (96 in the published models).
+    pub num_depth_bins: usize,
+    /// How the planes are spaced.
+    pub binning: DepthBinning,
+    /// The cost volume's plane range, learned during training and fixed at test time.
+    pub bins: DepthRange,
+}
+
+/// [`ModelConfig`] as it is written into `encoder.safetensors`, with the published names of the
+/// bin range.
+#[derive(serde::Serialize, serde::Deserialize)]
+struct ModelConfigRecord {
+    resnet: ResnetDepth,
+    height: usize,
+    width: usize,
+    num_depth_bins: usize,
+    binning: DepthBinning,
+    min_depth_bin: f64,
+    max_depth_bin: f64,
+}
+
+impl From<ModelConfigRecord> for ModelConfig {
+    fn from(r: ModelConfigRecord) -> Self {
+        ModelConfig {
+            resnet: r.resnet,
+            height: r.height,
+            width: r.width,
+            num_depth_bins: r.num_depth_bins,
+            binning: r.binning,
+            bins: DepthRange {
+                min: r.min_depth_bin,
+                max: r.max_depth_bin,
+            },
+        }
+    }
+}
+
+impl From<ModelConfig> for ModelConfigRecord {
+    fn from(c: ModelConfig) -> Self {
+        ModelConfigRecord {
+            resnet: c.resnet,
+            height: c.height,
+            width: c.width,
+            num_depth_bins: c.num_depth_bins,
+            binning: c.binning,
+            min_depth_bin: c.bins.min,
+            max_depth_bin: c.bins.max,
+        }
+    }
+}
+
+impl ModelConfig {
+    /// The matching encoder's configuration.
+    pub fn matching(&self) -> MatchingConfig {
+        MatchingConfig {
+            depth: self.resnet,
+            num_depth_bins: self.num_depth_bins,
+            binning: self.binning,
+        }
+    }
+
+    /// The depth of every cost-volume plane, increasing.
+    pub fn depth_bins(&self) -> Vec<f32> {
+        matching_encoder::depth_bins(self.bins, self.num_depth_bins, self.binning)
+    }
+
+    /// Checks what the networks need: a size the five downsamplings and the decoder's reflection
+    /// padding accept, and at least one depth plane in a positive, increasing range.
+    pub fn validate(&self) -> crate::Result<()> {
+        let invalid = |what, problem: String| Err(crate::Error::Invalid { what, problem });
+        if !self.width.is_multiple_of(32)
+            || !self.height.is_multiple_of(32)
+            || self.width.min(self.height) < 64
+        {
+            return invalid(
+                "width and height",
+                format!(
+                    "must be multiples of 32 and at least 64 (got {}x{})",
+                    self.width, self.height
+                ),
+            );
+        }
+        if self.num_depth_bins == 0 {
+            return invalid("depth bins", "there must be at least one".into());
+        }
+        let DepthRange { min, max } = self.bins;
+        if !(min.is_finite() && max.is_finite() && min > 0.0 && min < max) {
+            return invalid(
+                "depth-bin range",
+                format!("must be finite with 0 < min < max (got {min}..{max})"),
+            );
+        }
+        Ok(())
+    }
+}
+
+/// A single-frame ResNet encoder: the teacher's (one image) or the pose network's (two).
+pub fn mono_encoder(resnet: ResnetDepth, images: usize, device: &Device) -> ResnetEncoder {
+    ResnetEncoderConfig {
+        depth: resnet,
+        num_input_images: images,
+    }
+    .init(device)
+}
+
+/// A depth decoder for the feature maps of `resnet`.
+pub fn depth_decoder(resnet: ResnetDepth, device: &Device) -> DepthDecoder {
+    DepthDecoderConfig {
+        encoder_channels: resnet.channels(),
+    }
+    .init(device)
+}
+
+/// The pose network: a ResNet on two stacked frames and the pose decoder.
+#[derive(burn::module::Module, Debug)]
+pub struct PoseNet {
+    /// The ResNet over the two frames stacked on channels.
+    pub encoder: ResnetEncoder,
+    /// The decoder of its last feature map.
+    pub decoder: PoseDecoder,
+}
+
+impl PoseNet {
+    /// A freshly initialised pose network.
+    pub fn new(resnet: ResnetDepth, device: &Device) -> Self {
+        Self {
+            encoder: mono_encoder(resnet, 2, device),
+            decoder: PoseDecoderConfig {
+                encoder_channels: resnet.channels()[4],
+                frames: 2,
+            }
+            .init(device),
+        }
+    }
+
+    /// Raw outputs for `cat[first, second]` (channels), the published ordering convention.
+    ///
+    /// # Shapes
+    /// - `first`, `second`: `[batch, 3, height, width]`
+    pub fn forward(&self, first: Tensor<4>, second: Tensor<4>) -> PoseOutput {
+        let features = self.encoder.forward(Tensor::cat(vec![first, second], 1));
+        self.decoder.forward(features[4].clone())
+    }
+}
+
+/// cam_T_cam from the first predicted frame of a pose output (inverted for a frame before the
+/// current one, as the published code does).
+///
+/// # Shapes
+/// - output: `[batch, 4, 4]`
+pub fn pose_matrix(out: &PoseOutput, invert: bool) -> Tensor<3> {
+    let [b, _, _, _] = out.axisangle.dims();
+    let first = |t: &Tensor<4>| t.clone().narrow(1, 0, 1).reshape([b, 3]);
+    transformation_from_parameters(first(&out.axisangle), first(&out.translation), invert)
+}
+
+/// The single-frame teacher: a ResNet encoder and its depth decoder.
+#[derive(burn::module::Module, Debug)]
+pub struct MonoDepth {
+    /// The ResNet.
+    pub encoder: ResnetEncoder,
+    /// Its depth decoder.
+    pub decoder: DepthDecoder,
+}
+
+impl MonoDepth {
+    /// A freshly initialised teacher.
+    pub fn new(resnet: ResnetDepth, device: &Device) -> Self {
+        Self {
+            encoder: mono_encoder(resnet, 1, device),
+            decoder: depth_decoder(resnet, device),
+        }
+    }
+
+    /// Sigmoid disparities at 1, 1/2, 1/4 and 1/8 of the input resolution.
+    ///
+    /// # Shapes
+    /// - `image`: `[batch, 3, height, width]` in [0, 1]
+    /// - output `[s]`: `[batch, 1, height / 2^s, width / 2^s]`
+    pub fn forward(&self, image: Tensor<4>) -> [Tensor<4>; 4] {
+        self.decoder.forward(&self.encoder.forward(image))
+    }
+}
+
+/// A complete ManyDepth model: the multi-frame depth network, the pose network and, when the
+/// folder has it, the single-frame teacher.
+#[derive(Debug)]
+pub struct ManyDepth {
+    /// Shapes and the cost volume's depth range.
+    pub config: ModelConfig,
+    /// The matching encoder (feature extraction, cost volume, layers 2-4).
+    pub encoder: ResnetEncoderMatching,
+    /// The multi-frame depth decoder.
+    pub depth: DepthDecoder,
+    /// The pose network.
+    pub pose: PoseNet,
+    /// The single-frame teacher, where loaded.
+    pub mono: Option<MonoDepth>,
+    /// Where the networks live.
+    pub device: Device,
+}
+
+impl ManyDepth {
+    /// A freshly initialised model (random weights), with or without the teacher.
+    pub fn new(config: ModelConfig, with_mono: bool, device: &Device) -> Self {
+        Self {
+            config,
+            encoder: config.matching().init(device),
+            depth: depth_decoder(config.resnet, device),
+            pose: PoseNet::new(config.resnet, device),
+            mono: with_mono.then(|| MonoDepth::new(config.resnet, device)),
+            device: device.clone(),
+        }
+    }
+}

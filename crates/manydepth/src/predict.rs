@@ -1,0 +1,263 @@
+//! Depth from one frame and, when there is one, the frame before it.
+
+use burn::tensor::Tensor;
+use image::RgbImage;
+
+use crate::error::{Error, IntrinsicsProblem, Result};
+use crate::geometry::{invert4, matrix_tensor, DepthRange, Intrinsics};
+use crate::image::{resize_lanczos, to_tensor};
+use crate::model::matching_encoder::{MatchingIntrinsics, MatchingOutput};
+use crate::model::{pose_matrix, ManyDepth};
+
+/// What the cost volume is built from.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Mode {
+    /// The previous frame, with the estimated pose.
+    Multi,
+    /// No lookup frame: the cost volume is zero (single-frame depth).
+    Mono,
+    /// The current frame matched against itself (a static camera).
+    Static,
+}
+
+impl Mode {
+    /// Every mode.
+    pub const ALL: [Mode; 3] = [Mode::Multi, Mode::Mono, Mode::Static];
+
+    /// The lower-case name used on the command line and in file names.
+    pub fn name(self) -> &'static str {
+        match self {
+            Mode::Multi => "multi",
+            Mode::Mono => "mono",
+            Mode::Static => "static",
+        }
+    }
+}
+
+impl std::fmt::Display for Mode {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
+impl std::str::FromStr for Mode {
+    type Err = String;
+
+    fn from_str(s: &str) -> Result<Self, String> {
+        Mode::ALL
+            .into_iter()
+            .find(|m| m.name() == s)
+            .ok_or_else(|| format!("'{s}' is not a mode (multi, mono or static)"))
+    }
+}
+
+/// The pose network's outputs for (source, target).
+#[derive(Debug, Clone)]
+pub struct PoseTrace {
+    /// Axis-angle rotations, `[batch, 2, 1, 3]` (the first is used).
+    pub axisangle: Tensor<4>,
+    /// Translations, `[batch, 2, 1, 3]`.
+    pub translation: Tensor<4>,
+    /// Maps target-frame points into the source frame, `[batch, 4, 4]`.
+    pub cam_t_cam: Tensor<3>,
+}
+
+/// One prediction and what led to it.
+#[derive(Debug, Clone)]
+pub struct Prediction {
+    /// The mode the cost volume was built in.
+    pub mode: Mode,
+    /// Sigmoid disparity at full, 1/2, 1/4 and 1/8 of the network resolution,
+    /// `[batch, 1, h, w]` each.
+    pub disp: [Tensor<4>; 4],
+    /// Depth of `disp[0]` in [0.1, 100] (network units: scale for metres),
+    /// `[batch, 1, height, width]`.
+    pub depth: Tensor<4>,
+    /// The encoder's features and the cost volume.
+    pub matching: MatchingOutput,
+    /// The pose network's outputs, where it ran.
+    pub pose: Option<PoseTrace>,
+}
+
+impl ManyDepth {
+    /// K and its inverse at the cost volume's resolution (a quarter of the network's).
+    ///
+    /// # Shapes
+    /// - output: `[batch, 4, 4]` each
+    pub fn matching_intrinsics(
+        &self,
+        intrinsics: &Intrinsics,
+        batch: usize,
+    ) -> Result<MatchingIntrinsics> {
+        let k = intrinsics.scaled(
+            (self.config.width / 4) as f64,
+            (self.config.height / 4) as f64,
+        );
+        let inv = invert4(k).ok_or(Error::Intrinsics {
+            path: None,
+            problem: IntrinsicsProblem::Singular,
+        })?;
+        Ok(MatchingIntrinsics {
+            k: matrix_tensor(&k, batch, &self.device),
+            inv_k: matrix_tensor(&inv, batch, &self.device),
+        })
+    }
+
+    /// The pose network on (source, target): cam_T_cam maps target points into the source.
+    ///
+    /// # Shapes
+    /// - `source`, `target`: `[batch, 3, height, width]` in [0, 1]
+    pub fn pose_trace(&self, source: Tensor<4>, target: Tensor<4>) -> PoseTrace {
+        let out = self.pose.forward(source, target);
+        let cam_t_cam = pose_matrix(&out, true);
+        PoseTrace {
+            axisangle: out.axisangle,
+            translation: out.translation,
+            cam_t_cam,
+        }
+    }
+
+    /// Depth for `target` (any size; resized as the published demo does), from `source`, the
+    /// frame before it, in multi-frame mode, or in mono mode without one.
+    pub fn predict(
+        &self,
+        target: &RgbImage,
+        source: Option<&RgbImage>,
+        intrinsics: &Intrinsics,
+    ) -> Result<Prediction> {
+        let mode = if source.is_some() {
+            Mode::Multi
+        } else {
+            Mode::Mono
+        };
+        self.predict_mode(target, source, intrinsics, mode)
+    }
+
+    /// [`Self::predict`] in a given mode. Multi-frame mode needs `source`; static mode
+    /// without one takes the target as every input, as the published static evaluation does.
+    pub fn predict_mode(
+        &self,
+        target: &RgbImage,
+        source: Option<&RgbImage>,
+        intrinsics: &Intrinsics,
+        mode: Mode,
+    ) -> Result<Prediction> {
+        if let Some(src) = source {
+            check_pair_sizes(src.dimensions(), target.dimensions())?;
+        }
+        let prep = |img: &RgbImage| self.prepare(img);
+        let target = prep(target);
+        let source = source.map(prep);
+        let k = self.matching_intrinsics(intrinsics, 1)?;
+        self.predict_tensors(target, source, &k, mode)
+    }
+
+    /// An image resized to the network's input (Pillow's Lanczos) as a tensor on the model's
+    /// device.
+    ///
+    /// # Shapes
+    /// - output: `[1, 3, height, width]`
+    pub fn prepare(&self, image: &RgbImage) -> Tensor<4> {
+        let (w, h) = (self.config.width as u32, self.config.height as u32);
+        to_tensor(&resize_lanczos(image, w, h), &self.device)
+    }
+
+    /// Predicts depth for `target` using `source`, the frame before it, as `mode` says.
+    ///
+    /// The pose network and the feature extraction are independent, so they run side by side
+    /// (the CPU backend keeps about one core busy per graph).
+    ///
+    /// # Shapes
+    /// - `target`, `source`: `[batch, 3, height, width]` in [0, 1], the network's size
+    /// - `intrinsics`: `[batch, 4, 4]` at a quarter of it
+    pub fn predict_tensors(
+        &self,
+        target: Tensor<4>,
+        source: Option<Tensor<4>>,
+        intrinsics: &MatchingIntrinsics,
+        mode: Mode,
+    ) -> Result<Prediction> {
+        let [b, _, _, _] = target.dims();
+        let image_shape = vec![b, 3, self.config.height, self.config.width];
+        check_shape("the target", target.dims().to_vec(), &image_shape)?;
+        if let Some(s) = &source {
+            check_shape("the source", s.dims().to_vec(), &image_shape)?;
+        }
+        check_shape("K", intrinsics.k.dims().to_vec(), &[b, 4, 4])?;
+        check_shape("inverse K", intrinsics.inv_k.dims().to_vec(), &[b, 4, 4])?;
+        let source = match (mode, source) {
+            (Mode::Mono, _) => None,
+            (Mode::Multi, None) => return Err(Error::NeedsSource(mode)),
+            (Mode::Static, None) => Some(target.clone()),
+            (_, Some(s)) => Some(s),
+        };
+        let (pose, ((f0, f1), source_f1)) = match &source {
+            None => (None, (self.encoder.extract(target.clone()), None)),
+            Some(src) => rayon::join(
+                || Some(self.pose_trace(src.clone(), target.clone())),
+                || {
+                    let current = self.encoder.extract(target.clone());
+                    let lookup = (mode == Mode::Multi).then(|| self.encoder.extract(src.clone()).1);
+                    (current, lookup)
+                },
+            ),
+        };
+        // In static mode the lookup frame is the target itself, whose features are at hand.
+        let lookup = pose.as_ref().map(|p| {
+            let feats = source_f1.unwrap_or_else(|| f1.clone());
+            (
+                feats.unsqueeze_dim::<5>(1),
+                p.cam_t_cam.clone().unsqueeze_dim::<4>(1),
+            )
+        });
+        let bins = self.config.depth_bins();
+        let matching = self
+            .encoder
+            .match_and_encode(f0, f1, lookup, intrinsics, &bins);
+        Ok(self.decode(mode, matching, pose))
+    }
+
+    /// The depth decoder on the encoder's output.
+    pub(crate) fn decode(
+        &self,
+        mode: Mode,
+        matching: MatchingOutput,
+        pose: Option<PoseTrace>,
+    ) -> Prediction {
+        let disp = self.depth.forward(&matching.features);
+        let (_, depth) = DepthRange::OUTPUT.disp_to_depth(disp[0].clone());
+        Prediction {
+            mode,
+            disp,
+            depth,
+            matching,
+            pose,
+        }
+    }
+}
+
+fn check_shape(what: &'static str, found: Vec<usize>, expected: &[usize]) -> Result<()> {
+    if found != expected {
+        return Err(Error::InputShape {
+            what,
+            found,
+            expected: expected.to_vec(),
+        });
+    }
+    Ok(())
+}
+
+/// Frames of one sequence share a camera, so their sizes should agree. Both are resized to the
+/// network's size independently (as the published demo does), so a few pixels of difference
+/// from cropping are accepted; anything more means the frames do not belong together.
+pub fn check_pair_sizes(source: (u32, u32), target: (u32, u32)) -> Result<()> {
+    let close = |a: u32, b: u32| (a as f64 - b as f64).abs() <= 0.05 * a.max(b) as f64;
+    if !(close(source.0, target.0) && close(source.1, target.1)) {
+        return Err(Error::FrameSizes {
+            previous: source,
+            target,
+        });
+    }
+    Ok(())
+}

@@ -1,0 +1,171 @@
+//! Parity with the published code's inference (`../shared/reference/infer`).
+
+use burn::tensor::{Device, Tensor};
+use manydepth::checkpoint::{load_model, LoadOptions, Teacher};
+use manydepth::geometry::Intrinsics;
+use manydepth::model::matching_encoder::MatchingIntrinsics;
+use manydepth::model::ManyDepth;
+use manydepth::Mode;
+use manydepth_testkit::*;
+
+struct Setup {
+    shared: std::path::PathBuf,
+    device: Device,
+    model: ManyDepth,
+    target: Tensor<4>,
+    source: Tensor<4>,
+    k: MatchingIntrinsics,
+}
+
+fn setup() -> Option<Setup> {
+    let shared = shared()?;
+    let device = test_device();
+    let model = load_model(
+        &reference(&shared, "weights"),
+        LoadOptions {
+            teacher: Teacher::Required,
+            binning: None,
+        },
+        &device,
+    )
+    .unwrap();
+    let r = |n: &str| reference(&shared, &format!("infer/{n}.npy"));
+    let target = tensor(&r("target"), &device);
+    let source = tensor(&r("source"), &device);
+    let k = MatchingIntrinsics {
+        k: tensor(&r("K_quarter"), &device),
+        inv_k: tensor(&r("invK_quarter"), &device),
+    };
+    Some(Setup {
+        shared,
+        device,
+        model,
+        target,
+        source,
+        k,
+    })
+}
+
+#[test]
+fn config_and_intrinsics_match_the_checkpoint() {
+    let Some(s) = setup() else { return };
+    let c = s.model.config;
+    assert_eq!((c.width, c.height, c.num_depth_bins), (640, 192, 96));
+    assert_eq!((c.bins.min, c.bins.max), (0.75, 23.5));
+    let r = |n: &str| reference(&s.shared, &format!("infer/{n}.npy"));
+    assert_abs(
+        "depth_bins",
+        Tensor::<1>::from_floats(c.depth_bins().as_slice(), &s.device),
+        &r("depth_bins"),
+        1e-6,
+    );
+    let ours = s.model.matching_intrinsics(&Intrinsics::KITTI, 1).unwrap();
+    assert_abs("K_quarter", ours.k, &r("K_quarter"), 1e-5);
+    assert_abs("invK_quarter", ours.inv_k, &r("invK_quarter"), 1e-6);
+}
+
+#[test]
+fn pose_network_matches() {
+    let Some(s) = setup() else { return };
+    let r = |n: &str| reference(&s.shared, &format!("infer/{n}.npy"));
+    let feats = s
+        .model
+        .pose
+        .encoder
+        .forward(Tensor::cat(vec![s.source.clone(), s.target.clone()], 1));
+    assert_rel_max(
+        "pose_encoder_features4",
+        feats[4].clone(),
+        &r("pose_encoder_features4"),
+        1e-4,
+    );
+    let trace = s.model.pose_trace(s.source.clone(), s.target.clone());
+    assert_abs("axisangle", trace.axisangle, &r("axisangle"), 1e-6);
+    assert_abs("translation", trace.translation, &r("translation"), 1e-6);
+    assert_abs("cam_T_cam", trace.cam_t_cam, &r("cam_T_cam"), 1e-5);
+}
+
+fn check_mode(mode: Mode) {
+    let Some(s) = setup() else { return };
+    let dir = format!("infer/{}", mode.name());
+    let r = |n: &str| reference(&s.shared, &format!("{dir}/{n}.npy"));
+    let pred = s
+        .model
+        .predict_tensors(s.target.clone(), Some(s.source.clone()), &s.k, mode)
+        .unwrap();
+    let m = &pred.matching;
+    if mode != Mode::Mono {
+        assert_rel_max(
+            "cost_volume",
+            m.cost_volume.clone(),
+            &r("cost_volume"),
+            1e-4,
+        );
+    }
+    // Masks may differ only where a cost lies within float rounding of zero.
+    let miss = equal_fraction("missing_mask", m.missing.clone(), &r("missing_mask"));
+    assert!(miss > 1.0 - 1e-5, "missing_mask: {miss} equal");
+    let conf = equal_fraction(
+        "confidence_mask",
+        m.confidence.clone(),
+        &r("confidence_mask"),
+    );
+    assert!(conf > 1.0 - 1e-4, "confidence_mask: {conf} equal");
+    eprintln!("{}: masks equal {miss} / {conf}", mode.name());
+    let lowest = equal_fraction("lowest_cost", m.lowest_cost.clone(), &r("lowest_cost"));
+    eprintln!("{}: lowest_cost equal on {lowest}", mode.name());
+    assert!(lowest >= 0.995, "lowest_cost: only {lowest} equal");
+    let first = if mode == Mode::Multi { 0 } else { 2 };
+    for i in first..5 {
+        assert_rel_max(
+            &format!("features{i}"),
+            m.features[i].clone(),
+            &r(&format!("features{i}")),
+            1e-4,
+        );
+    }
+    for (i, d) in pred.disp.iter().enumerate() {
+        assert_abs(
+            &format!("disp{i}"),
+            d.clone(),
+            &r(&format!("disp{i}")),
+            1e-4,
+        );
+    }
+    // Depth is 1/disp scaled to [0.1, 100]: 1e-4 on disp is up to ~1e-3 relative on depth.
+    let (_, want) = npy(&r("depth0"));
+    let (_, got) = values(pred.depth);
+    let worst = got
+        .iter()
+        .zip(&want)
+        .map(|(g, w)| ((g - w) / w).abs())
+        .fold(0.0, f32::max);
+    assert!(worst < 1e-3, "depth0: relative diff {worst:e}");
+}
+
+#[test]
+fn multi_mode_matches() {
+    check_mode(Mode::Multi);
+}
+
+#[test]
+fn mono_mode_matches() {
+    check_mode(Mode::Mono);
+}
+
+#[test]
+fn static_mode_matches() {
+    check_mode(Mode::Static);
+}
+
+#[test]
+fn teacher_loads_and_runs() {
+    let Some(s) = setup() else { return };
+    let mono = s
+        .model
+        .mono
+        .as_ref()
+        .expect("mono_encoder.pth and mono_depth.pth load");
+    let disp = mono.forward(s.target.clone());
+    assert_eq!(disp[0].dims(), [1, 1, 192, 640]);
+}
