@@ -108,3 +108,51 @@ pub fn assert_success(run: &std::process::Output) {
         String::from_utf8_lossy(&run.stderr)
     );
 }
+
+/// Random edits of a seed file, for property tests of parsers: each edit replaces, inserts or
+/// removes one byte at a position, and the result may be cut short.
+pub mod mutation {
+    use proptest::prelude::*;
+
+    /// One edit: position (taken modulo the length), byte, and kind (0 replace, 1 insert,
+    /// 2 remove).
+    pub type Edit = (usize, u8, u8);
+
+    /// Up to `max_edits` edits and a cut (a fraction of the length kept, 1.0 = all).
+    pub fn edits(max_edits: usize) -> impl Strategy<Value = (Vec<Edit>, f64)> {
+        (
+            prop::collection::vec((any::<usize>(), any::<u8>(), 0u8..3), 0..=max_edits),
+            prop_oneof![3 => Just(1.0), 1 => 0.0..1.0f64],
+        )
+    }
+
+    /// `seed` with the edits applied.
+    pub fn apply(seed: &[u8], (edits, keep): &(Vec<Edit>, f64)) -> Vec<u8> {
+        let mut bytes = seed.to_vec();
+        for &(at, byte, kind) in edits {
+            let at = if bytes.is_empty() {
+                0
+            } else {
+                at % bytes.len()
+            };
+            match kind {
+                0 if !bytes.is_empty() => bytes[at] = byte,
+                1 => bytes.insert(at, byte),
+                _ if !bytes.is_empty() => {
+                    bytes.remove(at);
+                }
+                _ => {}
+            }
+        }
+        bytes.truncate((bytes.len() as f64 * keep).round() as usize);
+        bytes
+    }
+
+    /// How many cases each property test runs: `MANYDEPTH_FUZZ_CASES`, else `default`.
+    pub fn cases(default: u32) -> u32 {
+        std::env::var("MANYDEPTH_FUZZ_CASES")
+            .ok()
+            .and_then(|v| v.parse().ok())
+            .unwrap_or(default)
+    }
+}

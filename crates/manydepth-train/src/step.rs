@@ -277,57 +277,11 @@ impl TrainModels {
     /// statistics updated, no gradient reaching their weights.
     pub fn step(&self, batch: &Batch, ctx: &StepContext) -> StepOutputs {
         let opts = ctx.config;
-        let aug = |f: i32| batch.frames[&f].color_aug.clone();
-        let detach_unless_training = |t: Tensor<3>| {
-            if ctx.train_teacher_and_pose {
-                t
-            } else {
-                t.detach()
-            }
-        };
-
-        // Poses for the loss, in temporal order: cat[I-1, I0] inverted, cat[I0, I1].
-        let mut cam_t_cam = BTreeMap::new();
-        for &f in &opts.source_ids {
-            let out = if f < 0 {
-                self.pose.forward(aug(f), aug(0))
-            } else {
-                self.pose.forward(aug(0), aug(f))
-            };
-            cam_t_cam.insert(f, detach_unless_training(pose_matrix(&out, f < 0)));
-        }
-
-        // Poses for matching, without gradients, chained 0 -> -1 -> -2; zero where the lookup
-        // image is black (a missing frame).
-        let mut relative_poses: BTreeMap<i32, Tensor<3>> = BTreeMap::new();
-        for &fi in &opts.lookup_ids {
-            let (step, link) = if fi < 0 {
-                (
-                    pose_matrix(&self.pose.forward(aug(fi), aug(fi + 1)), true),
-                    fi + 1,
-                )
-            } else {
-                (
-                    pose_matrix(&self.pose.forward(aug(fi - 1), aug(fi)), false),
-                    fi - 1,
-                )
-            };
-            let pose = match relative_poses.get(&link) {
-                Some(prev) if link != 0 => step.matmul(prev.clone()),
-                _ => step,
-            };
-            let present = aug(fi)
-                .sum_dim(3)
-                .sum_dim(2)
-                .sum_dim(1)
-                .not_equal_elem(0.0)
-                .float(); // (B,1,1,1)
-            let [b, _, _, _] = present.dims();
-            relative_poses.insert(fi, (pose * present.reshape([b, 1, 1])).detach());
-        }
+        let cam_t_cam = self.loss_poses(batch, ctx);
+        let relative_poses = self.matching_poses(batch, opts);
 
         // The teacher.
-        let mono_disp = self.mono.forward(aug(0));
+        let mono_disp = self.mono.forward(batch.frames[&0].color_aug.clone());
         let mono_disp = if ctx.train_teacher_and_pose {
             mono_disp
         } else {
@@ -339,48 +293,20 @@ impl TrainModels {
         };
         let mono_losses = self.losses(batch, &mono_disp, &mono, teacher, opts);
 
-        // Matching augmentation, then the student.
-        let current = batch.frames[&0].color[0].clone();
-        let device = current.device();
-        let [b, _, h, w] = current.dims();
-        let flags = |which: MatchingAugmentation| {
-            let v: Vec<f32> = ctx
-                .augmentation
-                .iter()
-                .map(|&a| if a == which { 1.0 } else { 0.0 })
-                .collect();
-            Tensor::<1>::from_floats(v.as_slice(), &device)
-        };
-        let (static_cam, zero_cv) = (
-            flags(MatchingAugmentation::StaticCamera),
-            flags(MatchingAugmentation::ZeroCostVolume),
-        );
-        let lookup_ids = &opts.lookup_ids;
-        let n = lookup_ids.len();
-        let images = Tensor::stack::<5>(lookup_ids.iter().map(|&f| aug(f)).collect(), 1);
-        let s5 = static_cam.clone().reshape([b, 1, 1, 1, 1]);
-        let images = images * s5.clone().neg().add_scalar(1.0)
-            + current.clone().unsqueeze_dim::<5>(1).repeat_dim(1, n) * s5;
-        let poses = Tensor::stack::<4>(
-            lookup_ids
-                .iter()
-                .map(|f| relative_poses[f].clone())
-                .collect(),
-            1,
-        );
-        let poses = poses * zero_cv.clone().reshape([b, 1, 1, 1]).neg().add_scalar(1.0);
-        let augmentation = (static_cam + zero_cv).reshape([b, 1, 1, 1]);
-
+        // The student, on the augmented lookup frames.
+        let (lookup, augmentation) = augmented_lookup(batch, ctx, &relative_poses);
         let bins = depth_bins(ctx.trackers, opts.num_depth_bins, opts.binning);
         let intrinsics = MatchingIntrinsics {
             k: batch.k[2].clone(),
             inv_k: batch.inv_k[2].clone(),
         };
-        let matching =
-            self.encoder
-                .forward(aug(0), Some(Lookup { images, poses }), &intrinsics, &bins);
+        let current = batch.frames[&0].color_aug.clone();
+        let matching = self
+            .encoder
+            .forward(current, Some(lookup), &intrinsics, &bins);
         let disp = self.depth.forward(&matching.features);
 
+        let [_, _, h, w] = batch.frames[&0].color[0].dims();
         let nearest = |t: Tensor<3>| {
             interpolate(
                 t.unsqueeze_dim::<4>(1),
@@ -426,6 +352,63 @@ impl TrainModels {
             lowest_cost: lowest_cost.squeeze_dim::<3>(1),
             consistency_mask: consistency_mask.squeeze_dim::<3>(1),
         }
+    }
+
+    /// The poses of the loss's source frames, in temporal order: cat[I-1, I0] inverted,
+    /// cat[I0, I1]; without gradients once the pose network is frozen.
+    fn loss_poses(&self, batch: &Batch, ctx: &StepContext) -> BTreeMap<i32, Tensor<3>> {
+        let aug = |f: i32| batch.frames[&f].color_aug.clone();
+        ctx.config
+            .source_ids
+            .iter()
+            .map(|&f| {
+                let out = if f < 0 {
+                    self.pose.forward(aug(f), aug(0))
+                } else {
+                    self.pose.forward(aug(0), aug(f))
+                };
+                let pose = pose_matrix(&out, f < 0);
+                let pose = if ctx.train_teacher_and_pose {
+                    pose
+                } else {
+                    pose.detach()
+                };
+                (f, pose)
+            })
+            .collect()
+    }
+
+    /// The poses the cost volume matches with, without gradients, chained 0 -> -1 -> -2; zero
+    /// where the lookup image is black (a missing frame).
+    fn matching_poses(&self, batch: &Batch, opts: &StepConfig) -> BTreeMap<i32, Tensor<3>> {
+        let aug = |f: i32| batch.frames[&f].color_aug.clone();
+        let mut relative_poses: BTreeMap<i32, Tensor<3>> = BTreeMap::new();
+        for &fi in &opts.lookup_ids {
+            let (step, link) = if fi < 0 {
+                (
+                    pose_matrix(&self.pose.forward(aug(fi), aug(fi + 1)), true),
+                    fi + 1,
+                )
+            } else {
+                (
+                    pose_matrix(&self.pose.forward(aug(fi - 1), aug(fi)), false),
+                    fi - 1,
+                )
+            };
+            let pose = match relative_poses.get(&link) {
+                Some(prev) if link != 0 => step.matmul(prev.clone()),
+                _ => step,
+            };
+            let present = aug(fi)
+                .sum_dim(3)
+                .sum_dim(2)
+                .sum_dim(1)
+                .not_equal_elem(0.0)
+                .float(); // (B,1,1,1)
+            let [b, _, _, _] = present.dims();
+            relative_poses.insert(fi, (pose * present.reshape([b, 1, 1])).detach());
+        }
+        relative_poses
     }
 
     /// Depth at each scale and the sources warped into the current frame with it.
@@ -567,6 +550,45 @@ impl Losses {
             total: self.total + other.total,
         }
     }
+}
+
+/// The student's lookup frames after the per-sample matching augmentation (static camera: the
+/// plain current frame instead, the estimated pose kept; zero cost volume: all poses zero), and
+/// the mask `[batch, 1, 1, 1]` of augmented samples.
+fn augmented_lookup(
+    batch: &Batch,
+    ctx: &StepContext,
+    relative_poses: &BTreeMap<i32, Tensor<3>>,
+) -> (Lookup, Tensor<4>) {
+    let current = batch.frames[&0].color[0].clone();
+    let device = current.device();
+    let [b, _, _, _] = current.dims();
+    let flags = |which: MatchingAugmentation| {
+        let v: Vec<f32> = ctx
+            .augmentation
+            .iter()
+            .map(|&a| if a == which { 1.0 } else { 0.0 })
+            .collect();
+        Tensor::<1>::from_floats(v.as_slice(), &device)
+    };
+    let (static_cam, zero_cv) = (
+        flags(MatchingAugmentation::StaticCamera),
+        flags(MatchingAugmentation::ZeroCostVolume),
+    );
+    let ids = &ctx.config.lookup_ids;
+    let images = Tensor::stack::<5>(
+        ids.iter()
+            .map(|f| batch.frames[f].color_aug.clone())
+            .collect(),
+        1,
+    );
+    let s5 = static_cam.clone().reshape([b, 1, 1, 1, 1]);
+    let images = images * s5.clone().neg().add_scalar(1.0)
+        + current.unsqueeze_dim::<5>(1).repeat_dim(1, ids.len()) * s5;
+    let poses = Tensor::stack::<4>(ids.iter().map(|f| relative_poses[f].clone()).collect(), 1);
+    let poses = poses * zero_cv.clone().reshape([b, 1, 1, 1]).neg().add_scalar(1.0);
+    let augmentation = (static_cam + zero_cv).reshape([b, 1, 1, 1]);
+    (Lookup { images, poses }, augmentation)
 }
 
 /// The batch means of the per-image minimum and maximum depth, `[2]`.

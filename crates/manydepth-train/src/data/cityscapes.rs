@@ -109,34 +109,42 @@ impl Cityscapes {
             .join(format!("{}_disparity.png", line.frame))
     }
 
-    /// The camera of a frame: normalised intrinsics of the cropped image, and the baseline.
+    /// The camera of a frame: normalised intrinsics of the cropped image, fx and the baseline.
     pub fn read_camera(&self, line: &CityscapesLine) -> Result<(Intrinsics, f64, f64)> {
         let path = self.camera(line);
         let text = std::fs::read_to_string(&path).at(&path)?;
-        let v: serde_json::Value = serde_json::from_str(&text)
-            .map_err(|e| Error::file(&path, format!("bad JSON: {e}")))?;
-        let get = |a: &str, b: &str| {
-            v[a][b]
-                .as_f64()
-                .filter(|x| x.is_finite())
-                .ok_or_else(|| Error::file(&path, format!("no number {a}.{b}")))
-        };
-        let (fx, fy, u0, v0) = (
-            get("intrinsic", "fx")?,
-            get("intrinsic", "fy")?,
-            get("intrinsic", "u0")?,
-            get("intrinsic", "v0")?,
-        );
-        let baseline = get("extrinsic", "baseline")?;
-        let h = RAW_HEIGHT as f64 * 0.75;
-        let k = Intrinsics::new([
-            [fx / RAW_WIDTH as f64, 0.0, u0 / RAW_WIDTH as f64],
-            [0.0, fy / h, v0 / h],
-            [0.0, 0.0, 1.0],
-        ])
-        .map_err(|e| Error::file(&path, e.to_string()))?;
-        Ok((k, fx, baseline))
+        parse_camera(&text).map_err(|e| Error::file(&path, e))
     }
+}
+
+/// Parses a Cityscapes camera JSON (`intrinsic.fx/fy/u0/v0`, `extrinsic.baseline`): the
+/// normalised intrinsics of the frame without its bottom quarter, fx and the baseline.
+pub fn parse_camera(text: &str) -> Result<(Intrinsics, f64, f64), String> {
+    let v: serde_json::Value = serde_json::from_str(text).map_err(|e| format!("bad JSON: {e}"))?;
+    let get = |a: &str, b: &str| {
+        v[a][b]
+            .as_f64()
+            .filter(|x| x.is_finite())
+            .ok_or_else(|| format!("no number {a}.{b}"))
+    };
+    let (fx, fy, u0, v0) = (
+        get("intrinsic", "fx")?,
+        get("intrinsic", "fy")?,
+        get("intrinsic", "u0")?,
+        get("intrinsic", "v0")?,
+    );
+    let baseline = get("extrinsic", "baseline")?;
+    if !(fx > 0.0 && baseline > 0.0) {
+        return Err(format!("fx {fx} and baseline {baseline} must be positive"));
+    }
+    let h = RAW_HEIGHT as f64 * 0.75;
+    let k = Intrinsics::new([
+        [fx / RAW_WIDTH as f64, 0.0, u0 / RAW_WIDTH as f64],
+        [0.0, fy / h, v0 / h],
+        [0.0, 0.0, 1.0],
+    ])
+    .map_err(|e| e.to_string())?;
+    Ok((k, fx, baseline))
 }
 
 /// The top three quarters of a frame: the published code removes the ego car this way.

@@ -10,7 +10,7 @@ use std::path::{Path, PathBuf};
 use burn::tensor::{Device, Tensor};
 use manydepth::checkpoint::{load_model, LoadOptions, Teacher};
 use manydepth::image::{resize_bilinear, resize_lanczos};
-use manydepth::{DepthRange, Intrinsics, Mode};
+use manydepth::{DepthRange, Intrinsics, ManyDepth, Mode};
 use ndarray::Array2;
 
 use crate::data::cityscapes::{self, crop_ego_car, Cityscapes, CityscapesLine};
@@ -275,6 +275,26 @@ enum Frames {
 }
 
 impl Frames {
+    /// The frames of a depth split's request.
+    fn of(req: &EvalRequest) -> Result<Self> {
+        Ok(if req.split == EvalSplit::Cityscapes {
+            Frames::Cityscapes {
+                cs: Cityscapes {
+                    root: req.data_path.clone(),
+                    split: "test".into(),
+                },
+                lines: cityscapes::read_split(&req.lines_file)?,
+            }
+        } else {
+            Frames::Kitti {
+                raw: KittiRaw {
+                    root: req.data_path.clone(),
+                },
+                lines: read_split(&req.lines_file)?,
+            }
+        })
+    }
+
     fn len(&self) -> usize {
         match self {
             Frames::Kitti { lines, .. } => lines.len(),
@@ -383,30 +403,102 @@ fn run_depth_eval(
     device: &Device,
     progress: &mut dyn Progress,
 ) -> Result<EvalReport> {
-    let frames = if req.split == EvalSplit::Cityscapes {
-        let lines = cityscapes::read_split(&req.lines_file)?;
-        Frames::Cityscapes {
-            cs: Cityscapes {
-                root: req.data_path.clone(),
-                split: "test".into(),
-            },
-            lines,
-        }
-    } else {
-        Frames::Kitti {
-            raw: KittiRaw {
-                root: req.data_path.clone(),
-            },
-            lines: read_split(&req.lines_file)?,
-        }
-    };
+    let frames = Frames::of(req)?;
     let gts = read_gt(&req.gt)?;
-    if gts.len() != frames.len() {
+    check_depth_inputs(req, &frames, gts.len())?;
+    let teacher = if req.eval_teacher {
+        Teacher::Required
+    } else {
+        Teacher::Skip
+    };
+    let options = LoadOptions {
+        teacher,
+        binning: None,
+    };
+    let model = load_model(&req.model, options, device)?;
+    let mut pred_writer = match &req.save_pred_disps {
+        Some(p) => Some(PredWriter::new(p)?),
+        None => None,
+    };
+    let mut refiner = match req.ttr_steps {
+        0 => None,
+        steps => Some(ttr::Refiner::new(&req.model, steps, 1e-4, device)?),
+    };
+    progress.start("frames", frames.len() as u64);
+    let mut scores = Scores::default();
+    for (i, gt) in gts.iter().enumerate() {
+        let rgb = frames.target(i)?;
+        if gt.dim() != (rgb.height() as usize, rgb.width() as usize) {
+            return Err(Error::file(
+                &req.gt,
+                format!(
+                    "ground truth {i} is {}x{}, but its frame {} is {}x{}",
+                    gt.dim().1,
+                    gt.dim().0,
+                    frames.target_path(i).display(),
+                    rgb.width(),
+                    rgb.height()
+                ),
+            ));
+        }
+        let scaled = predict_disparity(req, &model, refiner.as_mut(), &frames, i, &rgb)?;
+        let (gh, gw) = gt.dim();
+        let pred_disp = to_vec(resize_bilinear(scaled.clone(), gh, gw));
+        let pred_depth: Vec<f32> = pred_disp.iter().map(|d| 1.0 / d).collect();
+        let gt_values: Vec<f32> = gt.iter().copied().collect();
+        if let Some(wr) = pred_writer.as_mut() {
+            wr.add(i, scaled)?;
+        }
+        let protocol = req.split.protocol();
+        let Some(r) = evaluate_frame(&gt_values, &pred_depth, gw, gh, protocol, req.scaling) else {
+            return Err(Error::file(
+                &req.gt,
+                format!("ground truth {i} has no valid pixel"),
+            ));
+        };
+        // The image's own scale, so that each region is judged as part of the whole.
+        let scale = r.ratio.unwrap_or(1.0) * req.scaling.factor;
+        if let (Some(dir), true) = (&req.save_error_maps, i < req.error_maps) {
+            let path = dir.join(format!("{i:04}.png"));
+            save_error_map(&path, &rgb, &pred_disp, &gt_values, gw, gh, scale)?;
+        }
+        if req.moving_masks {
+            let mask = frames.moving_mask(i, gw, gh)?;
+            let fixed = Scaling {
+                median: false,
+                factor: scale,
+            };
+            for (moving, acc) in [true, false].into_iter().zip(scores.regions.iter_mut()) {
+                let region: Vec<f32> = (gt_values.iter().zip(&mask))
+                    .map(|(&g, &m)| if m == moving { g } else { 0.0 })
+                    .collect();
+                let valid = region.iter().filter(|&&g| g > 0.0).count();
+                if valid >= MIN_REGION_PIXELS {
+                    acc.extend(
+                        evaluate_frame(&region, &pred_depth, gw, gh, protocol, fixed)
+                            .map(|r| r.metrics),
+                    );
+                }
+            }
+        }
+        scores.ratios.extend(r.ratio);
+        scores.frames.push(r.metrics);
+        progress.advance(1, "");
+    }
+    progress.finish();
+    if let Some(wr) = pred_writer {
+        wr.finish()?;
+    }
+    Ok(scores.report(req))
+}
+
+/// The split's frames exist and match the ground truth in number.
+fn check_depth_inputs(req: &EvalRequest, frames: &Frames, gts: usize) -> Result<()> {
+    if gts != frames.len() {
         return Err(Error::file(
             &req.gt,
             format!(
-                "{} ground-truth maps for {} frames in {}",
-                gts.len(),
+                "{gts} ground-truth maps for {} frames in {}",
                 frames.len(),
                 req.lines_file.display()
             ),
@@ -427,141 +519,69 @@ fn run_depth_eval(
             "is implemented for the KITTI splits",
         ));
     }
-    let teacher = if req.eval_teacher {
-        Teacher::Required
+    Ok(())
+}
+
+/// The scaled disparity of frame `i` at network resolution, `[1, 1, h, w]`: the teacher's, or
+/// the multi-frame network's in the request's mode (refined first with test-time refinement).
+fn predict_disparity(
+    req: &EvalRequest,
+    model: &ManyDepth,
+    refiner: Option<&mut ttr::Refiner>,
+    frames: &Frames,
+    i: usize,
+    rgb: &image::RgbImage,
+) -> Result<Tensor<4>> {
+    let target = model.prepare(rgb);
+    let disp = if let (true, Some(teacher)) = (req.eval_teacher, &model.mono) {
+        teacher.forward(target)[0].clone()
     } else {
-        Teacher::Skip
-    };
-    let options = LoadOptions {
-        teacher,
-        binning: None,
-    };
-    let model = load_model(&req.model, options, device)?;
-    let mut pred_writer = match &req.save_pred_disps {
-        Some(p) => Some(PredWriter::new(p)?),
-        None => None,
-    };
-    let mut refiner = match req.ttr_steps {
-        0 => None,
-        steps => Some(ttr::Refiner::new(&req.model, steps, 1e-4, device)?),
-    };
-    progress.start("frames", frames.len() as u64);
-    let mut results = vec![];
-    let mut regions: [Vec<DepthMetrics>; 2] = [vec![], vec![]];
-    let mut ratios = vec![];
-    for (i, gt) in gts.iter().enumerate() {
-        let rgb = frames.target(i)?;
-        if gt.dim() != (rgb.height() as usize, rgb.width() as usize) {
-            return Err(Error::file(
-                &req.gt,
-                format!(
-                    "ground truth {i} is {}x{}, but its frame {} is {}x{}",
-                    gt.dim().1,
-                    gt.dim().0,
-                    frames.target_path(i).display(),
-                    rgb.width(),
-                    rgb.height()
-                ),
-            ));
-        }
-        let target = model.prepare(&rgb);
-        let disp = if let (true, Some(teacher)) = (req.eval_teacher, &model.mono) {
-            teacher.forward(target)[0].clone()
-        } else {
-            let k = model.matching_intrinsics(&frames.intrinsics(i)?, 1)?;
-            // Without a previous frame the published evaluation matches against a black image.
-            let (source, mode) = match (frames.previous(i)?, req.mono_at_start) {
-                // A static camera, as published: every input frame is the current one.
-                _ if req.mode == Mode::Static => (Some(target.clone()), Mode::Static),
-                (Some(prev), _) => (Some(model.prepare(&prev)), req.mode),
-                (None, true) => (None, Mode::Mono),
-                (None, false) => (Some(target.zeros_like()), req.mode),
-            };
-            let active = match (refiner.as_mut(), &frames) {
-                (Some(r), Frames::Kitti { raw, lines }) => r.refine(raw, &lines[i])?,
-                _ => &model,
-            };
-            active.predict_tensors(target, source, &k, mode)?.disp[0].clone()
+        let k = model.matching_intrinsics(&frames.intrinsics(i)?, 1)?;
+        // Without a previous frame the published evaluation matches against a black image.
+        let (source, mode) = match (frames.previous(i)?, req.mono_at_start) {
+            // A static camera, as published: every input frame is the current one.
+            _ if req.mode == Mode::Static => (Some(target.clone()), Mode::Static),
+            (Some(prev), _) => (Some(model.prepare(&prev)), req.mode),
+            (None, true) => (None, Mode::Mono),
+            (None, false) => (Some(target.zeros_like()), req.mode),
         };
-        let (scaled, _) = DepthRange::OUTPUT.disp_to_depth(disp);
-        let (gh, gw) = gt.dim();
-        let pred_disp = to_vec(resize_bilinear(scaled.clone(), gh, gw));
-        let pred_depth: Vec<f32> = pred_disp.iter().map(|d| 1.0 / d).collect();
-        let gt_values: Vec<f32> = gt.iter().copied().collect();
-        if let Some(wr) = pred_writer.as_mut() {
-            wr.add(i, scaled)?;
-        }
-        let Some(r) = evaluate_frame(
-            &gt_values,
-            &pred_depth,
-            gw,
-            gh,
-            req.split.protocol(),
-            req.scaling,
-        ) else {
-            return Err(Error::file(
-                &req.gt,
-                format!("ground truth {i} has no valid pixel"),
-            ));
+        let active = match (refiner, frames) {
+            (Some(r), Frames::Kitti { raw, lines }) => r.refine(raw, &lines[i])?,
+            _ => model,
         };
-        if let (Some(dir), true) = (&req.save_error_maps, i < req.error_maps) {
-            let scale = r.ratio.unwrap_or(1.0) * req.scaling.factor;
-            save_error_map(
-                &dir.join(format!("{i:04}.png")),
-                &rgb,
-                &pred_disp,
-                &gt_values,
-                gw,
-                gh,
-                scale,
-            )?;
-        }
-        if req.moving_masks {
-            let mask = frames.moving_mask(i, gw, gh)?;
-            // The image's own scale, so that each region is judged as part of the whole.
-            let fixed = Scaling {
-                median: false,
-                factor: r.ratio.unwrap_or(1.0) * req.scaling.factor,
-            };
-            for (moving, acc) in [true, false].into_iter().zip(regions.iter_mut()) {
-                let region: Vec<f32> = (gt_values.iter().zip(&mask))
-                    .map(|(&g, &m)| if m == moving { g } else { 0.0 })
-                    .collect();
-                let valid = region.iter().filter(|&&g| g > 0.0).count();
-                if valid >= MIN_REGION_PIXELS {
-                    let protocol = req.split.protocol();
-                    acc.extend(
-                        evaluate_frame(&region, &pred_depth, gw, gh, protocol, fixed)
-                            .map(|r| r.metrics),
-                    );
-                }
-            }
-        }
-        ratios.extend(r.ratio);
-        results.push(r.metrics);
-        progress.advance(1, "");
-    }
-    progress.finish();
-    if let Some(wr) = pred_writer {
-        wr.finish()?;
-    }
-    let summary = (!ratios.is_empty()).then(|| ratio_summary(&ratios));
-    let report = EvalReport {
-        split: req.split,
-        ttr_steps: req.ttr_steps,
-        mode: req.mode,
-        eval_teacher: req.eval_teacher,
-        frames: results.len(),
-        median_scaling: req.scaling.median,
-        scale_factor: req.scaling.factor,
-        ratio_median: summary.map(|s| s.0),
-        ratio_std: summary.map(|s| s.1),
-        metrics: Some(DepthMetrics::mean(&results)),
-        moving: region_metrics(&regions[0], req.moving_masks),
-        static_pixels: region_metrics(&regions[1], req.moving_masks),
-        trajectory_error: None,
+        active.predict_tensors(target, source, &k, mode)?.disp[0].clone()
     };
-    Ok(report)
+    Ok(DepthRange::OUTPUT.disp_to_depth(disp).0)
+}
+
+/// Per-frame results as they accumulate.
+#[derive(Default)]
+struct Scores {
+    frames: Vec<DepthMetrics>,
+    /// Moving-object and static pixels.
+    regions: [Vec<DepthMetrics>; 2],
+    ratios: Vec<f64>,
+}
+
+impl Scores {
+    fn report(self, req: &EvalRequest) -> EvalReport {
+        let summary = (!self.ratios.is_empty()).then(|| ratio_summary(&self.ratios));
+        EvalReport {
+            split: req.split,
+            ttr_steps: req.ttr_steps,
+            mode: req.mode,
+            eval_teacher: req.eval_teacher,
+            frames: self.frames.len(),
+            median_scaling: req.scaling.median,
+            scale_factor: req.scaling.factor,
+            ratio_median: summary.map(|s| s.0),
+            ratio_std: summary.map(|s| s.1),
+            metrics: Some(DepthMetrics::mean(&self.frames)),
+            moving: region_metrics(&self.regions[0], req.moving_masks),
+            static_pixels: region_metrics(&self.regions[1], req.moving_masks),
+            trajectory_error: None,
+        }
+    }
 }
 
 fn region_metrics(frames: &[DepthMetrics], wanted: bool) -> Option<RegionMetrics> {
@@ -640,11 +660,12 @@ pub struct TrajectoryError {
     pub std: f64,
 }
 
-/// Streams predicted disparities (scaled, network resolution) into one compressed `.npz`.
+/// Streams predicted disparities (scaled, network resolution) into one compressed `.npz`,
+/// under a temporary name that is removed unless the writer finishes.
 struct PredWriter {
     path: PathBuf,
     tmp: PathBuf,
-    npz: ndarray_npy::NpzWriter<std::fs::File>,
+    npz: Option<ndarray_npy::NpzWriter<std::fs::File>>,
 }
 
 impl PredWriter {
@@ -654,23 +675,31 @@ impl PredWriter {
         Ok(Self {
             path: path.to_path_buf(),
             tmp,
-            npz: ndarray_npy::NpzWriter::new_compressed(file),
+            npz: Some(ndarray_npy::NpzWriter::new_compressed(file)),
         })
     }
 
     fn add(&mut self, i: usize, disp: Tensor<4>) -> Result<()> {
         let [_, _, h, w] = disp.dims();
         let a = depth_map(h, w, to_vec(disp), &i)?;
-        self.npz
-            .add_array(format!("{i:04}"), &a)
+        let npz = self.npz.as_mut().expect("open until finished");
+        npz.add_array(format!("{i:04}"), &a)
             .map_err(|e| Error::file(&self.tmp, e.to_string()))
     }
 
-    fn finish(self) -> Result<()> {
-        self.npz
-            .finish()
+    fn finish(mut self) -> Result<()> {
+        let npz = self.npz.take().expect("open until finished");
+        npz.finish()
             .map_err(|e| Error::file(&self.tmp, e.to_string()))?;
         std::fs::rename(&self.tmp, &self.path).at(&self.path)
+    }
+}
+
+impl Drop for PredWriter {
+    fn drop(&mut self) {
+        if self.npz.is_some() {
+            let _ = std::fs::remove_file(&self.tmp);
+        }
     }
 }
 

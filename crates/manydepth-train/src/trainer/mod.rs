@@ -4,7 +4,7 @@
 //!
 //! A [`Trainer`] is built in one phase that checks everything and writes nothing
 //! ([`Trainer::new`]), then [`Trainer::run`] goes through the epochs; each step is
-//! [`Trainer::train_step`], the freeze is [`Trainer::freeze_teacher`], logging and
+//! `Trainer::train_step`, the freeze is [`Trainer::freeze_teacher`], logging and
 //! checkpointing have their own methods. With several devices each step's batch is split
 //! between them, their gradients are summed on the first device by burn's gradient
 //! accumulator, and one optimiser updates the one copy of the networks there.

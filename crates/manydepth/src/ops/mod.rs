@@ -11,7 +11,7 @@ use cost_volume::{cost_volume_cpu, CostVolumeDims, CostVolumeInputs};
 /// Backends that can build the matching cost volume.
 #[backend_extension(Flex: cfg(feature = "flex"))]
 pub trait CostVolumeBackend: burn::backend::Backend {
-    /// See [`cost_volume`]; returns the volume and its missing mask.
+    /// See [`cost_volume()`]; returns the volume and its missing mask.
     fn cost_volume(
         current: FloatTensor<Self>,
         lookup: FloatTensor<Self>,

@@ -1,0 +1,101 @@
+//! Property tests of the parsers of a user's files here: the intrinsics JSON, safetensors
+//! headers and files, and official `.pth` checkpoints. Random text and random edits of real
+//! files must give a value or an error, never a panic. Cases per parser: `MANYDEPTH_FUZZ_CASES`.
+
+use std::path::Path;
+use std::sync::OnceLock;
+
+use manydepth::checkpoint::{load_network, safetensors_metadata, POSE};
+use manydepth::model::pose::PoseDecoderConfig;
+use manydepth::{Intrinsics, ManyDepth};
+use manydepth_testkit::mutation::{apply, cases, edits};
+use manydepth_testkit::{reference, shared, test_device};
+use proptest::prelude::*;
+
+/// The pose decoder's checkpoint: the published `pose.pth` (5 MB), or none without `../shared`.
+fn pth_seed() -> Option<&'static [u8]> {
+    static SEED: OnceLock<Option<Vec<u8>>> = OnceLock::new();
+    SEED.get_or_init(|| {
+        shared().map(|s| std::fs::read(reference(&s, "weights").join("pose.pth")).unwrap())
+    })
+    .as_deref()
+}
+
+/// A small model's pose decoder saved by this crate as safetensors.
+fn safetensors_seed() -> &'static [u8] {
+    static SEED: OnceLock<Vec<u8>> = OnceLock::new();
+    SEED.get_or_init(|| {
+        let dir = tempfile::tempdir().unwrap();
+        let config = manydepth::ModelConfig {
+            resnet: manydepth::model::resnet::ResnetDepth::R18,
+            height: 64,
+            width: 64,
+            num_depth_bins: 4,
+            binning: manydepth::model::matching_encoder::DepthBinning::Linear,
+            bins: manydepth::DepthRange { min: 1.0, max: 9.0 },
+        };
+        ManyDepth::new(config, false, &test_device())
+            .save(dir.path())
+            .unwrap();
+        std::fs::read(dir.path().join("pose.safetensors")).unwrap()
+    })
+}
+
+/// Loads mutated checkpoint bytes as the pose decoder, from a file with `extension`.
+fn load_pose(bytes: &[u8], extension: &str) {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join(format!("pose.{extension}"));
+    std::fs::write(&path, bytes).unwrap();
+    let fresh = PoseDecoderConfig {
+        encoder_channels: 512,
+        frames: 2,
+    }
+    .init(&test_device());
+    // Any outcome but a panic.
+    let _ = load_network(fresh, Path::new(&path), POSE);
+}
+
+proptest! {
+    #![proptest_config(ProptestConfig::with_cases(cases(300)))]
+
+    #[test]
+    fn intrinsics_json(noise in ".{0,80}", e in edits(8)) {
+        let _ = Intrinsics::from_json(&noise);
+        let seed = b"[[0.58, 0, 0.5], [0, 1.92, 0.5], [0, 0, 1]]";
+        let edited = String::from_utf8_lossy(&apply(seed, &e)).into_owned();
+        if let Ok(k) = Intrinsics::from_json(&edited) {
+            prop_assert!(k.k.iter().flatten().all(|v| v.is_finite()));
+        }
+    }
+
+    #[test]
+    fn safetensors_headers(e in edits(8)) {
+        let _ = safetensors_metadata(&apply(safetensors_seed(), &e));
+    }
+}
+
+proptest! {
+    // Each case writes and parses a whole checkpoint file: fewer of them.
+    #![proptest_config(ProptestConfig::with_cases(cases(300) / 10 + 1))]
+
+    #[test]
+    fn safetensors_files(e in edits(4)) {
+        load_pose(&apply(safetensors_seed(), &e), "safetensors");
+    }
+
+    /// Edits in the zip's first entries (the pickled state dict) or in its central directory
+    /// at the end, where the structure is; the rest is tensor data.
+    #[test]
+    fn pth_files(e in edits(4), at_end in any::<bool>()) {
+        if let Some(seed) = pth_seed() {
+            let split = if at_end { seed.len() - 4096 } else { 4096 };
+            let (head, tail) = seed.split_at(split);
+            let bytes = if at_end {
+                [head, &apply(tail, &e)].concat()
+            } else {
+                [&apply(head, &e)[..], tail].concat()
+            };
+            load_pose(&bytes, "pth");
+        }
+    }
+}
