@@ -174,6 +174,94 @@ fn kitti_tree(shared: &Path, root: &Path, frames: &[u32], train: &[u32], val: Op
     }
 }
 
+/// `manydepth train` on a `kitti_tree` at 96x64 with `extra` options.
+fn train_kitti(root: &Path, runs: &Path, extra: &[&str]) -> std::process::Output {
+    Command::new(env!("CARGO_BIN_EXE_manydepth"))
+        .args(["train", "--width", "96", "--height", "64", "--seed", "5"])
+        .args(["--model-name", "kitti", "--log-frequency", "1"])
+        .arg("--data-path")
+        .arg(root.join("kitti"))
+        .arg("--splits-dir")
+        .arg(root.join("splits"))
+        .arg("--log-dir")
+        .arg(runs)
+        .args(extra)
+        .output()
+        .unwrap()
+}
+
+/// The networks of two runs' `weights_1` are identical, tensor for tensor.
+fn assert_same_weights(a: &Path, b: &Path, what: &str) {
+    for net in [
+        "encoder",
+        "depth",
+        "pose_encoder",
+        "pose",
+        "mono_encoder",
+        "mono_depth",
+    ] {
+        let file = format!("kitti/models/weights_1/{net}.safetensors");
+        let (x, y) = (tensors(&a.join(&file)), tensors(&b.join(&file)));
+        assert_eq!(x.len(), y.len());
+        for (name, bytes) in &x {
+            assert!(y[name] == *bytes, "{what}: {net}.{name} differs");
+        }
+    }
+}
+
+/// A run stopped mid-epoch by --max-steps resumes where it stopped, and a batch split over two
+/// devices trains as resumably; the uninterrupted runs are the references.
+#[test]
+fn resumes_exactly_mid_epoch_and_on_two_devices() {
+    let Some(shared) = shared() else { return };
+    let tmp = tempfile::tempdir().unwrap();
+    // Four training samples: two steps of two per epoch.
+    kitti_tree(
+        &shared,
+        tmp.path(),
+        &[12, 13, 14, 13, 12, 13],
+        &[1, 2, 3, 4],
+        None,
+    );
+    let runs = |name: &str| tmp.path().join(name);
+    let two_epochs = ["--num-epochs", "2", "--batch-size", "2"];
+    assert_success(&train_kitti(tmp.path(), &runs("straight"), &two_epochs));
+    let stopped = runs("stopped");
+    let first = [&two_epochs[..], &["--max-steps", "1"]].concat();
+    assert_success(&train_kitti(tmp.path(), &stopped, &first));
+    let state: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(stopped.join("kitti/models/weights_0/train_state.json")).unwrap(),
+    )
+    .unwrap();
+    assert_eq!(
+        (state["step"].as_u64(), state["epoch_done"].as_bool()),
+        (Some(1), Some(false))
+    );
+    let rest = [&two_epochs[..], &["--resume"]].concat();
+    assert_success(&train_kitti(tmp.path(), &stopped, &rest));
+    assert_same_weights(&runs("straight"), &stopped, "resumed mid-epoch");
+
+    let devices = ["--devices", "cpu,cpu"];
+    let two = runs("two_devices");
+    assert_success(&train_kitti(
+        tmp.path(),
+        &two,
+        &[&two_epochs[..], &devices].concat(),
+    ));
+    let two_stopped = runs("two_devices_stopped");
+    assert_success(&train_kitti(
+        tmp.path(),
+        &two_stopped,
+        &[&first[..], &devices].concat(),
+    ));
+    assert_success(&train_kitti(
+        tmp.path(),
+        &two_stopped,
+        &[&rest[..], &devices].concat(),
+    ));
+    assert_same_weights(&two, &two_stopped, "two devices, resumed");
+}
+
 #[test]
 fn kitti_training_logs_validation_and_tensorboard() {
     let Some(shared) = shared() else { return };

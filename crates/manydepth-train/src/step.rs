@@ -29,6 +29,7 @@ use crate::error::{Error, Result};
 use crate::loss::{
     automask, combine_sources, matching_mask, mean_normalised, reprojection_loss, smooth_loss,
 };
+use crate::viz::to_vec;
 
 /// What one step computes and how: the published trainer's loss options.
 #[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
@@ -534,6 +535,26 @@ impl TrainModels {
 }
 
 impl Losses {
+    /// The terms under the published names (`loss`, `loss/0`, `reproj_loss/0`,
+    /// `consistency_loss/0`, ...), read back in one transfer.
+    pub fn scalars(&self) -> Vec<(String, f64)> {
+        let mut tensors = vec![("loss".to_string(), self.total.clone())];
+        for (s, l) in self.scales.iter().enumerate() {
+            tensors.push((format!("loss/{s}"), l.loss.clone()));
+            tensors.push((format!("reproj_loss/{s}"), l.reprojection.clone()));
+            tensors.push((format!("consistency_loss/{s}"), l.consistency.clone()));
+        }
+        let values = to_vec(Tensor::cat(
+            tensors.iter().map(|(_, t)| t.clone()).collect(),
+            0,
+        ));
+        tensors
+            .into_iter()
+            .zip(values)
+            .map(|((k, _), v)| (k, v as f64))
+            .collect()
+    }
+
     /// Term-by-term sum (the student's and the teacher's).
     fn plus(self, other: Losses) -> Losses {
         Losses {

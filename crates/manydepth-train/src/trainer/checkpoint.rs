@@ -18,10 +18,14 @@ use crate::step::TrainModels;
 /// What a run remembers between checkpoints.
 #[derive(Debug, Clone, serde::Serialize, serde::Deserialize)]
 pub struct TrainState {
-    /// The epoch of the checkpoint (the next run continues with the one after).
+    /// The epoch under way (or, with `epoch_done`, just finished).
     pub epoch: usize,
     /// Steps taken so far.
     pub step: usize,
+    /// The step at which `epoch` began.
+    pub epoch_start_step: usize,
+    /// Whether `epoch` ran to its end; a run stopped by `--max-steps` resumes mid-epoch.
+    pub epoch_done: bool,
     /// The cost volume's learned range.
     pub trackers: DepthRange,
     /// Whether the teacher and pose network are frozen.
@@ -40,12 +44,25 @@ impl TrainState {
         TrainState {
             epoch: 0,
             step: 0,
+            epoch_start_step: 0,
+            epoch_done: false,
             trackers: DepthRange::INITIAL_BINS,
             teacher_frozen: options.freeze_teacher_and_pose,
             teacher_frozen_at: options.freeze_teacher_and_pose.then_some(0),
             lr_base_epoch: 0,
             options: options.clone(),
         }
+    }
+
+    /// The state a resumed run starts from: the next epoch after a finished one, else the
+    /// same epoch where it stopped.
+    pub fn continued(mut self) -> Self {
+        if self.epoch_done {
+            self.epoch += 1;
+            self.epoch_start_step = self.step;
+            self.epoch_done = false;
+        }
+        self
     }
 
     /// Reads `train_state.json` of a checkpoint.

@@ -11,6 +11,7 @@
 
 pub mod checkpoint;
 pub mod options;
+pub mod parallel;
 pub mod tensorboard;
 
 use std::fs::File;
@@ -20,7 +21,7 @@ use std::sync::Arc;
 use std::time::Instant;
 
 use burn::module::Module;
-use burn::optim::{AdamConfig, GradientsAccumulator, GradientsParams, ModuleOptimizer};
+use burn::optim::{AdamConfig, ModuleOptimizer};
 use burn::tensor::{Device, Tensor};
 use manydepth::checkpoint::{load_imagenet, load_model, LoadOptions, Teacher};
 use manydepth::geometry::DepthRange;
@@ -38,12 +39,10 @@ use crate::data::frames::list_frames;
 use crate::data::kitti::{read_split, KittiOdometry, KittiRaw};
 use crate::error::{Error, IoContext, Result};
 use crate::progress::Progress;
-use crate::step::{
-    update_trackers, Losses, MatchingAugmentation, StepConfig, StepContext, TrainModels,
-};
-use crate::viz::to_vec;
+use crate::step::{update_trackers, MatchingAugmentation, StepConfig, StepContext, TrainModels};
 use checkpoint::{last_checkpoint, restore, save_checkpoint, TrainState};
 use options::{Dataset, Network, TrainOptions, WeightsInit};
+use parallel::{data_parallel_step, Replicas};
 use tensorboard::EventWriter;
 
 /// The training frames of the options' data set.
@@ -293,6 +292,8 @@ pub struct Trainer {
     /// Autodiff devices; the networks and the optimiser live on the first.
     devices: Vec<Device>,
     models: TrainModels,
+    /// The networks' copies on the other devices.
+    replicas: Replicas,
     optim: ModuleOptimizer,
     state: TrainState,
     loader: Arc<Loader>,
@@ -333,11 +334,7 @@ impl Trainer {
             }
         };
         let state = match &resume {
-            Some(dir) => {
-                let mut s = TrainState::read(dir)?;
-                s.epoch += 1;
-                s
-            }
+            Some(dir) => TrainState::read(dir)?.continued(),
             None => TrainState::fresh(&options),
         };
         let source = frame_source(&options)?;
@@ -380,11 +377,14 @@ impl Trainer {
                 (models, AdamConfig::new().init())
             }
         };
+        let shape = model_config(&options, bins)?;
+        let replicas = Replicas::new(|d| TrainModels::new(shape, d), &devices[1..]);
         Ok(Trainer {
             options,
             config,
             devices,
             models,
+            replicas,
             optim,
             state,
             loader,
@@ -400,7 +400,10 @@ impl Trainer {
         let mut logs = Logs::open(&self.run_dir)?;
         let mut final_loss = None;
         for epoch in self.state.epoch..self.options.num_epochs {
-            self.state.epoch = epoch;
+            if epoch != self.state.epoch {
+                self.state.epoch = epoch;
+                self.state.epoch_start_step = self.state.step;
+            }
             let by_epoch = self.options.freeze_teacher_step.is_none()
                 && epoch >= self.options.freeze_teacher_epoch;
             if by_epoch && !self.state.teacher_frozen {
@@ -410,6 +413,9 @@ impl Trainer {
                 final_loss = Some(loss);
             }
             let done = self.steps_done();
+            // A run stopped by --max-steps may end mid-epoch: its checkpoint resumes there.
+            self.state.epoch_done = self.state.step - self.state.epoch_start_step
+                == self.loader.source.len() / self.options.batch_size;
             let last = epoch + 1 == self.options.num_epochs || done;
             if (epoch + 1) % self.options.save_frequency == 0 || last {
                 self.last_checkpoint = Some(self.save_checkpoint()?);
@@ -449,7 +455,8 @@ impl Trainer {
         self.optim = AdamConfig::new().init();
     }
 
-    /// One epoch: batches decoded on another thread, two ahead, while the steps run.
+    /// One epoch (what is left of it, after a mid-epoch resume): batches decoded on another
+    /// thread, two ahead, while the steps run.
     fn run_epoch(&mut self, logs: &mut Logs, progress: &mut dyn Progress) -> Result<Option<f64>> {
         let opts = &self.options;
         let n = self.loader.source.len();
@@ -458,14 +465,17 @@ impl Trainer {
         order.shuffle(&mut StdRng::seed_from_u64(
             seed ^ (self.state.epoch as u64).wrapping_mul(0x9e37_79b9),
         ));
+        let done = self.state.step - self.state.epoch_start_step;
         let chunks: Vec<Vec<usize>> = order
             .chunks_exact(opts.batch_size)
+            .skip(done)
             .map(<[usize]>::to_vec)
             .collect();
         progress.start(
             &format!("epoch {}", self.state.epoch),
-            (chunks.len() * opts.batch_size) as u64,
+            ((done + chunks.len()) * opts.batch_size) as u64,
         );
+        progress.advance((done * opts.batch_size) as u64, "");
         let (tx, rx) = std::sync::mpsc::sync_channel::<Result<Vec<Batch>>>(2);
         let (producer, devices, step0) =
             (self.loader.clone(), self.devices.clone(), self.state.step);
@@ -479,7 +489,7 @@ impl Trainer {
             }
         });
         let mut last = None;
-        for (b, shards) in rx.iter().enumerate() {
+        for (b, shards) in (done..).zip(rx.iter()) {
             let start = Instant::now();
             // The published schedule: every log_frequency batches early on, then every 2000.
             let step = self.state.step + 1;
@@ -507,75 +517,23 @@ impl Trainer {
     fn train_step(&mut self, shards: Vec<Batch>, log_now: bool) -> Result<StepResult> {
         let (augmentation, noise) = sample_draws(&self.options, self.state.step);
         let per_device = self.options.batch_size / self.devices.len();
-        let scale = 1.0 / self.devices.len() as f64;
         let train_teacher = !self.state.teacher_frozen;
-        let (config, trackers, models) = (&self.config, self.state.trackers, &self.models);
-        let main = &self.devices[0];
-        let run_shard = |i: usize, batch: Batch, device: &Device| {
-            let range = i * per_device..(i + 1) * per_device;
-            let ctx = StepContext {
-                config,
-                trackers,
-                train_teacher_and_pose: train_teacher,
-                augmentation: &augmentation[range.clone()],
-                noise_seeds: &noise[range],
-            };
-            // Each other device works on its own copy, with its own autodiff leaves.
-            let forked;
-            let models = if i == 0 {
-                models
-            } else {
-                forked = models.clone().fork(device);
-                &forked
-            };
-            let out = models.step(&batch, &ctx);
-            let mut read = vec![out.losses.total.clone()];
-            read.extend(out.bin_targets.clone());
-            let values: Vec<f64> = to_vec(Tensor::cat(read, 0))
-                .into_iter()
-                .map(f64::from)
-                .collect();
-            let scalars = log_now.then(|| loss_scalars(&out.losses));
-            let grads = out.losses.total.mul_scalar(scale).backward();
-            let grads = GradientsParams::from_grads(grads, models).to_device(main, models);
-            (grads, values, scalars)
-        };
-        let results: Vec<_> = if self.devices.len() == 1 {
-            shards
-                .into_iter()
-                .map(|batch| run_shard(0, batch, main))
-                .collect()
-        } else {
-            std::thread::scope(|s| {
-                let handles: Vec<_> = shards
-                    .into_iter()
-                    .zip(&self.devices)
-                    .enumerate()
-                    .map(|(i, (batch, device))| s.spawn(move || run_shard(i, batch, device)))
-                    .collect();
-                handles
-                    .into_iter()
-                    .map(|h| h.join().expect("a device's step panicked"))
-                    .collect()
-            })
-        };
-        let mut accumulator = GradientsAccumulator::new();
-        let mut sums = [0.0; 3];
-        let mut scalars: Option<Vec<(String, f64)>> = None;
-        for (grads, values, shard_scalars) in results {
-            accumulator.accumulate(&self.models, grads);
-            for (s, v) in sums.iter_mut().zip(&values) {
-                *s += v * scale;
-            }
-            if let Some(shard) = shard_scalars {
-                let merged = scalars
-                    .get_or_insert_with(|| shard.iter().map(|(k, _)| (k.clone(), 0.0)).collect());
-                for ((_, m), (_, v)) in merged.iter_mut().zip(shard) {
-                    *m += v * scale;
+        let contexts: Vec<StepContext> = (0..self.devices.len())
+            .map(|i| {
+                let range = i * per_device..(i + 1) * per_device;
+                StepContext {
+                    config: &self.config,
+                    trackers: self.state.trackers,
+                    train_teacher_and_pose: train_teacher,
+                    augmentation: &augmentation[range.clone()],
+                    noise_seeds: &noise[range],
                 }
-            }
-        }
-        let loss = sums[0];
+            })
+            .collect();
+        let replicas = self.replicas.sync(&self.models);
+        let copies: Vec<&TrainModels> = std::iter::once(&self.models).chain(replicas).collect();
+        let out = data_parallel_step(&copies, shards, &contexts, log_now);
+        let (loss, scalars) = (out.loss, out.scalars);
         if !loss.is_finite() {
             return Err(Error::Diverged {
                 loss,
@@ -586,9 +544,9 @@ impl Trainer {
         }
         let lr = self.learning_rate();
         let models = self.models.clone();
-        self.models = self.optim.step(lr, models, accumulator.grads());
-        if train_teacher {
-            self.state.trackers = update_trackers(self.state.trackers, [sums[1], sums[2]]);
+        self.models = self.optim.step(lr, models, out.grads);
+        if let Some(targets) = out.bin_targets {
+            self.state.trackers = update_trackers(self.state.trackers, targets);
         }
         self.state.step += 1;
         if self
@@ -652,9 +610,9 @@ impl Trainer {
             augmentation: &augmentation,
             noise_seeds: &noise,
         };
-        Ok(Some(loss_scalars(
-            &self.models.valid().step(&batch, &ctx).losses,
-        )))
+        Ok(Some(
+            self.models.valid().step(&batch, &ctx).losses.scalars(),
+        ))
     }
 
     /// Saves `weights_{epoch}`.
@@ -668,25 +626,6 @@ impl Trainer {
             &self.models_dir(),
         )
     }
-}
-
-/// Loss terms under the published names (`loss`, `loss/0`, `reproj_loss/0`, ...).
-fn loss_scalars(losses: &Losses) -> Vec<(String, f64)> {
-    let mut tensors = vec![("loss".to_string(), losses.total.clone())];
-    for (s, l) in losses.scales.iter().enumerate() {
-        tensors.push((format!("loss/{s}"), l.loss.clone()));
-        tensors.push((format!("reproj_loss/{s}"), l.reprojection.clone()));
-        tensors.push((format!("consistency_loss/{s}"), l.consistency.clone()));
-    }
-    let values = to_vec(Tensor::cat(
-        tensors.iter().map(|(_, t)| t.clone()).collect(),
-        0,
-    ));
-    tensors
-        .into_iter()
-        .zip(values)
-        .map(|((k, _), v)| (k, v as f64))
-        .collect()
 }
 
 /// Runs (or resumes) training as the options say, on `devices`.
