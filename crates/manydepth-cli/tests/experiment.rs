@@ -12,7 +12,8 @@ fn tiny_experiment(out: &Path) -> std::process::Output {
         .args(["--sequences", "4", "--frames", "5"])
         .args(["--render-width", "64", "--render-height", "64"])
         .args(["--width", "64", "--height", "64"])
-        .args(["--batch-size", "2", "--steps", "1"])
+        .args(["--batch-size", "2", "--steps", "2", "--eval-every", "1"])
+        .args(["--seeds", "0,1"])
         .output()
         .unwrap()
 }
@@ -38,8 +39,26 @@ fn the_experiment_runs_end_to_end_at_a_tiny_size() {
     }
     let json: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(out.join("results.json")).unwrap()).unwrap();
-    assert_eq!(json["rows"].as_array().unwrap().len(), 9);
-    assert!(json["rows"][1]["report"]["static_pixels"]["metrics"]["abs_rel"].is_number());
+    let runs = json["runs"].as_array().unwrap();
+    assert_eq!(runs.len(), 4, "two variants, two seeds");
+    let curve = runs[0]["curve"].as_array().unwrap();
+    assert_eq!(
+        curve
+            .iter()
+            .map(|p| p["step"].as_u64().unwrap())
+            .collect::<Vec<_>>(),
+        [0, 1, 2],
+        "scored untrained and at every step"
+    );
+    assert!(curve[2]["scores"][0]["report"]["static_pixels"]["metrics"]["abs_rel"].is_number());
+    let findings = json["findings"].as_array().unwrap();
+    assert!(findings
+        .iter()
+        .all(|f| f["seeds"] == 2 && f["standard_error"].is_number()));
+    assert!(
+        results.contains("±"),
+        "means come with their spread:\n{results}"
+    );
     // Rerunning finds everything done: no training, the same table.
     let again = tiny_experiment(&out);
     assert_success(&again);

@@ -1,6 +1,6 @@
 //! The standard depth metrics, computed as the published evaluator computes them.
 
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 
 /// Depths are capped to [`MIN_DEPTH`, `MAX_DEPTH`], and ground truth outside it is ignored.
 pub const MIN_DEPTH: f32 = 1e-3;
@@ -8,7 +8,7 @@ pub const MIN_DEPTH: f32 = 1e-3;
 pub const MAX_DEPTH: f32 = 80.0;
 
 /// The seven standard depth metrics.
-#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize)]
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize)]
 pub struct DepthMetrics {
     /// Mean |pred - gt| / gt.
     pub abs_rel: f64,

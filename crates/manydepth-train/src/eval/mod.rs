@@ -23,7 +23,7 @@ use gt::{read_depth_png, read_gt, read_velodyne, write_gt, VeloToImage};
 use metrics::{evaluate_frame, format_table, ratio_summary, DepthMetrics, Protocol, Scaling};
 
 /// The benchmark splits.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
 #[cfg_attr(feature = "clap", derive(clap::ValueEnum))]
 #[serde(rename_all = "snake_case")]
 pub enum EvalSplit {
@@ -188,7 +188,7 @@ pub struct EvalRequest {
 
 /// Metrics over one kind of pixel (on moving objects, or off them), averaged over the frames
 /// with at least [`MIN_REGION_PIXELS`] such pixels with ground truth.
-#[derive(Debug, Clone, Copy, serde::Serialize)]
+#[derive(Debug, Clone, Copy, serde::Serialize, serde::Deserialize)]
 pub struct RegionMetrics {
     /// Frames that had enough such pixels.
     pub frames: usize,
@@ -200,7 +200,7 @@ pub struct RegionMetrics {
 pub const MIN_REGION_PIXELS: usize = 20;
 
 /// The result of an evaluation.
-#[derive(Debug, Clone, serde::Serialize)]
+#[derive(Debug, Clone, serde::Serialize, serde::Deserialize)]
 pub struct EvalReport {
     /// The benchmark.
     pub split: EvalSplit,
@@ -652,7 +652,7 @@ fn run_pose_eval(
 }
 
 /// Absolute trajectory error over 5-frame snippets.
-#[derive(Debug, Clone, Copy, serde::Serialize)]
+#[derive(Debug, Clone, Copy, serde::Serialize, serde::Deserialize)]
 pub struct TrajectoryError {
     /// The mean.
     pub mean: f64,

@@ -1,0 +1,606 @@
+//! `manydepth experiment`: the proof that training learns depth, on `synth` data with ground
+//! truth. Generates the data, trains ManyDepth (and the ablation without motion masking) from
+//! several seeds, evaluates every `--eval-every` steps in every mode, and writes `results.md`,
+//! `results.json` and a plot of the learning curves (beside the published code's, given its
+//! logs). Every stage is skipped when its output exists, so an interrupted run picks up where it
+//! stopped (training resumes from its last checkpoint, mid-epoch included).
+
+mod plot;
+mod published;
+mod report;
+
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use anyhow::{bail, Context, Result};
+use manydepth::io::atomic_write;
+use manydepth::{Device, Mode};
+use manydepth_train::eval::metrics::Scaling;
+use manydepth_train::eval::{export_gt, run_eval, EvalReport, EvalRequest, EvalSplit};
+use manydepth_train::trainer::checkpoint::{last_checkpoint, save_untrained, TrainState};
+use manydepth_train::trainer::options::{Dataset, Split};
+use manydepth_train::trainer::{initial_models, model_config};
+use manydepth_train::{run_train, TrainOptions};
+
+use crate::progress::Bar;
+use crate::synth::{run_synth, SynthManifest, SynthOptions};
+use crate::DeviceArgs;
+use published::PublishedRun;
+use report::{findings, markdown, summarise, Finding, Summary};
+
+/// The trained models of the experiment.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum, serde::Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Variant {
+    /// ManyDepth as published.
+    Manydepth,
+    /// The same, trained with --disable-motion-masking (no consistency mask).
+    NoMotionMasking,
+}
+
+impl Variant {
+    /// The name in file names and tables.
+    pub fn name(self) -> &'static str {
+        match self {
+            Variant::Manydepth => "manydepth",
+            Variant::NoMotionMasking => "no_motion_masking",
+        }
+    }
+}
+
+/// What a score is of.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Scored {
+    /// The multi-frame network in a mode.
+    Network(Mode),
+    /// The single-frame teacher.
+    Teacher,
+}
+
+impl Scored {
+    /// Every kind of score, in table order.
+    pub const ALL: [Scored; 4] = [
+        Scored::Network(Mode::Multi),
+        Scored::Network(Mode::Mono),
+        Scored::Network(Mode::Static),
+        Scored::Teacher,
+    ];
+
+    /// The name in tables and file names.
+    pub fn name(self) -> &'static str {
+        match self {
+            Scored::Network(mode) => mode.name(),
+            Scored::Teacher => "teacher",
+        }
+    }
+}
+
+/// `manydepth experiment`'s options.
+#[derive(Debug, Clone, clap::Args)]
+pub struct ExperimentOptions {
+    /// Folder for the data, the runs and the results.
+    #[arg(long, default_value = "synth_experiment")]
+    pub out: PathBuf,
+    /// Sequences rendered.
+    #[arg(long, default_value_t = 12)]
+    pub sequences: usize,
+    /// Frames per sequence.
+    #[arg(long, default_value_t = 150)]
+    pub frames: usize,
+    /// Rendered frame width (the ground truth's).
+    #[arg(long, default_value_t = 384)]
+    pub render_width: usize,
+    /// Rendered frame height.
+    #[arg(long, default_value_t = 128)]
+    pub render_height: usize,
+    /// Network input width.
+    #[arg(long, default_value_t = 192)]
+    pub width: usize,
+    /// Network input height.
+    #[arg(long, default_value_t = 64)]
+    pub height: usize,
+    /// Samples per step.
+    #[arg(long, default_value_t = 4)]
+    pub batch_size: usize,
+    /// Training steps per model.
+    #[arg(long, default_value_t = 600)]
+    pub steps: usize,
+    /// Evaluate every this many steps (0: only at the end).
+    #[arg(long, default_value_t = 100)]
+    pub eval_every: usize,
+    /// Adam's learning rate.
+    #[arg(long, default_value_t = 1e-4)]
+    pub learning_rate: f64,
+    /// Step at which the teacher and pose network freeze (default: 3/4 of --steps, as the
+    /// published 15 of 20 epochs).
+    #[arg(long)]
+    pub freeze_teacher_step: Option<usize>,
+    /// Seed of the synthetic data.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Training seeds (initial weights, sampling order, augmentation): every figure is a mean
+    /// over them.
+    #[arg(long, value_delimiter = ',', default_values_t = [0, 1, 2])]
+    pub seeds: Vec<u64>,
+    /// Which models to train in this invocation (the others are reported if already trained).
+    #[arg(long, value_enum, value_delimiter = ',', default_values_t = [Variant::Manydepth, Variant::NoMotionMasking])]
+    pub variants: Vec<Variant>,
+    /// `published_synth.py` logs (`seedN.log`) of the published code on the same data, for
+    /// the curves and the plot.
+    #[arg(long)]
+    pub published_logs: Option<PathBuf>,
+    /// Stop after the data, its ground truth and the untrained models (to train the variants
+    /// in separate processes afterwards).
+    #[arg(long)]
+    pub prepare_only: bool,
+    #[command(flatten)]
+    pub device: DeviceArgs,
+}
+
+/// One evaluation of one model at one step.
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct Score {
+    /// What was scored.
+    pub scored: Scored,
+    /// The evaluation.
+    pub report: EvalReport,
+}
+
+/// A model's evaluations at one step.
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct CurvePoint {
+    /// Training steps taken (0: the untrained networks).
+    pub step: usize,
+    /// Every kind of score.
+    pub scores: Vec<Score>,
+}
+
+impl CurvePoint {
+    /// The score of `scored`, where evaluated.
+    pub fn get(&self, scored: Scored) -> Option<&EvalReport> {
+        self.scores
+            .iter()
+            .find(|s| s.scored == scored)
+            .map(|s| &s.report)
+    }
+}
+
+/// One variant trained from one seed.
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct SeedRun {
+    /// The variant.
+    pub variant: Variant,
+    /// The training seed.
+    pub seed: u64,
+    /// Steps trained.
+    pub steps: usize,
+    /// When the teacher and pose network froze.
+    pub teacher_frozen_at: Option<usize>,
+    /// Seconds of training recorded by this experiment (0 when unknown).
+    pub seconds: f64,
+    /// The learning curve.
+    pub curve: Vec<CurvePoint>,
+}
+
+/// Everything `results.json` holds.
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct ExperimentResults {
+    /// The experiment's folder; paths below are inside it.
+    pub out: PathBuf,
+    /// What was rendered.
+    pub data: SynthManifest,
+    /// Test frames scored.
+    pub test_frames: usize,
+    /// Network input width and height.
+    pub network_size: [usize; 2],
+    /// Samples per step.
+    pub batch_size: usize,
+    /// Adam's learning rate.
+    pub learning_rate: f64,
+    /// The freeze step asked for.
+    pub freeze_teacher_step: usize,
+    /// Training seeds.
+    pub seeds: Vec<u64>,
+    /// Every variant and seed, with its curve.
+    pub runs: Vec<SeedRun>,
+    /// The published code's curves on the same data, where their logs were given.
+    pub published: Vec<PublishedRun>,
+    /// Means and spreads over seeds, per variant, score and step.
+    pub summary: Vec<Summary>,
+    /// Which way each of the paper's claims went, with its uncertainty.
+    pub findings: Vec<Finding>,
+}
+
+impl ExperimentOptions {
+    fn data_dir(&self) -> PathBuf {
+        self.out.join("data")
+    }
+
+    fn splits_dir(&self) -> PathBuf {
+        self.data_dir().join("splits")
+    }
+
+    fn freeze_step(&self) -> usize {
+        self.freeze_teacher_step.unwrap_or(self.steps * 3 / 4)
+    }
+
+    /// The steps at which every model is scored, the last being `--steps`.
+    fn eval_steps(&self) -> Vec<usize> {
+        let mut steps: Vec<usize> = match self.eval_every {
+            0 => vec![],
+            n => (1..)
+                .map(|i| i * n)
+                .take_while(|&s| s < self.steps)
+                .collect(),
+        };
+        steps.push(self.steps);
+        steps
+    }
+
+    fn synth_options(&self) -> SynthOptions {
+        SynthOptions {
+            out: self.data_dir(),
+            sequences: self.sequences,
+            frames: self.frames,
+            width: self.render_width,
+            height: self.render_height,
+            seed: self.seed,
+            moving_cars: 4.0,
+            stops: 1.0,
+            val_sequences: 1,
+            test_sequences: 2,
+            test_stride: 5,
+            supersample: 2,
+            max_gt_depth: 80.0,
+            overwrite: false,
+        }
+    }
+
+    fn run_name(variant: Variant, seed: u64) -> String {
+        format!("{}_seed{seed}", variant.name())
+    }
+
+    fn run_dir(&self, variant: Variant, seed: u64) -> PathBuf {
+        self.out.join("runs").join(Self::run_name(variant, seed))
+    }
+
+    /// The trainer's options for `variant` from `seed`, stopping at `steps`.
+    fn train_options(&self, variant: Variant, seed: u64, steps: usize) -> TrainOptions {
+        let models = self.run_dir(variant, seed).join("models");
+        TrainOptions {
+            data_path: Some(self.data_dir()),
+            log_dir: self.out.join("runs"),
+            model_name: Self::run_name(variant, seed),
+            split: Split::Synth,
+            dataset: Dataset::Kitti,
+            height: self.height,
+            width: self.width,
+            batch_size: self.batch_size,
+            learning_rate: self.learning_rate,
+            num_epochs: usize::MAX / 2,
+            freeze_teacher_step: Some(self.freeze_step()),
+            seed: Some(seed),
+            disable_motion_masking: variant == Variant::NoMotionMasking,
+            log_frequency: 25,
+            resume: last_checkpoint(&models).is_some(),
+            splits_dir: self.splits_dir(),
+            max_steps: Some(steps),
+            ..TrainOptions::default()
+        }
+    }
+
+    /// The numbers in range and the data and training options valid, before anything runs.
+    fn validate(&self) -> Result<()> {
+        if self.steps == 0 {
+            bail!("--steps must be at least 1");
+        }
+        if self.seeds.is_empty() {
+            bail!("--seeds: at least one");
+        }
+        self.synth_options().validate()?;
+        self.train_options(Variant::Manydepth, self.seeds[0], self.steps)
+            .validate()?;
+        Ok(())
+    }
+}
+
+/// `manydepth experiment`.
+pub fn run(opts: &ExperimentOptions) -> Result<()> {
+    opts.validate()?;
+    let device = opts.device.open()?;
+    if opts.prepare_only {
+        prepare(opts, &device)?;
+        println!("prepared {}", opts.out.display());
+        return Ok(());
+    }
+    run_experiment(opts, &device)?;
+    print!("{}", std::fs::read_to_string(opts.out.join("results.md"))?);
+    Ok(())
+}
+
+/// The data set, generated unless a complete one with the same options is there.
+fn data(opts: &ExperimentOptions) -> Result<SynthManifest> {
+    let wanted = opts.synth_options();
+    let path = wanted.out.join("synth.json");
+    if path.is_file() {
+        let text = std::fs::read_to_string(&path)?;
+        let have: SynthManifest = serde_json::from_str(&text)
+            .with_context(|| format!("{}: unreadable", path.display()))?;
+        let (a, b) = (&have.options, &wanted);
+        if (a.sequences, a.frames, a.width, a.height, a.seed)
+            != (b.sequences, b.frames, b.width, b.height, b.seed)
+        {
+            bail!(
+                "{}: data generated with other options; remove {} or choose another --out",
+                path.display(),
+                wanted.out.display()
+            );
+        }
+        return Ok(have);
+    }
+    eprintln!("generating the data set in {}", wanted.out.display());
+    run_synth(&SynthOptions {
+        overwrite: true,
+        ..wanted
+    })
+}
+
+/// What training and evaluation need: the data set, its test split and ground truth.
+pub struct Prepared {
+    manifest: SynthManifest,
+    lines_file: PathBuf,
+    gt: PathBuf,
+}
+
+/// Generates what is missing of the data, the ground truth and the untrained models.
+pub fn prepare(opts: &ExperimentOptions, device: &Device) -> Result<Prepared> {
+    let manifest = data(opts)?;
+    let splits = opts.splits_dir();
+    let lines_file = splits.join("synth/test_files.txt");
+    let gt = splits.join("synth/gt_depths.npz");
+    if !gt.is_file() {
+        export_gt(
+            &opts.data_dir(),
+            EvalSplit::EigenBenchmark,
+            &lines_file,
+            &gt,
+            &mut Bar::default(),
+        )?;
+    }
+    for &seed in &opts.seeds {
+        let dir = untrained_dir(opts, seed);
+        if !dir.join("encoder.safetensors").is_file() {
+            let options = opts.train_options(Variant::Manydepth, seed, opts.steps);
+            let (models, bins) = initial_models(&options, &device.clone().autodiff())?;
+            save_untrained(&models, model_config(&options, bins)?, &dir)?;
+        }
+    }
+    Ok(Prepared {
+        manifest,
+        lines_file,
+        gt,
+    })
+}
+
+/// The networks a seed's training starts from (the same for every variant).
+fn untrained_dir(opts: &ExperimentOptions, seed: u64) -> PathBuf {
+    opts.out
+        .join(format!("runs/untrained_seed{seed}/weights_0"))
+}
+
+/// Seconds this experiment has spent training a run, over all invocations.
+fn timing_file(opts: &ExperimentOptions, variant: Variant, seed: u64) -> PathBuf {
+    opts.run_dir(variant, seed).join("experiment_seconds.json")
+}
+
+fn seconds_so_far(opts: &ExperimentOptions, variant: Variant, seed: u64) -> f64 {
+    std::fs::read_to_string(timing_file(opts, variant, seed))
+        .ok()
+        .and_then(|t| serde_json::from_str(&t).ok())
+        .unwrap_or(0.0)
+}
+
+/// The run's newest checkpoint and its state.
+fn checkpoint_at(
+    opts: &ExperimentOptions,
+    variant: Variant,
+    seed: u64,
+) -> Result<Option<(PathBuf, TrainState)>> {
+    let Some((_, dir)) = last_checkpoint(&opts.run_dir(variant, seed).join("models")) else {
+        return Ok(None);
+    };
+    let state = TrainState::read(&dir)?;
+    Ok(Some((dir, state)))
+}
+
+/// Trains a run on to `step` (resuming), returning its checkpoint there.
+fn train_to(
+    opts: &ExperimentOptions,
+    variant: Variant,
+    seed: u64,
+    step: usize,
+    device: &Device,
+) -> Result<PathBuf> {
+    if let Some((dir, state)) = checkpoint_at(opts, variant, seed)? {
+        if state.step >= step {
+            return Ok(dir);
+        }
+    }
+    eprintln!("training {} (seed {seed}) to step {step}", variant.name());
+    let before = seconds_so_far(opts, variant, seed);
+    let start = Instant::now();
+    let summary = run_train(
+        &opts.train_options(variant, seed, step),
+        std::slice::from_ref(device),
+        &mut Bar::default(),
+    )?;
+    let seconds = before + start.elapsed().as_secs_f64();
+    atomic_write(
+        &timing_file(opts, variant, seed),
+        seconds.to_string().as_bytes(),
+    )?;
+    summary
+        .last_checkpoint
+        .context("training wrote no checkpoint")
+}
+
+/// The file of one score.
+fn score_file(opts: &ExperimentOptions, name: &str, step: usize, scored: Scored) -> PathBuf {
+    opts.out
+        .join("eval")
+        .join(format!("{name}_step{step}_{}.json", scored.name()))
+}
+
+/// The scores of a model at one step, where an earlier invocation wrote them all.
+fn cached(opts: &ExperimentOptions, name: &str, step: usize) -> Option<CurvePoint> {
+    let scores = Scored::ALL
+        .into_iter()
+        .map(|scored| {
+            let text = std::fs::read_to_string(score_file(opts, name, step, scored)).ok()?;
+            let report = serde_json::from_str(&text).ok()?;
+            Some(Score { scored, report })
+        })
+        .collect::<Option<Vec<_>>>()?;
+    Some(CurvePoint { step, scores })
+}
+
+/// Every score of a model folder at one step, each kept in `eval/` for later invocations.
+fn score(
+    opts: &ExperimentOptions,
+    prepared: &Prepared,
+    name: &str,
+    model: &Path,
+    step: usize,
+    device: &Device,
+) -> Result<CurvePoint> {
+    let mut scores = vec![];
+    for scored in Scored::ALL {
+        let req = EvalRequest {
+            model: model.to_path_buf(),
+            data_path: opts.data_dir(),
+            split: EvalSplit::EigenBenchmark,
+            lines_file: prepared.lines_file.clone(),
+            gt: prepared.gt.clone(),
+            mode: match scored {
+                Scored::Network(mode) => mode,
+                Scored::Teacher => Mode::Multi,
+            },
+            mono_at_start: false,
+            eval_teacher: scored == Scored::Teacher,
+            scaling: Scaling {
+                median: true,
+                factor: 1.0,
+            },
+            save_pred_disps: None,
+            save_error_maps: (step == opts.steps && scored == Scored::Network(Mode::Multi))
+                .then(|| opts.out.join("error_maps").join(name)),
+            error_maps: 6,
+            json: Some(score_file(opts, name, step, scored)),
+            ttr_steps: 0,
+            moving_masks: true,
+        };
+        let report = run_eval(&req, device, &mut Bar::default())?;
+        scores.push(Score { scored, report });
+    }
+    Ok(CurvePoint { step, scores })
+}
+
+/// A variant from a seed: trained to each evaluation step in turn and scored there (or read
+/// back where scored before). Without `train`, only what is already scored is reported.
+fn seed_run(
+    opts: &ExperimentOptions,
+    prepared: &Prepared,
+    variant: Variant,
+    seed: u64,
+    train: bool,
+    device: &Device,
+) -> Result<Option<SeedRun>> {
+    let untrained = format!("untrained_seed{seed}");
+    let start = match cached(opts, &untrained, 0) {
+        Some(point) => point,
+        None => score(
+            opts,
+            prepared,
+            &untrained,
+            &untrained_dir(opts, seed),
+            0,
+            device,
+        )?,
+    };
+    let name = ExperimentOptions::run_name(variant, seed);
+    let mut curve = vec![start];
+    for step in opts.eval_steps() {
+        if let Some(point) = cached(opts, &name, step) {
+            curve.push(point);
+            continue;
+        }
+        if !train {
+            return Ok(None);
+        }
+        let dir = train_to(opts, variant, seed, step, device)?;
+        let state = TrainState::read(&dir)?;
+        if state.step != step {
+            bail!(
+                "{}: at step {}, where the experiment scores step {step} (remove the run to redo it)",
+                dir.display(),
+                state.step
+            );
+        }
+        curve.push(score(opts, prepared, &name, &dir, step, device)?);
+    }
+    let state = checkpoint_at(opts, variant, seed)?.map(|(_, s)| s);
+    Ok(Some(SeedRun {
+        variant,
+        seed,
+        steps: opts.steps,
+        teacher_frozen_at: state.and_then(|s| s.teacher_frozen_at),
+        seconds: seconds_so_far(opts, variant, seed),
+        curve,
+    }))
+}
+
+/// Runs the whole experiment (or what is left of it).
+pub fn run_experiment(opts: &ExperimentOptions, device: &Device) -> Result<ExperimentResults> {
+    let prepared = prepare(opts, device)?;
+    let mut runs = vec![];
+    for variant in [Variant::Manydepth, Variant::NoMotionMasking] {
+        for &seed in &opts.seeds {
+            let train = opts.variants.contains(&variant);
+            runs.extend(seed_run(opts, &prepared, variant, seed, train, device)?);
+        }
+    }
+    let published = match &opts.published_logs {
+        Some(dir) => published::read_logs(dir)?,
+        None => vec![],
+    };
+    let summary = summarise(&runs);
+    let results = ExperimentResults {
+        out: opts.out.clone(),
+        test_frames: runs
+            .first()
+            .and_then(|r| r.curve.first())
+            .and_then(|p| p.scores.first())
+            .map_or(0, |s| s.report.frames),
+        data: prepared.manifest,
+        network_size: [opts.width, opts.height],
+        batch_size: opts.batch_size,
+        learning_rate: opts.learning_rate,
+        freeze_teacher_step: opts.freeze_step(),
+        seeds: opts.seeds.clone(),
+        findings: findings(&runs, opts.steps),
+        runs,
+        published,
+        summary,
+    };
+    atomic_write(
+        &opts.out.join("results.json"),
+        serde_json::to_string_pretty(&results)?.as_bytes(),
+    )?;
+    let plot = plot::learning_curves(&results, &opts.out.join("curves"))?;
+    atomic_write(
+        &opts.out.join("results.md"),
+        markdown(&results, plot.as_deref()).as_bytes(),
+    )?;
+    Ok(results)
+}

@@ -1,0 +1,201 @@
+//! The learning curves as a picture: abs_rel against step, this implementation's scores beside
+//! the published code's, each the mean over seeds with its range shaded.
+
+use std::path::Path;
+
+use anyhow::Result;
+use manydepth::Mode;
+use plotters::prelude::*;
+
+use super::report::Stat;
+use super::{ExperimentResults, Scored, Variant};
+
+/// Fonts tried for the labels (the picture is drawn without labels where none is found).
+const FONTS: &[&str] = &[
+    "/usr/share/fonts/truetype/dejavu/DejaVuSans.ttf",
+    "/usr/share/fonts/TTF/DejaVuSans.ttf",
+    "/usr/share/fonts/truetype/liberation/LiberationSans-Regular.ttf",
+    "/Library/Fonts/Arial.ttf",
+];
+
+/// One curve: its points (step, mean, low, high) and how it is drawn.
+struct Curve {
+    label: String,
+    points: Vec<(f64, f64, f64, f64)>,
+    colour: RGBColor,
+}
+
+fn ours(results: &ExperimentResults, scored: Scored, colour: RGBColor) -> Curve {
+    let points = results
+        .runs
+        .iter()
+        .filter(|r| r.variant == Variant::Manydepth)
+        .flat_map(|r| r.curve.iter().map(|p| p.step))
+        .collect::<std::collections::BTreeSet<_>>()
+        .into_iter()
+        .filter_map(|step| {
+            let values: Vec<f64> = results
+                .runs
+                .iter()
+                .filter(|r| r.variant == Variant::Manydepth)
+                .filter_map(|r| r.curve.iter().find(|p| p.step == step))
+                .filter_map(|p| p.get(scored)?.metrics.map(|m| m.abs_rel))
+                .collect();
+            band(step, &values)
+        })
+        .collect();
+    Curve {
+        label: format!("ours, {}", scored.name()),
+        points,
+        colour,
+    }
+}
+
+fn published(results: &ExperimentResults, name: &str, colour: RGBColor) -> Curve {
+    let steps: std::collections::BTreeSet<usize> = results
+        .published
+        .iter()
+        .flat_map(|r| r.curve.iter().map(|p| p.step))
+        .collect();
+    let points = steps
+        .into_iter()
+        .filter_map(|step| {
+            let values: Vec<f64> = results
+                .published
+                .iter()
+                .filter_map(|r| r.curve.iter().find(|p| p.step == step))
+                .filter_map(|p| p.scores.get(name).map(|m| m[0]))
+                .collect();
+            band(step, &values)
+        })
+        .collect();
+    Curve {
+        label: format!("published, {name}"),
+        points,
+        colour,
+    }
+}
+
+fn band(step: usize, values: &[f64]) -> Option<(f64, f64, f64, f64)> {
+    let stat: Stat = Stat::of(values)?;
+    let lo = values.iter().copied().fold(f64::INFINITY, f64::min);
+    let hi = values.iter().copied().fold(f64::NEG_INFINITY, f64::max);
+    Some((step as f64, stat.mean, lo, hi))
+}
+
+/// Draws `<stem>.png` and returns its file name, or `None` when there is nothing to draw.
+pub fn learning_curves(results: &ExperimentResults, stem: &Path) -> Result<Option<String>> {
+    let mut curves = vec![
+        ours(
+            results,
+            Scored::Network(Mode::Multi),
+            RGBColor(31, 119, 180),
+        ),
+        ours(results, Scored::Network(Mode::Mono), RGBColor(255, 127, 14)),
+        ours(results, Scored::Teacher, RGBColor(44, 160, 44)),
+    ];
+    if !results.published.is_empty() {
+        curves.extend([
+            published(results, "multi", RGBColor(148, 103, 189)),
+            published(results, "zero_cv", RGBColor(214, 39, 40)),
+            published(results, "teacher", RGBColor(140, 86, 75)),
+        ]);
+    }
+    curves.retain(|c| !c.points.is_empty());
+    if curves.is_empty() {
+        return Ok(None);
+    }
+    let labels = FONTS
+        .iter()
+        .find_map(|f| std::fs::read(f).ok())
+        .map(|bytes| {
+            // ab_glyph keeps the font for the process.
+            let bytes: &'static [u8] = Box::leak(bytes.into_boxed_slice());
+            plotters::style::register_font("sans-serif", FontStyle::Normal, bytes).is_ok()
+        })
+        == Some(true);
+    let path = stem.with_extension("png");
+    let (w, h) = (960u32, 600u32);
+    let mut buffer = vec![0u8; (w * h * 3) as usize];
+    {
+        let root = BitMapBackend::with_buffer(&mut buffer, (w, h)).into_drawing_area();
+        root.fill(&WHITE)?;
+        let x_max = curves
+            .iter()
+            .flat_map(|c| c.points.iter().map(|p| p.0))
+            .fold(1.0, f64::max);
+        let (y_lo, y_hi) = curves
+            .iter()
+            .flat_map(|c| c.points.iter().flat_map(|p| [p.2, p.3]))
+            .fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), v| {
+                (a.min(v), b.max(v))
+            });
+        let pad = (y_hi - y_lo).max(0.01) * 0.08;
+        let mut builder = ChartBuilder::on(&root);
+        builder.margin(20);
+        if labels {
+            builder
+                .caption(
+                    "abs_rel against training step (mean, range over seeds)",
+                    ("sans-serif", 22),
+                )
+                .x_label_area_size(40)
+                .y_label_area_size(60);
+        }
+        let mut chart = builder.build_cartesian_2d(0.0..x_max, (y_lo - pad)..(y_hi + pad))?;
+        if labels {
+            chart
+                .configure_mesh()
+                .x_desc("training step")
+                .y_desc("abs_rel")
+                .draw()?;
+        }
+        for c in &curves {
+            let band: Vec<(f64, f64)> = c
+                .points
+                .iter()
+                .map(|p| (p.0, p.3))
+                .chain(c.points.iter().rev().map(|p| (p.0, p.2)))
+                .collect();
+            chart.draw_series(std::iter::once(Polygon::new(band, c.colour.mix(0.15))))?;
+            let line = chart.draw_series(LineSeries::new(
+                c.points.iter().map(|p| (p.0, p.1)),
+                c.colour.stroke_width(2),
+            ))?;
+            if labels {
+                let colour = c.colour;
+                line.label(c.label.clone()).legend(move |(x, y)| {
+                    PathElement::new(vec![(x, y), (x + 20, y)], colour.stroke_width(2))
+                });
+            }
+            chart.draw_series(
+                c.points
+                    .iter()
+                    .map(|p| Circle::new((p.0, p.1), 3, c.colour.filled())),
+            )?;
+        }
+        if labels {
+            chart
+                .configure_series_labels()
+                .background_style(WHITE.mix(0.8))
+                .border_style(BLACK)
+                .label_font(("sans-serif", 16))
+                .draw()?;
+        }
+        root.present()?;
+    }
+    let image = image::RgbImage::from_raw(w, h, buffer).expect("one RGB pixel per buffer entry");
+    manydepth_train::viz::save_image(&image, &path)?;
+    Ok(path.file_name().map(|n| n.to_string_lossy().into_owned()))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn bands_span_the_seeds() {
+        assert_eq!(band(50, &[0.5, 0.7, 0.6]), Some((50.0, 0.6, 0.5, 0.7)));
+        assert_eq!(band(0, &[]), None);
+    }
+}

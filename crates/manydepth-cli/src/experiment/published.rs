@@ -1,0 +1,95 @@
+//! The published code's learning curves on the same data, from the logs of
+//! `../shared/bench/published_synth.py` (one `seedN.log` per seed).
+
+use std::collections::BTreeMap;
+use std::path::Path;
+
+use anyhow::{Context, Result};
+
+use super::report::Stat;
+
+/// One evaluation of the published code: `[abs_rel, sq_rel, rmse, a1]` by score name
+/// (`multi`, `zero_cv`, `teacher`).
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct PublishedPoint {
+    /// Training steps taken.
+    pub step: usize,
+    /// The metrics by score.
+    pub scores: BTreeMap<String, [f64; 4]>,
+}
+
+/// One seed's run of the published code.
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct PublishedRun {
+    /// The log it came from.
+    pub log: String,
+    /// Its evaluations in step order.
+    pub curve: Vec<PublishedPoint>,
+}
+
+impl PublishedRun {
+    /// The mean and spread of abs_rel of score `name` at `step` over the runs that have it.
+    pub fn abs_rel(runs: &[PublishedRun], name: &str, step: usize) -> Option<Stat> {
+        let values: Vec<f64> = runs
+            .iter()
+            .filter_map(|r| r.curve.iter().find(|p| p.step == step))
+            .filter_map(|p| p.scores.get(name).map(|m| m[0]))
+            .collect();
+        Stat::of(&values)
+    }
+}
+
+/// Parses a log's evaluation lines: `step N ...: {'multi': [a, b, c, d], ...}`.
+pub fn parse_log(text: &str) -> Vec<PublishedPoint> {
+    text.lines()
+        .filter_map(|line| {
+            let rest = line.strip_prefix("step ")?;
+            let step = rest.split_whitespace().next()?.parse().ok()?;
+            let dict = &line[line.find('{')?..];
+            let scores = serde_json::from_str(&dict.replace('\'', "\"")).ok()?;
+            Some(PublishedPoint { step, scores })
+        })
+        .collect()
+}
+
+/// Every `*.log` of a folder, in name order.
+pub fn read_logs(dir: &Path) -> Result<Vec<PublishedRun>> {
+    let mut logs: Vec<_> = std::fs::read_dir(dir)
+        .with_context(|| format!("{}: cannot list the published logs", dir.display()))?
+        .filter_map(|e| e.ok().map(|e| e.path()))
+        .filter(|p| p.extension().is_some_and(|e| e == "log"))
+        .collect();
+    logs.sort();
+    let runs: Vec<PublishedRun> = logs
+        .iter()
+        .map(|path| {
+            let text = std::fs::read_to_string(path)
+                .with_context(|| format!("{}: unreadable", path.display()))?;
+            Ok(PublishedRun {
+                log: path.display().to_string(),
+                curve: parse_log(&text),
+            })
+        })
+        .collect::<Result<_>>()?;
+    if runs.iter().all(|r| r.curve.is_empty()) {
+        anyhow::bail!("{}: no evaluation lines in the logs", dir.display());
+    }
+    Ok(runs)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn evaluation_lines_parse() {
+        let log = "published code on x: 990 train\n\
+            step 0 [abs_rel, sq_rel, rmse, a1]: {'multi': [0.6964, 10.37, 17.39, 0.2634], 'zero_cv': [0.6964, 10.37, 17.39, 0.2634], 'teacher': [0.69, 10.3, 17.37, 0.26]}\n\
+            step 50 loss 0.31 bins 0.1-3.0 (2.5 s/step): {'multi': [0.65, 9.1, 16.0, 0.3], 'zero_cv': [0.66, 9.2, 16.1, 0.29], 'teacher': [0.7, 10.0, 17.0, 0.27]}\n\
+            step 3: teacher and pose frozen; bins 0.1-3.0\n";
+        let curve = parse_log(log);
+        assert_eq!(curve.len(), 2);
+        assert_eq!(curve[1].step, 50);
+        assert_eq!(curve[1].scores["zero_cv"][0], 0.66);
+    }
+}

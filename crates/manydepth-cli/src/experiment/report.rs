@@ -1,0 +1,453 @@
+//! The experiment's statistics over seeds, its findings with their uncertainty, and
+//! `results.md`.
+
+use manydepth::Mode;
+use manydepth_train::eval::metrics::DepthMetrics;
+use manydepth_train::eval::EvalReport;
+
+use super::published::PublishedRun;
+use super::{ExperimentResults, Scored, SeedRun, Variant};
+
+/// A mean over seeds with its sample standard deviation.
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
+pub struct Stat {
+    /// The mean.
+    pub mean: f64,
+    /// The sample standard deviation (0 with one seed).
+    pub std: f64,
+    /// How many seeds.
+    pub n: usize,
+}
+
+impl Stat {
+    /// The statistic of some values (none: no statistic).
+    pub fn of(values: &[f64]) -> Option<Stat> {
+        let n = values.len();
+        if n == 0 {
+            return None;
+        }
+        let mean = values.iter().sum::<f64>() / n as f64;
+        let var = match n {
+            1 => 0.0,
+            _ => values.iter().map(|v| (v - mean).powi(2)).sum::<f64>() / (n - 1) as f64,
+        };
+        Some(Stat {
+            mean,
+            std: var.sqrt(),
+            n,
+        })
+    }
+}
+
+impl std::fmt::Display for Stat {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self.n {
+            1 => write!(f, "{:.3}", self.mean),
+            _ => write!(f, "{:.3} ± {:.3}", self.mean, self.std),
+        }
+    }
+}
+
+/// The seeds' metrics of one variant and score at one step.
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct Summary {
+    /// The variant.
+    pub variant: Variant,
+    /// What was scored.
+    pub scored: Scored,
+    /// The step.
+    pub step: usize,
+    /// abs_rel over all pixels.
+    pub abs_rel: Stat,
+    /// sq_rel.
+    pub sq_rel: Stat,
+    /// rmse.
+    pub rmse: Stat,
+    /// a1.
+    pub a1: Stat,
+    /// abs_rel on moving-object pixels.
+    pub moving_abs_rel: Option<Stat>,
+    /// abs_rel on static pixels.
+    pub static_abs_rel: Option<Stat>,
+}
+
+/// The reports of `variant`'s seeds for `scored` at `step`.
+fn reports<'a>(
+    runs: &'a [SeedRun],
+    variant: Variant,
+    scored: Scored,
+    step: usize,
+) -> Vec<(u64, &'a EvalReport)> {
+    runs.iter()
+        .filter(|r| r.variant == variant)
+        .filter_map(|r| {
+            let point = r.curve.iter().find(|p| p.step == step)?;
+            Some((r.seed, point.get(scored)?))
+        })
+        .collect()
+}
+
+/// Means and spreads over seeds for every variant, score and step.
+pub fn summarise(runs: &[SeedRun]) -> Vec<Summary> {
+    let mut out = vec![];
+    for variant in [Variant::Manydepth, Variant::NoMotionMasking] {
+        let Some(first) = runs.iter().find(|r| r.variant == variant) else {
+            continue;
+        };
+        for point in &first.curve {
+            for scored in Scored::ALL {
+                let reports = reports(runs, variant, scored, point.step);
+                let metric = |f: fn(&DepthMetrics) -> f64| {
+                    let v: Vec<f64> = reports
+                        .iter()
+                        .filter_map(|(_, r)| r.metrics.as_ref().map(f))
+                        .collect();
+                    Stat::of(&v)
+                };
+                let region = |moving: bool| {
+                    let v: Vec<f64> = reports
+                        .iter()
+                        .filter_map(|(_, r)| match moving {
+                            true => r.moving.map(|m| m.metrics.abs_rel),
+                            false => r.static_pixels.map(|m| m.metrics.abs_rel),
+                        })
+                        .collect();
+                    Stat::of(&v)
+                };
+                let (Some(abs_rel), Some(sq_rel), Some(rmse), Some(a1)) = (
+                    metric(|m| m.abs_rel),
+                    metric(|m| m.sq_rel),
+                    metric(|m| m.rmse),
+                    metric(|m| m.a1),
+                ) else {
+                    continue;
+                };
+                out.push(Summary {
+                    variant,
+                    scored,
+                    step: point.step,
+                    abs_rel,
+                    sq_rel,
+                    rmse,
+                    a1,
+                    moving_abs_rel: region(true),
+                    static_abs_rel: region(false),
+                });
+            }
+        }
+    }
+    out
+}
+
+/// How a claim came out.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Verdict {
+    /// The claimed side is lower by more than twice the standard error.
+    Yes,
+    /// The other side is lower by more than twice the standard error.
+    No,
+    /// The difference is within twice its standard error (or there is one seed).
+    NoClearDifference,
+}
+
+/// One of the paper's claims, tested on paired per-seed differences.
+#[derive(Debug, Clone, serde::Serialize)]
+pub struct Finding {
+    /// The claim.
+    pub claim: String,
+    /// The claimed-better side and the other, as `variant score`.
+    pub sides: [String; 2],
+    /// The metric compared (lower is better).
+    pub metric: &'static str,
+    /// Each side's mean over seeds.
+    pub means: [f64; 2],
+    /// The mean of the per-seed differences (better side minus the other).
+    pub difference: f64,
+    /// Its standard error over seeds.
+    pub standard_error: f64,
+    /// Seeds paired.
+    pub seeds: usize,
+    /// How it came out.
+    pub verdict: Verdict,
+}
+
+/// One side of a comparison: a variant's score at a step, on one metric.
+struct Side {
+    variant: Variant,
+    scored: Scored,
+    step: usize,
+    label: String,
+}
+
+fn side(variant: Variant, scored: Scored, step: usize) -> Side {
+    let when = if step == 0 {
+        "untrained".to_string()
+    } else {
+        format!("step {step}")
+    };
+    Side {
+        variant,
+        scored,
+        step,
+        label: format!("{} {} ({when})", variant.name(), scored.name()),
+    }
+}
+
+fn compare(
+    runs: &[SeedRun],
+    claim: &str,
+    better: Side,
+    other: Side,
+    metric: &'static str,
+    pick: fn(&EvalReport) -> Option<f64>,
+) -> Option<Finding> {
+    let a = reports(runs, better.variant, better.scored, better.step);
+    let b = reports(runs, other.variant, other.scored, other.step);
+    let pairs: Vec<(f64, f64)> = a
+        .iter()
+        .filter_map(|(seed, ra)| {
+            let (_, rb) = b.iter().find(|(s, _)| s == seed)?;
+            Some((pick(ra)?, pick(rb)?))
+        })
+        .collect();
+    if pairs.is_empty() {
+        return None;
+    }
+    let n = pairs.len();
+    let mean = |f: fn(&(f64, f64)) -> f64| pairs.iter().map(f).sum::<f64>() / n as f64;
+    let diffs: Vec<f64> = pairs.iter().map(|(x, y)| x - y).collect();
+    let d = Stat::of(&diffs)?;
+    let se = d.std / (n as f64).sqrt();
+    let verdict = match n {
+        1 => Verdict::NoClearDifference,
+        _ if d.mean.abs() <= 2.0 * se => Verdict::NoClearDifference,
+        _ if d.mean < 0.0 => Verdict::Yes,
+        _ => Verdict::No,
+    };
+    Some(Finding {
+        claim: claim.into(),
+        sides: [better.label, other.label],
+        metric,
+        means: [mean(|p| p.0), mean(|p| p.1)],
+        difference: d.mean,
+        standard_error: se,
+        seeds: n,
+        verdict,
+    })
+}
+
+/// The paper's claims at the final step, each on paired per-seed differences.
+pub fn findings(runs: &[SeedRun], steps: usize) -> Vec<Finding> {
+    let multi = Scored::Network(Mode::Multi);
+    let abs_rel = |r: &EvalReport| r.metrics.map(|m| m.abs_rel);
+    let moving = |r: &EvalReport| r.moving.map(|m| m.metrics.abs_rel);
+    let md = Variant::Manydepth;
+    let nomm = Variant::NoMotionMasking;
+    [
+        compare(
+            runs,
+            "Training helps",
+            side(md, multi, steps),
+            side(md, multi, 0),
+            "abs_rel",
+            abs_rel,
+        ),
+        compare(
+            runs,
+            "Multi-frame beats its single-frame teacher",
+            side(md, multi, steps),
+            side(md, Scored::Teacher, steps),
+            "abs_rel",
+            abs_rel,
+        ),
+        compare(
+            runs,
+            "Multi-frame beats its own mono mode (zero cost volume)",
+            side(md, multi, steps),
+            side(md, Scored::Network(Mode::Mono), steps),
+            "abs_rel",
+            abs_rel,
+        ),
+        compare(
+            runs,
+            "Multi-frame beats static mode (I_t, I_t)",
+            side(md, multi, steps),
+            side(md, Scored::Network(Mode::Static), steps),
+            "abs_rel",
+            abs_rel,
+        ),
+        compare(
+            runs,
+            "Motion masking lowers the error on moving objects",
+            side(md, multi, steps),
+            side(nomm, multi, steps),
+            "moving-pixel abs_rel",
+            moving,
+        ),
+        compare(
+            runs,
+            "Motion masking lowers the error overall",
+            side(md, multi, steps),
+            side(nomm, multi, steps),
+            "abs_rel",
+            abs_rel,
+        ),
+    ]
+    .into_iter()
+    .flatten()
+    .collect()
+}
+
+fn cell(stat: Option<Stat>) -> String {
+    stat.map_or("-".into(), |s| s.to_string())
+}
+
+/// `results.md`: the recipe, the final table, the curves beside the published code's, the
+/// findings.
+pub fn markdown(results: &ExperimentResults, plot: Option<&str>) -> String {
+    let d = &results.data.options;
+    let seeds: Vec<String> = results.seeds.iter().map(u64::to_string).collect();
+    let mut s = format!(
+        "# ManyDepth on synthetic driving sequences\n\n\
+         Data: `manydepth synth`, {} sequences of {} frames rendered at {}x{} (data seed {}), {} \
+         test frames from {} held-out sequences; eigen_benchmark protocol (every pixel with \
+         ground truth, depth capped to [0.001, 80] m, per-image median scaling).\n\
+         Networks at {}x{}, batch {}, ResNet-18 from scratch, Adam {:e}, teacher and pose \
+         network frozen at step {}. Training seeds {}: every figure is the mean ± standard \
+         deviation over them.\n\n",
+        d.sequences,
+        d.frames,
+        d.width,
+        d.height,
+        d.seed,
+        results.test_frames,
+        d.test_sequences,
+        results.network_size[0],
+        results.network_size[1],
+        results.batch_size,
+        results.learning_rate,
+        results.freeze_teacher_step,
+        seeds.join(", "),
+    );
+    for r in &results.runs {
+        let frozen = r
+            .teacher_frozen_at
+            .map_or("not frozen".into(), |s| format!("frozen at step {s}"));
+        s.push_str(&format!(
+            "- `{}` seed {}: {} steps, {frozen}, {:.0} min of training here\n",
+            r.variant.name(),
+            r.seed,
+            r.steps,
+            r.seconds / 60.0
+        ));
+    }
+    let last = results.runs.iter().map(|r| r.steps).max().unwrap_or(0);
+    s.push_str(&format!(
+        "\n## At step {last}\n\n| model | score | abs_rel | sq_rel | rmse | a1 | moving abs_rel | static abs_rel |\n\
+         |---|---|---|---|---|---|---|---|\n"
+    ));
+    for row in results
+        .summary
+        .iter()
+        .filter(|r| r.step == last || r.step == 0)
+    {
+        if row.step == 0 && row.variant != Variant::Manydepth {
+            continue;
+        }
+        let model = if row.step == 0 {
+            "untrained".to_string()
+        } else {
+            row.variant.name().to_string()
+        };
+        s.push_str(&format!(
+            "| {model} | {} | {} | {} | {} | {} | {} | {} |\n",
+            row.scored.name(),
+            row.abs_rel,
+            row.sq_rel,
+            row.rmse,
+            row.a1,
+            cell(row.moving_abs_rel),
+            cell(row.static_abs_rel),
+        ));
+    }
+    s.push_str(
+        "\nScores: multi = current and previous frame; mono = the multi-frame network with its \
+         cost volume zeroed (its single-frame mode); static = the current frame as every input \
+         (a camera standing still); teacher = the single-frame network trained alongside.\n",
+    );
+    s.push_str(&curve_table(results));
+    if let Some(plot) = plot {
+        s.push_str(&format!("\n![abs_rel against training step]({plot})\n"));
+    }
+    s.push_str(
+        "\n## Findings\n\nEach compares paired per-seed results (the same test frames and \
+         seeds); \"yes\" means the claimed side is lower by more than twice the standard error \
+         of the paired difference, \"no\" that the other side is, \"no clear difference\" \
+         otherwise.\n\n",
+    );
+    for f in &results.findings {
+        let verdict = match f.verdict {
+            super::report::Verdict::Yes => "yes",
+            super::report::Verdict::No => "no (the opposite, beyond noise)",
+            super::report::Verdict::NoClearDifference => "no clear difference",
+        };
+        s.push_str(&format!(
+            "- {}: **{verdict}** — {} {:.4} vs {} {:.4} ({}; difference {:+.4} ± {:.4} \
+             standard error, {} seeds)\n",
+            f.claim,
+            f.sides[0],
+            f.means[0],
+            f.sides[1],
+            f.means[1],
+            f.metric,
+            f.difference,
+            f.standard_error,
+            f.seeds
+        ));
+    }
+    s
+}
+
+/// abs_rel against step for this implementation and, where given, the published one.
+fn curve_table(results: &ExperimentResults) -> String {
+    let ours = |scored: Scored, step: usize| {
+        results
+            .summary
+            .iter()
+            .find(|r| r.variant == Variant::Manydepth && r.scored == scored && r.step == step)
+            .map(|r| r.abs_rel)
+    };
+    let mut steps: Vec<usize> = results
+        .summary
+        .iter()
+        .filter(|r| r.variant == Variant::Manydepth)
+        .map(|r| r.step)
+        .collect();
+    steps.extend(
+        results
+            .published
+            .iter()
+            .flat_map(|p| p.curve.iter().map(|c| c.step)),
+    );
+    steps.sort_unstable();
+    steps.dedup();
+    let published = |name: &str, step: usize| PublishedRun::abs_rel(&results.published, name, step);
+    let mut s = String::from(
+        "\n## Learning curves (abs_rel)\n\n| step | multi | mono | static | teacher | published multi | published zero cv | published teacher |\n\
+         |---|---|---|---|---|---|---|---|\n",
+    );
+    for step in steps {
+        s.push_str(&format!(
+            "| {step} | {} | {} | {} | {} | {} | {} | {} |\n",
+            cell(ours(Scored::Network(Mode::Multi), step)),
+            cell(ours(Scored::Network(Mode::Mono), step)),
+            cell(ours(Scored::Network(Mode::Static), step)),
+            cell(ours(Scored::Teacher, step)),
+            cell(published("multi", step)),
+            cell(published("zero_cv", step)),
+            cell(published("teacher", step)),
+        ));
+    }
+    s
+}
