@@ -72,12 +72,12 @@ pub struct Summary {
 }
 
 /// The reports of `variant`'s seeds for `scored` at `step`.
-fn reports<'a>(
-    runs: &'a [SeedRun],
+fn reports(
+    runs: &[SeedRun],
     variant: Variant,
     scored: Scored,
     step: usize,
-) -> Vec<(u64, &'a EvalReport)> {
+) -> Vec<(u64, &EvalReport)> {
     runs.iter()
         .filter(|r| r.variant == variant)
         .filter_map(|r| {
