@@ -89,14 +89,14 @@ pub fn equal_fraction<const D: usize>(name: &str, got: Tensor<D>, want: &Path) -
     g.iter().zip(&w).filter(|(a, b)| a == b).count() as f64 / g.len() as f64
 }
 
-/// The device tests run on: `MANYDEPTH_TEST_DEVICE` (e.g. `wgpu`), else the CPU.
+/// The device tests run on: `MANYDEPTH_DEVICE` (e.g. `wgpu`), else the CPU.
 pub fn test_device() -> Device {
-    let name = std::env::var("MANYDEPTH_TEST_DEVICE").unwrap_or_else(|_| "cpu".into());
+    let name = std::env::var("MANYDEPTH_DEVICE").unwrap_or_else(|_| "cpu".into());
     let spec: manydepth::DeviceSpec = name
         .parse()
-        .unwrap_or_else(|e| panic!("MANYDEPTH_TEST_DEVICE: {e}"));
+        .unwrap_or_else(|e| panic!("MANYDEPTH_DEVICE: {e}"));
     spec.open()
-        .unwrap_or_else(|e| panic!("MANYDEPTH_TEST_DEVICE: {e}"))
+        .unwrap_or_else(|e| panic!("MANYDEPTH_DEVICE: {e}"))
 }
 
 /// Fails the test with the command's stderr unless it exited successfully.

@@ -1,40 +1,17 @@
 //! The self-supervised losses: photometric reprojection (SSIM + L1), automasking, edge-aware
 //! smoothness, and the consistency mask that tells the student where to trust the cost volume.
 
-use burn::nn::pool::AvgPool2dConfig;
-use burn::tensor::ops::PadMode;
 use burn::tensor::{Int, Tensor};
-
-/// The structural dissimilarity (1 - SSIM) / 2 on 3x3 windows with reflection padding,
-/// clamped to [0, 1], per channel.
-pub fn dssim(x: Tensor<4>, y: Tensor<4>) -> Tensor<4> {
-    const C1: f64 = 0.01 * 0.01;
-    const C2: f64 = 0.03 * 0.03;
-    let pool = AvgPool2dConfig::new([3, 3]).with_strides([1, 1]).init();
-    let x = x.pad((1, 1, 1, 1), PadMode::Reflect);
-    let y = y.pad((1, 1, 1, 1), PadMode::Reflect);
-    let mu_x = pool.forward(x.clone());
-    let mu_y = pool.forward(y.clone());
-    let sigma_x = pool.forward(x.clone() * x.clone()) - mu_x.clone() * mu_x.clone();
-    let sigma_y = pool.forward(y.clone() * y.clone()) - mu_y.clone() * mu_y.clone();
-    let sigma_xy = pool.forward(x * y) - mu_x.clone() * mu_y.clone();
-    let n = (mu_x.clone() * mu_y.clone()).mul_scalar(2.0).add_scalar(C1)
-        * sigma_xy.mul_scalar(2.0).add_scalar(C2);
-    let d = (mu_x.clone() * mu_x + mu_y.clone() * mu_y).add_scalar(C1)
-        * (sigma_x + sigma_y).add_scalar(C2);
-    (n / d)
-        .neg()
-        .add_scalar(1.0)
-        .div_scalar(2.0)
-        .clamp(0.0, 1.0)
-}
 
 /// Photometric error per pixel (B,1,H,W): 0.85 DSSIM + 0.15 L1, channel means; L1 alone
 /// without SSIM.
 pub fn reprojection_loss(pred: Tensor<4>, target: Tensor<4>, ssim: bool) -> Tensor<4> {
     let l1 = (target.clone() - pred.clone()).abs().mean_dim(1);
     if ssim {
-        dssim(pred, target).mean_dim(1).mul_scalar(0.85) + l1.mul_scalar(0.15)
+        manydepth::ops::dssim(pred, target)
+            .mean_dim(1)
+            .mul_scalar(0.85)
+            + l1.mul_scalar(0.15)
     } else {
         l1
     }
@@ -87,11 +64,11 @@ pub fn matching_mask(mono_depth: Tensor<4>, lowest_cost: Tensor<4>) -> Tensor<4>
 #[cfg(test)]
 mod tests {
     use super::*;
-    use burn::tensor::{Device, Distribution};
+    use burn::tensor::Distribution;
 
     #[test]
     fn identical_images_have_zero_photometric_error() {
-        let d = Device::flex();
+        let d = manydepth::DeviceSpec::Cpu.open().unwrap();
         let x = Tensor::<4>::random([1, 3, 8, 10], Distribution::Uniform(0.0, 1.0), &d);
         let e: f32 = reprojection_loss(x.clone(), x, true)
             .abs()
@@ -102,7 +79,7 @@ mod tests {
 
     #[test]
     fn a_flat_disparity_is_smooth() {
-        let d = Device::flex();
+        let d = manydepth::DeviceSpec::Cpu.open().unwrap();
         let img = Tensor::<4>::random([1, 3, 8, 10], Distribution::Uniform(0.0, 1.0), &d);
         let s: f32 = smooth_loss(Tensor::ones([1, 1, 8, 10], &d), img).into_scalar();
         assert_eq!(s, 0.0);
@@ -110,7 +87,7 @@ mod tests {
 
     #[test]
     fn matching_mask_keeps_depths_within_a_factor_of_two() {
-        let d = Device::flex();
+        let d = manydepth::DeviceSpec::Cpu.open().unwrap();
         let mono = Tensor::<4>::from_floats([[[[10.0, 10.0, 10.0]]]], &d);
         let lowest = Tensor::<4>::from_floats([[[[1.0 / 15.0, 1.0 / 25.0, 1.0 / 4.0]]]], &d);
         let m: Vec<f32> = matching_mask(mono, lowest)

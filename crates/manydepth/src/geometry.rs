@@ -5,7 +5,7 @@
 
 use std::path::Path;
 
-use burn::tensor::{Device, Tensor, TensorData};
+use burn::tensor::{Device, Int, Tensor, TensorData};
 
 use crate::error::IntrinsicsProblem;
 
@@ -237,14 +237,19 @@ pub fn grid_sample_border(image: Tensor<4>, grid: Tensor<4>) -> Tensor<4> {
     out.reshape([b, c, gh, gw])
 }
 
-/// Pixel centres [x, y, 1] (B,3,H*W), row-major.
+/// Pixel centres [x, y, 1] (B,3,H*W), row-major, built on the device (no upload per call).
 fn pixel_grid(batch: usize, height: usize, width: usize, device: &Device) -> Tensor<3> {
-    let n = height * width;
-    let mut data = Vec::with_capacity(3 * n);
-    data.extend((0..n).map(|i| (i % width) as f32));
-    data.extend((0..n).map(|i| (i / width) as f32));
-    data.extend(std::iter::repeat_n(1f32, n));
-    Tensor::<2>::from_data(TensorData::new(data, [3, n]), device)
+    let xs = Tensor::<1, Int>::arange(0..width as i64, device)
+        .float()
+        .reshape([1, width])
+        .repeat_dim(0, height)
+        .reshape([1, height * width]);
+    let ys = Tensor::<1, Int>::arange(0..height as i64, device)
+        .float()
+        .reshape([height, 1])
+        .repeat_dim(1, width)
+        .reshape([1, height * width]);
+    Tensor::cat(vec![xs.clone(), ys, xs.ones_like()], 0)
         .unsqueeze_dim::<3>(0)
         .repeat_dim(0, batch)
 }
@@ -362,7 +367,7 @@ mod tests {
     use super::*;
 
     fn dev() -> Device {
-        Device::flex()
+        crate::DeviceSpec::Cpu.open().expect("the CPU")
     }
 
     fn vals<const D: usize>(t: Tensor<D>) -> Vec<f32> {

@@ -5,8 +5,10 @@ use burn::module::Module;
 use burn::nn::conv::{Conv2d, Conv2dConfig};
 use burn::tensor::activation::{elu, sigmoid};
 use burn::tensor::module::interpolate;
-use burn::tensor::ops::{InterpolateMode, InterpolateOptions, PadMode};
+use burn::tensor::ops::{InterpolateMode, InterpolateOptions};
 use burn::tensor::{Device, Tensor};
+
+use crate::ops::reflect_conv3x3;
 
 /// A 3x3 convolution after one pixel of reflection padding (`Conv3x3`).
 #[derive(Module, Debug)]
@@ -27,7 +29,11 @@ impl Conv3x3 {
     /// - `x`: `[batch, c_in, height, width]`
     /// - output: `[batch, c_out, height, width]`
     pub fn forward(&self, x: Tensor<4>) -> Tensor<4> {
-        self.conv.forward(x.pad((1, 1, 1, 1), PadMode::Reflect))
+        let bias = match &self.conv.bias {
+            Some(bias) => bias.val(),
+            None => Tensor::zeros([self.conv.weight.dims()[0]], &x.device()),
+        };
+        reflect_conv3x3(x, self.conv.weight.val(), bias)
     }
 }
 

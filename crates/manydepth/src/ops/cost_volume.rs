@@ -51,7 +51,7 @@ pub struct CostVolumeOutputs {
 }
 
 /// Pixels this close to the border are never matched (the published edge mask).
-const BORDER: usize = 2;
+pub(crate) const BORDER: usize = 2;
 
 /// Computes the cost volume on the CPU, parallel over depth planes.
 pub fn cost_volume_cpu(dims: CostVolumeDims, inputs: &CostVolumeInputs) -> CostVolumeOutputs {

@@ -1,15 +1,22 @@
-//! Custom tensor operations, as burn backend extensions so that each backend can have its kernel.
+//! Custom tensor operations as burn backend extensions, so that each backend runs its own kernel:
+//! the cost volume (a flex kernel and a CubeCL kernel), the decoder's reflection-padded
+//! convolution and the photometric loss's SSIM (flex kernels; burn's own ops elsewhere).
+
+pub use dssim::dssim;
+pub use reflect_conv::reflect_conv3x3;
 
 pub mod cost_volume;
+#[cfg(feature = "cubecl")]
+mod cube;
+pub mod dssim;
+pub mod reflect_conv;
 
 use burn::backend::tensor::FloatTensor;
-use burn::backend::{backend_extension, Dispatch, DispatchDevice};
-use burn::tensor::{Tensor, TensorData};
-
-use cost_volume::{cost_volume_cpu, CostVolumeDims, CostVolumeInputs};
+use burn::backend::{backend_extension, Dispatch};
+use burn::tensor::Tensor;
 
 /// Backends that can build the matching cost volume.
-#[backend_extension(Flex: cfg(feature = "flex"))]
+#[backend_extension(Flex: cfg(feature = "flex"), Cube: cfg(feature = "cubecl"))]
 pub trait CostVolumeBackend: burn::backend::Backend {
     /// See [`cost_volume()`]; returns the volume and its missing mask.
     fn cost_volume(
@@ -32,8 +39,12 @@ impl CostVolumeBackend for burn::backend::Flex {
         inv_k: FloatTensor<Self>,
         depth_bins: FloatTensor<Self>,
     ) -> (FloatTensor<Self>, FloatTensor<Self>) {
+        use burn::tensor::TensorData;
+        use cost_volume::{cost_volume_cpu, CostVolumeDims, CostVolumeInputs};
+
+        // Flex tensors live in host memory: reading them is a copy, not a transfer.
         let host = |t: FloatTensor<Self>| t.into_data().convert::<f32>();
-        let (volume, missing) = host_cost_volume(
+        let (current, lookup, poses, k, inv_k, depth_bins) = (
             host(current),
             host(lookup),
             host(poses),
@@ -41,57 +52,41 @@ impl CostVolumeBackend for burn::backend::Flex {
             host(inv_k),
             host(depth_bins),
         );
+        let [batch, frames, channels, height, width] = lookup.shape().dims::<5>();
+        let planes = depth_bins.shape().num_elements();
+        let dims = CostVolumeDims {
+            batch,
+            frames,
+            channels,
+            height,
+            width,
+            planes,
+        };
+        let slice = |d: &TensorData| d.as_slice::<f32>().expect("converted to f32").to_vec();
+        let out = cost_volume_cpu(
+            dims,
+            &CostVolumeInputs {
+                current: &slice(&current),
+                lookup: &slice(&lookup),
+                poses: &slice(&poses),
+                k: &slice(&k),
+                inv_k: &slice(&inv_k),
+                depth_bins: &slice(&depth_bins),
+            },
+        );
+        let shape = [batch, planes, height, width];
         (
-            FloatTensor::<Self>::from_data(volume),
-            FloatTensor::<Self>::from_data(missing),
+            FloatTensor::<Self>::from_data(TensorData::new(out.volume, shape)),
+            FloatTensor::<Self>::from_data(TensorData::new(out.missing, shape)),
         )
     }
 }
 
-/// Runs the CPU kernel on host data and returns (volume, missing) as (B,D,H,W) data.
-fn host_cost_volume(
-    current: TensorData,
-    lookup: TensorData,
-    poses: TensorData,
-    k: TensorData,
-    inv_k: TensorData,
-    depth_bins: TensorData,
-) -> (TensorData, TensorData) {
-    let [batch, frames, channels, height, width] = lookup.shape().dims::<5>();
-    let planes = depth_bins.shape().num_elements();
-    let dims = CostVolumeDims {
-        batch,
-        frames,
-        channels,
-        height,
-        width,
-        planes,
-    };
-    let slice = |d: &TensorData| d.as_slice::<f32>().expect("f32 data").to_vec();
-    let out = cost_volume_cpu(
-        dims,
-        &CostVolumeInputs {
-            current: &slice(&current),
-            lookup: &slice(&lookup),
-            poses: &slice(&poses),
-            k: &slice(&k),
-            inv_k: &slice(&inv_k),
-            depth_bins: &slice(&depth_bins),
-        },
-    );
-    let shape = [batch, planes, height, width];
-    (
-        TensorData::new(out.volume, shape),
-        TensorData::new(out.missing, shape),
-    )
-}
-
-/// The matching cost volume and its missing mask, without gradients.
+/// The matching cost volume and its missing mask, without gradients, on the inputs' device.
 ///
 /// `current` and `lookup` are layer-1 features, `poses` map current-frame points into each
 /// lookup frame (an all-zero pose skips that frame), `k`/`inv_k` are the intrinsics at the
-/// feature resolution and `depth_bins` the plane depths. Backends without their own kernel
-/// compute it on the host.
+/// feature resolution and `depth_bins` the plane depths.
 ///
 /// # Shapes
 /// - `current`: `[batch, channels, h, w]`
@@ -108,35 +103,18 @@ pub fn cost_volume(
     inv_k: Tensor<3>,
     depth_bins: Tensor<1>,
 ) -> (Tensor<4>, Tensor<4>) {
-    let device = current.device();
-    let autodiff = device.is_autodiff();
-    let lift = |t: Tensor<4>| if autodiff { t.autodiff() } else { t };
-    let plain = device.clone().without_autodiff();
-    #[cfg(feature = "flex")]
-    if matches!(plain.as_dispatch(), DispatchDevice::Flex(_)) {
-        let (volume, missing) = <Dispatch as CostVolumeBackend>::cost_volume(
-            current.inner().into_dispatch(),
-            lookup.inner().into_dispatch(),
-            poses.inner().into_dispatch(),
-            k.inner().into_dispatch(),
-            inv_k.inner().into_dispatch(),
-            depth_bins.inner().into_dispatch(),
-        );
-        return (
-            lift(Tensor::from_dispatch(volume)),
-            lift(Tensor::from_dispatch(missing)),
-        );
-    }
-    let (volume, missing) = host_cost_volume(
-        current.into_data().convert::<f32>(),
-        lookup.into_data().convert::<f32>(),
-        poses.into_data().convert::<f32>(),
-        k.into_data().convert::<f32>(),
-        inv_k.into_data().convert::<f32>(),
-        depth_bins.into_data().convert::<f32>(),
+    let autodiff = current.device().is_autodiff();
+    let (volume, missing) = <Dispatch as CostVolumeBackend>::cost_volume(
+        current.inner().into_dispatch(),
+        lookup.inner().into_dispatch(),
+        poses.inner().into_dispatch(),
+        k.inner().into_dispatch(),
+        inv_k.inner().into_dispatch(),
+        depth_bins.inner().into_dispatch(),
     );
+    let lift = |t: Tensor<4>| if autodiff { t.autodiff() } else { t };
     (
-        Tensor::from_data(volume, &device),
-        Tensor::from_data(missing, &device),
+        lift(Tensor::from_dispatch(volume)),
+        lift(Tensor::from_dispatch(missing)),
     )
 }

@@ -1,0 +1,400 @@
+//! The photometric loss's structural dissimilarity as one op.
+//!
+//! `(1 - SSIM) / 2` on 3x3 windows of reflection-padded images, clamped to [0, 1], per channel
+//! (the published loss). Composed from burn's ops it is two pads, five average pools and about
+//! twenty full-size elementwise tensors, each recorded for the backward pass. On flex this op
+//! computes the five window moments and the result per pixel in one pass, and its backward pass
+//! recomputes them: the gradient reaches each input pixel from the windows that contain it as
+//! `A + 2 x B_x + y C` (and the same with x and y swapped), where `A`, `B`, `C` are the
+//! derivatives with respect to the windows' mean, mean square and mean product, summed over
+//! those windows. Other backends use the composed form.
+
+use burn::backend::autodiff::checkpoint::{base::Checkpointer, strategy::CheckpointStrategy};
+use burn::backend::autodiff::grads::Gradients;
+use burn::backend::autodiff::ops::{Backward, Ops, OpsKind};
+use burn::backend::autodiff::{Autodiff, NodeId};
+use burn::backend::backend_extension;
+use burn::backend::tensor::FloatTensor;
+use burn::nn::pool::AvgPool2dConfig;
+use burn::tensor::ops::PadMode;
+use burn::tensor::Tensor;
+
+const C1: f64 = 0.01 * 0.01;
+const C2: f64 = 0.03 * 0.03;
+
+/// Backends with a fused [`dssim`].
+#[backend_extension(Autodiff, Flex: cfg(feature = "flex"))]
+pub trait DssimBackend: burn::backend::Backend {
+    /// See [`dssim`].
+    fn dssim(x: FloatTensor<Self>, y: FloatTensor<Self>) -> FloatTensor<Self>;
+
+    /// The gradients of [`dssim`] with respect to `x` and `y`, given the output's `grad`.
+    fn dssim_backward(
+        x: FloatTensor<Self>,
+        y: FloatTensor<Self>,
+        grad: FloatTensor<Self>,
+    ) -> (FloatTensor<Self>, FloatTensor<Self>);
+}
+
+/// The structural dissimilarity `(1 - SSIM) / 2` of two images on 3x3 windows with reflection
+/// padding, clamped to [0, 1], per channel.
+///
+/// # Shapes
+/// - `x`, `y`: `[batch, channels, height, width]`, height and width at least 2
+/// - output: `[batch, channels, height, width]`
+pub fn dssim(x: Tensor<4>, y: Tensor<4>) -> Tensor<4> {
+    #[cfg(feature = "flex")]
+    {
+        use burn::backend::{Dispatch, DispatchDevice};
+        let [_, _, h, w] = x.dims();
+        let on_flex = matches!(
+            x.device().without_autodiff().as_dispatch(),
+            DispatchDevice::Flex(_)
+        );
+        if on_flex && h >= 2 && w >= 2 {
+            return Tensor::from_dispatch(<Dispatch as DssimBackend>::dssim(
+                x.into_dispatch(),
+                y.into_dispatch(),
+            ));
+        }
+    }
+    composed(x, y)
+}
+
+fn composed(x: Tensor<4>, y: Tensor<4>) -> Tensor<4> {
+    let pool = AvgPool2dConfig::new([3, 3]).with_strides([1, 1]).init();
+    let x = x.pad((1, 1, 1, 1), PadMode::Reflect);
+    let y = y.pad((1, 1, 1, 1), PadMode::Reflect);
+    let mu_x = pool.forward(x.clone());
+    let mu_y = pool.forward(y.clone());
+    let sigma_x = pool.forward(x.clone() * x.clone()) - mu_x.clone() * mu_x.clone();
+    let sigma_y = pool.forward(y.clone() * y.clone()) - mu_y.clone() * mu_y.clone();
+    let sigma_xy = pool.forward(x * y) - mu_x.clone() * mu_y.clone();
+    let n = (mu_x.clone() * mu_y.clone()).mul_scalar(2.0).add_scalar(C1)
+        * sigma_xy.mul_scalar(2.0).add_scalar(C2);
+    let d = (mu_x.clone() * mu_x + mu_y.clone() * mu_y).add_scalar(C1)
+        * (sigma_x + sigma_y).add_scalar(C2);
+    (n / d)
+        .neg()
+        .add_scalar(1.0)
+        .div_scalar(2.0)
+        .clamp(0.0, 1.0)
+}
+
+#[derive(Debug)]
+struct DssimBackward;
+
+impl<B: DssimBackend> Backward<B, 2> for DssimBackward {
+    type State = (NodeId, NodeId);
+
+    fn backward(
+        self,
+        ops: Ops<Self::State, 2>,
+        grads: &mut Gradients,
+        checkpointer: &mut Checkpointer,
+    ) {
+        let [node_x, node_y] = ops.parents;
+        let grad = grads.consume::<B>(&ops.node);
+        let (x, y) = ops.state;
+        let x: FloatTensor<B> = checkpointer.retrieve_node_output(x);
+        let y: FloatTensor<B> = checkpointer.retrieve_node_output(y);
+        let (grad_x, grad_y) = B::dssim_backward(x, y, grad);
+        for (node, grad) in [(node_x, grad_x), (node_y, grad_y)] {
+            if let Some(node) = node {
+                grads.register::<B>(node.id, grad);
+            }
+        }
+    }
+}
+
+impl<B: DssimBackend, C: CheckpointStrategy> DssimBackend for Autodiff<B, C> {
+    fn dssim(x: FloatTensor<Self>, y: FloatTensor<Self>) -> FloatTensor<Self> {
+        match DssimBackward
+            .prepare::<C>([x.node(), y.node()])
+            .compute_bound()
+            .stateful()
+        {
+            OpsKind::Tracked(mut prep) => {
+                let state = (prep.checkpoint(&x), prep.checkpoint(&y));
+                let out = B::dssim(x.into_primitive(), y.into_primitive());
+                prep.finish(state, out)
+            }
+            OpsKind::UnTracked(prep) => {
+                prep.finish(B::dssim(x.into_primitive(), y.into_primitive()))
+            }
+        }
+    }
+
+    /// The gradients as constants: there is no second derivative.
+    fn dssim_backward(
+        x: FloatTensor<Self>,
+        y: FloatTensor<Self>,
+        grad: FloatTensor<Self>,
+    ) -> (FloatTensor<Self>, FloatTensor<Self>) {
+        let (grad_x, grad_y) = B::dssim_backward(
+            x.into_primitive(),
+            y.into_primitive(),
+            grad.into_primitive(),
+        );
+        (
+            FloatTensor::<Self>::new(grad_x),
+            FloatTensor::<Self>::new(grad_y),
+        )
+    }
+}
+
+#[cfg(feature = "flex")]
+mod flex {
+    use burn::backend::tensor::FloatTensor;
+    use burn::backend::{Flex, TensorMetadata};
+    use burn::tensor::TensorData;
+    use rayon::prelude::*;
+
+    use super::{DssimBackend, C1, C2};
+
+    fn f32_data(t: FloatTensor<Flex>) -> Vec<f32> {
+        t.into_data()
+            .convert::<f32>()
+            .try_into_vec::<f32>()
+            .expect("converted to f32")
+    }
+
+    /// One plane padded by one reflected pixel, as f64 for the moment sums.
+    fn reflect_pad(plane: &[f32], h: usize, w: usize) -> Vec<f64> {
+        let wp = w + 2;
+        let mut out = vec![0f64; (h + 2) * wp];
+        for py in 0..h + 2 {
+            let y = reflect(py, h);
+            for px in 0..wp {
+                out[py * wp + px] = plane[y * w + reflect(px, w)] as f64;
+            }
+        }
+        out
+    }
+
+    /// The source index of padded index `p` along an axis of length `n`.
+    fn reflect(p: usize, n: usize) -> usize {
+        match p {
+            0 => 1,
+            p if p == n + 1 => n - 2,
+            p => p - 1,
+        }
+    }
+
+    /// The window moments and the pieces of SSIM at one pixel.
+    struct Window {
+        mx: f64,
+        my: f64,
+        /// The SSIM numerator's factors and the denominator's.
+        n1: f64,
+        n2: f64,
+        d1: f64,
+        d2: f64,
+    }
+
+    impl Window {
+        fn at(xp: &[f64], yp: &[f64], wp: usize, y: usize, x: usize) -> Self {
+            let (mut sx, mut sy, mut sxx, mut syy, mut sxy) = (0.0, 0.0, 0.0, 0.0, 0.0);
+            for dy in 0..3 {
+                let row = (y + dy) * wp + x;
+                for i in row..row + 3 {
+                    let (a, b) = (xp[i], yp[i]);
+                    sx += a;
+                    sy += b;
+                    sxx += a * a;
+                    syy += b * b;
+                    sxy += a * b;
+                }
+            }
+            let (mx, my) = (sx / 9.0, sy / 9.0);
+            let (vx, vy, cxy) = (
+                sxx / 9.0 - mx * mx,
+                syy / 9.0 - my * my,
+                sxy / 9.0 - mx * my,
+            );
+            Self {
+                mx,
+                my,
+                n1: 2.0 * mx * my + C1,
+                n2: 2.0 * cxy + C2,
+                d1: mx * mx + my * my + C1,
+                d2: vx + vy + C2,
+            }
+        }
+
+        fn ssim(&self) -> f64 {
+            self.n1 * self.n2 / (self.d1 * self.d2)
+        }
+    }
+
+    /// (1 - SSIM) / 2 before clamping.
+    fn unclamped(ssim: f64) -> f64 {
+        (1.0 - ssim) / 2.0
+    }
+
+    fn forward_plane(x: &[f32], y: &[f32], h: usize, w: usize) -> Vec<f32> {
+        let (xp, yp) = (reflect_pad(x, h, w), reflect_pad(y, h, w));
+        let mut out = Vec::with_capacity(h * w);
+        for row in 0..h {
+            for col in 0..w {
+                let v = unclamped(Window::at(&xp, &yp, w + 2, row, col).ssim());
+                out.push(v.clamp(0.0, 1.0) as f32);
+            }
+        }
+        out
+    }
+
+    fn backward_plane(
+        x: &[f32],
+        y: &[f32],
+        grad: &[f32],
+        h: usize,
+        w: usize,
+    ) -> (Vec<f32>, Vec<f32>) {
+        let wp = w + 2;
+        let (xp, yp) = (reflect_pad(x, h, w), reflect_pad(y, h, w));
+        // Per output pixel, the loss's derivatives with respect to its window's mean of x and
+        // of y, mean square (the same for x and y) and mean product, divided by the 9 pixels.
+        let mut coef = vec![[0f64; 4]; h * w];
+        for row in 0..h {
+            for col in 0..w {
+                let win = Window::at(&xp, &yp, wp, row, col);
+                let s = win.ssim();
+                let v = unclamped(s);
+                // d out / d SSIM: -1/2 inside the clamp (its bounds included, as burn's clamp).
+                let g = if (0.0..=1.0).contains(&v) {
+                    -0.5 * grad[row * w + col] as f64
+                } else {
+                    0.0
+                };
+                let d = win.d1 * win.d2;
+                let (dn, dd) = (win.n2 - win.n1, win.d2 - win.d1);
+                let d_mx = 2.0 * (win.my * dn - win.mx * s * dd) / d;
+                let d_my = 2.0 * (win.mx * dn - win.my * s * dd) / d;
+                let d_square = -s * win.d1 / d;
+                let d_product = 2.0 * win.n1 / d;
+                coef[row * w + col] = [d_mx, d_my, d_square, d_product].map(|c| g * c / 9.0);
+            }
+        }
+        // Each padded pixel collects the coefficients of the (up to 9) windows containing it.
+        let mut gxp = vec![0f64; (h + 2) * wp];
+        let mut gyp = vec![0f64; (h + 2) * wp];
+        for py in 0..h + 2 {
+            for px in 0..wp {
+                let mut sum = [0f64; 4];
+                for row in py.saturating_sub(2)..=py.min(h - 1) {
+                    for col in px.saturating_sub(2)..=px.min(w - 1) {
+                        let c = &coef[row * w + col];
+                        sum.iter_mut().zip(c).for_each(|(s, c)| *s += c);
+                    }
+                }
+                let i = py * wp + px;
+                let [a_x, a_y, square, product] = sum;
+                gxp[i] = a_x + 2.0 * xp[i] * square + yp[i] * product;
+                gyp[i] = a_y + 2.0 * yp[i] * square + xp[i] * product;
+            }
+        }
+        // Fold the border's gradient back onto the pixels it reflected.
+        let fold = |gp: &[f64]| {
+            let mut g = vec![0f64; h * w];
+            for py in 0..h + 2 {
+                for px in 0..wp {
+                    g[reflect(py, h) * w + reflect(px, w)] += gp[py * wp + px];
+                }
+            }
+            g.into_iter().map(|v| v as f32).collect::<Vec<f32>>()
+        };
+        (fold(&gxp), fold(&gyp))
+    }
+
+    impl DssimBackend for Flex {
+        fn dssim(x: FloatTensor<Self>, y: FloatTensor<Self>) -> FloatTensor<Self> {
+            let shape = x.shape();
+            let [_, _, h, w] = shape.dims::<4>();
+            let (x, y) = (f32_data(x), f32_data(y));
+            let out: Vec<f32> = x
+                .par_chunks_exact(h * w)
+                .zip(y.par_chunks_exact(h * w))
+                .flat_map_iter(|(x, y)| forward_plane(x, y, h, w))
+                .collect();
+            FloatTensor::<Flex>::from_data(TensorData::new(out, shape))
+        }
+
+        fn dssim_backward(
+            x: FloatTensor<Self>,
+            y: FloatTensor<Self>,
+            grad: FloatTensor<Self>,
+        ) -> (FloatTensor<Self>, FloatTensor<Self>) {
+            let shape = x.shape();
+            let [_, _, h, w] = shape.dims::<4>();
+            let (x, y, grad) = (f32_data(x), f32_data(y), f32_data(grad));
+            let parts: Vec<_> = x
+                .par_chunks_exact(h * w)
+                .zip(y.par_chunks_exact(h * w))
+                .zip(grad.par_chunks_exact(h * w))
+                .map(|((x, y), g)| backward_plane(x, y, g, h, w))
+                .collect();
+            let (mut gx, mut gy) = (Vec::with_capacity(x.len()), Vec::with_capacity(x.len()));
+            for (a, b) in parts {
+                gx.extend_from_slice(&a);
+                gy.extend_from_slice(&b);
+            }
+            (
+                FloatTensor::<Flex>::from_data(TensorData::new(gx, shape.clone())),
+                FloatTensor::<Flex>::from_data(TensorData::new(gy, shape)),
+            )
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use burn::tensor::Tensor;
+
+    use super::*;
+    use crate::DeviceSpec;
+
+    /// The output and the gradients of a fixed weighting of it, from images in [0, 1].
+    fn run(op: impl Fn(Tensor<4>, Tensor<4>) -> Tensor<4>, dims: [usize; 4]) -> [Vec<f32>; 3] {
+        let device = DeviceSpec::Cpu.open().unwrap().autodiff();
+        let n: usize = dims.iter().product();
+        let values = |seed: u64| -> Vec<f32> {
+            (0..n as u64)
+                .map(|i| ((i * 2_654_435_761 + seed * 7919) % 1000) as f32 / 1000.0)
+                .collect()
+        };
+        let image = |v: Vec<f32>| Tensor::<1>::from_floats(v.as_slice(), &device).reshape(dims);
+        // y near x, so that SSIM is high on some windows and the clamp stays inactive there.
+        let near: Vec<f32> = values(1)
+            .iter()
+            .zip(values(2))
+            .map(|(a, b)| 0.7 * a + 0.3 * b)
+            .collect();
+        let x = image(values(1)).require_grad();
+        let y = image(near).require_grad();
+        let out = op(x.clone(), y.clone());
+        let grads = (out.clone() * image(values(3))).sum().backward();
+        let flat = |t: Tensor<4>| t.into_data().try_to_vec::<f32>().unwrap();
+        [
+            flat(out),
+            flat(x.grad(&grads).unwrap()),
+            flat(y.grad(&grads).unwrap()),
+        ]
+    }
+
+    #[test]
+    fn fused_matches_composed_forward_and_backward() {
+        for dims in [[2, 3, 6, 7], [1, 1, 2, 9], [1, 2, 12, 5]] {
+            let fused = run(dssim, dims);
+            let reference = run(composed, dims);
+            for (name, (a, b)) in ["output", "d x", "d y"]
+                .iter()
+                .zip(fused.iter().zip(&reference))
+            {
+                let scale = b.iter().fold(1e-3f32, |m, v| m.max(v.abs()));
+                let diff = a.iter().zip(b).fold(0f32, |m, (p, q)| m.max((p - q).abs()));
+                assert!(diff <= 1e-4 * scale, "{name} {dims:?}: differs by {diff}");
+            }
+        }
+    }
+}
