@@ -57,14 +57,77 @@ pub fn to_tensor(img: &RgbImage, device: &Device) -> Tensor<4> {
 
 /// Bilinear (half-pixel) resize of a map, as `F.interpolate(align_corners=False)`.
 ///
+/// On flex this is burn's interpolation. The CubeCL backends of burn 0.22.1 have no backward
+/// pass for it, so there it is the same weights as two matrix products (rows, then columns),
+/// which every backend differentiates.
+///
 /// # Shapes
 /// - input: `[batch, channels, h, w]`
 /// - output: `[batch, channels, height, width]`
 pub fn resize_bilinear(x: Tensor<4>, height: usize, width: usize) -> Tensor<4> {
-    interpolate(
-        x,
-        InterpolateOptions::new(InterpolateMode::Bilinear)
-            .with_align_corners(false)
-            .with_output_size([height, width]),
-    )
+    #[cfg(feature = "flex")]
+    if matches!(
+        x.device().without_autodiff().as_dispatch(),
+        burn::backend::DispatchDevice::Flex(_)
+    ) {
+        return interpolate(
+            x,
+            InterpolateOptions::new(InterpolateMode::Bilinear)
+                .with_align_corners(false)
+                .with_output_size([height, width]),
+        );
+    }
+    resize_by_matrices(x, height, width)
+}
+
+/// [`resize_bilinear`] as products with the interpolation weights.
+fn resize_by_matrices(x: Tensor<4>, height: usize, width: usize) -> Tensor<4> {
+    let [b, c, h, w] = x.dims();
+    let device = x.device();
+    let (along_w, along_h) = (
+        interpolation_matrix(w, width, &device),
+        interpolation_matrix(h, height, &device),
+    );
+    let rows = x.reshape([b * c * h, w]).matmul(along_w); // (B*C*h, W)
+    let cols = rows
+        .reshape([b * c, h, width])
+        .swap_dims(1, 2)
+        .reshape([b * c * width, h])
+        .matmul(along_h); // (B*C*W, H)
+    cols.reshape([b * c, width, height])
+        .swap_dims(1, 2)
+        .reshape([b, c, height, width])
+}
+
+/// The (input, output) weights of half-pixel linear interpolation along one axis.
+fn interpolation_matrix(input: usize, output: usize, device: &Device) -> Tensor<2> {
+    let mut weights = vec![0f32; input * output];
+    let scale = input as f64 / output as f64;
+    for o in 0..output {
+        let src = ((o as f64 + 0.5) * scale - 0.5).max(0.0);
+        let i0 = (src.floor() as usize).min(input - 1);
+        let i1 = (i0 + 1).min(input - 1);
+        let frac = (src - i0 as f64) as f32;
+        weights[i0 * output + o] += 1.0 - frac;
+        weights[i1 * output + o] += frac;
+    }
+    Tensor::from_data(TensorData::new(weights, [input, output]), device)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn matrix_resize_equals_interpolation() {
+        let device = crate::DeviceSpec::Cpu.open().unwrap();
+        let values: Vec<f32> = (0..2 * 3 * 5 * 7).map(|i| ((i * 37) % 11) as f32).collect();
+        let x = Tensor::<4>::from_data(TensorData::new(values, [2, 3, 5, 7]), &device);
+        for (height, width) in [(10, 14), (20, 28), (5, 7), (8, 3)] {
+            let want = resize_bilinear(x.clone(), height, width);
+            let got = resize_by_matrices(x.clone(), height, width);
+            let diff: f32 = (want - got).abs().max().into_scalar();
+            assert!(diff < 1e-5, "{height}x{width}: differs by {diff}");
+        }
+    }
 }
