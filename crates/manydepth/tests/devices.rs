@@ -82,7 +82,7 @@ fn the_device_kernel_matches_the_cpu_kernel() {
         .count() as f64
         / cpu_missing.len() as f64;
     eprintln!("{device:?}: volume max diff {diff:e} of max {scale:e}; masks equal on {same_mask}");
-    assert!(cpu_missing.iter().any(|&m| m == 0.0) && cpu_missing.iter().any(|&m| m == 1.0));
+    assert!(cpu_missing.contains(&0.0) && cpu_missing.contains(&1.0));
     // A projection that lands within float rounding of the edge mask may flip one entry.
     assert!(same_mask > 0.999, "masks equal on {same_mask}");
     assert!(diff <= 1e-4 * scale, "volume differs by {diff:e}");
