@@ -122,6 +122,16 @@ impl DeviceSpec {
     }
 }
 
+/// Whether `device` (with or without autodiff) runs on flex, where the crate's own CPU kernels
+/// apply.
+#[cfg(feature = "flex")]
+pub(crate) fn is_flex(device: &Device) -> bool {
+    matches!(
+        device.clone().without_autodiff().as_dispatch(),
+        burn::backend::DispatchDevice::Flex(_)
+    )
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

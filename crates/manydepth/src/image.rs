@@ -66,10 +66,7 @@ pub fn to_tensor(img: &RgbImage, device: &Device) -> Tensor<4> {
 /// - output: `[batch, channels, height, width]`
 pub fn resize_bilinear(x: Tensor<4>, height: usize, width: usize) -> Tensor<4> {
     #[cfg(feature = "flex")]
-    if matches!(
-        x.device().without_autodiff().as_dispatch(),
-        burn::backend::DispatchDevice::Flex(_)
-    ) {
+    if crate::device::is_flex(&x.device()) {
         return interpolate(
             x,
             InterpolateOptions::new(InterpolateMode::Bilinear)

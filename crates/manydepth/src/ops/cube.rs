@@ -163,49 +163,6 @@ fn finish_kernel(volume: &mut Tensor<f32>, missing: &mut Tensor<f32>) {
 
 /// The volume and its missing mask, `[batch, planes, h, w]` each, from f32 inputs laid out
 /// as the flex kernel takes them.
-pub fn cost_volume(
-    current: CubeTensor,
-    lookup: CubeTensor,
-    poses: CubeTensor,
-    k: CubeTensor,
-    inv_k: CubeTensor,
-    depth_bins: CubeTensor,
-) -> (CubeTensor, CubeTensor) {
-    let [batch, _, h, w] = current.meta.shape().dims();
-    let planes = depth_bins.meta.shape().num_elements();
-    let (client, device) = (current.client.clone(), current.device.clone());
-    let shape = Shape::new([batch, planes, h, w]);
-    let volume = empty_device_dtype(client.clone(), device.clone(), shape.clone(), DType::F32);
-    let missing = empty_device_dtype(client.clone(), device, shape.clone(), DType::F32);
-
-    let n = shape.num_elements();
-    let dim = CubeDim::new(&client, n);
-    let count = calculate_cube_count_elemwise(&client, n, dim);
-    accumulate_kernel::launch(
-        &client,
-        count,
-        dim,
-        into_contiguous(current).into_tensor_arg(),
-        into_contiguous(lookup).into_tensor_arg(),
-        into_contiguous(poses).into_tensor_arg(),
-        into_contiguous(k).into_tensor_arg(),
-        into_contiguous(inv_k).into_tensor_arg(),
-        into_contiguous(depth_bins).into_tensor_arg(),
-        volume.clone().into_tensor_arg(),
-    );
-    let n = batch * h * w;
-    let dim = CubeDim::new(&client, n);
-    let count = calculate_cube_count_elemwise(&client, n, dim);
-    finish_kernel::launch(
-        &client,
-        count,
-        dim,
-        volume.clone().into_tensor_arg(),
-        missing.clone().into_tensor_arg(),
-    );
-    (volume, missing)
-}
-
 impl super::CostVolumeBackend for Cube {
     fn cost_volume(
         current: CubeTensor,
@@ -215,6 +172,38 @@ impl super::CostVolumeBackend for Cube {
         inv_k: CubeTensor,
         depth_bins: CubeTensor,
     ) -> (CubeTensor, CubeTensor) {
-        cost_volume(current, lookup, poses, k, inv_k, depth_bins)
+        let [batch, _, h, w] = current.meta.shape().dims();
+        let planes = depth_bins.meta.shape().num_elements();
+        let (client, device) = (current.client.clone(), current.device.clone());
+        let shape = Shape::new([batch, planes, h, w]);
+        let volume = empty_device_dtype(client.clone(), device.clone(), shape.clone(), DType::F32);
+        let missing = empty_device_dtype(client.clone(), device, shape.clone(), DType::F32);
+
+        let n = shape.num_elements();
+        let dim = CubeDim::new(&client, n);
+        let count = calculate_cube_count_elemwise(&client, n, dim);
+        accumulate_kernel::launch(
+            &client,
+            count,
+            dim,
+            into_contiguous(current).into_tensor_arg(),
+            into_contiguous(lookup).into_tensor_arg(),
+            into_contiguous(poses).into_tensor_arg(),
+            into_contiguous(k).into_tensor_arg(),
+            into_contiguous(inv_k).into_tensor_arg(),
+            into_contiguous(depth_bins).into_tensor_arg(),
+            volume.clone().into_tensor_arg(),
+        );
+        let n = batch * h * w;
+        let dim = CubeDim::new(&client, n);
+        let count = calculate_cube_count_elemwise(&client, n, dim);
+        finish_kernel::launch(
+            &client,
+            count,
+            dim,
+            volume.clone().into_tensor_arg(),
+            missing.clone().into_tensor_arg(),
+        );
+        (volume, missing)
     }
 }

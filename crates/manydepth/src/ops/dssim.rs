@@ -45,13 +45,9 @@ pub trait DssimBackend: burn::backend::Backend {
 pub fn dssim(x: Tensor<4>, y: Tensor<4>) -> Tensor<4> {
     #[cfg(feature = "flex")]
     {
-        use burn::backend::{Dispatch, DispatchDevice};
+        use burn::backend::Dispatch;
         let [_, _, h, w] = x.dims();
-        let on_flex = matches!(
-            x.device().without_autodiff().as_dispatch(),
-            DispatchDevice::Flex(_)
-        );
-        if on_flex && h >= 2 && w >= 2 {
+        if crate::device::is_flex(&x.device()) && h >= 2 && w >= 2 {
             return Tensor::from_dispatch(<Dispatch as DssimBackend>::dssim(
                 x.into_dispatch(),
                 y.into_dispatch(),
@@ -151,34 +147,19 @@ mod flex {
     use rayon::prelude::*;
 
     use super::{DssimBackend, C1, C2};
-
-    fn f32_data(t: FloatTensor<Flex>) -> Vec<f32> {
-        t.into_data()
-            .convert::<f32>()
-            .try_into_vec::<f32>()
-            .expect("converted to f32")
-    }
+    use crate::ops::{host_f32, reflect_index};
 
     /// One plane padded by one reflected pixel, as f64 for the moment sums.
     fn reflect_pad(plane: &[f32], h: usize, w: usize) -> Vec<f64> {
         let wp = w + 2;
         let mut out = vec![0f64; (h + 2) * wp];
         for py in 0..h + 2 {
-            let y = reflect(py, h);
+            let y = reflect_index(py, h);
             for px in 0..wp {
-                out[py * wp + px] = plane[y * w + reflect(px, w)] as f64;
+                out[py * wp + px] = plane[y * w + reflect_index(px, w)] as f64;
             }
         }
         out
-    }
-
-    /// The source index of padded index `p` along an axis of length `n`.
-    fn reflect(p: usize, n: usize) -> usize {
-        match p {
-            0 => 1,
-            p if p == n + 1 => n - 2,
-            p => p - 1,
-        }
     }
 
     /// The window moments and the pieces of SSIM at one pixel.
@@ -299,7 +280,7 @@ mod flex {
             let mut g = vec![0f64; h * w];
             for py in 0..h + 2 {
                 for px in 0..wp {
-                    g[reflect(py, h) * w + reflect(px, w)] += gp[py * wp + px];
+                    g[reflect_index(py, h) * w + reflect_index(px, w)] += gp[py * wp + px];
                 }
             }
             g.into_iter().map(|v| v as f32).collect::<Vec<f32>>()
@@ -311,7 +292,7 @@ mod flex {
         fn dssim(x: FloatTensor<Self>, y: FloatTensor<Self>) -> FloatTensor<Self> {
             let shape = x.shape();
             let [_, _, h, w] = shape.dims::<4>();
-            let (x, y) = (f32_data(x), f32_data(y));
+            let (x, y) = (host_f32(x), host_f32(y));
             let out: Vec<f32> = x
                 .par_chunks_exact(h * w)
                 .zip(y.par_chunks_exact(h * w))
@@ -327,7 +308,7 @@ mod flex {
         ) -> (FloatTensor<Self>, FloatTensor<Self>) {
             let shape = x.shape();
             let [_, _, h, w] = shape.dims::<4>();
-            let (x, y, grad) = (f32_data(x), f32_data(y), f32_data(grad));
+            let (x, y, grad) = (host_f32(x), host_f32(y), host_f32(grad));
             let parts: Vec<_> = x
                 .par_chunks_exact(h * w)
                 .zip(y.par_chunks_exact(h * w))

@@ -12,6 +12,8 @@ pub mod dssim;
 pub mod reflect_conv;
 
 use burn::backend::tensor::FloatTensor;
+#[cfg(feature = "flex")]
+use burn::backend::Flex;
 use burn::backend::{backend_extension, Dispatch};
 use burn::tensor::Tensor;
 
@@ -117,4 +119,24 @@ pub fn cost_volume(
         lift(Tensor::from_dispatch(volume)),
         lift(Tensor::from_dispatch(missing)),
     )
+}
+
+/// A flex tensor's values as f32 (a copy unless it is contiguous, unshared and already f32).
+#[cfg(feature = "flex")]
+fn host_f32(t: FloatTensor<Flex>) -> Vec<f32> {
+    t.into_data()
+        .convert::<f32>()
+        .try_into_vec::<f32>()
+        .expect("converted to f32")
+}
+
+/// The source index of index `p` of an axis of length `n` padded by one reflected element on
+/// each side.
+#[cfg(feature = "flex")]
+fn reflect_index(p: usize, n: usize) -> usize {
+    match p {
+        0 => 1,
+        p if p == n + 1 => n - 2,
+        p => p - 1,
+    }
 }

@@ -193,6 +193,7 @@ mod flex {
     use rayon::prelude::*;
 
     use super::{composed_backward, composed_forward, ReflectConvBackend};
+    use crate::ops::{host_f32, reflect_index};
 
     /// The sizes of one call; `padded_*` include the one-pixel border.
     #[derive(Debug, Clone, Copy)]
@@ -236,12 +237,6 @@ mod flex {
         }
     }
 
-    fn f32_data(t: FloatTensor<Flex>) -> Vec<f32> {
-        t.into_data()
-            .try_into_vec::<f32>()
-            .expect("the caller checked the dtype")
-    }
-
     fn tensor(values: Vec<f32>, shape: [usize; 4]) -> FloatTensor<Flex> {
         FloatTensor::<Flex>::from_data(TensorData::new(values, shape))
     }
@@ -255,7 +250,7 @@ mod flex {
             .zip(padded.chunks_exact_mut(d.padded_plane()))
         {
             for py in 0..h + 2 {
-                let y = reflect(py, h);
+                let y = reflect_index(py, h);
                 let (row, dst) = (&plane[y * w..(y + 1) * w], &mut out[py * wp..(py + 1) * wp]);
                 dst[1..=w].copy_from_slice(row);
                 dst[0] = row[1];
@@ -263,15 +258,6 @@ mod flex {
             }
         }
         padded
-    }
-
-    /// The source index of padded index `p` along an axis of length `n`.
-    fn reflect(p: usize, n: usize) -> usize {
-        match p {
-            0 => 1,
-            p if p == n + 1 => n - 2,
-            p => p - 1,
-        }
     }
 
     /// Threads for the products of one image: all of them when images are not spread over
@@ -407,9 +393,9 @@ mod flex {
             .zip(grad_padded.chunks_exact(padded_plane))
         {
             for py in 0..h + 2 {
-                let y = reflect(py, h);
+                let y = reflect_index(py, h);
                 for px in 0..wp {
-                    dst[y * w + reflect(px, w)] += src[py * wp + px];
+                    dst[y * w + reflect_index(px, w)] += src[py * wp + px];
                 }
             }
         }
@@ -432,7 +418,7 @@ mod flex {
                 return composed_forward::<Self>(x, weight, bias);
             }
             let d = Dims::of(&x, &weight);
-            let (x, weight, bias) = (f32_data(x), f32_data(weight), f32_data(bias));
+            let (x, weight, bias) = (host_f32(x), host_f32(weight), host_f32(bias));
             let image_len = d.c_in * d.height * d.width;
             let out: Vec<f32> = x
                 .par_chunks_exact(image_len)
@@ -450,7 +436,7 @@ mod flex {
                 return composed_backward::<Self>(x, weight, grad);
             }
             let d = Dims::of(&x, &weight);
-            let (x, weight, grad) = (f32_data(x), f32_data(weight), f32_data(grad));
+            let (x, weight, grad) = (host_f32(x), host_f32(weight), host_f32(grad));
             let (image_len, grad_len) = (d.c_in * d.height * d.width, d.c_out * d.height * d.width);
             let parts: Vec<_> = x
                 .par_chunks_exact(image_len)
