@@ -1,0 +1,9 @@
+//! The program's end-to-end tests, one module per subject, in one test binary:
+//! the whole stack (burn, and wgpu where compiled in) is linked once, not once per file.
+
+mod bad_input;
+mod cli_infer;
+mod eval;
+mod experiment;
+mod stream_video;
+mod train_smoke;

@@ -1,0 +1,6 @@
+//! The trainer's integration tests, one module per subject, in one test binary:
+//! the whole stack (burn, and wgpu where compiled in) is linked once, not once per file.
+
+mod data_parallel;
+mod parity_train;
+mod parsers;
