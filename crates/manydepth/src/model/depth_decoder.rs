@@ -8,7 +8,8 @@ use burn::tensor::module::interpolate;
 use burn::tensor::ops::{InterpolateMode, InterpolateOptions};
 use burn::tensor::{Device, Tensor};
 
-use crate::ops::reflect_conv3x3;
+use super::resnet::bias_or_zeros;
+use crate::ops::{conv3x3, Border};
 
 /// A 3x3 convolution after one pixel of reflection padding (`Conv3x3`).
 #[derive(Module, Debug)]
@@ -29,11 +30,8 @@ impl Conv3x3 {
     /// - `x`: `[batch, c_in, height, width]`
     /// - output: `[batch, c_out, height, width]`
     pub fn forward(&self, x: Tensor<4>) -> Tensor<4> {
-        let bias = match &self.conv.bias {
-            Some(bias) => bias.val(),
-            None => Tensor::zeros([self.conv.weight.dims()[0]], &x.device()),
-        };
-        reflect_conv3x3(x, self.conv.weight.val(), bias)
+        let bias = bias_or_zeros(&self.conv, &x.device());
+        conv3x3(x, self.conv.weight.val(), bias, Border::Reflect)
     }
 }
 

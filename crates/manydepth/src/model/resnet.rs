@@ -6,6 +6,7 @@ use burn::nn::pool::{MaxPool2d, MaxPool2dConfig};
 use burn::nn::PaddingConfig2d;
 
 use super::batch_norm::BatchNorm;
+use crate::ops::{conv3x3, Border};
 use burn::tensor::activation::relu;
 use burn::tensor::{Device, Tensor};
 
@@ -83,6 +84,33 @@ pub(crate) fn conv(
         .init(device)
 }
 
+/// Runs `conv`, through [`conv3x3`] where it is a 3x3, stride-1 convolution with a one-pixel
+/// zero border (most of a ResNet's arithmetic), through burn's convolution otherwise.
+///
+/// # Shapes
+/// - `x`: `[batch, c_in, h, w]`
+/// - output: `[batch, c_out, h', w']` as the convolution's options give
+pub(crate) fn forward_conv(conv: &Conv2d, x: Tensor<4>) -> Tensor<4> {
+    let plain = conv.kernel_size == [3, 3]
+        && conv.stride == [1, 1]
+        && conv.dilation == [1, 1]
+        && conv.groups == 1
+        && conv.padding == PaddingConfig2d::Explicit(1, 1, 1, 1);
+    if !plain {
+        return conv.forward(x);
+    }
+    let bias = bias_or_zeros(conv, &x.device());
+    conv3x3(x, conv.weight.val(), bias, Border::Zero)
+}
+
+/// The convolution's bias, or zeros where it has none.
+pub(crate) fn bias_or_zeros(conv: &Conv2d, device: &Device) -> Tensor<1> {
+    match &conv.bias {
+        Some(bias) => bias.val(),
+        None => Tensor::zeros([conv.weight.dims()[0]], device),
+    }
+}
+
 fn bn(c: usize, device: &Device) -> BatchNorm {
     BatchNorm::new(c, device)
 }
@@ -154,8 +182,8 @@ impl Block {
             Some(d) => d.bn.forward(d.conv.forward(x.clone())),
             None => x.clone(),
         };
-        let out = relu(self.bn1.forward(self.conv1.forward(x)));
-        let out = self.bn2.forward(self.conv2.forward(out));
+        let out = relu(self.bn1.forward(forward_conv(&self.conv1, x)));
+        let out = self.bn2.forward(forward_conv(&self.conv2, out));
         let out = match (&self.conv3, &self.bn3) {
             (Some(conv3), Some(bn3)) => bn3.forward(conv3.forward(relu(out))),
             _ => out,

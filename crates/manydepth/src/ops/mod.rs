@@ -1,15 +1,15 @@
 //! Custom tensor operations as burn backend extensions, so that each backend runs its own kernel:
-//! the cost volume (a flex kernel and a CubeCL kernel), the decoder's reflection-padded
-//! convolution and the photometric loss's SSIM (flex kernels; burn's own ops elsewhere).
+//! the cost volume (a flex kernel and a CubeCL kernel), the 3x3 convolution of the encoders and
+//! the decoder and the photometric loss's SSIM (flex kernels; burn's own ops elsewhere).
 
+pub use conv3x3::{conv3x3, Border};
 pub use dssim::dssim;
-pub use reflect_conv::reflect_conv3x3;
 
+pub mod conv3x3;
 pub mod cost_volume;
 #[cfg(feature = "cubecl")]
 mod cube;
 pub mod dssim;
-pub mod reflect_conv;
 
 use burn::backend::tensor::FloatTensor;
 #[cfg(feature = "flex")]

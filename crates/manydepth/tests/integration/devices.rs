@@ -4,7 +4,7 @@
 
 use burn::tensor::{Device, Tensor, TensorData};
 use manydepth::geometry::{invert4, matrix_tensor};
-use manydepth::ops::cost_volume;
+use manydepth::ops::{conv3x3, cost_volume, Border};
 use manydepth::Intrinsics;
 use manydepth_testkit::{test_device, values};
 
@@ -88,8 +88,8 @@ fn the_device_kernel_matches_the_cpu_kernel() {
     assert!(diff <= 1e-4 * scale, "volume differs by {diff:e}");
 }
 
-/// The decoder's padded convolution and its gradients, from fixed inputs, on `device`.
-fn padded_conv(device: &Device) -> Vec<Vec<f32>> {
+/// The padded 3x3 convolution and its gradients, from fixed inputs, on `device`.
+fn padded_conv(device: &Device, border: Border) -> Vec<Vec<f32>> {
     let device = device.clone().autodiff();
     let (b, c_in, c_out, h, w) = (2, 8, 4, 12, 20);
     let input = |n: usize, seed: u32, shape: [usize; 4]| {
@@ -98,7 +98,7 @@ fn padded_conv(device: &Device) -> Vec<Vec<f32>> {
     let x = input(b * c_in * h * w, 3, [b, c_in, h, w]);
     let weight = input(c_out * c_in * 9, 4, [c_out, c_in, 3, 3]);
     let bias = Tensor::<1>::from_floats(noise(c_out, 5).as_slice(), &device).require_grad();
-    let out = manydepth::ops::reflect_conv3x3(x.clone(), weight.clone(), bias.clone());
+    let out = conv3x3(x.clone(), weight.clone(), bias.clone(), border);
     let weighting = input(b * c_out * h * w, 6, [b, c_out, h, w]);
     let grads = (out.clone() * weighting).sum().backward();
     vec![
@@ -116,17 +116,23 @@ fn padded_conv(device: &Device) -> Vec<Vec<f32>> {
 #[test]
 fn the_padded_convolution_and_its_gradients_match_the_cpu() {
     let device = test_device();
-    let cpu = padded_conv(&manydepth::DeviceSpec::Cpu.open().unwrap());
-    for (name, (want, got)) in ["output", "d x", "d weight", "d bias"]
-        .iter()
-        .zip(cpu.iter().zip(&padded_conv(&device)))
-    {
-        let scale = want.iter().fold(0f32, |m, v| m.max(v.abs()));
-        let diff = want
+    let cpu_device = manydepth::DeviceSpec::Cpu.open().unwrap();
+    for border in [Border::Zero, Border::Reflect] {
+        let cpu = padded_conv(&cpu_device, border);
+        for (name, (want, got)) in ["output", "d x", "d weight", "d bias"]
             .iter()
-            .zip(got)
-            .fold(0f32, |m, (a, b)| m.max((a - b).abs()));
-        eprintln!("{device:?} {name}: max diff {diff:e} of max {scale:e}");
-        assert!(diff <= 1e-5 * scale, "{name} differs by {diff:e}");
+            .zip(cpu.iter().zip(&padded_conv(&device, border)))
+        {
+            let scale = want.iter().fold(0f32, |m, v| m.max(v.abs()));
+            let diff = want
+                .iter()
+                .zip(got)
+                .fold(0f32, |m, (a, b)| m.max((a - b).abs()));
+            eprintln!("{device:?} {border:?} {name}: max diff {diff:e} of max {scale:e}");
+            assert!(
+                diff <= 1e-5 * scale,
+                "{border:?} {name} differs by {diff:e}"
+            );
+        }
     }
 }

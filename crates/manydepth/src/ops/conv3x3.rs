@@ -1,14 +1,15 @@
-//! The depth decoder's convolution as one op: a 3x3, stride-1 convolution of the input padded
-//! by one reflected pixel on each side.
+//! The 3x3, stride-1, size-keeping convolution as one op, with a zero border (ResNet's
+//! convolutions) or a reflected one (the depth decoder's).
 //!
-//! Composed from burn's ops this is a pad (two copies of the input) and an im2col convolution
-//! (a nine-fold copy), which at full resolution with 16-32 channels costs more than the
-//! arithmetic. On flex it is nine matrix products instead, each reading the padded planes at a
-//! fixed offset: with the output laid out at the padded width, tap (ky, kx) of every output
-//! pixel is the padded input `ky * (W + 2) + kx` elements further on, so no patch matrix is
-//! built. The two extra columns per row are computed and dropped. The backward pass is the same
-//! nine products transposed, with the reflected border's gradient folded back onto the pixels
-//! it copied. Other backends use the composed form.
+//! Composed from burn's ops on flex this is an im2col convolution (a nine-fold copy of the
+//! input, and for the weights' gradient a convolution with the output's size as kernel), which
+//! for these shapes costs as much as the arithmetic. On flex it is nine matrix products
+//! instead, each reading the padded planes at a fixed offset: with the output laid out at the
+//! padded width, tap (ky, kx) of every output pixel is the padded input `ky * (W + 2) + kx`
+//! elements further on, so no patch matrix is built. The two extra columns per row are computed
+//! and dropped. The backward pass is the same nine products transposed; a reflected border's
+//! gradient is folded back onto the pixels it copied, a zero border's dropped. Other backends
+//! use burn's convolution.
 
 use burn::backend::autodiff::checkpoint::{base::Checkpointer, strategy::CheckpointStrategy};
 use burn::backend::autodiff::grads::Gradients;
@@ -19,78 +20,108 @@ use burn::backend::{backend_extension, Dispatch, TensorMetadata};
 use burn::tensor::ops::{ConvOptions, PadMode};
 use burn::tensor::{Shape, Slice, Tensor};
 
-/// Backends that run [`reflect_conv3x3`].
+/// What lies beyond the image's edge for [`conv3x3`].
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Border {
+    /// Zeros (`padding=1` in PyTorch).
+    Zero,
+    /// The image mirrored without repeating the edge pixel (`ReflectionPad2d(1)`).
+    Reflect,
+}
+
+/// Backends that run [`conv3x3`].
 #[backend_extension(Autodiff, Flex: cfg(feature = "flex"), Cube: cfg(feature = "cubecl"))]
-pub trait ReflectConvBackend: burn::backend::Backend {
-    /// See [`reflect_conv3x3`].
-    fn reflect_conv3x3(
+pub trait Conv3x3Backend: burn::backend::Backend {
+    /// See [`conv3x3`].
+    fn conv3x3(
         x: FloatTensor<Self>,
         weight: FloatTensor<Self>,
         bias: FloatTensor<Self>,
+        border: Border,
     ) -> FloatTensor<Self> {
-        composed_forward::<Self>(x, weight, bias)
+        composed_forward::<Self>(x, weight, bias, border)
     }
 
-    /// The gradients of [`reflect_conv3x3`] with respect to `x`, `weight` and `bias`, given the
+    /// The gradients of [`conv3x3`] with respect to `x`, `weight` and `bias`, given the
     /// output's gradient `grad`.
-    fn reflect_conv3x3_backward(
+    fn conv3x3_backward(
         x: FloatTensor<Self>,
         weight: FloatTensor<Self>,
         grad: FloatTensor<Self>,
+        border: Border,
     ) -> (FloatTensor<Self>, FloatTensor<Self>, FloatTensor<Self>) {
-        composed_backward::<Self>(x, weight, grad)
+        composed_backward::<Self>(x, weight, grad, border)
     }
 }
 
-/// `conv2d(reflect_pad(x, 1), weight) + bias`: a 3x3 convolution that keeps the size.
+/// `conv2d(pad(x, 1), weight) + bias`: a 3x3 convolution that keeps the size.
 ///
 /// # Shapes
 /// - `x`: `[batch, c_in, height, width]`, height and width at least 2
 /// - `weight`: `[c_out, c_in, 3, 3]`
 /// - `bias`: `[c_out]`
 /// - output: `[batch, c_out, height, width]`
-pub fn reflect_conv3x3(x: Tensor<4>, weight: Tensor<4>, bias: Tensor<1>) -> Tensor<4> {
-    Tensor::from_dispatch(<Dispatch as ReflectConvBackend>::reflect_conv3x3(
+pub fn conv3x3(x: Tensor<4>, weight: Tensor<4>, bias: Tensor<1>, border: Border) -> Tensor<4> {
+    Tensor::from_dispatch(<Dispatch as Conv3x3Backend>::conv3x3(
         x.into_dispatch(),
         weight.into_dispatch(),
         bias.into_dispatch(),
+        border,
     ))
 }
 
 const PAD: [(usize, usize); 4] = [(0, 0), (0, 0), (1, 1), (1, 1)];
 
-fn unpadded_conv() -> ConvOptions<2> {
-    ConvOptions::new([1, 1], [0, 0], [1, 1], 1)
+/// The convolution burn runs on `x` padded as `border` says: reflection is padded first,
+/// zeros by the convolution itself.
+fn options(border: Border) -> ConvOptions<2> {
+    let padding = match border {
+        Border::Zero => 1,
+        Border::Reflect => 0,
+    };
+    ConvOptions::new([1, 1], [padding, padding], [1, 1], 1)
+}
+
+fn padded_input<B: burn::backend::Backend>(x: FloatTensor<B>, border: Border) -> FloatTensor<B> {
+    match border {
+        Border::Zero => x,
+        Border::Reflect => B::float_pad(x, &PAD, PadMode::Reflect),
+    }
 }
 
 fn composed_forward<B: burn::backend::Backend>(
     x: FloatTensor<B>,
     weight: FloatTensor<B>,
     bias: FloatTensor<B>,
+    border: Border,
 ) -> FloatTensor<B> {
-    let padded = B::float_pad(x, &PAD, PadMode::Reflect);
-    B::conv2d(padded, weight, Some(bias), unpadded_conv())
+    B::conv2d(
+        padded_input::<B>(x, border),
+        weight,
+        Some(bias),
+        options(border),
+    )
 }
 
 fn composed_backward<B: burn::backend::Backend>(
     x: FloatTensor<B>,
     weight: FloatTensor<B>,
     grad: FloatTensor<B>,
+    border: Border,
 ) -> (FloatTensor<B>, FloatTensor<B>, FloatTensor<B>) {
-    let padded = B::float_pad(x, &PAD, PadMode::Reflect);
-    let grad_padded = B::conv2d_x_backward(
-        padded.clone(),
-        weight.clone(),
-        grad.clone(),
-        unpadded_conv(),
-    );
-    let grad_weight = B::conv2d_weight_backward(padded, weight, grad.clone(), unpadded_conv());
+    let input = padded_input::<B>(x, border);
+    let grad_input =
+        B::conv2d_x_backward(input.clone(), weight.clone(), grad.clone(), options(border));
+    let grad_weight = B::conv2d_weight_backward(input, weight, grad.clone(), options(border));
     let channels = grad.shape()[1];
     let grad_bias = B::float_reshape(
         B::float_sum_dim(B::float_sum_dim(B::float_sum_dim(grad, 0), 2), 3),
         Shape::new([channels]),
     );
-    let grad_x = fold_reflection::<B>(fold_reflection::<B>(grad_padded, 2), 3);
+    let grad_x = match border {
+        Border::Zero => grad_input,
+        Border::Reflect => fold_reflection::<B>(fold_reflection::<B>(grad_input, 2), 3),
+    };
     (grad_x, grad_weight, grad_bias)
 }
 
@@ -122,10 +153,10 @@ fn fold_reflection<B: burn::backend::Backend>(grad: FloatTensor<B>, dim: usize) 
 }
 
 #[derive(Debug)]
-struct ReflectConvBackward;
+struct Conv3x3Backward;
 
-impl<B: ReflectConvBackend> Backward<B, 3> for ReflectConvBackward {
-    type State = (NodeId, NodeId);
+impl<B: Conv3x3Backend> Backward<B, 3> for Conv3x3Backward {
+    type State = (NodeId, NodeId, Border);
 
     fn backward(
         self,
@@ -135,10 +166,10 @@ impl<B: ReflectConvBackend> Backward<B, 3> for ReflectConvBackward {
     ) {
         let [node_x, node_weight, node_bias] = ops.parents;
         let grad = grads.consume::<B>(&ops.node);
-        let (x, weight) = ops.state;
+        let (x, weight, border) = ops.state;
         let x: FloatTensor<B> = checkpointer.retrieve_node_output(x);
         let weight: FloatTensor<B> = checkpointer.retrieve_node_output(weight);
-        let (grad_x, grad_weight, grad_bias) = B::reflect_conv3x3_backward(x, weight, grad);
+        let (grad_x, grad_weight, grad_bias) = B::conv3x3_backward(x, weight, grad, border);
         for (node, grad) in [
             (node_x, grad_x),
             (node_weight, grad_weight),
@@ -151,38 +182,41 @@ impl<B: ReflectConvBackend> Backward<B, 3> for ReflectConvBackward {
     }
 }
 
-impl<B: ReflectConvBackend, C: CheckpointStrategy> ReflectConvBackend for Autodiff<B, C> {
-    fn reflect_conv3x3(
+impl<B: Conv3x3Backend, C: CheckpointStrategy> Conv3x3Backend for Autodiff<B, C> {
+    fn conv3x3(
         x: FloatTensor<Self>,
         weight: FloatTensor<Self>,
         bias: FloatTensor<Self>,
+        border: Border,
     ) -> FloatTensor<Self> {
         let nodes = [x.node(), weight.node(), bias.node()];
-        match ReflectConvBackward
+        match Conv3x3Backward
             .prepare::<C>(nodes)
             .compute_bound()
             .stateful()
         {
             OpsKind::Tracked(mut prep) => {
-                let state = (prep.checkpoint(&x), prep.checkpoint(&weight));
-                let out = B::reflect_conv3x3(
+                let state = (prep.checkpoint(&x), prep.checkpoint(&weight), border);
+                let out = B::conv3x3(
                     x.into_primitive(),
                     weight.into_primitive(),
                     bias.into_primitive(),
+                    border,
                 );
                 prep.finish(state, out)
             }
-            OpsKind::UnTracked(prep) => prep.finish(B::reflect_conv3x3(
+            OpsKind::UnTracked(prep) => prep.finish(B::conv3x3(
                 x.into_primitive(),
                 weight.into_primitive(),
                 bias.into_primitive(),
+                border,
             )),
         }
     }
 }
 
 #[cfg(feature = "cubecl")]
-impl ReflectConvBackend for burn::backend::Cube {}
+impl Conv3x3Backend for burn::backend::Cube {}
 
 #[cfg(feature = "flex")]
 mod flex {
@@ -192,7 +226,7 @@ mod flex {
     use gemm::{gemm, Parallelism};
     use rayon::prelude::*;
 
-    use super::{composed_backward, composed_forward, ReflectConvBackend};
+    use super::{composed_backward, composed_forward, Border, Conv3x3Backend};
     use crate::ops::{host_f32, reflect_index};
 
     /// The sizes of one call; `padded_*` include the one-pixel border.
@@ -241,20 +275,31 @@ mod flex {
         FloatTensor::<Flex>::from_data(TensorData::new(values, shape))
     }
 
-    /// One image's planes padded by one reflected pixel.
-    fn reflect_pad(image: &[f32], d: &Dims) -> Vec<f32> {
+    /// One image's planes padded by one pixel of `border`.
+    fn pad(image: &[f32], d: &Dims, border: Border) -> Vec<f32> {
         let (h, w, wp) = (d.height, d.width, d.padded_width());
         let mut padded = vec![0f32; d.c_in * d.padded_plane()];
         for (plane, out) in image
             .chunks_exact(h * w)
             .zip(padded.chunks_exact_mut(d.padded_plane()))
         {
-            for py in 0..h + 2 {
-                let y = reflect_index(py, h);
-                let (row, dst) = (&plane[y * w..(y + 1) * w], &mut out[py * wp..(py + 1) * wp]);
-                dst[1..=w].copy_from_slice(row);
-                dst[0] = row[1];
-                dst[w + 1] = row[w - 2];
+            match border {
+                Border::Zero => {
+                    for (y, row) in plane.chunks_exact(w).enumerate() {
+                        let start = (y + 1) * wp + 1;
+                        out[start..start + w].copy_from_slice(row);
+                    }
+                }
+                Border::Reflect => {
+                    for py in 0..h + 2 {
+                        let y = reflect_index(py, h);
+                        let row = &plane[y * w..(y + 1) * w];
+                        let dst = &mut out[py * wp..(py + 1) * wp];
+                        dst[1..=w].copy_from_slice(row);
+                        dst[0] = row[1];
+                        dst[w + 1] = row[w - 2];
+                    }
+                }
             }
         }
         padded
@@ -307,8 +352,14 @@ mod flex {
         );
     }
 
-    fn forward_image(image: &[f32], weight: &[f32], bias: &[f32], d: &Dims) -> Vec<f32> {
-        let padded = reflect_pad(image, d);
+    fn forward_image(
+        image: &[f32],
+        weight: &[f32],
+        bias: &[f32],
+        d: &Dims,
+        border: Border,
+    ) -> Vec<f32> {
+        let padded = pad(image, d, border);
         let (wide_plane, columns) = (d.wide_plane(), d.columns());
         let mut wide = vec![0f32; d.c_out * wide_plane];
         for (plane, b) in wide.chunks_exact_mut(wide_plane).zip(bias) {
@@ -347,8 +398,9 @@ mod flex {
         weight: &[f32],
         grad: &[f32],
         d: &Dims,
+        border: Border,
     ) -> (Vec<f32>, Vec<f32>, Vec<f32>) {
-        let padded = reflect_pad(image, d);
+        let padded = pad(image, d, border);
         let (h, w, wp) = (d.height, d.width, d.padded_width());
         let (wide_plane, columns, padded_plane) = (d.wide_plane(), d.columns(), d.padded_plane());
         // The output gradient at the padded width, zero in the extra columns.
@@ -392,10 +444,20 @@ mod flex {
             .chunks_exact_mut(h * w)
             .zip(grad_padded.chunks_exact(padded_plane))
         {
-            for py in 0..h + 2 {
-                let y = reflect_index(py, h);
-                for px in 0..wp {
-                    dst[y * w + reflect_index(px, w)] += src[py * wp + px];
+            match border {
+                Border::Zero => {
+                    for (y, row) in dst.chunks_exact_mut(w).enumerate() {
+                        let start = (y + 1) * wp + 1;
+                        row.copy_from_slice(&src[start..start + w]);
+                    }
+                }
+                Border::Reflect => {
+                    for py in 0..h + 2 {
+                        let y = reflect_index(py, h);
+                        for px in 0..wp {
+                            dst[y * w + reflect_index(px, w)] += src[py * wp + px];
+                        }
+                    }
                 }
             }
         }
@@ -408,32 +470,34 @@ mod flex {
         x.dtype() == DType::F32 && weight.dtype() == DType::F32 && h >= 2 && w >= 2
     }
 
-    impl ReflectConvBackend for Flex {
-        fn reflect_conv3x3(
+    impl Conv3x3Backend for Flex {
+        fn conv3x3(
             x: FloatTensor<Self>,
             weight: FloatTensor<Self>,
             bias: FloatTensor<Self>,
+            border: Border,
         ) -> FloatTensor<Self> {
             if !direct(&x, &weight) || bias.dtype() != DType::F32 {
-                return composed_forward::<Self>(x, weight, bias);
+                return composed_forward::<Self>(x, weight, bias, border);
             }
             let d = Dims::of(&x, &weight);
             let (x, weight, bias) = (host_f32(x), host_f32(weight), host_f32(bias));
             let image_len = d.c_in * d.height * d.width;
             let out: Vec<f32> = x
                 .par_chunks_exact(image_len)
-                .flat_map_iter(|image| forward_image(image, &weight, &bias, &d))
+                .flat_map_iter(|image| forward_image(image, &weight, &bias, &d, border))
                 .collect();
             tensor(out, [d.batch, d.c_out, d.height, d.width])
         }
 
-        fn reflect_conv3x3_backward(
+        fn conv3x3_backward(
             x: FloatTensor<Self>,
             weight: FloatTensor<Self>,
             grad: FloatTensor<Self>,
+            border: Border,
         ) -> (FloatTensor<Self>, FloatTensor<Self>, FloatTensor<Self>) {
             if !direct(&x, &weight) || grad.dtype() != DType::F32 {
-                return composed_backward::<Self>(x, weight, grad);
+                return composed_backward::<Self>(x, weight, grad, border);
             }
             let d = Dims::of(&x, &weight);
             let (x, weight, grad) = (host_f32(x), host_f32(weight), host_f32(grad));
@@ -441,7 +505,7 @@ mod flex {
             let parts: Vec<_> = x
                 .par_chunks_exact(image_len)
                 .zip(grad.par_chunks_exact(grad_len))
-                .map(|(image, grad)| backward_image(image, &weight, grad, &d))
+                .map(|(image, grad)| backward_image(image, &weight, grad, &d, border))
                 .collect();
             let mut grad_x = Vec::with_capacity(x.len());
             let mut grad_weight = vec![0f32; weight.len()];
@@ -504,24 +568,39 @@ mod tests {
         ]
     }
 
-    fn composed(x: Tensor<4>, weight: Tensor<4>, bias: Tensor<1>) -> Tensor<4> {
-        let padded = x.pad((1, 1, 1, 1), PadMode::Reflect);
-        conv2d(padded, weight, Some(bias), unpadded_conv())
+    fn composed(border: Border) -> impl Fn(Tensor<4>, Tensor<4>, Tensor<1>) -> Tensor<4> {
+        move |x, weight, bias| {
+            let x = match border {
+                Border::Zero => x.pad((1, 1, 1, 1), PadMode::Constant(0.0)),
+                Border::Reflect => x.pad((1, 1, 1, 1), PadMode::Reflect),
+            };
+            conv2d(
+                x,
+                weight,
+                Some(bias),
+                ConvOptions::new([1, 1], [0, 0], [1, 1], 1),
+            )
+        }
     }
 
     #[test]
     fn matches_pad_then_conv_forward_and_backward() {
-        for dims in [[1, 5, 4, 6, 7], [3, 2, 1, 2, 9], [4, 16, 8, 5, 3]] {
-            let fast = run(reflect_conv3x3, dims);
-            let reference = run(composed, dims);
-            for (name, (a, b)) in ["output", "d x", "d weight", "d bias"]
-                .iter()
-                .zip(fast.iter().zip(&reference))
-            {
-                let scale = b.iter().fold(1f32, |m, v| m.max(v.abs()));
-                let diff = a.iter().zip(b).fold(0f32, |m, (p, q)| m.max((p - q).abs()));
-                assert_eq!(a.len(), b.len(), "{name} {dims:?}");
-                assert!(diff <= 1e-5 * scale, "{name} {dims:?}: differs by {diff}");
+        for border in [Border::Zero, Border::Reflect] {
+            for dims in [[1, 5, 4, 6, 7], [3, 2, 1, 2, 9], [4, 16, 8, 5, 3]] {
+                let fast = run(|x, w, b| conv3x3(x, w, b, border), dims);
+                let reference = run(composed(border), dims);
+                for (name, (a, b)) in ["output", "d x", "d weight", "d bias"]
+                    .iter()
+                    .zip(fast.iter().zip(&reference))
+                {
+                    let scale = b.iter().fold(1f32, |m, v| m.max(v.abs()));
+                    let diff = a.iter().zip(b).fold(0f32, |m, (p, q)| m.max((p - q).abs()));
+                    assert_eq!(a.len(), b.len(), "{name} {border:?} {dims:?}");
+                    assert!(
+                        diff <= 1e-5 * scale,
+                        "{name} {border:?} {dims:?}: differs by {diff}"
+                    );
+                }
             }
         }
     }
