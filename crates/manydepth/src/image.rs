@@ -86,13 +86,12 @@ fn resize_by_matrices(x: Tensor<4>, height: usize, width: usize) -> Tensor<4> {
         interpolation_matrix(h, height, &device),
     );
     let rows = x.reshape([b * c * h, w]).matmul(along_w); // (B*C*h, W)
-    let cols = rows
-        .reshape([b * c, h, width])
-        .swap_dims(1, 2)
-        .reshape([b * c * width, h])
-        .matmul(along_h); // (B*C*W, H)
-    cols.reshape([b * c, width, height])
-        .swap_dims(1, 2)
+                                                          // Rows first, then the columns as a batched product from the left: no transposed views,
+                                                          // whose reshape CubeCL's elementwise kernels then read wrongly (burn 0.22.1; found by the
+                                                          // training-step parity on wgpu).
+    let along_h = along_h.transpose().unsqueeze::<3>().repeat_dim(0, b * c); // (B*C, H, h)
+    along_h
+        .matmul(rows.reshape([b * c, h, width])) // (B*C, H, W)
         .reshape([b, c, height, width])
 }
 
