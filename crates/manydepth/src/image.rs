@@ -85,13 +85,13 @@ fn resize_by_matrices(x: Tensor<4>, height: usize, width: usize) -> Tensor<4> {
         interpolation_matrix(w, width, &device),
         interpolation_matrix(h, height, &device),
     );
-    let rows = x.reshape([b * c * h, w]).matmul(along_w); // (B*C*h, W)
-                                                          // Rows first, then the columns as a batched product from the left: no transposed views,
-                                                          // whose reshape CubeCL's elementwise kernels then read wrongly (burn 0.22.1; found by the
-                                                          // training-step parity on wgpu).
-    let along_h = along_h.transpose().unsqueeze::<3>().repeat_dim(0, b * c); // (B*C, H, h)
+    // Rows first (B*C*h, W), then the columns as a batched product from the left (B*C, H, W):
+    // no transposed views, whose reshape burn 0.22.1's CubeCL elementwise kernels read wrongly
+    // (found by the training-step parity on wgpu).
+    let rows = x.reshape([b * c * h, w]).matmul(along_w);
+    let along_h = along_h.transpose().unsqueeze::<3>().repeat_dim(0, b * c);
     along_h
-        .matmul(rows.reshape([b * c, h, width])) // (B*C, H, W)
+        .matmul(rows.reshape([b * c, h, width]))
         .reshape([b, c, height, width])
 }
 
