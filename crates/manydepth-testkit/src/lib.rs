@@ -25,6 +25,29 @@ pub fn reference(shared: &Path, name: &str) -> PathBuf {
     shared.join("reference").join(name)
 }
 
+/// The published demo pair in `shared/data/samples/test_sequence`, with the reference weights.
+pub struct DemoPair {
+    /// The reference model folder.
+    pub weights: PathBuf,
+    /// The current frame.
+    pub target: PathBuf,
+    /// The previous frame.
+    pub source: PathBuf,
+    /// Its intrinsics JSON.
+    pub intrinsics: PathBuf,
+}
+
+/// The demo pair's files under `shared`.
+pub fn demo_pair(shared: &Path) -> DemoPair {
+    let seq = shared.join("data/samples/test_sequence");
+    DemoPair {
+        weights: reference(shared, "weights"),
+        target: seq.join("test_sequence_target.jpg"),
+        source: seq.join("test_sequence_source.jpg"),
+        intrinsics: seq.join("test_sequence_intrinsics.json"),
+    }
+}
+
 /// A float32 or uint8 `.npy` file as (shape, f32 values).
 pub fn npy(path: &Path) -> (Vec<usize>, Vec<f32>) {
     if let Ok(a) = ndarray_npy::read_npy::<_, ArrayD<f32>>(path) {

@@ -48,21 +48,15 @@ fn files(dir: &Path) -> Vec<PathBuf> {
         .collect()
 }
 
+/// The demo pair, and the odometry frames to train on.
 struct Samples {
-    weights: PathBuf,
-    target: PathBuf,
-    source: PathBuf,
-    intrinsics: PathBuf,
+    demo: DemoPair,
     frames: PathBuf,
 }
 
 fn samples(shared: &Path) -> Samples {
-    let seq = shared.join("data/samples/test_sequence");
     Samples {
-        weights: reference(shared, "weights"),
-        target: seq.join("test_sequence_target.jpg"),
-        source: seq.join("test_sequence_source.jpg"),
-        intrinsics: seq.join("test_sequence_intrinsics.json"),
+        demo: demo_pair(shared),
         frames: shared.join("data/samples/kitti_odometry_06"),
     }
 }
@@ -76,7 +70,7 @@ fn train(sm: &Samples, log_dir: &Path, extra: &[&str]) -> Output {
         "--data-path",
         s(&sm.frames),
         "--intrinsics",
-        s(&sm.intrinsics),
+        s(&sm.demo.intrinsics),
         "--width",
         "96",
         "--height",
@@ -133,7 +127,7 @@ fn non_finite_weights_are_refused_naming_the_tensor() {
         teacher: Teacher::Skip,
         binning: None,
     };
-    let mut model = load_model(&sm.weights, options, &device).unwrap();
+    let mut model = load_model(&sm.demo.weights, options, &device).unwrap();
     model.depth.dispconv[0].conv.weight = model.depth.dispconv[0]
         .conv
         .weight
@@ -147,9 +141,9 @@ fn non_finite_weights_are_refused_naming_the_tensor() {
         "--model",
         s(&nan_model),
         "--target",
-        s(&sm.target),
+        s(&sm.demo.target),
         "--intrinsics",
-        s(&sm.intrinsics),
+        s(&sm.demo.intrinsics),
         "--out",
         s(&out),
     ]);
@@ -164,17 +158,17 @@ fn a_truncated_jpeg_is_refused() {
     let sm = samples(&shared);
     let tmp = tempfile::tempdir().unwrap();
     let cut = tmp.path().join("t.jpg");
-    let bytes = std::fs::read(&sm.target).unwrap();
+    let bytes = std::fs::read(&sm.demo.target).unwrap();
     std::fs::write(&cut, &bytes[..20000]).unwrap();
     let out = tmp.path().join("out");
     let run = manydepth(&[
         "infer",
         "--model",
-        s(&sm.weights),
+        s(&sm.demo.weights),
         "--target",
         s(&cut),
         "--intrinsics",
-        s(&sm.intrinsics),
+        s(&sm.demo.intrinsics),
         "--out",
         s(&out),
     ]);
@@ -192,11 +186,11 @@ fn modes_are_never_silently_replaced() {
         manydepth(&[
             "infer",
             "--model",
-            s(&sm.weights),
+            s(&sm.demo.weights),
             "--target",
-            s(&sm.target),
+            s(&sm.demo.target),
             "--intrinsics",
-            s(&sm.intrinsics),
+            s(&sm.demo.intrinsics),
             "--mode",
             mode,
             "--out",
@@ -223,13 +217,13 @@ fn output_locations_are_checked_before_the_work() {
     let run = manydepth(&[
         "infer",
         "--model",
-        s(&sm.weights),
+        s(&sm.demo.weights),
         "--target",
-        s(&sm.target),
+        s(&sm.demo.target),
         "--source",
-        s(&sm.source),
+        s(&sm.demo.source),
         "--intrinsics",
-        s(&sm.intrinsics),
+        s(&sm.demo.intrinsics),
         "--out",
         s(&below),
     ]);
@@ -238,11 +232,11 @@ fn output_locations_are_checked_before_the_work() {
     let run = manydepth(&[
         "video",
         "--model",
-        s(&sm.weights),
+        s(&sm.demo.weights),
         "--input",
         s(&sm.frames),
         "--intrinsics",
-        s(&sm.intrinsics),
+        s(&sm.demo.intrinsics),
         "--out",
         s(&video_out),
         "--gif",
@@ -253,11 +247,11 @@ fn output_locations_are_checked_before_the_work() {
     let run = manydepth(&[
         "video",
         "--model",
-        s(&sm.weights),
+        s(&sm.demo.weights),
         "--input",
         s(&sm.frames),
         "--intrinsics",
-        s(&sm.intrinsics),
+        s(&sm.demo.intrinsics),
         "--out",
         s(&video_out),
         "--fps",
@@ -299,7 +293,7 @@ fn empty_and_meaningless_evaluations_are_refused() {
         let mut args = vec![
             "eval",
             "--model",
-            s(&sm.weights),
+            s(&sm.demo.weights),
             "--data-path",
             s(tmp.path()),
             "--split",

@@ -1,28 +1,11 @@
 //! `manydepth infer` as a user runs it, and its errors.
 
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use std::process::Command;
 
 use manydepth_testkit::*;
 
-struct Demo {
-    weights: PathBuf,
-    target: PathBuf,
-    source: PathBuf,
-    intrinsics: PathBuf,
-}
-
-fn demo(shared: &Path) -> Demo {
-    let seq = shared.join("data/samples/test_sequence");
-    Demo {
-        weights: reference(shared, "weights"),
-        target: seq.join("test_sequence_target.jpg"),
-        source: seq.join("test_sequence_source.jpg"),
-        intrinsics: seq.join("test_sequence_intrinsics.json"),
-    }
-}
-
-fn infer(d: &Demo, out: &Path, extra: &[&str]) -> std::process::Output {
+fn infer(d: &DemoPair, out: &Path, extra: &[&str]) -> std::process::Output {
     Command::new(env!("CARGO_BIN_EXE_manydepth"))
         .arg("infer")
         .arg("--model")
@@ -43,7 +26,7 @@ fn infer(d: &Demo, out: &Path, extra: &[&str]) -> std::process::Output {
 #[test]
 fn demo_pair_matches_the_published_disparity() {
     let Some(shared) = shared() else { return };
-    let d = demo(&shared);
+    let d = demo_pair(&shared);
     let out = tempfile::tempdir().unwrap();
     let run = infer(&d, out.path(), &[]);
     assert_success(&run);
@@ -72,7 +55,7 @@ fn demo_pair_matches_the_published_disparity() {
 #[test]
 fn without_source_it_runs_mono() {
     let Some(shared) = shared() else { return };
-    let d = demo(&shared);
+    let d = demo_pair(&shared);
     let out = tempfile::tempdir().unwrap();
     let run = Command::new(env!("CARGO_BIN_EXE_manydepth"))
         .args(["infer", "--model"])
@@ -93,7 +76,7 @@ fn without_source_it_runs_mono() {
 }
 
 /// Runs with one input replaced and checks: failure, the message names it, nothing written.
-fn assert_fails(d: Demo, expect: &str) {
+fn assert_fails(d: DemoPair, expect: &str) {
     let out = tempfile::tempdir().unwrap();
     let run = infer(&d, out.path(), &[]);
     let err = String::from_utf8_lossy(&run.stderr);
@@ -116,18 +99,18 @@ fn bad_inputs_are_clear_errors_without_output() {
     let junk = tmp.path().join("junk.jpg");
     std::fs::write(&junk, b"not an image").unwrap();
     assert_fails(
-        Demo {
+        DemoPair {
             source: junk.clone(),
-            ..demo(&shared)
+            ..demo_pair(&shared)
         },
         "junk.jpg",
     );
 
     let missing = tmp.path().join("missing.png");
     assert_fails(
-        Demo {
+        DemoPair {
             target: missing,
-            ..demo(&shared)
+            ..demo_pair(&shared)
         },
         "missing.png",
     );
@@ -135,9 +118,9 @@ fn bad_inputs_are_clear_errors_without_output() {
     let bad_json = tmp.path().join("bad.json");
     std::fs::write(&bad_json, "[[1, 0], [0, 1]]").unwrap();
     assert_fails(
-        Demo {
+        DemoPair {
             intrinsics: bad_json,
-            ..demo(&shared)
+            ..demo_pair(&shared)
         },
         "bad.json",
     );
@@ -145,9 +128,9 @@ fn bad_inputs_are_clear_errors_without_output() {
     let singular = tmp.path().join("singular.json");
     std::fs::write(&singular, "[[0.58, 0, 0.5], [1.16, 0, 1.0], [0, 0, 1]]").unwrap();
     assert_fails(
-        Demo {
+        DemoPair {
             intrinsics: singular,
-            ..demo(&shared)
+            ..demo_pair(&shared)
         },
         "not invertible",
     );
@@ -155,9 +138,9 @@ fn bad_inputs_are_clear_errors_without_output() {
     let small = tmp.path().join("small.png");
     image::RgbImage::new(64, 64).save(&small).unwrap();
     assert_fails(
-        Demo {
+        DemoPair {
             source: small,
-            ..demo(&shared)
+            ..demo_pair(&shared)
         },
         "sizes differ",
     );
@@ -165,9 +148,9 @@ fn bad_inputs_are_clear_errors_without_output() {
     let empty_model = tmp.path().join("model");
     std::fs::create_dir(&empty_model).unwrap();
     assert_fails(
-        Demo {
+        DemoPair {
             weights: empty_model,
-            ..demo(&shared)
+            ..demo_pair(&shared)
         },
         "encoder.pth",
     );
@@ -181,9 +164,9 @@ fn bad_inputs_are_clear_errors_without_output() {
     }
     std::fs::copy(w.join("pose.pth"), broken.join("depth.pth")).unwrap();
     assert_fails(
-        Demo {
+        DemoPair {
             weights: broken,
-            ..demo(&shared)
+            ..demo_pair(&shared)
         },
         "depth.pth: missing tensor 'decoder.",
     );

@@ -96,7 +96,7 @@ fn streaming_equals_pairwise_inference_and_resets_to_mono() {
 }
 
 fn video(shared: &Path, input: &str, out: &Path, extra: &[&str]) -> std::process::Output {
-    let seq = shared.join("data/samples/test_sequence/test_sequence_intrinsics.json");
+    let seq = demo_pair(shared).intrinsics;
     Command::new(env!("CARGO_BIN_EXE_manydepth"))
         .arg("video")
         .arg("--model")
@@ -186,7 +186,7 @@ fn a_video_file_without_ffmpeg_is_a_clear_error() {
     let tmp = tempfile::tempdir().unwrap();
     let clip = tmp.path().join("clip.mp4");
     std::fs::write(&clip, b"not really a video").unwrap();
-    let seq = shared.join("data/samples/test_sequence/test_sequence_intrinsics.json");
+    let seq = demo_pair(&shared).intrinsics;
     let run = Command::new(env!("CARGO_BIN_EXE_manydepth"))
         .env("MANYDEPTH_FFMPEG", tmp.path().join("no-such-ffmpeg"))
         .arg("video")

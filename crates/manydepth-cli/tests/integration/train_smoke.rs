@@ -35,7 +35,7 @@ fn train(shared: &Path, runs: &Path, k: &Path, extra: &[&str]) -> std::process::
 fn trains_checkpoints_and_resumes() {
     let Some(shared) = shared() else { return };
     let tmp = tempfile::tempdir().unwrap();
-    let k = shared.join("data/samples/test_sequence/test_sequence_intrinsics.json");
+    let k = demo_pair(&shared).intrinsics;
     let runs = tmp.path().join("runs");
     let run = train(&shared, &runs, &k, &["--num-epochs", "1"]);
     assert_success(&run);
@@ -68,7 +68,7 @@ fn trains_checkpoints_and_resumes() {
 fn bad_training_setups_are_clear_errors() {
     let Some(shared) = shared() else { return };
     let tmp = tempfile::tempdir().unwrap();
-    let k = shared.join("data/samples/test_sequence/test_sequence_intrinsics.json");
+    let k = demo_pair(&shared).intrinsics;
     let run = train(&shared, tmp.path(), &k, &["--weights-init", "pretrained"]);
     assert!(!run.status.success());
     assert!(String::from_utf8_lossy(&run.stderr).contains("--imagenet-weights"));
@@ -107,7 +107,7 @@ fn tensors(path: &Path) -> std::collections::BTreeMap<String, Vec<u8>> {
 fn a_resumed_run_continues_exactly() {
     let Some(shared) = shared() else { return };
     let tmp = tempfile::tempdir().unwrap();
-    let k = shared.join("data/samples/test_sequence/test_sequence_intrinsics.json");
+    let k = demo_pair(&shared).intrinsics;
     let (straight, stopped) = (tmp.path().join("straight"), tmp.path().join("stopped"));
     let run = train(
         &shared,
@@ -327,7 +327,7 @@ fn imagenet_weights_initialise_every_encoder() {
         "torchvision names"
     );
 
-    let k = shared.join("data/samples/test_sequence/test_sequence_intrinsics.json");
+    let k = demo_pair(&shared).intrinsics;
     let runs = tmp.path().join("runs");
     let f = file.to_str().unwrap();
     // Learning rate 0: the checkpoint holds the initial weights.
@@ -417,7 +417,7 @@ fn a_missing_training_frame_is_named() {
 fn the_teacher_and_pose_network_freeze_on_schedule() {
     let Some(shared) = shared() else { return };
     let tmp = tempfile::tempdir().unwrap();
-    let k = shared.join("data/samples/test_sequence/test_sequence_intrinsics.json");
+    let k = demo_pair(&shared).intrinsics;
     let runs = tmp.path().join("runs");
     let run = train(
         &shared,
@@ -459,7 +459,7 @@ fn the_teacher_and_pose_network_freeze_on_schedule() {
 fn a_diverging_run_stops_and_keeps_its_last_checkpoint() {
     let Some(shared) = shared() else { return };
     let tmp = tempfile::tempdir().unwrap();
-    let k = shared.join("data/samples/test_sequence/test_sequence_intrinsics.json");
+    let k = demo_pair(&shared).intrinsics;
     let runs = tmp.path().join("runs");
     // An absurd learning rate blows the weights up after the first step.
     let run = train(
