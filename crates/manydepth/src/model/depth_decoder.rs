@@ -9,7 +9,7 @@ use burn::tensor::ops::{InterpolateMode, InterpolateOptions};
 use burn::tensor::{Device, Tensor};
 
 use super::resnet::bias_or_zeros;
-use crate::ops::{conv3x3, Border};
+use crate::ops::{conv, Border, ConvWindow};
 
 /// A 3x3 convolution after one pixel of reflection padding (`Conv3x3`).
 #[derive(Module, Debug)]
@@ -31,7 +31,12 @@ impl Conv3x3 {
     /// - output: `[batch, c_out, height, width]`
     pub fn forward(&self, x: Tensor<4>) -> Tensor<4> {
         let bias = bias_or_zeros(&self.conv, &x.device());
-        conv3x3(x, self.conv.weight.val(), bias, Border::Reflect)
+        conv(
+            x,
+            self.conv.weight.val(),
+            bias,
+            ConvWindow::same_3x3(Border::Reflect),
+        )
     }
 }
 

@@ -7,7 +7,9 @@ use burn::tensor::activation::relu;
 use burn::tensor::{Device, Int, Tensor, TensorData};
 
 use super::batch_norm::BatchNorm;
-use super::resnet::{conv, maxpool, normalize, run_stage, stages, stem, ResnetDepth, Stage};
+use super::resnet::{
+    conv, forward_conv, maxpool, normalize, run_stage, stages, stem, ResnetDepth, Stage,
+};
 use crate::geometry::DepthRange;
 use crate::ops::cost_volume;
 
@@ -160,11 +162,8 @@ impl ResnetEncoderMatching {
     /// - `image`: `[batch, 3, height, width]`
     /// - output: `([batch, 64, height / 2, width / 2], [batch, C1, height / 4, width / 4])`
     pub fn extract(&self, image: Tensor<4>) -> (Tensor<4>, Tensor<4>) {
-        let f0 = relu(
-            self.layer0
-                .bn
-                .forward(self.layer0.conv.forward(normalize(image))),
-        );
+        let stem = forward_conv(&self.layer0.conv, normalize(image));
+        let f0 = relu(self.layer0.bn.forward(stem));
         let f1 = run_stage(&self.layer1, maxpool().forward(f0.clone()));
         (f0, f1)
     }

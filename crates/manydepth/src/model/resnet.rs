@@ -6,7 +6,7 @@ use burn::nn::pool::{MaxPool2d, MaxPool2dConfig};
 use burn::nn::PaddingConfig2d;
 
 use super::batch_norm::BatchNorm;
-use crate::ops::{conv3x3, Border};
+use crate::ops::{self, Border, ConvWindow};
 use burn::tensor::activation::relu;
 use burn::tensor::{Device, Tensor};
 
@@ -84,23 +84,37 @@ pub(crate) fn conv(
         .init(device)
 }
 
-/// Runs `conv`, through [`conv3x3`] where it is a 3x3, stride-1 convolution with a one-pixel
-/// zero border (most of a ResNet's arithmetic), through burn's convolution otherwise.
+/// Runs `conv` through [`ops::conv`](crate::ops::conv) (the direct kernel on flex for the 3x3
+/// stride-1 convolutions that are most of a ResNet's arithmetic; a correct weight gradient on
+/// the CubeCL backends), or through burn's module where its options are not a square kernel
+/// with symmetric zero padding.
 ///
 /// # Shapes
 /// - `x`: `[batch, c_in, h, w]`
 /// - output: `[batch, c_out, h', w']` as the convolution's options give
-pub(crate) fn forward_conv(conv: &Conv2d, x: Tensor<4>) -> Tensor<4> {
-    let plain = conv.kernel_size == [3, 3]
-        && conv.stride == [1, 1]
-        && conv.dilation == [1, 1]
-        && conv.groups == 1
-        && conv.padding == PaddingConfig2d::Explicit(1, 1, 1, 1);
-    if !plain {
-        return conv.forward(x);
-    }
-    let bias = bias_or_zeros(conv, &x.device());
-    conv3x3(x, conv.weight.val(), bias, Border::Zero)
+pub(crate) fn forward_conv(layer: &Conv2d, x: Tensor<4>) -> Tensor<4> {
+    let [k, kw] = layer.kernel_size;
+    let [stride, stride_w] = layer.stride;
+    let padding = match layer.padding {
+        PaddingConfig2d::Explicit(top, left, bottom, right)
+            if [left, bottom, right] == [top; 3] =>
+        {
+            Some(top)
+        }
+        PaddingConfig2d::Valid => Some(0),
+        _ => None,
+    };
+    let plain = k == kw && stride == stride_w && layer.dilation == [1, 1] && layer.groups == 1;
+    let (true, Some(padding)) = (plain, padding) else {
+        return layer.forward(x);
+    };
+    let window = ConvWindow {
+        stride,
+        padding,
+        border: Border::Zero,
+    };
+    let bias = bias_or_zeros(layer, &x.device());
+    ops::conv(x, layer.weight.val(), bias, window)
 }
 
 /// The convolution's bias, or zeros where it has none.
@@ -179,13 +193,13 @@ impl Block {
     /// - output: `[batch, c_out, h / stride, w / stride]`
     pub fn forward(&self, x: Tensor<4>) -> Tensor<4> {
         let identity = match &self.downsample {
-            Some(d) => d.bn.forward(d.conv.forward(x.clone())),
+            Some(d) => d.bn.forward(forward_conv(&d.conv, x.clone())),
             None => x.clone(),
         };
         let out = relu(self.bn1.forward(forward_conv(&self.conv1, x)));
         let out = self.bn2.forward(forward_conv(&self.conv2, out));
         let out = match (&self.conv3, &self.bn3) {
-            (Some(conv3), Some(bn3)) => bn3.forward(conv3.forward(relu(out))),
+            (Some(conv3), Some(bn3)) => bn3.forward(forward_conv(conv3, relu(out))),
             _ => out,
         };
         relu(out + identity)
@@ -306,7 +320,7 @@ impl ResnetEncoder {
     /// - output `[i]`: `[batch, channels()[i], height / 2^(i+1), width / 2^(i+1)]`
     pub fn forward(&self, image: Tensor<4>) -> Vec<Tensor<4>> {
         let net = &self.encoder;
-        let f0 = relu(net.bn1.forward(net.conv1.forward(normalize(image))));
+        let f0 = relu(net.bn1.forward(forward_conv(&net.conv1, normalize(image))));
         let f1 = run_stage(&net.layer1, maxpool().forward(f0.clone()));
         let f2 = run_stage(&net.layer2, f1.clone());
         let f3 = run_stage(&net.layer3, f2.clone());

@@ -1,11 +1,12 @@
 //! Custom tensor operations as burn backend extensions, so that each backend runs its own kernel:
-//! the cost volume (a flex kernel and a CubeCL kernel), the 3x3 convolution of the encoders and
-//! the decoder and the photometric loss's SSIM (flex kernels; burn's own ops elsewhere).
+//! the cost volume (a flex kernel and a CubeCL kernel), the networks' convolutions (a direct 3x3
+//! kernel on flex, the weights' gradient by taps on CubeCL) and the photometric loss's SSIM (a
+//! flex kernel; burn's own ops elsewhere).
 
-pub use conv3x3::{conv3x3, Border};
+pub use conv::{conv, Border, ConvWindow};
 pub use dssim::dssim;
 
-pub mod conv3x3;
+pub mod conv;
 pub mod cost_volume;
 #[cfg(feature = "cubecl")]
 mod cube;

@@ -4,7 +4,7 @@
 
 use burn::tensor::{Device, Tensor, TensorData};
 use manydepth::geometry::{invert4, matrix_tensor};
-use manydepth::ops::{conv3x3, cost_volume, Border};
+use manydepth::ops::{conv, cost_volume, Border, ConvWindow};
 use manydepth::Intrinsics;
 use manydepth_testkit::{test_device, values};
 
@@ -88,18 +88,18 @@ fn the_device_kernel_matches_the_cpu_kernel() {
     assert!(diff <= 1e-4 * scale, "volume differs by {diff:e}");
 }
 
-/// The padded 3x3 convolution and its gradients, from fixed inputs, on `device`.
-fn padded_conv(device: &Device, border: Border) -> Vec<Vec<f32>> {
+/// A convolution (`window`, a `k`x`k` kernel) and its gradients, from fixed inputs, on `device`.
+fn convolution(device: &Device, window: ConvWindow, k: usize, size: [usize; 5]) -> Vec<Vec<f32>> {
     let device = device.clone().autodiff();
-    let (b, c_in, c_out, h, w) = (2, 8, 4, 12, 20);
+    let [b, c_in, c_out, h, w] = size;
     let input = |n: usize, seed: u32, shape: [usize; 4]| {
         Tensor::<4>::from_data(TensorData::new(noise(n, seed), shape), &device).require_grad()
     };
     let x = input(b * c_in * h * w, 3, [b, c_in, h, w]);
-    let weight = input(c_out * c_in * 9, 4, [c_out, c_in, 3, 3]);
+    let weight = input(c_out * c_in * k * k, 4, [c_out, c_in, k, k]);
     let bias = Tensor::<1>::from_floats(noise(c_out, 5).as_slice(), &device).require_grad();
-    let out = conv3x3(x.clone(), weight.clone(), bias.clone(), border);
-    let weighting = input(b * c_out * h * w, 6, [b, c_out, h, w]);
+    let out = conv(x.clone(), weight.clone(), bias.clone(), window);
+    let weighting = input(out.shape().num_elements(), 6, out.dims());
     let grads = (out.clone() * weighting).sum().backward();
     vec![
         values(out).1,
@@ -113,25 +113,41 @@ fn padded_conv(device: &Device, border: Border) -> Vec<Vec<f32>> {
     ]
 }
 
+/// burn 0.22.1's CubeCL weight gradient is wrong for output planes above about 20 000 pixels
+/// (the op computes its own there): the sizes cover those planes.
 #[test]
-fn the_padded_convolution_and_its_gradients_match_the_cpu() {
+fn the_convolution_and_its_gradients_match_the_cpu() {
     let device = test_device();
     let cpu_device = manydepth::DeviceSpec::Cpu.open().unwrap();
-    for border in [Border::Zero, Border::Reflect] {
-        let cpu = padded_conv(&cpu_device, border);
+    let same = ConvWindow::same_3x3;
+    let stem = ConvWindow {
+        stride: 2,
+        padding: 3,
+        border: Border::Zero,
+    };
+    for (window, k, size) in [
+        (same(Border::Zero), 3, [2, 8, 4, 12, 20]),
+        (same(Border::Reflect), 3, [2, 8, 4, 12, 20]),
+        // The depth decoder's last two layers at the training step's parity size (320x96).
+        (same(Border::Reflect), 3, [2, 16, 16, 96, 320]),
+        (same(Border::Reflect), 3, [2, 16, 1, 96, 320]),
+        // A ResNet stem at 640x192.
+        (stem, 7, [1, 3, 8, 192, 640]),
+    ] {
+        let cpu = convolution(&cpu_device, window, k, size);
         for (name, (want, got)) in ["output", "d x", "d weight", "d bias"]
             .iter()
-            .zip(cpu.iter().zip(&padded_conv(&device, border)))
+            .zip(cpu.iter().zip(&convolution(&device, window, k, size)))
         {
             let scale = want.iter().fold(0f32, |m, v| m.max(v.abs()));
             let diff = want
                 .iter()
                 .zip(got)
                 .fold(0f32, |m, (a, b)| m.max((a - b).abs()));
-            eprintln!("{device:?} {border:?} {name}: max diff {diff:e} of max {scale:e}");
+            eprintln!("{device:?} {window:?} {size:?} {name}: max diff {diff:e} of max {scale:e}");
             assert!(
                 diff <= 1e-5 * scale,
-                "{border:?} {name} differs by {diff:e}"
+                "{window:?} {size:?} {name} differs by {diff:e}"
             );
         }
     }
