@@ -616,7 +616,7 @@ mod flex {
         part: Part,
     ) -> (Dims, Vec<Vec<f32>>) {
         let d = Dims::of(&x, &weight);
-        let (x, weight, grad) = (host_f32(x), host_f32(weight), host_f32(grad));
+        let (x, weight, grad) = (host_f32(&x), host_f32(&weight), host_f32(&grad));
         let (image_len, grad_len) = (d.c_in * d.height * d.width, d.c_out * d.height * d.width);
         let parts = x
             .par_chunks_exact(image_len)
@@ -637,7 +637,7 @@ mod flex {
                 return composed_forward::<Self>(x, weight, bias, window);
             }
             let d = Dims::of(&x, &weight);
-            let (x, weight, bias) = (host_f32(x), host_f32(weight), host_f32(bias));
+            let (x, weight, bias) = (host_f32(&x), host_f32(&weight), host_f32(&bias));
             let image_len = d.c_in * d.height * d.width;
             let out: Vec<f32> = x
                 .par_chunks_exact(image_len)
@@ -679,7 +679,7 @@ mod flex {
 
         fn conv_bias_backward(grad: FloatTensor<Self>) -> FloatTensor<Self> {
             let [batch, channels, h, w] = grad.shape().dims::<4>();
-            let grad = host_f32(grad);
+            let grad = host_f32(&grad);
             // Whole-plane sums cancel heavily: accumulate them in f64.
             let mut sums = vec![0f64; channels];
             for (i, plane) in grad.chunks_exact(h * w).enumerate() {

@@ -292,7 +292,7 @@ mod flex {
         fn dssim(x: FloatTensor<Self>, y: FloatTensor<Self>) -> FloatTensor<Self> {
             let shape = x.shape();
             let [_, _, h, w] = shape.dims::<4>();
-            let (x, y) = (host_f32(x), host_f32(y));
+            let (x, y) = (host_f32(&x), host_f32(&y));
             let out: Vec<f32> = x
                 .par_chunks_exact(h * w)
                 .zip(y.par_chunks_exact(h * w))
@@ -308,7 +308,7 @@ mod flex {
         ) -> (FloatTensor<Self>, FloatTensor<Self>) {
             let shape = x.shape();
             let [_, _, h, w] = shape.dims::<4>();
-            let (x, y, grad) = (host_f32(x), host_f32(y), host_f32(grad));
+            let (x, y, grad) = (host_f32(&x), host_f32(&y), host_f32(&grad));
             let parts: Vec<_> = x
                 .par_chunks_exact(h * w)
                 .zip(y.par_chunks_exact(h * w))

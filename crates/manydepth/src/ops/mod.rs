@@ -122,13 +122,20 @@ pub fn cost_volume(
     )
 }
 
-/// A flex tensor's values as f32 (a copy unless it is contiguous, unshared and already f32).
+/// A flex tensor's values as f32: its own storage where that is contiguous f32, a copy
+/// otherwise.
 #[cfg(feature = "flex")]
-fn host_f32(t: FloatTensor<Flex>) -> Vec<f32> {
-    t.into_data()
-        .convert::<f32>()
-        .try_into_vec::<f32>()
-        .expect("converted to f32")
+fn host_f32(t: &FloatTensor<Flex>) -> std::borrow::Cow<'_, [f32]> {
+    match t.as_slice::<f32>() {
+        Some(values) => std::borrow::Cow::Borrowed(values),
+        None => std::borrow::Cow::Owned(
+            t.clone()
+                .into_data()
+                .convert::<f32>()
+                .try_into_vec::<f32>()
+                .expect("converted to f32"),
+        ),
+    }
 }
 
 /// The source index of index `p` of an axis of length `n` padded by one reflected element on
