@@ -1,6 +1,7 @@
 //! The GPU path against the CPU one: the CubeCL cost-volume kernel against the flex kernel and
-//! the convolution op with its gradients against flex's, on the device `MANYDEPTH_DEVICE` names (e.g. `wgpu`, which Mesa's lavapipe runs on a CPU).
-//! Without such a device the comparison is flex against itself.
+//! the convolution op with its gradients against flex's, on the device `MANYDEPTH_DEVICE` names
+//! (e.g. `wgpu`, which Mesa's lavapipe runs on a CPU). Without such a device the comparison is
+//! flex against itself.
 
 use burn::tensor::{Device, Tensor, TensorData};
 use manydepth::geometry::{invert4, matrix_tensor};
