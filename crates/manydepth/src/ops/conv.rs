@@ -88,7 +88,7 @@ pub trait ConvBackend: burn::backend::Backend {
         grad: FloatTensor<Self>,
         window: ConvWindow,
     ) -> FloatTensor<Self> {
-        weight_grad_by_taps::<Self>(conv_input::<Self>(x, window), weight, grad, window)
+        weight_grad_by_taps::<Self>(x, weight, grad, window)
     }
 
     /// The gradient of [`conv`] with respect to `bias`, given the output's gradient `grad`.
@@ -181,32 +181,29 @@ fn composed_x_backward<B: burn::backend::Backend>(
     }
 }
 
-/// burn's weight gradient, given the input its convolution reads ([`conv_input`]).
+/// burn's weight gradient.
 fn weight_grad_of_burn<B: burn::backend::Backend>(
-    input: FloatTensor<B>,
+    x: FloatTensor<B>,
     weight: FloatTensor<B>,
     grad: FloatTensor<B>,
     window: ConvWindow,
 ) -> FloatTensor<B> {
+    let input = conv_input::<B>(x, window);
     B::conv2d_weight_backward(input, weight, grad, options(window))
 }
 
-/// The weight gradient as one batched product per kernel tap, given the input burn's
-/// convolution reads ([`conv_input`]): tap (ky, kx) of every output pixel reads the padded
-/// input at `stride * (y, x) + (ky, kx)`, so its gradient is the output's gradient times that
-/// strided window, summed over the batch.
+/// The weight gradient as one batched product per kernel tap: tap (ky, kx) of every output
+/// pixel reads the padded input at `stride * (y, x) + (ky, kx)`, so its gradient is the output's
+/// gradient times that strided window, summed over the batch.
 fn weight_grad_by_taps<B: burn::backend::Backend>(
-    input: FloatTensor<B>,
+    x: FloatTensor<B>,
     weight: FloatTensor<B>,
     grad: FloatTensor<B>,
     window: ConvWindow,
 ) -> FloatTensor<B> {
     let [c_out, c_in, k, _] = weight.shape().dims::<4>();
     let [batch, _, out_h, out_w] = grad.shape().dims::<4>();
-    let input = match window.border {
-        Border::Zero => padded::<B>(input, window),
-        Border::Reflect => input,
-    };
+    let input = padded::<B>(x, window);
     let grad = B::float_reshape(grad, Shape::new([batch, c_out, out_h * out_w]));
     let s = window.stride;
     let along = |offset: usize, size: usize| {
@@ -340,8 +337,7 @@ mod flex {
     use rayon::prelude::*;
 
     use super::{
-        composed_forward, composed_x_backward, conv_input, weight_grad_of_burn, Border,
-        ConvBackend, ConvWindow,
+        composed_forward, composed_x_backward, weight_grad_of_burn, Border, ConvBackend, ConvWindow,
     };
     use crate::ops::{host_f32, reflect_index};
 
@@ -666,8 +662,7 @@ mod flex {
             window: ConvWindow,
         ) -> FloatTensor<Self> {
             if !direct(&x, &weight, window) || grad.dtype() != DType::F32 {
-                let input = conv_input::<Self>(x, window);
-                return weight_grad_of_burn::<Self>(input, weight, grad, window);
+                return weight_grad_of_burn::<Self>(x, weight, grad, window);
             }
             let (d, parts) = backward_images(x, weight, grad, window.border, Part::Weight);
             let mut sum = vec![0f32; d.c_out * d.c_in * 9];
@@ -821,15 +816,10 @@ mod tests {
                 window,
             );
             let grad = seeded(out.dims(), 4, &device).into_dispatch();
-            let input = conv_input::<Dispatch>(x.into_dispatch(), window);
-            let weight = weight.into_dispatch();
-            let by_taps = weight_grad_by_taps::<Dispatch>(
-                input.clone(),
-                weight.clone(),
-                grad.clone(),
-                window,
-            );
-            let burns = weight_grad_of_burn::<Dispatch>(input, weight, grad, window);
+            let (x, weight) = (x.into_dispatch(), weight.into_dispatch());
+            let by_taps =
+                weight_grad_by_taps::<Dispatch>(x.clone(), weight.clone(), grad.clone(), window);
+            let burns = weight_grad_of_burn::<Dispatch>(x, weight, grad, window);
             assert_close(
                 &flat(Tensor::<4>::from_dispatch(by_taps)),
                 &flat(Tensor::<4>::from_dispatch(burns)),
