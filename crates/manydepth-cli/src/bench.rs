@@ -349,6 +349,10 @@ pub struct TrainTimings {
     pub height: usize,
     pub batch: usize,
     pub step: Timing,
+    /// The step's parts, in order: forward, backward, the Adam update.
+    pub forward: Timing,
+    pub backward: Timing,
+    pub adam: Timing,
     /// The process's peak resident memory (VmHWM) after the runs, where the OS reports it.
     pub peak_memory_mib: Option<f64>,
 }
@@ -411,23 +415,32 @@ pub fn bench_train(
         noise_seeds: &noise,
     };
     let mut optim = AdamConfig::new().init();
-    let mut samples = vec![];
+    let mut samples: [Vec<Duration>; 4] = Default::default();
     for run in 0..=runs {
-        let (updated, t) = timed(&device, || {
-            let out = models.step(&data, &ctx);
-            let grads = GradientsParams::from_grads(out.losses.total.backward(), &models);
-            optim.step(1e-4, models.clone(), grads)
+        let (out, forward) = timed(&device, || models.step(&data, &ctx))?;
+        let (grads, backward) = timed(&device, || {
+            GradientsParams::from_grads(models.backward(&out, 1.0), &models)
         })?;
+        let (updated, adam) = timed(&device, || optim.step(1e-4, models.clone(), grads))?;
         models = updated;
         if run > 0 {
-            samples.push(t);
+            for (s, t) in samples
+                .iter_mut()
+                .zip([forward + backward + adam, forward, backward, adam])
+            {
+                s.push(t);
+            }
         }
     }
+    let [step, forward, backward, adam] = samples.map(Timing::from);
     Ok(TrainTimings {
         width,
         height,
         batch,
-        step: Timing::from(samples),
+        step,
+        forward,
+        backward,
+        adam,
         peak_memory_mib: peak_memory_mib(),
     })
 }
@@ -437,13 +450,16 @@ impl std::fmt::Display for TrainTimings {
         let s = |d: Duration| d.as_secs_f64();
         write!(
             f,
-            "training step (forward, backward, Adam), batch {}, {}x{}: min {:.2} s, median {:.2} s, peak memory {}",
+            "training step (forward, backward, Adam), batch {}, {}x{}: min {:.2} s, median {:.2} s, peak memory {}\n  medians: forward {:.2} s, backward {:.2} s, Adam {:.2} s",
             self.batch,
             self.width,
             self.height,
             s(self.step.min),
             s(self.step.median),
-            self.peak_memory_mib.map_or("unknown".into(), |m| format!("{m:.0} MiB"))
+            self.peak_memory_mib.map_or("unknown".into(), |m| format!("{m:.0} MiB")),
+            s(self.forward.median),
+            s(self.backward.median),
+            s(self.adam.median),
         )
     }
 }

@@ -15,7 +15,7 @@ use manydepth::geometry::{backproject, grid_sample_border, project, DepthRange};
 use manydepth::image::resize_bilinear;
 use manydepth::model::depth_decoder::DepthDecoder;
 use manydepth::model::matching_encoder::{
-    depth_bins, DepthBinning, Lookup, MatchingIntrinsics, ResnetEncoderMatching,
+    depth_bins, DepthBinning, Lookup, MatchingIntrinsics, MatchingOutput, ResnetEncoderMatching,
 };
 use manydepth::model::{pose_matrix, MonoDepth, PoseNet};
 use manydepth::{ManyDepth, ModelConfig};
@@ -213,10 +213,17 @@ pub struct Losses {
     pub total: Tensor<1>,
 }
 
-/// What a step produced besides its losses.
+/// What a step produced.
 pub struct StepOutputs {
-    /// The losses.
+    /// The losses' values (the student's and, while it trains, the teacher's summed), without
+    /// gradients: [`TrainModels::backward`] differentiates `total`.
     pub losses: Losses,
+    /// The student's part of `losses.total`, differentiable.
+    student_objective: Tensor<1>,
+    /// While the teacher trains, its part (its loss and, through it, the pose network's),
+    /// differentiable. The student sees the teacher's depth and the poses only detached, so the
+    /// two parts are separate autodiff graphs.
+    teacher_objective: Option<Tensor<1>>,
     /// While the teacher trains: the batch means of its per-image nearest and farthest depth,
     /// `[2]`, which [`update_trackers`] moves the cost volume's range towards.
     pub bin_targets: Option<Tensor<1>>,
@@ -271,41 +278,41 @@ pub struct StepContext<'a> {
 }
 
 impl TrainModels {
-    /// Runs the step; the caller does `losses.total.backward()` and the optimiser.
+    /// Runs the step's forward passes and losses; [`TrainModels::backward`] then gives the
+    /// gradients for the optimiser.
     ///
     /// After the freeze the teacher and pose network still run as the published trainer runs
     /// them (in training mode under `no_grad`): BatchNorm on batch statistics, its running
     /// statistics updated, no gradient reaching their weights.
     pub fn step(&self, batch: &Batch, ctx: &StepContext) -> StepOutputs {
         let opts = ctx.config;
-        let cam_t_cam = self.loss_poses(batch, ctx);
-        let relative_poses = self.matching_poses(batch, opts);
-
-        // The teacher.
-        let mono_disp = self.mono.forward(batch.frames[&0].color_aug.clone());
-        let mono_disp = if ctx.train_teacher_and_pose {
-            mono_disp
-        } else {
-            mono_disp.map(|d| d.detach())
-        };
-        let mono = self.reconstruct(batch, &mono_disp, &cam_t_cam, false, opts);
-        let teacher = Masking::Teacher {
-            noise_seeds: ctx.noise_seeds,
-        };
-        let mono_losses = self.losses(batch, &mono_disp, &mono, teacher, opts);
-
-        // The student, on the augmented lookup frames.
-        let (lookup, augmentation) = augmented_lookup(batch, ctx, &relative_poses);
-        let bins = depth_bins(ctx.trackers, opts.num_depth_bins, opts.binning);
-        let intrinsics = MatchingIntrinsics {
-            k: batch.k[2].clone(),
-            inv_k: batch.inv_k[2].clone(),
-        };
-        let current = batch.frames[&0].color_aug.clone();
-        let matching = self
-            .encoder
-            .forward(current, Some(lookup), &intrinsics, &bins);
-        let disp = self.depth.forward(&matching.features);
+        // The teacher's forward pass shares nothing with the pose network's and the student's,
+        // so the two run side by side (each op is parallel too, but many are too small to fill
+        // the cores). The backward pass does not depend on this: burn orders it by the graph.
+        // The pose network's three passes stay in one order: each updates its BatchNorm
+        // running statistics.
+        let (mono_disp, (cam_t_cam, relative_poses, (matching, augmentation), disp)) =
+            rayon::join(
+                || {
+                    let disp = self.mono.forward(batch.frames[&0].color_aug.clone());
+                    if ctx.train_teacher_and_pose {
+                        disp
+                    } else {
+                        disp.map(|d| d.detach())
+                    }
+                },
+                || {
+                    let cam_t_cam = self.loss_poses(batch, ctx);
+                    let relative_poses = self.matching_poses(batch, opts);
+                    let (matching, augmentation) = self.student(batch, ctx, &relative_poses);
+                    let disp = self.depth.forward(&matching.features);
+                    (cam_t_cam, relative_poses, (matching, augmentation), disp)
+                },
+            );
+        let (mono, student) = rayon::join(
+            || self.reconstruct(batch, &mono_disp, &cam_t_cam, false, opts),
+            || self.reconstruct(batch, &disp, &cam_t_cam, true, opts),
+        );
 
         let [_, _, h, w] = batch.frames[&0].color[0].dims();
         let nearest = |t: Tensor<3>| {
@@ -319,32 +326,43 @@ impl TrainModels {
         let lowest_cost = nearest(matching.lowest_cost.clone());
         let mut consistency_mask = nearest(matching.confidence.clone());
         if opts.motion_masking {
-            consistency_mask =
-                consistency_mask * matching_mask(mono.depth[0].clone(), lowest_cost.clone());
+            // Detached: a mask has no gradient, and an op on both networks' tensors would join
+            // their graphs (see `TrainModels::backward`).
+            let mono_depth = mono.depth[0].clone().detach();
+            consistency_mask = consistency_mask * matching_mask(mono_depth, lowest_cost.clone());
         }
-        let student = self.reconstruct(batch, &disp, &cam_t_cam, true, opts);
-        let student_losses = self.losses(
-            batch,
-            &disp,
-            &student,
-            Masking::Student {
-                consistency_mask: consistency_mask.clone(),
-                augmentation,
-                mono_depth: &mono.depth,
+        let (mono_losses, student_losses) = rayon::join(
+            || {
+                let teacher = Masking::Teacher {
+                    noise_seeds: ctx.noise_seeds,
+                };
+                self.losses(batch, &mono_disp, &mono, teacher, opts)
             },
-            opts,
+            || {
+                let masking = Masking::Student {
+                    consistency_mask: consistency_mask.clone(),
+                    augmentation,
+                    mono_depth: &mono.depth,
+                };
+                self.losses(batch, &disp, &student, masking, opts)
+            },
         );
 
-        let losses = if ctx.train_teacher_and_pose {
-            student_losses.plus(mono_losses)
+        let (losses, teacher_objective) = if ctx.train_teacher_and_pose {
+            (
+                student_losses.plus(&mono_losses),
+                Some(mono_losses.total),
+            )
         } else {
-            student_losses
+            (student_losses.detached(), None)
         };
         let bin_targets = ctx
             .train_teacher_and_pose
             .then(|| depth_extremes(&mono.depth[0]));
         StepOutputs {
             losses,
+            student_objective: student_losses.total,
+            teacher_objective,
             bin_targets,
             disp,
             mono_disp,
@@ -353,6 +371,49 @@ impl TrainModels {
             lowest_cost: lowest_cost.squeeze_dim::<3>(1),
             consistency_mask: consistency_mask.squeeze_dim::<3>(1),
         }
+    }
+
+    /// The gradients of `factor` times the step's `losses.total`, for every network.
+    ///
+    /// The student's and the teacher's parts are separate graphs and are differentiated side by
+    /// side (one backward pass holds its graph for its whole length); the teacher's and the
+    /// pose network's gradients are then moved into the student's container.
+    pub fn backward(&self, out: &StepOutputs, factor: f64) -> Gradients {
+        let grads = |objective: &Tensor<1>| objective.clone().mul_scalar(factor).backward();
+        let Some(teacher) = &out.teacher_objective else {
+            return grads(&out.student_objective);
+        };
+        let (mut all, mut teacher) =
+            rayon::join(|| grads(&out.student_objective), || grads(teacher));
+        let mut mover = MoveGrads {
+            from: &mut teacher,
+            to: &mut all,
+        };
+        self.mono.visit(&mut mover);
+        self.pose.visit(&mut mover);
+        all
+    }
+
+    /// The student's matching encoder on the augmented lookup frames, and the mask of
+    /// augmented samples (see [`augmented_lookup`]).
+    fn student(
+        &self,
+        batch: &Batch,
+        ctx: &StepContext,
+        relative_poses: &BTreeMap<i32, Tensor<3>>,
+    ) -> (MatchingOutput, Tensor<4>) {
+        let opts = ctx.config;
+        let (lookup, augmentation) = augmented_lookup(batch, ctx, relative_poses);
+        let bins = depth_bins(ctx.trackers, opts.num_depth_bins, opts.binning);
+        let intrinsics = MatchingIntrinsics {
+            k: batch.k[2].clone(),
+            inv_k: batch.inv_k[2].clone(),
+        };
+        let current = batch.frames[&0].color_aug.clone();
+        let matching = self
+            .encoder
+            .forward(current, Some(lookup), &intrinsics, &bins);
+        (matching, augmentation)
     }
 
     /// The poses of the loss's source frames, in temporal order: cat[I-1, I0] inverted,
@@ -555,20 +616,31 @@ impl Losses {
             .collect()
     }
 
-    /// Term-by-term sum (the student's and the teacher's).
-    fn plus(self, other: Losses) -> Losses {
+    /// The terms' values, without gradients.
+    fn detached(&self) -> Losses {
+        self.zip_with(self, |a, _| a.detach())
+    }
+
+    /// The term-by-term sum of two networks' values (the student's and the teacher's), without
+    /// gradients: a tracked sum would join the two networks' graphs.
+    fn plus(&self, other: &Losses) -> Losses {
+        self.zip_with(other, |a, b| a.detach() + b.detach())
+    }
+
+    fn zip_with(&self, other: &Losses, f: impl Fn(Tensor<1>, Tensor<1>) -> Tensor<1>) -> Losses {
+        let f = |a: &Tensor<1>, b: &Tensor<1>| f(a.clone(), b.clone());
         Losses {
             scales: self
                 .scales
-                .into_iter()
-                .zip(other.scales)
+                .iter()
+                .zip(&other.scales)
                 .map(|(a, b)| ScaleLosses {
-                    reprojection: a.reprojection + b.reprojection,
-                    consistency: a.consistency + b.consistency,
-                    loss: a.loss + b.loss,
+                    reprojection: f(&a.reprojection, &b.reprojection),
+                    consistency: f(&a.consistency, &b.consistency),
+                    loss: f(&a.loss, &b.loss),
                 })
                 .collect(),
-            total: self.total + other.total,
+            total: f(&self.total, &other.total),
         }
     }
 }
@@ -651,6 +723,21 @@ fn tie_break_noise(seeds: &[u64], scale: usize, dims: [usize; 4], device: &Devic
         values.extend((0..per_sample).map(|_| rng.sample::<f32, _>(StandardNormal) * 1e-5));
     }
     Tensor::from_data(TensorData::new(values, dims), device)
+}
+
+/// Moves the gradients of a module's parameters from one container into another.
+struct MoveGrads<'a> {
+    from: &'a mut Gradients,
+    to: &'a mut Gradients,
+}
+
+impl ModuleVisitor for MoveGrads<'_> {
+    fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
+        let value = param.val();
+        if let Some(grad) = value.grad_remove(self.from) {
+            value.grad_replace(self.to, grad);
+        }
+    }
 }
 
 /// Collects the L2 norm of each parameter's gradient under its official name.

@@ -120,7 +120,7 @@ impl Refiner {
                 noise_seeds: &[step],
             };
             let out = self.current.step(&batch, &ctx);
-            let mut grads = out.losses.total.backward();
+            let mut grads = self.current.backward(&out, 1.0);
             let enc_grads = GradientsParams::from_module(&mut grads, &self.current.encoder);
             let pose_grads = GradientsParams::from_module(&mut grads, &self.current.pose.encoder);
             let c = &mut self.current;

@@ -162,7 +162,7 @@ pub fn data_parallel_step(
             .map(f64::from)
             .collect();
         let scalars = read_scalars.then(|| out.losses.scalars());
-        let grads = out.losses.total.mul_scalar(scale).backward();
+        let grads = models.backward(&out, scale);
         let grads = GradientsParams::from_grads(grads, models).to_device(&main_device, models);
         (grads, values, scalars)
     };

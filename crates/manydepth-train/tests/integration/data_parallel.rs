@@ -210,7 +210,7 @@ fn split_gradients_are_the_mean_of_the_parts_gradients() {
             noise_seeds: &seeds[start..start + half],
         };
         let out = models.step(&part(&data, start, half), &ctx);
-        let grads = out.losses.total.mul_scalar(0.5).backward();
+        let grads = models.backward(&out, 0.5);
         parts.accumulate(&models, GradientsParams::from_grads(grads, &models));
     }
     let diffs = compare(&models, &parts.grads(), &split);

@@ -80,7 +80,7 @@ fn run(augmentation: &[MatchingAugmentation]) -> Option<Run> {
         noise_seeds: &[7, 8],
     };
     let out = models.step(&batch, &ctx);
-    let grads = out.losses.total.backward();
+    let grads = models.backward(&out, 1.0);
     let norms = grad_norms(&models, &grads);
     let manifest: serde_json::Value = serde_json::from_str(
         &std::fs::read_to_string(reference(&shared, "manifest.json")).unwrap(),
@@ -334,7 +334,7 @@ fn bias_gradients_depend_on_summation_order() {
             noise_seeds: &seeds,
         };
         let out = models.step(&b, &ctx);
-        norms.push(grad_norms(&models, &out.losses.total.backward()));
+        norms.push(grad_norms(&models, &models.backward(&out, 1.0)));
     }
     for k in [
         "depth.decoder.12.conv.bias",
