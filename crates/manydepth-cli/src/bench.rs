@@ -424,9 +424,10 @@ pub fn bench_train(
         let (updated, adam) = timed(&device, || optim.step(1e-4, models.clone(), grads))?;
         models = updated;
         if run > 0 {
-            for (s, t) in samples
-                .iter_mut()
-                .zip([forward + backward + adam, forward, backward, adam])
+            for (s, t) in
+                samples
+                    .iter_mut()
+                    .zip([forward + backward + adam, forward, backward, adam])
             {
                 s.push(t);
             }

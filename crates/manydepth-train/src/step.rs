@@ -291,24 +291,23 @@ impl TrainModels {
         // the cores). The backward pass does not depend on this: burn orders it by the graph.
         // The pose network's three passes stay in one order: each updates its BatchNorm
         // running statistics.
-        let (mono_disp, (cam_t_cam, relative_poses, (matching, augmentation), disp)) =
-            rayon::join(
-                || {
-                    let disp = self.mono.forward(batch.frames[&0].color_aug.clone());
-                    if ctx.train_teacher_and_pose {
-                        disp
-                    } else {
-                        disp.map(|d| d.detach())
-                    }
-                },
-                || {
-                    let cam_t_cam = self.loss_poses(batch, ctx);
-                    let relative_poses = self.matching_poses(batch, opts);
-                    let (matching, augmentation) = self.student(batch, ctx, &relative_poses);
-                    let disp = self.depth.forward(&matching.features);
-                    (cam_t_cam, relative_poses, (matching, augmentation), disp)
-                },
-            );
+        let (mono_disp, (cam_t_cam, relative_poses, (matching, augmentation), disp)) = rayon::join(
+            || {
+                let disp = self.mono.forward(batch.frames[&0].color_aug.clone());
+                if ctx.train_teacher_and_pose {
+                    disp
+                } else {
+                    disp.map(|d| d.detach())
+                }
+            },
+            || {
+                let cam_t_cam = self.loss_poses(batch, ctx);
+                let relative_poses = self.matching_poses(batch, opts);
+                let (matching, augmentation) = self.student(batch, ctx, &relative_poses);
+                let disp = self.depth.forward(&matching.features);
+                (cam_t_cam, relative_poses, (matching, augmentation), disp)
+            },
+        );
         let (mono, student) = rayon::join(
             || self.reconstruct(batch, &mono_disp, &cam_t_cam, false, opts),
             || self.reconstruct(batch, &disp, &cam_t_cam, true, opts),
@@ -349,10 +348,7 @@ impl TrainModels {
         );
 
         let (losses, teacher_objective) = if ctx.train_teacher_and_pose {
-            (
-                student_losses.plus(&mono_losses),
-                Some(mono_losses.total),
-            )
+            (student_losses.plus(&mono_losses), Some(mono_losses.total))
         } else {
             (student_losses.detached(), None)
         };

@@ -78,6 +78,31 @@ impl BatchNorm {
             .update(mean.add(result.mean.detach().mul_scalar(m)).detach());
         self.running_var
             .update(var.add(unbiased.mul_scalar(m)).detach());
+        // burn keeps each thread's update aside until that thread reads the state again (and
+        // averages the threads' pending updates). A training step runs the networks on pool
+        // threads, a different one each step, so fold the update in now: one network's forward
+        // passes never run on two threads at once.
+        self.running_mean.value_sync();
+        self.running_var.value_sync();
         result.output
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::DeviceSpec;
+
+    #[test]
+    fn running_statistics_keep_every_update_whichever_thread_made_it() {
+        let device = DeviceSpec::Cpu.open().unwrap().autodiff();
+        let bn = BatchNorm::new(1, &device);
+        for v in [1.0, 2.0] {
+            let x = Tensor::<4>::full([2, 1, 2, 2], v, &device);
+            std::thread::scope(|s| s.spawn(|| bn.forward(x)).join().unwrap());
+        }
+        let mean: Vec<f32> = bn.running_mean.value().into_data().to_vec().unwrap();
+        // PyTorch's update, twice: 0 -> 0.1 * 1 -> 0.9 * 0.1 + 0.1 * 2.
+        assert!((mean[0] - 0.29).abs() < 1e-6, "{mean:?}");
     }
 }
