@@ -141,9 +141,9 @@ pub struct DataParallelOutput {
 }
 
 /// One forward and backward pass of each part of a batch on its copy of the networks (the
-/// first copy on this thread, whose BatchNorm updates are the ones the run keeps: burn merges
-/// running statistics per thread; the others beside it), with the gradients of the mean of the
-/// parts' losses summed on the first copy's device by burn's accumulator.
+/// first copy, whose BatchNorm updates are the ones the run keeps, on this thread; the others
+/// beside it), with the gradients of the mean of the parts' losses summed on the first copy's
+/// device by burn's accumulator.
 pub fn data_parallel_step(
     copies: &[&TrainModels],
     shards: Vec<Batch>,
