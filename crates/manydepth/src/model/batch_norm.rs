@@ -101,7 +101,7 @@ mod tests {
             let x = Tensor::<4>::full([2, 1, 2, 2], v, &device);
             std::thread::scope(|s| s.spawn(|| bn.forward(x)).join().unwrap());
         }
-        let mean: Vec<f32> = bn.running_mean.value().into_data().to_vec().unwrap();
+        let mean: Vec<f32> = bn.running_mean.value().into_data().try_to_vec().unwrap();
         // PyTorch's update, twice: 0 -> 0.1 * 1 -> 0.9 * 0.1 + 0.1 * 2.
         assert!((mean[0] - 0.29).abs() < 1e-6, "{mean:?}");
     }
