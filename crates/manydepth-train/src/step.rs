@@ -330,12 +330,15 @@ impl TrainModels {
             let mono_depth = mono.depth[0].clone().detach();
             consistency_mask = consistency_mask * matching_mask(mono_depth, lowest_cost.clone());
         }
+        // The teacher's losses only count while it trains.
         let (mono_losses, student_losses) = rayon::join(
             || {
-                let teacher = Masking::Teacher {
-                    noise_seeds: ctx.noise_seeds,
-                };
-                self.losses(batch, &mono_disp, &mono, teacher, opts)
+                ctx.train_teacher_and_pose.then(|| {
+                    let teacher = Masking::Teacher {
+                        noise_seeds: ctx.noise_seeds,
+                    };
+                    self.losses(batch, &mono_disp, &mono, teacher, opts)
+                })
             },
             || {
                 let masking = Masking::Student {
@@ -347,10 +350,9 @@ impl TrainModels {
             },
         );
 
-        let (losses, teacher_objective) = if ctx.train_teacher_and_pose {
-            (student_losses.plus(&mono_losses), Some(mono_losses.total))
-        } else {
-            (student_losses.detached(), None)
+        let (losses, teacher_objective) = match mono_losses {
+            Some(mono_losses) => (student_losses.plus(&mono_losses), Some(mono_losses.total)),
+            None => (student_losses.detached(), None),
         };
         let bin_targets = ctx
             .train_teacher_and_pose
