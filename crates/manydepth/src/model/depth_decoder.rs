@@ -3,13 +3,13 @@
 
 use burn::module::Module;
 use burn::nn::conv::{Conv2d, Conv2dConfig};
-use burn::tensor::activation::{elu, sigmoid};
+use burn::tensor::activation::sigmoid;
 use burn::tensor::module::interpolate;
 use burn::tensor::ops::{InterpolateMode, InterpolateOptions};
 use burn::tensor::{Device, Tensor};
 
 use super::resnet::bias_or_zeros;
-use crate::ops::{conv, Border, ConvWindow};
+use crate::ops::{conv, conv_elu, Border, ConvWindow};
 
 /// A 3x3 convolution after one pixel of reflection padding (`Conv3x3`).
 #[derive(Module, Debug)]
@@ -30,8 +30,17 @@ impl Conv3x3 {
     /// - `x`: `[batch, c_in, height, width]`
     /// - output: `[batch, c_out, height, width]`
     pub fn forward(&self, x: Tensor<4>) -> Tensor<4> {
+        self.forward_with(x, conv)
+    }
+
+    /// The convolution through `op` ([`conv`] or a fused variant of it).
+    fn forward_with(
+        &self,
+        x: Tensor<4>,
+        op: fn(Tensor<4>, Tensor<4>, Tensor<1>, ConvWindow) -> Tensor<4>,
+    ) -> Tensor<4> {
         let bias = bias_or_zeros(&self.conv, &x.device());
-        conv(
+        op(
             x,
             self.conv.weight.val(),
             bias,
@@ -52,7 +61,7 @@ impl ConvBlock {
     /// - `x`: `[batch, c_in, height, width]`
     /// - output: `[batch, c_out, height, width]`
     pub fn forward(&self, x: Tensor<4>) -> Tensor<4> {
-        elu(self.conv.forward(x), 1.0)
+        self.conv.forward_with(x, conv_elu)
     }
 }
 

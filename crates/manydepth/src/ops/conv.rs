@@ -11,6 +11,10 @@
 //! reflected border's gradient is folded back onto the pixels it copied, a zero border's dropped.
 //! Other shapes use burn's convolution.
 //!
+//! An activation that follows a convolution directly (the depth decoder's ELU) is part of the
+//! op: on flex it is applied to each block of output while that block is in cache, and its
+//! gradient is taken from the output, so no separate tensors are made for it.
+//!
 //! Correctness on the CubeCL backends: burn 0.22.1's weight gradient there is wrong once the
 //! output plane exceeds about 20 000 pixels (30% off at 96x320, exact at 64x320, on wgpu), which
 //! the depth decoder's last layers and the stems reach at 320x96 and 640x192. There the weights'
@@ -58,6 +62,35 @@ impl ConvWindow {
     }
 }
 
+/// What [`conv_elu`] and [`conv`] apply to the convolution's result.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Activation {
+    /// The result as it is.
+    Identity,
+    /// ELU with alpha 1: `x` above zero, `exp(x) - 1` otherwise.
+    Elu,
+}
+
+impl Activation {
+    fn apply(self, v: f32) -> f32 {
+        match self {
+            Self::Identity => v,
+            Self::Elu if v > 0.0 => v,
+            Self::Elu => v.exp_m1(),
+        }
+    }
+
+    /// The derivative at the input whose activation is `output`.
+    fn slope(self, output: f32) -> f32 {
+        match self {
+            Self::Identity => 1.0,
+            Self::Elu if output > 0.0 => 1.0,
+            // exp(x) = ELU(x) + 1 below zero.
+            Self::Elu => output + 1.0,
+        }
+    }
+}
+
 /// Backends that run [`conv`].
 #[backend_extension(Autodiff, Flex: cfg(feature = "flex"), Cube: cfg(feature = "cubecl"))]
 pub trait ConvBackend: burn::backend::Backend {
@@ -67,8 +100,21 @@ pub trait ConvBackend: burn::backend::Backend {
         weight: FloatTensor<Self>,
         bias: FloatTensor<Self>,
         window: ConvWindow,
+        activation: Activation,
     ) -> FloatTensor<Self> {
-        composed_forward::<Self>(x, weight, bias, window)
+        composed_activation::<Self>(
+            composed_forward::<Self>(x, weight, bias, window),
+            activation,
+        )
+    }
+
+    /// The gradient before `activation`, given its `output` and the gradient there.
+    fn activation_backward(
+        output: FloatTensor<Self>,
+        grad: FloatTensor<Self>,
+        activation: Activation,
+    ) -> FloatTensor<Self> {
+        composed_activation_backward::<Self>(output, grad, activation)
     }
 
     /// The gradient of [`conv`] with respect to `x`, given the output's gradient `grad`.
@@ -112,6 +158,24 @@ pub trait ConvBackend: burn::backend::Backend {
 /// # Panics
 /// On a [`Border::Reflect`] window whose padding is not 1.
 pub fn conv(x: Tensor<4>, weight: Tensor<4>, bias: Tensor<1>, window: ConvWindow) -> Tensor<4> {
+    activated(x, weight, bias, window, Activation::Identity)
+}
+
+/// `elu(conv(x, weight, bias, window))` as one op; see [`conv`].
+///
+/// # Shapes
+/// As [`conv`].
+pub fn conv_elu(x: Tensor<4>, weight: Tensor<4>, bias: Tensor<1>, window: ConvWindow) -> Tensor<4> {
+    activated(x, weight, bias, window, Activation::Elu)
+}
+
+fn activated(
+    x: Tensor<4>,
+    weight: Tensor<4>,
+    bias: Tensor<1>,
+    window: ConvWindow,
+    activation: Activation,
+) -> Tensor<4> {
     assert!(
         window.border == Border::Zero || window.padding == 1,
         "a reflected border is one pixel wide"
@@ -121,6 +185,7 @@ pub fn conv(x: Tensor<4>, weight: Tensor<4>, bias: Tensor<1>, window: ConvWindow
         weight.into_dispatch(),
         bias.into_dispatch(),
         window,
+        activation,
     ))
 }
 
@@ -167,6 +232,34 @@ fn composed_forward<B: burn::backend::Backend>(
     )
 }
 
+fn composed_activation<B: burn::backend::Backend>(
+    x: FloatTensor<B>,
+    activation: Activation,
+) -> FloatTensor<B> {
+    match activation {
+        Activation::Identity => x,
+        // max(x, 0) + exp(min(x, 0)) - 1
+        Activation::Elu => B::float_add(
+            B::float_clamp_min(x.clone(), 0.0.into()),
+            B::float_sub_scalar(B::float_exp(B::float_clamp_max(x, 0.0.into())), 1.0.into()),
+        ),
+    }
+}
+
+fn composed_activation_backward<B: burn::backend::Backend>(
+    output: FloatTensor<B>,
+    grad: FloatTensor<B>,
+    activation: Activation,
+) -> FloatTensor<B> {
+    match activation {
+        Activation::Identity => grad,
+        Activation::Elu => {
+            let slope = B::float_add_scalar(B::float_clamp_max(output, 0.0.into()), 1.0.into());
+            B::float_mul(grad, slope)
+        }
+    }
+}
+
 fn composed_x_backward<B: burn::backend::Backend>(
     x: FloatTensor<B>,
     weight: FloatTensor<B>,
@@ -179,17 +272,6 @@ fn composed_x_backward<B: burn::backend::Backend>(
         Border::Zero => grad_input,
         Border::Reflect => fold_reflection::<B>(fold_reflection::<B>(grad_input, 2), 3),
     }
-}
-
-/// burn's weight gradient.
-fn weight_grad_of_burn<B: burn::backend::Backend>(
-    x: FloatTensor<B>,
-    weight: FloatTensor<B>,
-    grad: FloatTensor<B>,
-    window: ConvWindow,
-) -> FloatTensor<B> {
-    let input = conv_input::<B>(x, window);
-    B::conv2d_weight_backward(input, weight, grad, options(window))
 }
 
 /// The weight gradient as one batched product per kernel tap: tap (ky, kx) of every output
@@ -263,7 +345,15 @@ fn fold_reflection<B: burn::backend::Backend>(grad: FloatTensor<B>, dim: usize) 
 struct ConvOpBackward;
 
 impl<B: ConvBackend> Backward<B, 3> for ConvOpBackward {
-    type State = (NodeId, NodeId, ConvWindow);
+    /// Input, weight, window, and the activation with the output it gave (its gradient
+    /// comes from the output).
+    type State = (
+        NodeId,
+        NodeId,
+        ConvWindow,
+        Activation,
+        Option<FloatTensor<B>>,
+    );
 
     fn backward(
         self,
@@ -272,8 +362,12 @@ impl<B: ConvBackend> Backward<B, 3> for ConvOpBackward {
         checkpointer: &mut Checkpointer,
     ) {
         let [node_x, node_weight, node_bias] = ops.parents;
+        let (x, weight, window, activation, output) = ops.state;
         let grad = grads.consume::<B>(&ops.node);
-        let (x, weight, window) = ops.state;
+        let grad = match output {
+            Some(output) => B::activation_backward(output, grad, activation),
+            None => grad,
+        };
         let x: FloatTensor<B> = checkpointer.retrieve_node_output(x);
         let weight: FloatTensor<B> = checkpointer.retrieve_node_output(weight);
         if let Some(node) = node_x {
@@ -298,6 +392,7 @@ impl<B: ConvBackend, C: CheckpointStrategy> ConvBackend for Autodiff<B, C> {
         weight: FloatTensor<Self>,
         bias: FloatTensor<Self>,
         window: ConvWindow,
+        activation: Activation,
     ) -> FloatTensor<Self> {
         let nodes = [x.node(), weight.node(), bias.node()];
         match ConvOpBackward
@@ -306,20 +401,23 @@ impl<B: ConvBackend, C: CheckpointStrategy> ConvBackend for Autodiff<B, C> {
             .stateful()
         {
             OpsKind::Tracked(mut prep) => {
-                let state = (prep.checkpoint(&x), prep.checkpoint(&weight), window);
+                let (x_id, weight_id) = (prep.checkpoint(&x), prep.checkpoint(&weight));
                 let out = B::conv(
                     x.into_primitive(),
                     weight.into_primitive(),
                     bias.into_primitive(),
                     window,
+                    activation,
                 );
-                prep.finish(state, out)
+                let output = (activation != Activation::Identity).then(|| out.clone());
+                prep.finish((x_id, weight_id, window, activation, output), out)
             }
             OpsKind::UnTracked(prep) => prep.finish(B::conv(
                 x.into_primitive(),
                 weight.into_primitive(),
                 bias.into_primitive(),
                 window,
+                activation,
             )),
         }
     }
@@ -336,107 +434,123 @@ mod flex {
     use gemm::{gemm, Parallelism};
     use rayon::prelude::*;
 
-    use super::{
-        composed_forward, composed_x_backward, weight_grad_of_burn, Border, ConvBackend, ConvWindow,
-    };
+    use super::{composed_x_backward, Activation, Border, ConvBackend, ConvWindow};
     use crate::ops::{host_f32, reflect_index};
 
-    /// The sizes of one call; `padded_*` include the one-pixel border.
+    /// Output pixels per matrix product. A block's patches (`c_in k^2` rows of this many values)
+    /// stay in a core's cache, and a 2-core machine gets several blocks per image even at the
+    /// coarsest scales; measured against 128, 512 and 1024 on the networks' shapes.
+    const BLOCK: usize = 256;
+
+    /// The images of a batch with their border in place, and the window a kernel slides over
+    /// them.
     #[derive(Debug, Clone, Copy)]
-    struct Dims {
+    struct Layout {
         batch: usize,
-        c_in: usize,
-        c_out: usize,
+        channels: usize,
+        /// Padded height and width.
         height: usize,
         width: usize,
+        kernel: usize,
+        stride: usize,
     }
 
-    impl Dims {
-        fn of(x: &FloatTensor<Flex>, weight: &FloatTensor<Flex>) -> Self {
-            let [batch, c_in, height, width] = x.shape().dims::<4>();
-            Self {
-                batch,
-                c_in,
-                c_out: weight.shape()[0],
-                height,
-                width,
+    impl Layout {
+        fn plane(&self) -> usize {
+            self.height * self.width
+        }
+        fn image(&self) -> usize {
+            self.channels * self.plane()
+        }
+        fn out_height(&self) -> usize {
+            (self.height - self.kernel) / self.stride + 1
+        }
+        fn out_width(&self) -> usize {
+            (self.width - self.kernel) / self.stride + 1
+        }
+        fn out_plane(&self) -> usize {
+            self.out_height() * self.out_width()
+        }
+        /// Rows of the patch matrix: one per (input channel, kernel row, kernel column), the
+        /// order of a `[c_out, c_in, k, k]` weight's columns.
+        fn patch_rows(&self) -> usize {
+            self.channels * self.kernel * self.kernel
+        }
+        /// (image, first output pixel, pixels) of every block of output pixels.
+        fn blocks(&self) -> Vec<(usize, usize, usize)> {
+            let plane = self.out_plane();
+            (0..self.batch)
+                .flat_map(|i| {
+                    (0..plane)
+                        .step_by(BLOCK)
+                        .map(move |j| (i, j, BLOCK.min(plane - j)))
+                })
+                .collect()
+        }
+        /// Threads for one block's product: all of them when there are too few blocks to keep
+        /// the threads busy, none otherwise.
+        fn parallelism(&self) -> Parallelism {
+            if self.blocks().len() < 2 * rayon::current_num_threads() {
+                Parallelism::Rayon(0)
+            } else {
+                Parallelism::None
             }
         }
-        fn padded_width(&self) -> usize {
-            self.width + 2
-        }
-        fn padded_plane(&self) -> usize {
-            (self.height + 2) * self.padded_width()
-        }
-        /// Output elements per channel at the padded width.
-        fn wide_plane(&self) -> usize {
-            self.height * self.padded_width()
-        }
-        /// Columns each product covers: the last row's two extra columns would read past the
-        /// padded input, so they are left out.
-        fn columns(&self) -> usize {
-            self.wide_plane() - 2
-        }
-        /// Offset of tap `k` (row-major over the 3x3 kernel) into a padded plane.
-        fn tap_offset(&self, k: usize) -> usize {
-            (k / 3) * self.padded_width() + k % 3
-        }
-    }
 
-    fn tensor(values: Vec<f32>, shape: [usize; 4]) -> FloatTensor<Flex> {
-        FloatTensor::<Flex>::from_data(TensorData::new(values, shape))
-    }
-
-    /// One image's planes padded by one pixel of `border`.
-    fn pad(image: &[f32], d: &Dims, border: Border) -> Vec<f32> {
-        let (h, w, wp) = (d.height, d.width, d.padded_width());
-        let mut padded = vec![0f32; d.c_in * d.padded_plane()];
-        for (plane, out) in image
-            .chunks_exact(h * w)
-            .zip(padded.chunks_exact_mut(d.padded_plane()))
-        {
-            match border {
-                Border::Zero => {
-                    for (y, row) in plane.chunks_exact(w).enumerate() {
-                        let start = (y + 1) * wp + 1;
-                        out[start..start + w].copy_from_slice(row);
-                    }
-                }
-                Border::Reflect => {
-                    for py in 0..h + 2 {
-                        let y = reflect_index(py, h);
-                        let row = &plane[y * w..(y + 1) * w];
-                        let dst = &mut out[py * wp..(py + 1) * wp];
-                        dst[1..=w].copy_from_slice(row);
-                        dst[0] = row[1];
-                        dst[w + 1] = row[w - 2];
+        /// The patches of output pixels `first..first + n` of `image` (`[patch_rows, n]`): row
+        /// (ci, ky, kx) holds the input value each of those pixels weighs by that tap.
+        fn patches(&self, image: &[f32], first: usize, n: usize, patch: &mut [f32]) {
+            let (ow, s, k) = (self.out_width(), self.stride, self.kernel);
+            // Runs of output pixels along one output row: (row, first column, length, offset).
+            let mut runs = Vec::new();
+            let mut p = first;
+            while p < first + n {
+                let (y, x) = (p / ow, p % ow);
+                let len = (ow - x).min(first + n - p);
+                runs.push((y, x, len, p - first));
+                p += len;
+            }
+            for (row, dst) in patch[..self.patch_rows() * n]
+                .chunks_exact_mut(n)
+                .enumerate()
+            {
+                let (ci, ky, kx) = (row / (k * k), row / k % k, row % k);
+                let src = &image[ci * self.plane()..][..self.plane()];
+                for &(y, x, len, at) in &runs {
+                    let start = (s * y + ky) * self.width + s * x + kx;
+                    if s == 1 {
+                        dst[at..at + len].copy_from_slice(&src[start..start + len]);
+                    } else {
+                        for (d, v) in dst[at..at + len]
+                            .iter_mut()
+                            .zip(src[start..].iter().step_by(s))
+                        {
+                            *d = *v;
+                        }
                     }
                 }
             }
         }
-        padded
     }
 
-    /// Threads for the products of one image: all of them when images are not spread over
-    /// threads, none otherwise.
-    fn inner_parallelism(d: &Dims) -> Parallelism {
-        if d.batch < rayon::current_num_threads() {
-            Parallelism::Rayon(0)
-        } else {
-            Parallelism::None
-        }
-    }
+    /// A pointer that blocks writing disjoint parts of one buffer share across threads.
+    #[derive(Clone, Copy)]
+    struct Shared(*mut f32);
+    // SAFETY: every user writes only the elements of its own block.
+    unsafe impl Send for Shared {}
+    unsafe impl Sync for Shared {}
 
-    /// `dst[m x n] += lhs[m x k] * rhs[k x n]`, each given as (pointer, row stride, column
-    /// stride) in elements.
+    /// `dst[m x n] = (read_dst ? dst : 0) + lhs[m x k] * rhs[k x n]`, each given as (pointer,
+    /// row stride, column stride) in elements.
     ///
     /// # Safety
     /// Every addressed element must lie inside its buffer, and `dst` must not overlap the
     /// inputs.
     #[allow(clippy::too_many_arguments)]
-    unsafe fn accumulate(
+    unsafe fn product(
         (m, n, k): (usize, usize, usize),
         dst: (*mut f32, usize, usize),
+        read_dst: bool,
         lhs: (*const f32, usize, usize),
         rhs: (*const f32, usize, usize),
         parallelism: Parallelism,
@@ -448,7 +562,7 @@ mod flex {
             dst.0,
             dst.2 as isize,
             dst.1 as isize,
-            true,
+            read_dst,
             lhs.0,
             lhs.2 as isize,
             lhs.1 as isize,
@@ -464,162 +578,163 @@ mod flex {
         );
     }
 
-    fn forward_image(
-        image: &[f32],
+    /// The correlation of every image of `input` (laid out as `l`) with `weight` (`[c_out,
+    /// patch_rows]`), plus `bias`, through `activation`: `[batch, c_out, out_height,
+    /// out_width]`.
+    fn correlate(
+        input: &[f32],
+        l: Layout,
         weight: &[f32],
-        bias: &[f32],
-        d: &Dims,
-        border: Border,
+        bias: Option<&[f32]>,
+        activation: Activation,
     ) -> Vec<f32> {
-        let padded = pad(image, d, border);
-        let (wide_plane, columns) = (d.wide_plane(), d.columns());
-        let mut wide = vec![0f32; d.c_out * wide_plane];
-        for (plane, b) in wide.chunks_exact_mut(wide_plane).zip(bias) {
-            plane.fill(*b);
-        }
-        let parallelism = inner_parallelism(d);
-        for k in 0..9 {
-            let rhs = &padded[d.tap_offset(k)..];
-            debug_assert!((d.c_in - 1) * d.padded_plane() + columns <= rhs.len());
-            // SAFETY: rows of `wide` hold `wide_plane >= columns` elements; weight tap k of
-            // (co, ci) is at co*c_in*9 + ci*9 + k < weight.len(); the last element read from
-            // `rhs` is (c_in - 1) * padded_plane + columns - 1, inside it (asserted above).
-            unsafe {
-                accumulate(
-                    (d.c_out, columns, d.c_in),
-                    (wide.as_mut_ptr(), wide_plane, 1),
-                    (weight.as_ptr().add(k), d.c_in * 9, 9),
-                    (rhs.as_ptr(), d.padded_plane(), 1),
-                    parallelism,
-                );
+        let c_out = weight.len() / l.patch_rows();
+        let plane = l.out_plane();
+        let mut out = vec![0f32; l.batch * c_out * plane];
+        if let Some(bias) = bias {
+            for (channel, values) in out.chunks_exact_mut(plane).enumerate() {
+                values.fill(bias[channel % c_out]);
             }
         }
-        let (h, w, wp) = (d.height, d.width, d.padded_width());
-        let mut out = Vec::with_capacity(d.c_out * h * w);
-        for plane in wide.chunks_exact(wide_plane) {
-            for row in plane.chunks_exact(wp) {
-                out.extend_from_slice(&row[..w]);
-            }
-        }
+        let (dst, parallelism) = (Shared(out.as_mut_ptr()), l.parallelism());
+        l.blocks().into_par_iter().for_each_init(
+            || vec![0f32; l.patch_rows() * BLOCK],
+            |patch, (image, first, n)| {
+                l.patches(&input[image * l.image()..][..l.image()], first, n, patch);
+                let dst = dst;
+                // SAFETY: the block writes columns first..first + n of its image's c_out rows,
+                // which no other block writes; the weight is [c_out, patch_rows] and the patch
+                // [patch_rows, n].
+                unsafe {
+                    product(
+                        (c_out, n, l.patch_rows()),
+                        (dst.0.add(image * c_out * plane + first), plane, 1),
+                        bias.is_some(),
+                        (weight.as_ptr(), l.patch_rows(), 1),
+                        (patch.as_ptr(), n, 1),
+                        parallelism,
+                    );
+                }
+                if activation != Activation::Identity {
+                    for channel in 0..c_out {
+                        // SAFETY: this block's columns of one output row, as above.
+                        let values = unsafe {
+                            std::slice::from_raw_parts_mut(
+                                dst.0.add((image * c_out + channel) * plane + first),
+                                n,
+                            )
+                        };
+                        values.iter_mut().for_each(|v| *v = activation.apply(*v));
+                    }
+                }
+            },
+        );
         out
     }
 
-    /// Which gradient [`backward_image`] computes.
-    #[derive(Debug, Clone, Copy, PartialEq, Eq)]
-    enum Part {
-        Input,
-        Weight,
-    }
+    /// Partial sums of the weights' gradient: enough to spread over the threads, and a number
+    /// fixed by the shapes alone, so that the sum's rounding never depends on the scheduling
+    /// (a resumed training run must repeat the uninterrupted one bit for bit).
+    const PARTIAL_SUMS: usize = 8;
 
-    /// One image's gradient with respect to its input or its share of the weights' gradient.
-    fn backward_image(
-        image: &[f32],
-        weight: &[f32],
-        grad: &[f32],
-        d: &Dims,
-        border: Border,
-        part: Part,
-    ) -> Vec<f32> {
-        let (h, w, wp) = (d.height, d.width, d.padded_width());
-        let (wide_plane, columns, padded_plane) = (d.wide_plane(), d.columns(), d.padded_plane());
-        // The output gradient at the padded width, zero in the extra columns.
-        let mut wide = vec![0f32; d.c_out * wide_plane];
-        for (dst, src) in wide.chunks_exact_mut(wp).zip(grad.chunks_exact(w)) {
-            dst[..w].copy_from_slice(src);
-        }
-        let parallelism = inner_parallelism(d);
-        if part == Part::Weight {
-            let padded = pad(image, d, border);
-            let mut grad_weight = vec![0f32; weight.len()];
-            for k in 0..9 {
-                // SAFETY: as in `forward_image`, every product stays inside `wide`, `padded`
-                // and the weights.
-                // dW_k[co, ci] += sum_j wide[co, j] * padded[ci, offset + j]
+    /// The weights' gradient, `[c_out, patch_rows]`: for every block the output's gradient
+    /// there times the block's patches, summed.
+    fn weight_gradient(input: &[f32], l: Layout, grad: &[f32], c_out: usize) -> Vec<f32> {
+        let (rows, plane, parallelism) = (l.patch_rows(), l.out_plane(), l.parallelism());
+        let blocks = l.blocks();
+        let per_sum = blocks.len().div_ceil(PARTIAL_SUMS).max(1);
+        let partial = |group: &[(usize, usize, usize)]| {
+            let mut sum = vec![0f32; c_out * rows];
+            let mut patch = vec![0f32; rows * BLOCK];
+            for &(image, first, n) in group {
+                l.patches(
+                    &input[image * l.image()..][..l.image()],
+                    first,
+                    n,
+                    &mut patch,
+                );
+                // SAFETY: `sum` is [c_out, rows], the gradient block [c_out, n] with row
+                // stride `plane`, the patch [rows, n] read transposed.
                 unsafe {
-                    accumulate(
-                        (d.c_out, d.c_in, columns),
-                        (grad_weight.as_mut_ptr().add(k), d.c_in * 9, 9),
-                        (wide.as_ptr(), wide_plane, 1),
-                        (padded.as_ptr().add(d.tap_offset(k)), 1, padded_plane),
+                    product(
+                        (c_out, rows, n),
+                        (sum.as_mut_ptr(), rows, 1),
+                        true,
+                        (grad[image * c_out * plane + first..].as_ptr(), plane, 1),
+                        (patch.as_ptr(), 1, n),
                         parallelism,
                     );
                 }
             }
-            return grad_weight;
+            sum
+        };
+        let partials: Vec<Vec<f32>> = blocks.par_chunks(per_sum).map(partial).collect();
+        let mut partials = partials.into_iter();
+        let mut sum = partials.next().unwrap_or_else(|| vec![0f32; c_out * rows]);
+        for part in partials {
+            sum.iter_mut().zip(&part).for_each(|(a, b)| *a += b);
         }
-        let mut grad_padded = vec![0f32; d.c_in * padded_plane];
-        for k in 0..9 {
-            // SAFETY: as above, with `grad_padded` the padded input's extent.
-            // dpadded[ci, offset + j] += sum_co W_k[co, ci] * wide[co, j]
-            unsafe {
-                accumulate(
-                    (d.c_in, columns, d.c_out),
-                    (
-                        grad_padded.as_mut_ptr().add(d.tap_offset(k)),
-                        padded_plane,
-                        1,
-                    ),
-                    (weight.as_ptr().add(k), 9, d.c_in * 9),
-                    (wide.as_ptr(), wide_plane, 1),
-                    parallelism,
-                );
-            }
-        }
-        let mut grad_x = vec![0f32; d.c_in * h * w];
-        for (dst, src) in grad_x
-            .chunks_exact_mut(h * w)
-            .zip(grad_padded.chunks_exact(padded_plane))
-        {
-            match border {
-                Border::Zero => {
-                    for (y, row) in dst.chunks_exact_mut(w).enumerate() {
-                        let start = (y + 1) * wp + 1;
-                        row.copy_from_slice(&src[start..start + w]);
-                    }
-                }
-                Border::Reflect => {
-                    for py in 0..h + 2 {
-                        let y = reflect_index(py, h);
-                        for px in 0..wp {
-                            dst[y * w + reflect_index(px, w)] += src[py * wp + px];
-                        }
-                    }
-                }
-            }
-        }
-        grad_x
+        sum
     }
 
-    /// Whether the fast path applies: a size-keeping 3x3 window, f32 data and reflectable
-    /// sizes.
-    fn direct(x: &FloatTensor<Flex>, weight: &FloatTensor<Flex>, window: ConvWindow) -> bool {
-        let [_, _, h, w] = x.shape().dims::<4>();
-        let [_, _, kh, kw] = weight.shape().dims::<4>();
-        window == ConvWindow::same_3x3(window.border)
-            && (kh, kw) == (3, 3)
-            && x.dtype() == DType::F32
-            && weight.dtype() == DType::F32
-            && h >= 2
-            && w >= 2
-    }
-
-    /// Every image's [`backward_image`] of `part`, in batch order.
-    fn backward_images(
-        x: FloatTensor<Flex>,
-        weight: FloatTensor<Flex>,
-        grad: FloatTensor<Flex>,
+    /// Every image of `x` (`[batch, channels, height, width]`) with `padding` pixels of
+    /// `border` on each side.
+    fn pad(
+        x: &[f32],
+        [batch, channels, h, w]: [usize; 4],
+        padding: usize,
         border: Border,
-        part: Part,
-    ) -> (Dims, Vec<Vec<f32>>) {
-        let d = Dims::of(&x, &weight);
-        let (x, weight, grad) = (host_f32(&x), host_f32(&weight), host_f32(&grad));
-        let (image_len, grad_len) = (d.c_in * d.height * d.width, d.c_out * d.height * d.width);
-        let parts = x
-            .par_chunks_exact(image_len)
-            .zip(grad.par_chunks_exact(grad_len))
-            .map(|(image, grad)| backward_image(image, &weight, grad, &d, border, part))
-            .collect();
-        (d, parts)
+    ) -> Vec<f32> {
+        let (hp, wp) = (h + 2 * padding, w + 2 * padding);
+        let mut padded = vec![0f32; batch * channels * hp * wp];
+        for (plane, out) in x.chunks_exact(h * w).zip(padded.chunks_exact_mut(hp * wp)) {
+            for py in 0..hp {
+                let dst = &mut out[py * wp..(py + 1) * wp];
+                let y = match border {
+                    Border::Zero if py < padding || py >= h + padding => continue,
+                    Border::Zero => py - padding,
+                    Border::Reflect => reflect_index(py, h),
+                };
+                let row = &plane[y * w..(y + 1) * w];
+                dst[padding..padding + w].copy_from_slice(row);
+                if border == Border::Reflect {
+                    dst[0] = row[1];
+                    dst[w + 1] = row[w - 2];
+                }
+            }
+        }
+        padded
+    }
+
+    /// Whether the patch kernels apply: f32 data, and sizes a reflected border can mirror.
+    fn direct(x: &FloatTensor<Flex>, other: &FloatTensor<Flex>, window: ConvWindow) -> bool {
+        let [_, _, h, w] = x.shape().dims::<4>();
+        x.dtype() == DType::F32
+            && other.dtype() == DType::F32
+            && (window.border == Border::Zero || (h >= 2 && w >= 2))
+    }
+
+    fn tensor(values: Vec<f32>, shape: [usize; 4]) -> FloatTensor<Flex> {
+        FloatTensor::<Flex>::from_data(TensorData::new(values, shape))
+    }
+
+    /// `x` padded as `window` says, and its layout under a `kernel`-wide window.
+    fn padded_input(
+        x: &FloatTensor<Flex>,
+        kernel: usize,
+        window: ConvWindow,
+    ) -> (Vec<f32>, Layout) {
+        let dims = x.shape().dims::<4>();
+        let p = window.padding;
+        let layout = Layout {
+            batch: dims[0],
+            channels: dims[1],
+            height: dims[2] + 2 * p,
+            width: dims[3] + 2 * p,
+            kernel,
+            stride: window.stride,
+        };
+        (pad(&host_f32(x), dims, p, window.border), layout)
     }
 
     impl ConvBackend for Flex {
@@ -628,31 +743,70 @@ mod flex {
             weight: FloatTensor<Self>,
             bias: FloatTensor<Self>,
             window: ConvWindow,
+            activation: Activation,
         ) -> FloatTensor<Self> {
             if !direct(&x, &weight, window) || bias.dtype() != DType::F32 {
-                return composed_forward::<Self>(x, weight, bias, window);
+                let out = super::composed_forward::<Self>(x, weight, bias, window);
+                return super::composed_activation::<Self>(out, activation);
             }
-            let d = Dims::of(&x, &weight);
-            let (x, weight, bias) = (host_f32(&x), host_f32(&weight), host_f32(&bias));
-            let image_len = d.c_in * d.height * d.width;
-            let out: Vec<f32> = x
-                .par_chunks_exact(image_len)
-                .flat_map_iter(|image| forward_image(image, &weight, &bias, &d, window.border))
-                .collect();
-            tensor(out, [d.batch, d.c_out, d.height, d.width])
+            let [c_out, _, k, _] = weight.shape().dims::<4>();
+            let (input, l) = padded_input(&x, k, window);
+            let (weight, bias) = (host_f32(&weight), host_f32(&bias));
+            let out = correlate(&input, l, &weight, Some(&bias), activation);
+            tensor(out, [l.batch, c_out, l.out_height(), l.out_width()])
         }
 
+        /// For stride 1, the gradient of the padded input is the output's gradient, padded by
+        /// `k - 1` zeros, correlated with the kernel flipped and its channels swapped.
         fn conv_x_backward(
             x: FloatTensor<Self>,
             weight: FloatTensor<Self>,
             grad: FloatTensor<Self>,
             window: ConvWindow,
         ) -> FloatTensor<Self> {
-            if !direct(&x, &weight, window) || grad.dtype() != DType::F32 {
+            let [c_out, c_in, k, _] = weight.shape().dims::<4>();
+            let flippable = window.stride == 1 && window.padding < k;
+            if !flippable || !direct(&x, &grad, window) || weight.dtype() != DType::F32 {
                 return composed_x_backward::<Self>(x, weight, grad, window);
             }
-            let (d, parts) = backward_images(x, weight, grad, window.border, Part::Input);
-            tensor(parts.concat(), [d.batch, d.c_in, d.height, d.width])
+            let [batch, _, h, w] = x.shape().dims::<4>();
+            let weight = host_f32(&weight);
+            let taps = k * k;
+            let mut flipped = vec![0f32; weight.len()];
+            for (i, v) in weight.iter().enumerate() {
+                let (co, ci, tap) = (i / (c_in * taps), i / taps % c_in, i % taps);
+                flipped[ci * c_out * taps + co * taps + taps - 1 - tap] = *v;
+            }
+            // Zero borders only need the input's own pixels: a `padding`-wide band less.
+            let p = window.padding;
+            let band = match window.border {
+                Border::Zero => p,
+                Border::Reflect => 0,
+            };
+            let grad_window = ConvWindow {
+                stride: 1,
+                padding: k - 1 - band,
+                border: Border::Zero,
+            };
+            let (grad, l) = padded_input(&grad, k, grad_window);
+            let grad_padded = correlate(&grad, l, &flipped, None, Activation::Identity);
+            if window.border == Border::Zero {
+                return tensor(grad_padded, [batch, c_in, h, w]);
+            }
+            let (hp, wp) = (h + 2, w + 2);
+            let mut grad_x = vec![0f32; batch * c_in * h * w];
+            for (dst, src) in grad_x
+                .chunks_exact_mut(h * w)
+                .zip(grad_padded.chunks_exact(hp * wp))
+            {
+                for py in 0..hp {
+                    let y = reflect_index(py, h);
+                    for px in 0..wp {
+                        dst[y * w + reflect_index(px, w)] += src[py * wp + px];
+                    }
+                }
+            }
+            tensor(grad_x, [batch, c_in, h, w])
         }
 
         fn conv_weight_backward(
@@ -661,15 +815,35 @@ mod flex {
             grad: FloatTensor<Self>,
             window: ConvWindow,
         ) -> FloatTensor<Self> {
-            if !direct(&x, &weight, window) || grad.dtype() != DType::F32 {
-                return weight_grad_of_burn::<Self>(x, weight, grad, window);
+            let [c_out, c_in, k, _] = weight.shape().dims::<4>();
+            if !direct(&x, &grad, window) {
+                return super::weight_grad_by_taps::<Self>(x, weight, grad, window);
             }
-            let (d, parts) = backward_images(x, weight, grad, window.border, Part::Weight);
-            let mut sum = vec![0f32; d.c_out * d.c_in * 9];
-            for part in parts {
-                sum.iter_mut().zip(&part).for_each(|(a, b)| *a += b);
+            let (input, l) = padded_input(&x, k, window);
+            let sum = weight_gradient(&input, l, &host_f32(&grad), c_out);
+            tensor(sum, [c_out, c_in, k, k])
+        }
+
+        fn activation_backward(
+            output: FloatTensor<Self>,
+            grad: FloatTensor<Self>,
+            activation: Activation,
+        ) -> FloatTensor<Self> {
+            if output.dtype() != DType::F32 || grad.dtype() != DType::F32 {
+                return super::composed_activation_backward::<Self>(output, grad, activation);
             }
-            tensor(sum, [d.c_out, d.c_in, 3, 3])
+            let shape = grad.shape();
+            let (output, grad) = (host_f32(&output), host_f32(&grad));
+            let mut values = vec![0f32; grad.len()];
+            values
+                .par_chunks_mut(1 << 14)
+                .zip(output.par_chunks(1 << 14).zip(grad.par_chunks(1 << 14)))
+                .for_each(|(dst, (y, g))| {
+                    for ((d, y), g) in dst.iter_mut().zip(y).zip(g) {
+                        *d = g * activation.slope(*y);
+                    }
+                });
+            FloatTensor::<Flex>::from_data(TensorData::new(values, shape))
         }
 
         fn conv_bias_backward(grad: FloatTensor<Self>) -> FloatTensor<Self> {
@@ -702,6 +876,17 @@ mod tests {
             .map(|i| ((i as u64 * 2_654_435_761 + seed * 97) % 1000) as f32 / 500.0 - 1.0)
             .collect();
         Tensor::<1>::from_floats(values.as_slice(), device).reshape(shape)
+    }
+
+    /// burn's weight gradient.
+    fn weight_grad_of_burn<B: burn::backend::Backend>(
+        x: FloatTensor<B>,
+        weight: FloatTensor<B>,
+        grad: FloatTensor<B>,
+        window: ConvWindow,
+    ) -> FloatTensor<B> {
+        let input = conv_input::<B>(x, window);
+        B::conv2d_weight_backward(input, weight, grad, options(window))
     }
 
     fn flat<const D: usize>(t: Tensor<D>) -> Vec<f32> {
@@ -776,6 +961,7 @@ mod tests {
             zero(7, 2, 3),
             zero(3, 2, 1),
             zero(1, 2, 0),
+            zero(1, 1, 0),
         ];
         for (window, k) in cases {
             for dims in [[1, 5, 4, 6, 7], [3, 2, 1, 2, 9], [4, 16, 8, 5, 3]] {
@@ -787,6 +973,25 @@ mod tests {
                 {
                     assert_close(a, b, &format!("{name} {window:?} {k} {dims:?}"));
                 }
+            }
+        }
+    }
+
+    #[test]
+    fn the_fused_elu_matches_conv_then_elu() {
+        let window = ConvWindow::same_3x3(Border::Reflect);
+        for dims in [[1, 5, 4, 6, 7], [2, 16, 3, 9, 5]] {
+            let fused = run(|x, w, b| conv_elu(x, w, b, window), dims, 3);
+            let reference = run(
+                |x, w, b| burn::tensor::activation::elu(composed(window)(x, w, b), 1.0),
+                dims,
+                3,
+            );
+            for (name, (a, b)) in ["output", "d x", "d weight", "d bias"]
+                .iter()
+                .zip(fused.iter().zip(&reference))
+            {
+                assert_close(a, b, &format!("{name} {dims:?}"));
             }
         }
     }

@@ -3,7 +3,7 @@
 //! kernel on flex, the weights' gradient by taps on CubeCL) and the photometric loss's SSIM (a
 //! flex kernel; burn's own ops elsewhere).
 
-pub use conv::{conv, Border, ConvWindow};
+pub use conv::{conv, conv_elu, Border, ConvWindow};
 pub use dssim::dssim;
 
 pub mod conv;
