@@ -687,7 +687,10 @@ mod flex {
     ) -> Vec<f32> {
         let (hp, wp) = (h + 2 * padding, w + 2 * padding);
         let mut padded = vec![0f32; batch * channels * hp * wp];
-        for (plane, out) in x.chunks_exact(h * w).zip(padded.chunks_exact_mut(hp * wp)) {
+        let planes = x
+            .par_chunks_exact(h * w)
+            .zip(padded.par_chunks_exact_mut(hp * wp));
+        planes.for_each(|(plane, out)| {
             for py in 0..hp {
                 let dst = &mut out[py * wp..(py + 1) * wp];
                 let y = match border {
@@ -702,8 +705,34 @@ mod flex {
                     dst[w + 1] = row[w - 2];
                 }
             }
-        }
+        });
         padded
+    }
+
+    /// The gradient of [`pad`] by one reflected pixel: each padded plane's border added onto
+    /// the pixels it copied.
+    fn fold_reflection(grad: &[f32], [batch, channels, h, w]: [usize; 4]) -> Vec<f32> {
+        let (hp, wp) = (h + 2, w + 2);
+        let mut folded = vec![0f32; batch * channels * h * w];
+        let planes = folded
+            .par_chunks_exact_mut(h * w)
+            .zip(grad.par_chunks_exact(hp * wp));
+        planes.for_each(|(dst, src)| {
+            // Rows 1..=h first (each the first to reach its row), then rows 0 and h + 1.
+            let rows = (1..=h).chain([0, h + 1]);
+            for py in rows {
+                let (y, row) = (reflect_index(py, h), &src[py * wp..(py + 1) * wp]);
+                let out = &mut dst[y * w..(y + 1) * w];
+                if (1..=h).contains(&py) {
+                    out.copy_from_slice(&row[1..=w]);
+                } else {
+                    out.iter_mut().zip(&row[1..=w]).for_each(|(o, v)| *o += v);
+                }
+                out[1] += row[0];
+                out[w - 2] += row[w + 1];
+            }
+        });
+        folded
     }
 
     /// Whether the patch kernels apply: f32 data, and sizes a reflected border can mirror.
@@ -773,9 +802,13 @@ mod flex {
             let weight = host_f32(&weight);
             let taps = k * k;
             let mut flipped = vec![0f32; weight.len()];
-            for (i, v) in weight.iter().enumerate() {
-                let (co, ci, tap) = (i / (c_in * taps), i / taps % c_in, i % taps);
-                flipped[ci * c_out * taps + co * taps + taps - 1 - tap] = *v;
+            for (co, kernels) in weight.chunks_exact(c_in * taps).enumerate() {
+                for (ci, kernel) in kernels.chunks_exact(taps).enumerate() {
+                    let dst = &mut flipped[(ci * c_out + co) * taps..][..taps];
+                    dst.iter_mut()
+                        .zip(kernel.iter().rev())
+                        .for_each(|(d, v)| *d = *v);
+                }
             }
             // Zero borders only need the input's own pixels: a `padding`-wide band less.
             let p = window.padding;
@@ -793,19 +826,7 @@ mod flex {
             if window.border == Border::Zero {
                 return tensor(grad_padded, [batch, c_in, h, w]);
             }
-            let (hp, wp) = (h + 2, w + 2);
-            let mut grad_x = vec![0f32; batch * c_in * h * w];
-            for (dst, src) in grad_x
-                .chunks_exact_mut(h * w)
-                .zip(grad_padded.chunks_exact(hp * wp))
-            {
-                for py in 0..hp {
-                    let y = reflect_index(py, h);
-                    for px in 0..wp {
-                        dst[y * w + reflect_index(px, w)] += src[py * wp + px];
-                    }
-                }
-            }
+            let grad_x = fold_reflection(&grad_padded, [batch, c_in, h, w]);
             tensor(grad_x, [batch, c_in, h, w])
         }
 

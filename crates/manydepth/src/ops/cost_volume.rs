@@ -113,6 +113,9 @@ pub fn cost_volume_cpu(dims: CostVolumeDims, inputs: &CostVolumeInputs) -> CostV
     CostVolumeOutputs { volume, missing }
 }
 
+/// Channels summed side by side in the matching cost.
+const LANES: usize = 16;
+
 /// One lookup frame's matching context.
 struct Frame<'a> {
     current: &'a [f32],
@@ -167,12 +170,21 @@ impl Frame<'_> {
                 let sw = &self.lookup[base + w * c..base + w * c + c];
                 let se = &self.lookup[base + w * c + c..base + w * c + 2 * c];
                 let cur = &self.current[i * c..(i + 1) * c];
-                let mut sum = 0f32;
-                for ch in 0..c {
-                    let warped = nw[ch] * wnw + ne[ch] * wne + sw[ch] * wsw + se[ch] * wse;
-                    sum += (warped - cur[ch]).abs();
+                let warped = |ch: usize| nw[ch] * wnw + ne[ch] * wne + sw[ch] * wsw + se[ch] * wse;
+                // Sixteen running sums rather than one, so that the sum vectorises.
+                let mut lanes = [0f32; LANES];
+                let lanes_of = |s: &[f32], start: usize| -> [f32; LANES] {
+                    s[start..start + LANES].try_into().expect("LANES values")
+                };
+                for start in (0..c - c % LANES).step_by(LANES) {
+                    let [nw, ne, sw, se, cur] = [nw, ne, sw, se, cur].map(|s| lanes_of(s, start));
+                    for l in 0..LANES {
+                        let warped = nw[l] * wnw + ne[l] * wne + sw[l] * wsw + se[l] * wse;
+                        lanes[l] += (warped - cur[l]).abs();
+                    }
                 }
-                let diff = sum / c as f32;
+                let rest = (c - c % LANES..c).map(|ch| (warped(ch) - cur[ch]).abs());
+                let diff = (lanes.iter().sum::<f32>() + rest.sum::<f32>()) / c as f32;
                 if diff > 0.0 {
                     costs[i] += diff;
                     counts[i] += 1;
