@@ -8,6 +8,7 @@ use std::path::Path;
 use burn::tensor::{Device, Int, Tensor, TensorData};
 
 use crate::error::IntrinsicsProblem;
+pub use crate::ops::grid_sample_border;
 
 /// A depth interval: the network's output range, or the cost volume's learned plane range.
 #[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
@@ -189,52 +190,6 @@ pub fn project(
     )
     .reshape([1, 1, 1, 2]);
     (xy * scale).sub_scalar(0.5).mul_scalar(2.0)
-}
-
-/// Bilinear sampling of `image` at `grid` in [-1, 1] (corner-aligned), with border padding:
-/// `grid_sample(padding_mode="border", align_corners=True)`.
-///
-/// Written with gathers so that its gradients are PyTorch's: to the image through the four
-/// corner weights, to the grid through the weights, and zero where a coordinate was clamped to
-/// the border.
-///
-/// # Shapes
-/// - `image`: `[batch, channels, height, width]`
-/// - `grid`: `[batch, h, w, 2]`
-/// - output: `[batch, channels, h, w]`
-pub fn grid_sample_border(image: Tensor<4>, grid: Tensor<4>) -> Tensor<4> {
-    let [b, c, h, w] = image.dims();
-    let [_, gh, gw, _] = grid.dims();
-    let n = gh * gw;
-    let coord = |i: usize, size: usize| {
-        let g = grid.clone().narrow(3, i, 1).reshape([b, n]);
-        g.add_scalar(1.0)
-            .mul_scalar((size - 1) as f64 / 2.0)
-            .clamp(0.0, (size - 1) as f64)
-    };
-    let (ix, iy) = (coord(0, w), coord(1, h));
-    let (x0, y0) = (ix.clone().floor().detach(), iy.clone().floor().detach());
-    let (fx, fy) = (ix - x0.clone(), iy - y0.clone());
-    let x1 = x0.clone().add_scalar(1.0).clamp_max((w - 1) as f64);
-    let y1 = y0.clone().add_scalar(1.0).clamp_max((h - 1) as f64);
-    let flat = image.reshape([b, c, h * w]);
-    let corner = |x: Tensor<2>, y: Tensor<2>| {
-        let idx = (y.mul_scalar(w as f64) + x)
-            .int()
-            .unsqueeze_dim::<3>(1)
-            .repeat_dim(1, c);
-        flat.clone().gather(2, idx)
-    };
-    let weight = |t: Tensor<2>| t.unsqueeze_dim::<3>(1);
-    let (gx, gy) = (
-        fx.clone().neg().add_scalar(1.0),
-        fy.clone().neg().add_scalar(1.0),
-    );
-    let out = corner(x0.clone(), y0.clone()) * weight(gx.clone() * gy.clone())
-        + corner(x1.clone(), y0) * weight(fx.clone() * gy)
-        + corner(x0, y1.clone()) * weight(gx * fy.clone())
-        + corner(x1, y1) * weight(fx * fy);
-    out.reshape([b, c, gh, gw])
 }
 
 /// Pixel centres [x, y, 1] (B,3,H*W), row-major, built on the device (no upload per call).

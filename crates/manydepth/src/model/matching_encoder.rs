@@ -273,10 +273,10 @@ impl ResnetEncoderMatching {
                 .reshape([b, h, w]);
 
         let masked = volume.clone() * confidence.clone().unsqueeze_dim::<4>(1);
-        let post = relu(
-            self.reduce_conv
-                .forward(Tensor::cat(vec![f1.clone(), masked], 1)),
-        );
+        let post = relu(forward_conv(
+            &self.reduce_conv,
+            Tensor::cat(vec![f1.clone(), masked], 1),
+        ));
         let f2 = run_stage(&self.layer2, post);
         let f3 = run_stage(&self.layer3, f2.clone());
         let f4 = run_stage(&self.layer4, f3.clone());

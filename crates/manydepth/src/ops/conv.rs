@@ -1,15 +1,14 @@
 //! 2D convolution as one op with its own backward pass, for two reasons.
 //!
-//! Speed on flex: the 3x3, stride-1, size-keeping convolutions (ResNet's with a zero border, the
-//! depth decoder's with a reflected one) composed from burn's ops are an im2col convolution (a
-//! nine-fold copy of the input, and for the weights' gradient a convolution with the output's
-//! size as kernel), which for these shapes costs as much as the arithmetic. On flex they are
-//! nine matrix products instead, each reading the padded planes at a fixed offset: with the
-//! output laid out at the padded width, tap (ky, kx) of every output pixel is the padded input
-//! `ky * (W + 2) + kx` elements further on, so no patch matrix is built. The two extra columns
-//! per row are computed and dropped. The backward pass is the same nine products transposed; a
-//! reflected border's gradient is folded back onto the pixels it copied, a zero border's dropped.
-//! Other shapes use burn's convolution.
+//! Speed on flex: burn's convolution there builds the whole patch matrix of a layer (k^2 copies
+//! of its input) before one product, and its weight gradient is a convolution with the output's
+//! size as kernel. Here the output is cut into blocks of 256 pixels; each block's patches are
+//! gathered into a buffer that stays in cache and multiplied by the weights at once, the blocks
+//! spread over the threads. The weights' gradient is the same per block (output gradient times
+//! patches, summed). The input's gradient of a stride-1 window is a correlation too: of the
+//! output's gradient, zero-padded, with the kernel flipped and its channels swapped; a reflected
+//! border's gradient is then folded back onto the pixels it copied. Strided windows take burn's
+//! input gradient.
 //!
 //! An activation that follows a convolution directly (the depth decoder's ELU) is part of the
 //! op: on flex it is applied to each block of output while that block is in cache, and its

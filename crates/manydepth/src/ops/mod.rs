@@ -1,16 +1,18 @@
 //! Custom tensor operations as burn backend extensions, so that each backend runs its own kernel:
-//! the cost volume (a flex kernel and a CubeCL kernel), the networks' convolutions (a direct 3x3
-//! kernel on flex, the weights' gradient by taps on CubeCL) and the photometric loss's SSIM (a
-//! flex kernel; burn's own ops elsewhere).
+//! the cost volume (a flex kernel and a CubeCL kernel), the networks' convolutions (patch-block
+//! products on flex, the weights' gradient by taps on CubeCL), and the photometric loss's SSIM and
+//! bilinear warping (flex kernels; burn's own ops elsewhere).
 
 pub use conv::{conv, conv_elu, Border, ConvWindow};
 pub use dssim::dssim;
+pub use grid_sample::grid_sample_border;
 
 pub mod conv;
 pub mod cost_volume;
 #[cfg(feature = "cubecl")]
 mod cube;
 pub mod dssim;
+pub mod grid_sample;
 
 use burn::backend::tensor::FloatTensor;
 #[cfg(feature = "flex")]
