@@ -535,6 +535,17 @@ mod flex {
     /// A pointer that blocks writing disjoint parts of one buffer share across threads.
     #[derive(Clone, Copy)]
     struct Shared(*mut f32);
+
+    impl Shared {
+        /// The element `offset` places on (a method, so that closures capture the whole
+        /// wrapper rather than its pointer).
+        ///
+        /// # Safety
+        /// As [`pointer::add`].
+        unsafe fn at(self, offset: usize) -> *mut f32 {
+            self.0.add(offset)
+        }
+    }
     // SAFETY: every user writes only the elements of its own block.
     unsafe impl Send for Shared {}
     unsafe impl Sync for Shared {}
@@ -545,7 +556,6 @@ mod flex {
     /// # Safety
     /// Every addressed element must lie inside its buffer, and `dst` must not overlap the
     /// inputs.
-    #[allow(clippy::too_many_arguments)]
     unsafe fn product(
         (m, n, k): (usize, usize, usize),
         dst: (*mut f32, usize, usize),
@@ -600,14 +610,13 @@ mod flex {
             || vec![0f32; l.patch_rows() * BLOCK],
             |patch, (image, first, n)| {
                 l.patches(&input[image * l.image()..][..l.image()], first, n, patch);
-                let dst = dst;
                 // SAFETY: the block writes columns first..first + n of its image's c_out rows,
                 // which no other block writes; the weight is [c_out, patch_rows] and the patch
                 // [patch_rows, n].
                 unsafe {
                     product(
                         (c_out, n, l.patch_rows()),
-                        (dst.0.add(image * c_out * plane + first), plane, 1),
+                        (dst.at(image * c_out * plane + first), plane, 1),
                         bias.is_some(),
                         (weight.as_ptr(), l.patch_rows(), 1),
                         (patch.as_ptr(), n, 1),
@@ -619,7 +628,7 @@ mod flex {
                         // SAFETY: this block's columns of one output row, as above.
                         let values = unsafe {
                             std::slice::from_raw_parts_mut(
-                                dst.0.add((image * c_out + channel) * plane + first),
+                                dst.at((image * c_out + channel) * plane + first),
                                 n,
                             )
                         };
