@@ -6,8 +6,10 @@
 //! `gamma`/`beta` as for its own.
 
 use burn::module::{Flag, Module, Param, RunningState};
-use burn::tensor::module::{batch_norm, batch_norm_train};
+use burn::tensor::module::batch_norm;
 use burn::tensor::{Device, Tensor};
+
+use crate::ops::batch_norm_train;
 
 /// BatchNorm2d over channels, with PyTorch's running-statistics update.
 #[derive(Module, Debug)]
