@@ -7,9 +7,7 @@ use burn::tensor::activation::relu;
 use burn::tensor::{Device, Int, Tensor, TensorData};
 
 use super::batch_norm::BatchNorm;
-use super::resnet::{
-    conv, forward_conv, maxpool, normalize, run_stage, stages, stem, ResnetDepth, Stage,
-};
+use super::resnet::{conv, forward_conv, normalize, run_stage, stages, stem, ResnetDepth, Stage};
 use crate::geometry::DepthRange;
 use crate::ops::cost_volume;
 
@@ -164,7 +162,7 @@ impl ResnetEncoderMatching {
     pub fn extract(&self, image: Tensor<4>) -> (Tensor<4>, Tensor<4>) {
         let stem = forward_conv(&self.layer0.conv, normalize(image));
         let f0 = relu(self.layer0.bn.forward(stem));
-        let f1 = run_stage(&self.layer1, maxpool().forward(f0.clone()));
+        let f1 = run_stage(&self.layer1, crate::ops::max_pool_3x3_s2(f0.clone()));
         (f0, f1)
     }
 

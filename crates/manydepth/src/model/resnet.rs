@@ -2,7 +2,6 @@
 
 use burn::module::Module;
 use burn::nn::conv::{Conv2d, Conv2dConfig};
-use burn::nn::pool::{MaxPool2d, MaxPool2dConfig};
 use burn::nn::PaddingConfig2d;
 
 use super::batch_norm::BatchNorm;
@@ -247,14 +246,6 @@ pub fn stem(input_channels: usize, device: &Device) -> (Conv2d, BatchNorm) {
     )
 }
 
-/// torchvision's 3x3 stride-2 max pool before layer1.
-pub fn maxpool() -> MaxPool2d {
-    MaxPool2dConfig::new([3, 3])
-        .with_strides([2, 2])
-        .with_padding(PaddingConfig2d::Explicit(1, 1, 1, 1))
-        .init()
-}
-
 /// torchvision's ResNet without its classifier.
 #[derive(Module, Debug)]
 pub struct ResNet {
@@ -321,7 +312,7 @@ impl ResnetEncoder {
     pub fn forward(&self, image: Tensor<4>) -> Vec<Tensor<4>> {
         let net = &self.encoder;
         let f0 = relu(net.bn1.forward(forward_conv(&net.conv1, normalize(image))));
-        let f1 = run_stage(&net.layer1, maxpool().forward(f0.clone()));
+        let f1 = run_stage(&net.layer1, ops::max_pool_3x3_s2(f0.clone()));
         let f2 = run_stage(&net.layer2, f1.clone());
         let f3 = run_stage(&net.layer3, f2.clone());
         let f4 = run_stage(&net.layer4, f3.clone());

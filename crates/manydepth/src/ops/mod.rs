@@ -1,12 +1,14 @@
 //! Custom tensor operations as burn backend extensions, so that each backend runs its own kernel:
 //! the cost volume (a flex kernel and a CubeCL kernel), the networks' convolutions (patch-block
 //! products on flex, the weights' gradient by taps on CubeCL), and the photometric loss's SSIM and
-//! bilinear warping, and BatchNorm with batch statistics (flex kernels; burn's own ops elsewhere).
+//! bilinear warping, BatchNorm with batch statistics and the stem's max pool (flex kernels; burn's
+//! own ops elsewhere).
 
 pub use batch_norm::batch_norm_train;
 pub use conv::{conv, conv_elu, Border, ConvWindow};
 pub use dssim::dssim;
 pub use grid_sample::grid_sample_border;
+pub use max_pool::max_pool_3x3_s2;
 
 pub mod batch_norm;
 pub mod conv;
@@ -15,6 +17,7 @@ pub mod cost_volume;
 mod cube;
 pub mod dssim;
 pub mod grid_sample;
+pub mod max_pool;
 
 use burn::backend::tensor::FloatTensor;
 #[cfg(feature = "flex")]
