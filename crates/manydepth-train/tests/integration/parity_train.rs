@@ -164,8 +164,8 @@ fn check_grads(norms: &BTreeMap<String, f64>, expected: &serde_json::Value) {
         expected.len(),
         "the same parameters have gradients"
     );
-    // Most norms agree to a few 1e-4 (median 6.0e-4 with AVX-512 products and the direct 3x3
-    // convolutions). A few small bias gradients (sums over every pixel with heavy
+    // Most norms agree to a few 1e-4 (median 6.0e-4, measured with an earlier convolution
+    // kernel). A few small bias gradients (sums over every pixel with heavy
     // cancellation) differ by up to 2e-2: the same step with the batch in the other order
     // moves them as much (`bias_gradients_depend_on_summation_order`: 2.0e-2 on
     // depth.decoder.12), and so does the one consistency-mask pixel that float rounding flips.

@@ -719,7 +719,7 @@ mod flex {
 
     /// The gradient of [`pad`] by one reflected pixel: each padded plane's border added onto
     /// the pixels it copied.
-    fn fold_reflection(grad: &[f32], [batch, channels, h, w]: [usize; 4]) -> Vec<f32> {
+    fn fold_reflection_f32(grad: &[f32], [batch, channels, h, w]: [usize; 4]) -> Vec<f32> {
         let (hp, wp) = (h + 2, w + 2);
         let mut folded = vec![0f32; batch * channels * h * w];
         let planes = folded
@@ -834,7 +834,7 @@ mod flex {
             if window.border == Border::Zero {
                 return tensor(grad_padded, [batch, c_in, h, w]);
             }
-            let grad_x = fold_reflection(&grad_padded, [batch, c_in, h, w]);
+            let grad_x = fold_reflection_f32(&grad_padded, [batch, c_in, h, w]);
             tensor(grad_x, [batch, c_in, h, w])
         }
 
