@@ -305,6 +305,7 @@ mod tests {
     use burn::tensor::Tensor;
 
     use super::*;
+    use crate::ops::testing::max_abs_diff;
     use crate::DeviceSpec;
 
     #[test]
@@ -345,7 +346,7 @@ mod tests {
             .iter()
             .zip(fused.iter().zip(&reference))
         {
-            let diff = a.iter().zip(b).fold(0f32, |m, (p, q)| m.max((p - q).abs()));
+            let diff = max_abs_diff(a, b);
             assert!(diff < 1e-4, "{name}: differs by {diff}");
         }
     }

@@ -486,15 +486,6 @@ mod flex {
                 })
                 .collect()
         }
-        /// Threads for one block's product: all of them when there are too few blocks to keep
-        /// the threads busy, none otherwise.
-        fn parallelism(&self) -> Parallelism {
-            if self.blocks().len() < 2 * rayon::current_num_threads() {
-                Parallelism::Rayon(0)
-            } else {
-                Parallelism::None
-            }
-        }
 
         /// The patches of output pixels `first..first + n` of `image` (`[patch_rows, n]`): row
         /// (ci, ky, kx) holds the input value each of those pixels weighs by that tap.
@@ -529,6 +520,16 @@ mod flex {
                     }
                 }
             }
+        }
+    }
+
+    /// Threads for one block's product: all of them when there are too few `blocks` to keep
+    /// the threads busy, none otherwise.
+    fn parallelism(blocks: &[(usize, usize, usize)]) -> Parallelism {
+        if blocks.len() < 2 * rayon::current_num_threads() {
+            Parallelism::Rayon(0)
+        } else {
+            Parallelism::None
         }
     }
 
@@ -605,8 +606,9 @@ mod flex {
                 values.fill(bias[channel % c_out]);
             }
         }
-        let (dst, parallelism) = (Shared(out.as_mut_ptr()), l.parallelism());
-        l.blocks().into_par_iter().for_each_init(
+        let blocks = l.blocks();
+        let (dst, parallelism) = (Shared(out.as_mut_ptr()), parallelism(&blocks));
+        blocks.into_par_iter().for_each_init(
             || vec![0f32; l.patch_rows() * BLOCK],
             |patch, (image, first, n)| {
                 l.patches(&input[image * l.image()..][..l.image()], first, n, patch);
@@ -648,8 +650,8 @@ mod flex {
     /// The weights' gradient, `[c_out, patch_rows]`: for every block the output's gradient
     /// there times the block's patches, summed.
     fn weight_gradient(input: &[f32], l: Layout, grad: &[f32], c_out: usize) -> Vec<f32> {
-        let (rows, plane, parallelism) = (l.patch_rows(), l.out_plane(), l.parallelism());
-        let blocks = l.blocks();
+        let (rows, plane, blocks) = (l.patch_rows(), l.out_plane(), l.blocks());
+        let parallelism = parallelism(&blocks);
         let per_sum = blocks.len().div_ceil(PARTIAL_SUMS).max(1);
         let partial = |group: &[(usize, usize, usize)]| {
             let mut sum = vec![0f32; c_out * rows];
@@ -896,14 +898,12 @@ mod tests {
     use burn::tensor::Tensor;
 
     use super::*;
+    use crate::ops::testing::{max_abs_diff, seeded as values};
     use crate::DeviceSpec;
 
     /// Deterministic values in [-1, 1).
     fn seeded(shape: [usize; 4], seed: u64, device: &burn::tensor::Device) -> Tensor<4> {
-        let n = shape.iter().product::<usize>();
-        let values: Vec<f32> = (0..n)
-            .map(|i| ((i as u64 * 2_654_435_761 + seed * 97) % 1000) as f32 / 500.0 - 1.0)
-            .collect();
+        let values = values(shape.iter().product(), seed);
         Tensor::<1>::from_floats(values.as_slice(), device).reshape(shape)
     }
 
@@ -965,11 +965,8 @@ mod tests {
 
     fn assert_close(got: &[f32], want: &[f32], what: &str) {
         let scale = want.iter().fold(1f32, |m, v| m.max(v.abs()));
-        let diff = got
-            .iter()
-            .zip(want)
-            .fold(0f32, |m, (p, q)| m.max((p - q).abs()));
         assert_eq!(got.len(), want.len(), "{what}");
+        let diff = max_abs_diff(got, want);
         assert!(diff <= 1e-5 * scale, "{what}: differs by {diff}");
     }
 

@@ -373,7 +373,7 @@ mod tests {
                 .zip(fused.iter().zip(&reference))
             {
                 let scale = b.iter().fold(1e-3f32, |m, v| m.max(v.abs()));
-                let diff = a.iter().zip(b).fold(0f32, |m, (p, q)| m.max((p - q).abs()));
+                let diff = crate::ops::testing::max_abs_diff(a, b);
                 assert!(diff <= 1e-4 * scale, "{name} {dims:?}: differs by {diff}");
             }
         }

@@ -323,6 +323,7 @@ mod tests {
     use burn::tensor::Tensor;
 
     use super::*;
+    use crate::ops::testing::{max_abs_diff, seeded};
     use crate::DeviceSpec;
 
     /// Output and (image, grid) gradients for a fixed output weighting.
@@ -330,10 +331,7 @@ mod tests {
         let device = DeviceSpec::Cpu.open().unwrap().autodiff();
         let (b, c, h, w, gh, gw) = (2, 3, 5, 7, 4, 6);
         let values = |n: usize, seed: u64, scale: f32| -> Vec<f32> {
-            (0..n)
-                .map(|i| ((i as u64 * 2_654_435_761 + seed * 97) % 1000) as f32 / 500.0 - 1.0)
-                .map(|v| v * scale)
-                .collect()
+            seeded(n, seed).into_iter().map(|v| v * scale).collect()
         };
         let image = Tensor::<1>::from_floats(values(b * c * h * w, 1, 1.0).as_slice(), &device)
             .reshape([b, c, h, w])
@@ -362,7 +360,7 @@ mod tests {
             .iter()
             .zip(fused.iter().zip(&reference))
         {
-            let diff = a.iter().zip(b).fold(0f32, |m, (p, q)| m.max((p - q).abs()));
+            let diff = max_abs_diff(a, b);
             assert!(diff < 1e-5, "{name}: differs by {diff}");
         }
     }

@@ -149,16 +149,8 @@ mod flex {
                 .zip(x.par_chunks(h * w))
                 .for_each(|(out, plane)| {
                     for (oy, row) in out.chunks_exact_mut(ow).enumerate() {
-                        let rows = window(oy, h);
                         for (ox, o) in row.iter_mut().enumerate() {
-                            let cols = window(ox, w);
-                            *o = rows
-                                .clone()
-                                .flat_map(|y| plane[y * w + cols.start..y * w + cols.end].iter())
-                                .fold(
-                                    f32::NEG_INFINITY,
-                                    |m, &v| if v > m || v.is_nan() { v } else { m },
-                                );
+                            *o = plane[argmax(plane, w, h, oy, ox)];
                         }
                     }
                 });

@@ -155,3 +155,20 @@ fn reflect_index(p: usize, n: usize) -> usize {
         p => p - 1,
     }
 }
+
+/// What the ops' tests share.
+#[cfg(test)]
+mod testing {
+    /// `n` deterministic values in [-1, 1).
+    pub(crate) fn seeded(n: usize, seed: u64) -> Vec<f32> {
+        (0..n as u64)
+            .map(|i| ((i * 2_654_435_761 + seed * 97) % 1000) as f32 / 500.0 - 1.0)
+            .collect()
+    }
+
+    /// The largest absolute difference between two equally long slices.
+    pub(crate) fn max_abs_diff(a: &[f32], b: &[f32]) -> f32 {
+        assert_eq!(a.len(), b.len());
+        a.iter().zip(b).fold(0f32, |m, (p, q)| m.max((p - q).abs()))
+    }
+}
