@@ -3,7 +3,7 @@
 use std::time::{Duration, Instant};
 
 use anyhow::{bail, Result};
-use burn::optim::{AdamConfig, GradientsParams};
+use burn::optim::GradientsParams;
 use burn::tensor::{Device, Distribution, Tensor};
 use manydepth::model::matching_encoder::DepthBinning;
 use manydepth::model::resnet::ResnetDepth;
@@ -414,14 +414,14 @@ pub fn bench_train(
         augmentation: &augmentation,
         noise_seeds: &noise,
     };
-    let mut optim = AdamConfig::new().init();
+    let mut optim = manydepth_train::optim::Adam::init();
     let mut samples: [Vec<Duration>; 4] = Default::default();
     for run in 0..=runs {
         let (out, forward) = timed(&device, || models.step(&data, &ctx))?;
         let (grads, backward) = timed(&device, || {
             GradientsParams::from_grads(models.backward(&out, 1.0), &models)
         })?;
-        let (updated, adam) = timed(&device, || optim.step(1e-4, models.clone(), grads))?;
+        let (updated, adam) = timed(&device, || optim.step(1e-4, models, grads))?;
         models = updated;
         if run > 0 {
             for (s, t) in

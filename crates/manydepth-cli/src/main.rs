@@ -60,12 +60,32 @@ enum Command {
 }
 
 fn main() -> std::process::ExitCode {
+    #[cfg(all(target_os = "linux", target_env = "gnu"))]
+    keep_freed_memory();
     match run(Cli::parse()) {
         Ok(()) => std::process::ExitCode::SUCCESS,
         Err(e) => {
             eprintln!("error: {e:#}");
             std::process::ExitCode::FAILURE
         }
+    }
+}
+
+/// Tells glibc to keep freed memory for reuse instead of returning it to the kernel.
+///
+/// A training step frees and allocates hundreds of megabytes of tensors. By default glibc maps
+/// large blocks fresh and unmaps them when freed, and every thread allocates from its own arena
+/// whose emptied heaps go back too; the kernel then zeroes each page again on its next use,
+/// which on a busy virtual machine took a quarter of the step. One arena, no separate mapping
+/// below 32 MiB (glibc's limit; no tensor of the published sizes is larger) and trimming only
+/// beyond 2 GiB keep those pages in the process. Must run before any thread starts.
+#[cfg(all(target_os = "linux", target_env = "gnu"))]
+fn keep_freed_memory() {
+    // SAFETY: mallopt only sets allocator parameters; called before any other thread exists.
+    unsafe {
+        libc::mallopt(libc::M_ARENA_MAX, 1);
+        libc::mallopt(libc::M_MMAP_THRESHOLD, 32 << 20);
+        libc::mallopt(libc::M_TRIM_THRESHOLD, i32::MAX);
     }
 }
 

@@ -2,7 +2,7 @@
 //! test-time refinement.
 //!
 //! Data flows one way: [`data`] reads frames into [`data::batch::Batch`]es, [`step`] runs the
-//! networks and [`loss`]es on them, and [`trainer`] drives the optimiser, the schedule, the logs
+//! networks and [`loss`]es on them, [`optim`] holds the optimiser, and [`trainer`] drives it, the schedule, the logs
 //! and the checkpoints. [`eval`] scores trained models. Long work reports through [`Progress`]
 //! rather than drawing anything itself.
 #![warn(missing_docs)]
@@ -11,6 +11,7 @@ pub mod data;
 pub mod error;
 pub mod eval;
 pub mod loss;
+pub mod optim;
 pub mod progress;
 pub mod step;
 pub mod trainer;

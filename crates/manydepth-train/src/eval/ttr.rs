@@ -5,7 +5,7 @@
 use std::collections::BTreeMap;
 
 use burn::module::Module;
-use burn::optim::{AdamConfig, GradientsParams};
+use burn::optim::GradientsParams;
 use burn::tensor::Device;
 use manydepth::checkpoint::{load_model, LoadOptions, Teacher};
 use manydepth::{Intrinsics, ManyDepth};
@@ -14,6 +14,7 @@ use crate::data::batch::{camera_pyramid, Batch, FrameImages};
 use crate::data::kitti::{KittiRaw, SplitLine};
 use crate::data::{load_rgb, pyramid, pyramid_tensors};
 use crate::error::{Error, Result};
+use crate::optim::Adam;
 use crate::step::{MatchingAugmentation, StepConfig, StepContext, TrainModels};
 
 /// Refines a model on each test frame before it is predicted.
@@ -109,8 +110,8 @@ impl Refiner {
             ..StepConfig::default()
         };
         let augmentation = [MatchingAugmentation::None];
-        let mut encoder_optim = AdamConfig::new().init();
-        let mut pose_optim = AdamConfig::new().init();
+        let mut encoder_optim = Adam::init();
+        let mut pose_optim = Adam::init();
         for step in 0..self.steps as u64 {
             let ctx = StepContext {
                 config: &step_config,

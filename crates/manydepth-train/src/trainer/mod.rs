@@ -21,7 +21,7 @@ use std::sync::Arc;
 use std::time::Instant;
 
 use burn::module::Module;
-use burn::optim::{AdamConfig, ModuleOptimizer};
+use burn::optim::ModuleOptimizer;
 use burn::tensor::{Device, Tensor};
 use manydepth::checkpoint::{load_imagenet, load_model, LoadOptions, Teacher};
 use manydepth::geometry::DepthRange;
@@ -38,6 +38,7 @@ use crate::data::dataset::{
 use crate::data::frames::list_frames;
 use crate::data::kitti::{read_split, KittiOdometry, KittiRaw};
 use crate::error::{Error, IoContext, Result};
+use crate::optim::Adam;
 use crate::progress::Progress;
 use crate::step::{update_trackers, MatchingAugmentation, StepConfig, StepContext, TrainModels};
 use checkpoint::{last_checkpoint, restore, save_checkpoint, TrainState};
@@ -371,10 +372,10 @@ impl Trainer {
         let mut state = state;
         let (models, bins) = initial_models(&options, &devices[0])?;
         let (models, optim) = match &resume {
-            Some(dir) => restore(models, AdamConfig::new().init(), dir)?,
+            Some(dir) => restore(models, Adam::init(), dir)?,
             None => {
                 state.trackers = bins;
-                (models, AdamConfig::new().init())
+                (models, Adam::init())
             }
         };
         let shape = model_config(&options, bins)?;
@@ -452,7 +453,7 @@ impl Trainer {
         self.state.teacher_frozen = true;
         self.state.teacher_frozen_at = Some(self.state.step);
         self.state.lr_base_epoch = self.state.epoch;
-        self.optim = AdamConfig::new().init();
+        self.optim = Adam::init();
     }
 
     /// One epoch (what is left of it, after a mid-epoch resume): batches decoded on another

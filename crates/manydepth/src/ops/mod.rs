@@ -1,15 +1,17 @@
 //! Custom tensor operations as burn backend extensions, so that each backend runs its own kernel:
 //! the cost volume (a flex kernel and a CubeCL kernel), the networks' convolutions (patch-block
 //! products on flex, the weights' gradient by taps on CubeCL), and the photometric loss's SSIM and
-//! bilinear warping, BatchNorm with batch statistics and the stem's max pool (flex kernels; burn's
-//! own ops elsewhere).
+//! bilinear warping, BatchNorm with batch statistics, the stem's max pool and the Adam update
+//! (flex kernels; burn's own ops elsewhere).
 
+pub use adam::{adam_step, has_adam_step, AdamStep};
 pub use batch_norm::batch_norm_train;
 pub use conv::{conv, conv_elu, Border, ConvWindow};
 pub use dssim::dssim;
 pub use grid_sample::grid_sample_border;
 pub use max_pool::max_pool_3x3_s2;
 
+pub mod adam;
 pub mod batch_norm;
 pub mod conv;
 pub mod cost_volume;
