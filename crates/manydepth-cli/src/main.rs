@@ -77,8 +77,9 @@ fn main() -> std::process::ExitCode {
 /// large blocks fresh and unmaps them when freed, and every thread allocates from its own arena
 /// whose emptied heaps go back too; the kernel then zeroes each page again on its next use,
 /// which on a busy virtual machine took a quarter of the step. One arena, no separate mapping
-/// below 32 MiB (glibc's limit; no tensor of the published sizes is larger) and trimming only
-/// beyond 2 GiB keep those pages in the process. Must run before any thread starts.
+/// below 32 MiB (glibc's upper limit; larger tensors, such as the first features of a 640x192
+/// batch of 12, are still mapped fresh) and trimming only beyond 2 GiB keep those pages in the
+/// process. Must run before any thread starts.
 #[cfg(all(target_os = "linux", target_env = "gnu"))]
 fn keep_freed_memory() {
     // SAFETY: mallopt only sets allocator parameters; called before any other thread exists.

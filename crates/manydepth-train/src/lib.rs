@@ -2,9 +2,9 @@
 //! test-time refinement.
 //!
 //! Data flows one way: [`data`] reads frames into [`data::batch::Batch`]es, [`step`] runs the
-//! networks and [`loss`]es on them, [`optim`] holds the optimiser, and [`trainer`] drives it, the schedule, the logs
-//! and the checkpoints. [`eval`] scores trained models. Long work reports through [`Progress`]
-//! rather than drawing anything itself.
+//! networks and [`loss`]es on them, [`optim`] is the optimiser, and [`trainer`] drives it, the
+//! schedule, the logs and the checkpoints. [`eval`] scores trained models. Long work reports
+//! through [`Progress`] rather than drawing anything itself.
 #![warn(missing_docs)]
 
 pub mod data;
