@@ -82,6 +82,8 @@ impl Optimizer for Adam {
 
 #[cfg(test)]
 mod tests {
+    use burn::tensor::Distribution;
+
     use super::*;
 
     /// PyTorch's first Adam step moves every parameter by about the learning rate, however
@@ -109,17 +111,13 @@ mod tests {
     #[test]
     fn the_fused_update_equals_burns_adam() {
         let device = manydepth::DeviceSpec::Cpu.open().unwrap();
-        let seeded = |seed: u64| {
-            let values: Vec<f32> = (0..3000u64)
-                .map(|i| ((i * 2_654_435_761 + seed * 97) % 1000) as f32 / 500.0 - 1.0)
-                .collect();
-            Tensor::<1>::from_floats(values.as_slice(), &device).reshape([30, 100])
-        };
+        let uniform = || Tensor::<2>::random([30, 100], Distribution::Uniform(-1.0, 1.0), &device);
         let fused = Adam::pytorch();
         assert!(has_adam_step(&device));
-        let (mut ours, mut theirs) = ((seeded(0), None), (seeded(0), None));
-        for time in 1..=3 {
-            let grad = seeded(time) * seeded(7).powi_scalar(6);
+        let param = uniform();
+        let (mut ours, mut theirs) = ((param.clone(), None), (param, None));
+        for _ in 0..3 {
+            let grad = uniform() * uniform().powi_scalar(6);
             ours = fused.step(1e-3, ours.0, grad.clone(), ours.1.take());
             theirs = fused.composed.step(1e-3, theirs.0, grad, theirs.1.take());
         }
