@@ -475,22 +475,43 @@ mod flex {
         fn patch_rows(&self) -> usize {
             self.channels * self.kernel * self.kernel
         }
-        /// (image, first output pixel, pixels) of every block of output pixels.
-        fn blocks(&self) -> Vec<(usize, usize, usize)> {
+        /// Every block of output pixels: parts of one image where its plane holds at least
+        /// [`BLOCK`] pixels, otherwise whole images together, so that a deep layer's large
+        /// weight matrix is packed for one product rather than once per image.
+        fn blocks(&self) -> Vec<Block> {
             let plane = self.out_plane();
+            if plane == 0 {
+                return Vec::new();
+            }
+            if plane < BLOCK {
+                let per = BLOCK / plane;
+                return (0..self.batch)
+                    .step_by(per)
+                    .map(|image| Block {
+                        image,
+                        images: per.min(self.batch - image),
+                        first: 0,
+                        pixels: plane,
+                    })
+                    .collect();
+            }
             (0..self.batch)
-                .flat_map(|i| {
-                    (0..plane)
-                        .step_by(BLOCK)
-                        .map(move |j| (i, j, BLOCK.min(plane - j)))
+                .flat_map(|image| {
+                    (0..plane).step_by(BLOCK).map(move |first| Block {
+                        image,
+                        images: 1,
+                        first,
+                        pixels: BLOCK.min(plane - first),
+                    })
                 })
                 .collect()
         }
 
-        /// The patches of output pixels `first..first + n` of `image` (`[patch_rows, n]`): row
-        /// (ci, ky, kx) holds the input value each of those pixels weighs by that tap.
-        fn patches(&self, image: &[f32], first: usize, n: usize, patch: &mut [f32]) {
+        /// The patches of `block` from the whole padded `input` (`[patch_rows, block.columns()]`):
+        /// row (ci, ky, kx) holds the input value each of its pixels weighs by that tap.
+        fn patches(&self, input: &[f32], block: Block, patch: &mut [f32]) {
             let (ow, s, k) = (self.out_width(), self.stride, self.kernel);
+            let (first, n, columns) = (block.first, block.pixels, block.columns());
             // Runs of output pixels along one output row: (row, first column, length, offset).
             let mut runs = Vec::new();
             let mut p = first;
@@ -500,22 +521,25 @@ mod flex {
                 runs.push((y, x, len, p - first));
                 p += len;
             }
-            for (row, dst) in patch[..self.patch_rows() * n]
-                .chunks_exact_mut(n)
+            for (row, dst) in patch[..self.patch_rows() * columns]
+                .chunks_exact_mut(columns)
                 .enumerate()
             {
                 let (ci, ky, kx) = (row / (k * k), row / k % k, row % k);
-                let src = &image[ci * self.plane()..][..self.plane()];
-                for &(y, x, len, at) in &runs {
-                    let start = (s * y + ky) * self.width + s * x + kx;
-                    if s == 1 {
-                        dst[at..at + len].copy_from_slice(&src[start..start + len]);
-                    } else {
-                        for (d, v) in dst[at..at + len]
-                            .iter_mut()
-                            .zip(src[start..].iter().step_by(s))
-                        {
-                            *d = *v;
+                for (j, dst) in dst.chunks_exact_mut(n).enumerate() {
+                    let image = &input[(block.image + j) * self.image()..][..self.image()];
+                    let src = &image[ci * self.plane()..][..self.plane()];
+                    for &(y, x, len, at) in &runs {
+                        let start = (s * y + ky) * self.width + s * x + kx;
+                        if s == 1 {
+                            dst[at..at + len].copy_from_slice(&src[start..start + len]);
+                        } else {
+                            for (d, v) in dst[at..at + len]
+                                .iter_mut()
+                                .zip(src[start..].iter().step_by(s))
+                            {
+                                *d = *v;
+                            }
                         }
                     }
                 }
@@ -523,9 +547,30 @@ mod flex {
         }
     }
 
+    /// Output pixels `first..first + pixels` of each of `images` consecutive images from
+    /// `image`: the columns of one product.
+    #[derive(Debug, Clone, Copy)]
+    struct Block {
+        image: usize,
+        images: usize,
+        first: usize,
+        pixels: usize,
+    }
+
+    impl Block {
+        fn columns(&self) -> usize {
+            self.images * self.pixels
+        }
+    }
+
+    /// Patch buffer length for the largest of `blocks`.
+    fn patch_len(l: &Layout, blocks: &[Block]) -> usize {
+        l.patch_rows() * blocks.iter().map(Block::columns).max().unwrap_or(0)
+    }
+
     /// Threads for one block's product: all of them when there are too few `blocks` to keep
     /// the threads busy, none otherwise.
-    fn parallelism(blocks: &[(usize, usize, usize)]) -> Parallelism {
+    fn parallelism(blocks: &[Block]) -> Parallelism {
         if blocks.len() < 2 * rayon::current_num_threads() {
             Parallelism::Rayon(0)
         } else {
@@ -598,47 +643,63 @@ mod flex {
         bias: Option<&[f32]>,
         activation: Activation,
     ) -> Vec<f32> {
-        let c_out = weight.len() / l.patch_rows();
-        let plane = l.out_plane();
-        let mut out = vec![0f32; l.batch * c_out * plane];
-        if let Some(bias) = bias {
-            for (channel, values) in out.chunks_exact_mut(plane).enumerate() {
-                values.fill(bias[channel % c_out]);
-            }
-        }
+        let (rows, plane) = (l.patch_rows(), l.out_plane());
+        let c_out = weight.len() / rows;
+        let len = l.batch * c_out * plane;
+        // Every element is written once by its block's product (or copy) below, so the
+        // buffer is not zeroed first.
+        let mut out = Vec::<f32>::with_capacity(len);
         let blocks = l.blocks();
         let (dst, parallelism) = (Shared(out.as_mut_ptr()), parallelism(&blocks));
-        blocks.into_par_iter().for_each_init(
-            || vec![0f32; l.patch_rows() * BLOCK],
-            |patch, (image, first, n)| {
-                l.patches(&input[image * l.image()..][..l.image()], first, n, patch);
-                // SAFETY: the block writes columns first..first + n of its image's c_out rows,
-                // which no other block writes; the weight is [c_out, patch_rows] and the patch
-                // [patch_rows, n].
-                unsafe {
-                    product(
-                        (c_out, n, l.patch_rows()),
-                        (dst.at(image * c_out * plane + first), plane, 1),
-                        bias.is_some(),
-                        (weight.as_ptr(), l.patch_rows(), 1),
-                        (patch.as_ptr(), n, 1),
-                        parallelism,
-                    );
-                }
-                if activation != Activation::Identity {
-                    for channel in 0..c_out {
-                        // SAFETY: this block's columns of one output row, as above.
-                        let values = unsafe {
-                            std::slice::from_raw_parts_mut(
-                                dst.at((image * c_out + channel) * plane + first),
-                                n,
-                            )
-                        };
-                        values.iter_mut().for_each(|v| *v = activation.apply(*v));
+        let buffers = || {
+            let grouped = blocks.iter().any(|b| b.images > 1);
+            let columns = blocks.iter().map(Block::columns).max().unwrap_or(0);
+            let staged = if grouped { c_out * columns } else { 0 };
+            (vec![0f32; patch_len(&l, &blocks)], vec![0f32; staged])
+        };
+        blocks.par_iter().for_each_init(buffers, |(patch, staged), &block| {
+            let (n, columns) = (block.pixels, block.columns());
+            l.patches(input, block, patch);
+            let at = |image: usize, channel: usize| (image * c_out + channel) * plane + block.first;
+            // One image's block is written in place; whole images together go through
+            // `staged` (`[c_out, columns]`), then to each image's rows.
+            let (target, stride) = match block.images {
+                1 => (unsafe { dst.at(at(block.image, 0)) }, plane),
+                _ => (staged.as_mut_ptr(), columns),
+            };
+            // SAFETY: an in-place block writes columns first..first + n of its image's c_out
+            // rows, which no other block writes; `staged` holds c_out x columns values; the
+            // weight is [c_out, rows] and the patch [rows, columns].
+            unsafe {
+                product(
+                    (c_out, columns, rows),
+                    (target, stride, 1),
+                    false,
+                    (weight.as_ptr(), rows, 1),
+                    (patch.as_ptr(), columns, 1),
+                    parallelism,
+                );
+            }
+            for j in 0..block.images {
+                for channel in 0..c_out {
+                    // SAFETY: this block's pixels of one output row, as above.
+                    let values = unsafe {
+                        std::slice::from_raw_parts_mut(dst.at(at(block.image + j, channel)), n)
+                    };
+                    if block.images > 1 {
+                        values.copy_from_slice(&staged[channel * columns + j * n..][..n]);
+                    }
+                    if bias.is_some() || activation != Activation::Identity {
+                        let b = bias.map_or(0.0, |bias| bias[channel]);
+                        values
+                            .iter_mut()
+                            .for_each(|v| *v = activation.apply(*v + b));
                     }
                 }
-            },
-        );
+            }
+        });
+        // SAFETY: the blocks cover every output pixel of every image and channel.
+        unsafe { out.set_len(len) };
         out
     }
 
@@ -653,29 +714,42 @@ mod flex {
         let (rows, plane, blocks) = (l.patch_rows(), l.out_plane(), l.blocks());
         let parallelism = parallelism(&blocks);
         let per_sum = blocks.len().div_ceil(PARTIAL_SUMS).max(1);
-        let partial = |group: &[(usize, usize, usize)]| {
-            let mut sum = vec![0f32; c_out * rows];
-            let mut patch = vec![0f32; rows * BLOCK];
-            for &(image, first, n) in group {
-                l.patches(
-                    &input[image * l.image()..][..l.image()],
-                    first,
-                    n,
-                    &mut patch,
-                );
-                // SAFETY: `sum` is [c_out, rows], the gradient block [c_out, n] with row
-                // stride `plane`, the patch [rows, n] read transposed.
+        let partial = |group: &[Block]| {
+            // The group's first product writes every element, the others add to them.
+            let mut sum = Vec::<f32>::with_capacity(c_out * rows);
+            let mut patch = vec![0f32; patch_len(&l, group)];
+            let mut gathered = Vec::new();
+            for (i, &block) in group.iter().enumerate() {
+                let (n, columns) = (block.pixels, block.columns());
+                l.patches(input, block, &mut patch);
+                let at = |image: usize| image * c_out * plane + block.first;
+                // The gradient of whole images together, gathered as `[c_out, columns]`.
+                let (lhs, stride) = if block.images == 1 {
+                    (grad[at(block.image)..].as_ptr(), plane)
+                } else {
+                    gathered.resize(c_out * columns, 0.0);
+                    for (channel, row) in gathered.chunks_exact_mut(columns).enumerate() {
+                        for (j, dst) in row.chunks_exact_mut(n).enumerate() {
+                            dst.copy_from_slice(&grad[at(block.image + j) + channel * plane..][..n]);
+                        }
+                    }
+                    (gathered.as_ptr(), columns)
+                };
+                // SAFETY: `sum` has room for [c_out, rows], the gradient is [c_out, columns]
+                // with row stride `stride`, the patch [rows, columns] read transposed.
                 unsafe {
                     product(
-                        (c_out, rows, n),
+                        (c_out, rows, columns),
                         (sum.as_mut_ptr(), rows, 1),
-                        true,
-                        (grad[image * c_out * plane + first..].as_ptr(), plane, 1),
-                        (patch.as_ptr(), 1, n),
+                        i > 0,
+                        (lhs, stride, 1),
+                        (patch.as_ptr(), 1, columns),
                         parallelism,
                     );
                 }
             }
+            // SAFETY: the group's first product wrote all c_out x rows elements.
+            unsafe { sum.set_len(c_out * rows) };
             sum
         };
         let partials: Vec<Vec<f32>> = blocks.par_chunks(per_sum).map(partial).collect();
@@ -989,8 +1063,17 @@ mod tests {
             zero(1, 2, 0),
             zero(1, 1, 0),
         ];
+        // Planes under one block (whole images per product, the last group short) and over
+        // several blocks.
+        let shapes = [
+            [1, 5, 4, 6, 7],
+            [3, 2, 1, 2, 9],
+            [4, 16, 8, 5, 3],
+            [5, 3, 2, 10, 10],
+            [2, 2, 3, 20, 30],
+        ];
         for (window, k) in cases {
-            for dims in [[1, 5, 4, 6, 7], [3, 2, 1, 2, 9], [4, 16, 8, 5, 3]] {
+            for dims in shapes {
                 let fast = run(|x, w, b| conv(x, w, b, window), dims, k);
                 let reference = run(composed(window), dims, k);
                 for (name, (a, b)) in ["output", "d x", "d weight", "d bias"]

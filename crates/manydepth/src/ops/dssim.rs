@@ -152,14 +152,45 @@ mod flex {
     /// One plane padded by one reflected pixel, as f64 for the moment sums.
     fn reflect_pad(plane: &[f32], h: usize, w: usize) -> Vec<f64> {
         let wp = w + 2;
-        let mut out = vec![0f64; (h + 2) * wp];
+        let mut out = Vec::with_capacity((h + 2) * wp);
         for py in 0..h + 2 {
-            let y = reflect_index(py, h);
-            for px in 0..wp {
-                out[py * wp + px] = plane[y * w + reflect_index(px, w)] as f64;
-            }
+            let row = &plane[reflect_index(py, h) * w..][..w];
+            out.push(row[1] as f64);
+            out.extend(row.iter().map(|&v| v as f64));
+            out.push(row[w - 2] as f64);
         }
         out
+    }
+
+    /// The sums over every 3x3 window of a `height x width` plane: `(height - 2) x (width -
+    /// 2)`, as a pass along the rows and one down the columns, so that each value is read a
+    /// few times rather than nine.
+    fn box_sums(plane: &[f64], height: usize, width: usize) -> Vec<f64> {
+        let w = width - 2;
+        let mut across = Vec::with_capacity(height * w);
+        for row in plane.chunks_exact(width) {
+            across.extend(
+                row.windows(3)
+                    .map(|three| three[0] + three[1] + three[2]),
+            );
+        }
+        let mut sums = Vec::with_capacity((height - 2) * w);
+        for rows in across.windows(3 * w).step_by(w) {
+            let (top, rest) = rows.split_at(w);
+            let (middle, bottom) = rest.split_at(w);
+            sums.extend(
+                top.iter()
+                    .zip(middle)
+                    .zip(bottom)
+                    .map(|((a, b), c)| a + b + c),
+            );
+        }
+        sums
+    }
+
+    /// The elementwise product of two planes.
+    fn times(a: &[f64], b: &[f64]) -> Vec<f64> {
+        a.iter().zip(b).map(|(a, b)| a * b).collect()
     }
 
     /// The window moments and the pieces of SSIM at one pixel.
@@ -174,24 +205,14 @@ mod flex {
     }
 
     impl Window {
-        fn at(xp: &[f64], yp: &[f64], wp: usize, y: usize, x: usize) -> Self {
-            let (mut sx, mut sy, mut sxx, mut syy, mut sxy) = (0.0, 0.0, 0.0, 0.0, 0.0);
-            for dy in 0..3 {
-                let row = (y + dy) * wp + x;
-                for i in row..row + 3 {
-                    let (a, b) = (xp[i], yp[i]);
-                    sx += a;
-                    sy += b;
-                    sxx += a * a;
-                    syy += b * b;
-                    sxy += a * b;
-                }
-            }
-            let (mx, my) = (sx / 9.0, sy / 9.0);
+        /// From the window's sums of x, y, x², y² and xy.
+        fn new([sx, sy, sxx, syy, sxy]: [f64; 5]) -> Self {
+            const NINTH: f64 = 1.0 / 9.0;
+            let (mx, my) = (sx * NINTH, sy * NINTH);
             let (vx, vy, cxy) = (
-                sxx / 9.0 - mx * mx,
-                syy / 9.0 - my * my,
-                sxy / 9.0 - mx * my,
+                sxx * NINTH - mx * mx,
+                syy * NINTH - my * my,
+                sxy * NINTH - mx * my,
             );
             Self {
                 mx,
@@ -208,18 +229,51 @@ mod flex {
         }
     }
 
+    /// The padded planes of one channel and the window sums of their moments.
+    struct Moments {
+        xp: Vec<f64>,
+        yp: Vec<f64>,
+        /// Per output pixel, the window sums of x, y, x², y² and xy.
+        sums: [Vec<f64>; 5],
+    }
+
+    impl Moments {
+        fn new(x: &[f32], y: &[f32], h: usize, w: usize) -> Self {
+            let (xp, yp) = (reflect_pad(x, h, w), reflect_pad(y, h, w));
+            let sums = [
+                box_sums(&xp, h + 2, w + 2),
+                box_sums(&yp, h + 2, w + 2),
+                box_sums(&times(&xp, &xp), h + 2, w + 2),
+                box_sums(&times(&yp, &yp), h + 2, w + 2),
+                box_sums(&times(&xp, &yp), h + 2, w + 2),
+            ];
+            Self { xp, yp, sums }
+        }
+
+        /// The window sums along output row `row` of a plane `w` wide.
+        fn row(&self, row: usize, w: usize) -> [&[f64]; 5] {
+            self.sums.each_ref().map(|s| &s[row * w..][..w])
+        }
+    }
+
+    /// The window at column `col` of a row of [`Moments::row`].
+    fn window(sums: &[&[f64]; 5], col: usize) -> Window {
+        Window::new(sums.map(|s| s[col]))
+    }
+
     /// (1 - SSIM) / 2 before clamping.
     fn unclamped(ssim: f64) -> f64 {
         (1.0 - ssim) / 2.0
     }
 
     fn forward_plane(x: &[f32], y: &[f32], h: usize, w: usize) -> Vec<f32> {
-        let (xp, yp) = (reflect_pad(x, h, w), reflect_pad(y, h, w));
-        let mut out = Vec::with_capacity(h * w);
-        for row in 0..h {
-            for col in 0..w {
-                let v = unclamped(Window::at(&xp, &yp, w + 2, row, col).ssim());
-                out.push(v.clamp(0.0, 1.0) as f32);
+        let moments = Moments::new(x, y, h, w);
+        let mut out = vec![0f32; h * w];
+        // Row by row, so that the pixel loop runs over slices of one length and vectorises.
+        for (row, dst) in out.chunks_exact_mut(w).enumerate() {
+            let sums = moments.row(row, w);
+            for (col, d) in dst.iter_mut().enumerate() {
+                *d = unclamped(window(&sums, col).ssim()).clamp(0.0, 1.0) as f32;
             }
         }
         out
@@ -232,60 +286,62 @@ mod flex {
         h: usize,
         w: usize,
     ) -> (Vec<f32>, Vec<f32>) {
-        let wp = w + 2;
-        let (xp, yp) = (reflect_pad(x, h, w), reflect_pad(y, h, w));
+        let (wp, moments) = (w + 2, Moments::new(x, y, h, w));
         // Per output pixel, the loss's derivatives with respect to its window's mean of x and
-        // of y, mean square (the same for x and y) and mean product, divided by the 9 pixels.
-        let mut coef = vec![[0f64; 4]; h * w];
-        for row in 0..h {
-            for col in 0..w {
-                let win = Window::at(&xp, &yp, wp, row, col);
+        // of y, mean square (the same for x and y) and mean product, divided by the 9 pixels;
+        // each plane bordered by two zeros, for the sums below.
+        let (wz, mut coef) = (w + 4, [(); 4].map(|_| vec![0f64; (h + 4) * (w + 4)]));
+        for (row, grad) in grad.chunks_exact(w).enumerate() {
+            let sums = moments.row(row, w);
+            let mut planes = coef.each_mut().map(|p| &mut p[(row + 2) * wz + 2..][..w]);
+            for (col, &grad) in grad.iter().enumerate() {
+                let win = window(&sums, col);
                 let s = win.ssim();
                 let v = unclamped(s);
                 // d out / d SSIM: -1/2 inside the clamp (its bounds included, as burn's clamp).
                 let g = if (0.0..=1.0).contains(&v) {
-                    -0.5 * grad[row * w + col] as f64
+                    -0.5 * grad as f64
                 } else {
                     0.0
                 };
                 let d = win.d1 * win.d2;
                 let (dn, dd) = (win.n2 - win.n1, win.d2 - win.d1);
-                let d_mx = 2.0 * (win.my * dn - win.mx * s * dd) / d;
-                let d_my = 2.0 * (win.mx * dn - win.my * s * dd) / d;
-                let d_square = -s * win.d1 / d;
-                let d_product = 2.0 * win.n1 / d;
-                coef[row * w + col] = [d_mx, d_my, d_square, d_product].map(|c| g * c / 9.0);
+                let c = [
+                    2.0 * (win.my * dn - win.mx * s * dd) / d,
+                    2.0 * (win.mx * dn - win.my * s * dd) / d,
+                    -s * win.d1 / d,
+                    2.0 * win.n1 / d,
+                ];
+                for (plane, c) in planes.iter_mut().zip(c) {
+                    plane[col] = g * c / 9.0;
+                }
             }
         }
-        // Each padded pixel collects the coefficients of the (up to 9) windows containing it.
-        let mut gxp = vec![0f64; (h + 2) * wp];
-        let mut gyp = vec![0f64; (h + 2) * wp];
+        // Each padded pixel collects the coefficients of the (up to 9) windows containing it:
+        // the 3x3 sums of the zero-bordered planes.
+        let [a_x, a_y, square, product] = coef.map(|plane| box_sums(&plane, h + 4, w + 4));
+        let (xp, yp) = (&moments.xp, &moments.yp);
+        let gxp: Vec<f64> = (0..(h + 2) * wp)
+            .map(|i| a_x[i] + 2.0 * xp[i] * square[i] + yp[i] * product[i])
+            .collect();
+        let gyp: Vec<f64> = (0..(h + 2) * wp)
+            .map(|i| a_y[i] + 2.0 * yp[i] * square[i] + xp[i] * product[i])
+            .collect();
+        (fold(&gxp, h, w), fold(&gyp, h, w))
+    }
+
+    /// The gradient of [`reflect_pad`]: the padded plane's interior, with its border added
+    /// onto the pixels it reflected.
+    fn fold(gp: &[f64], h: usize, w: usize) -> Vec<f32> {
+        let wp = w + 2;
+        let mut g = vec![0f64; h * w];
         for py in 0..h + 2 {
-            for px in 0..wp {
-                let mut sum = [0f64; 4];
-                for row in py.saturating_sub(2)..=py.min(h - 1) {
-                    for col in px.saturating_sub(2)..=px.min(w - 1) {
-                        let c = &coef[row * w + col];
-                        sum.iter_mut().zip(c).for_each(|(s, c)| *s += c);
-                    }
-                }
-                let i = py * wp + px;
-                let [a_x, a_y, square, product] = sum;
-                gxp[i] = a_x + 2.0 * xp[i] * square + yp[i] * product;
-                gyp[i] = a_y + 2.0 * yp[i] * square + xp[i] * product;
-            }
+            let (src, dst) = (&gp[py * wp..][..wp], &mut g[reflect_index(py, h) * w..][..w]);
+            dst.iter_mut().zip(&src[1..=w]).for_each(|(d, v)| *d += v);
+            dst[1] += src[0];
+            dst[w - 2] += src[w + 1];
         }
-        // Fold the border's gradient back onto the pixels it reflected.
-        let fold = |gp: &[f64]| {
-            let mut g = vec![0f64; h * w];
-            for py in 0..h + 2 {
-                for px in 0..wp {
-                    g[reflect_index(py, h) * w + reflect_index(px, w)] += gp[py * wp + px];
-                }
-            }
-            g.into_iter().map(|v| v as f32).collect::<Vec<f32>>()
-        };
-        (fold(&gxp), fold(&gyp))
+        g.into_iter().map(|v| v as f32).collect()
     }
 
     impl DssimBackend for Flex {
