@@ -286,13 +286,23 @@ struct StepResult {
     scalars: Option<Vec<(String, f64)>>,
 }
 
+const IN_PLACE: &str = "the networks are in place between steps";
+
+/// The trainer's networks outside an update (a function, so that a caller can borrow other
+/// fields of the trainer beside them).
+fn in_place(models: &Option<TrainModels>) -> &TrainModels {
+    models.as_ref().expect(IN_PLACE)
+}
+
 /// A training run: the networks, the optimiser, the data and the run's state.
 pub struct Trainer {
     options: TrainOptions,
     config: StepConfig,
     /// Autodiff devices; the networks and the optimiser live on the first.
     devices: Vec<Device>,
-    models: TrainModels,
+    /// The networks; taken out only while the optimiser updates them, so that it holds the
+    /// only handle on each parameter and updates it in place rather than copying it.
+    models: Option<TrainModels>,
     /// The networks' copies on the other devices.
     replicas: Replicas,
     optim: ModuleOptimizer,
@@ -384,7 +394,7 @@ impl Trainer {
             options,
             config,
             devices,
-            models,
+            models: Some(models),
             replicas,
             optim,
             state,
@@ -430,6 +440,10 @@ impl Trainer {
             last_checkpoint: self.last_checkpoint,
             final_loss,
         })
+    }
+
+    fn models(&self) -> &TrainModels {
+        in_place(&self.models)
     }
 
     fn models_dir(&self) -> PathBuf {
@@ -531,8 +545,9 @@ impl Trainer {
                 }
             })
             .collect();
-        let replicas = self.replicas.sync(&self.models);
-        let copies: Vec<&TrainModels> = std::iter::once(&self.models).chain(replicas).collect();
+        let models = in_place(&self.models);
+        let replicas = self.replicas.sync(models);
+        let copies: Vec<&TrainModels> = std::iter::once(models).chain(replicas).collect();
         let out = data_parallel_step(&copies, shards, &contexts, log_now);
         let (loss, scalars) = (out.loss, out.scalars);
         if !loss.is_finite() {
@@ -544,8 +559,8 @@ impl Trainer {
             });
         }
         let lr = self.learning_rate();
-        let models = self.models.clone();
-        self.models = self.optim.step(lr, models, out.grads);
+        let models = self.models.take().expect(IN_PLACE);
+        self.models = Some(self.optim.step(lr, models, out.grads));
         if let Some(targets) = out.bin_targets {
             self.state.trackers = update_trackers(self.state.trackers, targets);
         }
@@ -612,7 +627,7 @@ impl Trainer {
             noise_seeds: &noise,
         };
         Ok(Some(
-            self.models.valid().step(&batch, &ctx).losses.scalars(),
+            self.models().valid().step(&batch, &ctx).losses.scalars(),
         ))
     }
 
@@ -620,7 +635,7 @@ impl Trainer {
     fn save_checkpoint(&self) -> Result<PathBuf> {
         let config = model_config(&self.options, self.state.trackers)?;
         save_checkpoint(
-            &self.models,
+            self.models(),
             config,
             &self.optim,
             &self.state,

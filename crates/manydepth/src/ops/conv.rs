@@ -657,47 +657,50 @@ mod flex {
             let staged = if grouped { c_out * columns } else { 0 };
             (vec![0f32; patch_len(&l, &blocks)], vec![0f32; staged])
         };
-        blocks.par_iter().for_each_init(buffers, |(patch, staged), &block| {
-            let (n, columns) = (block.pixels, block.columns());
-            l.patches(input, block, patch);
-            let at = |image: usize, channel: usize| (image * c_out + channel) * plane + block.first;
-            // One image's block is written in place; whole images together go through
-            // `staged` (`[c_out, columns]`), then to each image's rows.
-            let (target, stride) = match block.images {
-                1 => (unsafe { dst.at(at(block.image, 0)) }, plane),
-                _ => (staged.as_mut_ptr(), columns),
-            };
-            // SAFETY: an in-place block writes columns first..first + n of its image's c_out
-            // rows, which no other block writes; `staged` holds c_out x columns values; the
-            // weight is [c_out, rows] and the patch [rows, columns].
-            unsafe {
-                product(
-                    (c_out, columns, rows),
-                    (target, stride, 1),
-                    false,
-                    (weight.as_ptr(), rows, 1),
-                    (patch.as_ptr(), columns, 1),
-                    parallelism,
-                );
-            }
-            for j in 0..block.images {
-                for channel in 0..c_out {
-                    // SAFETY: this block's pixels of one output row, as above.
-                    let values = unsafe {
-                        std::slice::from_raw_parts_mut(dst.at(at(block.image + j, channel)), n)
-                    };
-                    if block.images > 1 {
-                        values.copy_from_slice(&staged[channel * columns + j * n..][..n]);
-                    }
-                    if bias.is_some() || activation != Activation::Identity {
-                        let b = bias.map_or(0.0, |bias| bias[channel]);
-                        values
-                            .iter_mut()
-                            .for_each(|v| *v = activation.apply(*v + b));
+        blocks
+            .par_iter()
+            .for_each_init(buffers, |(patch, staged), &block| {
+                let (n, columns) = (block.pixels, block.columns());
+                l.patches(input, block, patch);
+                let at =
+                    |image: usize, channel: usize| (image * c_out + channel) * plane + block.first;
+                // One image's block is written in place; whole images together go through
+                // `staged` (`[c_out, columns]`), then to each image's rows.
+                let (target, stride) = match block.images {
+                    1 => (unsafe { dst.at(at(block.image, 0)) }, plane),
+                    _ => (staged.as_mut_ptr(), columns),
+                };
+                // SAFETY: an in-place block writes columns first..first + n of its image's c_out
+                // rows, which no other block writes; `staged` holds c_out x columns values; the
+                // weight is [c_out, rows] and the patch [rows, columns].
+                unsafe {
+                    product(
+                        (c_out, columns, rows),
+                        (target, stride, 1),
+                        false,
+                        (weight.as_ptr(), rows, 1),
+                        (patch.as_ptr(), columns, 1),
+                        parallelism,
+                    );
+                }
+                for j in 0..block.images {
+                    for channel in 0..c_out {
+                        // SAFETY: this block's pixels of one output row, as above.
+                        let values = unsafe {
+                            std::slice::from_raw_parts_mut(dst.at(at(block.image + j, channel)), n)
+                        };
+                        if block.images > 1 {
+                            values.copy_from_slice(&staged[channel * columns + j * n..][..n]);
+                        }
+                        if bias.is_some() || activation != Activation::Identity {
+                            let b = bias.map_or(0.0, |bias| bias[channel]);
+                            values
+                                .iter_mut()
+                                .for_each(|v| *v = activation.apply(*v + b));
+                        }
                     }
                 }
-            }
-        });
+            });
         // SAFETY: the blocks cover every output pixel of every image and channel.
         unsafe { out.set_len(len) };
         out
@@ -730,7 +733,9 @@ mod flex {
                     gathered.resize(c_out * columns, 0.0);
                     for (channel, row) in gathered.chunks_exact_mut(columns).enumerate() {
                         for (j, dst) in row.chunks_exact_mut(n).enumerate() {
-                            dst.copy_from_slice(&grad[at(block.image + j) + channel * plane..][..n]);
+                            dst.copy_from_slice(
+                                &grad[at(block.image + j) + channel * plane..][..n],
+                            );
                         }
                     }
                     (gathered.as_ptr(), columns)

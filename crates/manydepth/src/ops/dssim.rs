@@ -169,10 +169,7 @@ mod flex {
         let w = width - 2;
         let mut across = Vec::with_capacity(height * w);
         for row in plane.chunks_exact(width) {
-            across.extend(
-                row.windows(3)
-                    .map(|three| three[0] + three[1] + three[2]),
-            );
+            across.extend(row.windows(3).map(|three| three[0] + three[1] + three[2]));
         }
         let mut sums = Vec::with_capacity((height - 2) * w);
         for rows in across.windows(3 * w).step_by(w) {
@@ -336,7 +333,10 @@ mod flex {
         let wp = w + 2;
         let mut g = vec![0f64; h * w];
         for py in 0..h + 2 {
-            let (src, dst) = (&gp[py * wp..][..wp], &mut g[reflect_index(py, h) * w..][..w]);
+            let (src, dst) = (
+                &gp[py * wp..][..wp],
+                &mut g[reflect_index(py, h) * w..][..w],
+            );
             dst.iter_mut().zip(&src[1..=w]).for_each(|(d, v)| *d += v);
             dst[1] += src[0];
             dst[w - 2] += src[w + 1];
