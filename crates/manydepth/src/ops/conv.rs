@@ -2,9 +2,9 @@
 //!
 //! Speed on flex: burn's convolution there builds the whole patch matrix of a layer (k^2 copies
 //! of its input) before one product, and its weight gradient is a convolution with the output's
-//! size as kernel. Here the output is cut into blocks of 256 pixels; each block's patches are
-//! gathered into a buffer that stays in cache and multiplied by the weights at once, the blocks
-//! spread over the threads. The weights' gradient is the same per block (output gradient times
+//! size as kernel. Here the output is cut into blocks of 256 pixels (whole images together
+//! where a plane is smaller); each block's patches are gathered into a buffer that stays in
+//! cache and multiplied by the weights at once, the blocks spread over the threads. The weights' gradient is the same per block (output gradient times
 //! patches, summed). The input's gradient of a stride-1 window is a correlation too: of the
 //! output's gradient, zero-padded, with the kernel flipped and its channels swapped; a reflected
 //! border's gradient is then folded back onto the pixels it copied. Strided windows take burn's
@@ -563,11 +563,6 @@ mod flex {
         }
     }
 
-    /// Patch buffer length for the largest of `blocks`.
-    fn patch_len(l: &Layout, blocks: &[Block]) -> usize {
-        l.patch_rows() * blocks.iter().map(Block::columns).max().unwrap_or(0)
-    }
-
     /// Threads for one block's product: all of them when there are too few `blocks` to keep
     /// the threads busy, none otherwise.
     fn parallelism(blocks: &[Block]) -> Parallelism {
@@ -651,12 +646,13 @@ mod flex {
         let mut out = Vec::<f32>::with_capacity(len);
         let blocks = l.blocks();
         let (dst, parallelism) = (Shared(out.as_mut_ptr()), parallelism(&blocks));
-        let buffers = || {
-            let grouped = blocks.iter().any(|b| b.images > 1);
-            let columns = blocks.iter().map(Block::columns).max().unwrap_or(0);
-            let staged = if grouped { c_out * columns } else { 0 };
-            (vec![0f32; patch_len(&l, &blocks)], vec![0f32; staged])
+        let widest = blocks.iter().map(Block::columns).max().unwrap_or(0);
+        let staged = if blocks.iter().any(|b| b.images > 1) {
+            c_out * widest
+        } else {
+            0
         };
+        let buffers = || (vec![0f32; rows * widest], vec![0f32; staged]);
         blocks
             .par_iter()
             .for_each_init(buffers, |(patch, staged), &block| {
@@ -667,6 +663,8 @@ mod flex {
                 // One image's block is written in place; whole images together go through
                 // `staged` (`[c_out, columns]`), then to each image's rows.
                 let (target, stride) = match block.images {
+                    // SAFETY: the block's first pixel of its image's first channel is inside
+                    // `out`.
                     1 => (unsafe { dst.at(at(block.image, 0)) }, plane),
                     _ => (staged.as_mut_ptr(), columns),
                 };
@@ -720,7 +718,8 @@ mod flex {
         let partial = |group: &[Block]| {
             // The group's first product writes every element, the others add to them.
             let mut sum = Vec::<f32>::with_capacity(c_out * rows);
-            let mut patch = vec![0f32; patch_len(&l, group)];
+            let widest = group.iter().map(Block::columns).max().unwrap_or(0);
+            let mut patch = vec![0f32; rows * widest];
             let mut gathered = Vec::new();
             for (i, &block) in group.iter().enumerate() {
                 let (n, columns) = (block.pixels, block.columns());

@@ -3,11 +3,11 @@
 //! `(1 - SSIM) / 2` on 3x3 windows of reflection-padded images, clamped to [0, 1], per channel
 //! (the published loss). Composed from burn's ops it is two pads, five average pools and about
 //! twenty full-size elementwise tensors, each recorded for the backward pass. On flex this op
-//! computes the five window moments and the result per pixel in one pass, and its backward pass
-//! recomputes them: the gradient reaches each input pixel from the windows that contain it as
-//! `A + 2 x B_x + y C` (and the same with x and y swapped), where `A`, `B`, `C` are the
-//! derivatives with respect to the windows' mean, mean square and mean product, summed over
-//! those windows. Other backends use the composed form.
+//! takes the five window moments as separable 3x3 box sums and the result from them in one
+//! pass, and its backward pass recomputes them: the gradient reaches each input pixel from the
+//! windows that contain it as `A + 2 x B_x + y C` (and the same with x and y swapped), where
+//! `A`, `B`, `C` are the derivatives with respect to the windows' mean, mean square and mean
+//! product, summed over those windows (box sums again). Other backends use the composed form.
 
 use burn::backend::autodiff::checkpoint::{base::Checkpointer, strategy::CheckpointStrategy};
 use burn::backend::autodiff::grads::Gradients;
