@@ -561,6 +561,11 @@ mod flex {
         fn columns(&self) -> usize {
             self.images * self.pixels
         }
+
+        /// The most columns of any of `blocks`: the size their shared buffers need.
+        fn widest(blocks: &[Block]) -> usize {
+            blocks.iter().map(Block::columns).max().unwrap_or(0)
+        }
     }
 
     /// Threads for one block's product: all of them when there are too few `blocks` to keep
@@ -646,7 +651,7 @@ mod flex {
         let mut out = Vec::<f32>::with_capacity(len);
         let blocks = l.blocks();
         let (dst, parallelism) = (Shared(out.as_mut_ptr()), parallelism(&blocks));
-        let widest = blocks.iter().map(Block::columns).max().unwrap_or(0);
+        let widest = Block::widest(&blocks);
         let staged = if blocks.iter().any(|b| b.images > 1) {
             c_out * widest
         } else {
@@ -683,13 +688,17 @@ mod flex {
                 }
                 for j in 0..block.images {
                     for channel in 0..c_out {
-                        // SAFETY: this block's pixels of one output row, as above.
-                        let values = unsafe {
-                            std::slice::from_raw_parts_mut(dst.at(at(block.image + j, channel)), n)
-                        };
+                        // SAFETY: the block's first pixel of one of its output rows lies
+                        // inside `out`.
+                        let row = unsafe { dst.at(at(block.image + j, channel)) };
                         if block.images > 1 {
-                            values.copy_from_slice(&staged[channel * columns + j * n..][..n]);
+                            let from = &staged[channel * columns + j * n..][..n];
+                            // SAFETY: this block's pixels of that row, which no other block
+                            // writes; written through the pointer, as they are not initialised.
+                            unsafe { std::ptr::copy_nonoverlapping(from.as_ptr(), row, n) };
                         }
+                        // SAFETY: the same pixels, now written by the product or the copy.
+                        let values = unsafe { std::slice::from_raw_parts_mut(row, n) };
                         if bias.is_some() || activation != Activation::Identity {
                             let b = bias.map_or(0.0, |bias| bias[channel]);
                             values
@@ -718,8 +727,7 @@ mod flex {
         let partial = |group: &[Block]| {
             // The group's first product writes every element, the others add to them.
             let mut sum = Vec::<f32>::with_capacity(c_out * rows);
-            let widest = group.iter().map(Block::columns).max().unwrap_or(0);
-            let mut patch = vec![0f32; rows * widest];
+            let mut patch = vec![0f32; rows * Block::widest(group)];
             let mut gathered = Vec::new();
             for (i, &block) in group.iter().enumerate() {
                 let (n, columns) = (block.pixels, block.columns());

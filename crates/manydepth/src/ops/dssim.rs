@@ -317,14 +317,15 @@ mod flex {
         // Each padded pixel collects the coefficients of the (up to 9) windows containing it:
         // the 3x3 sums of the zero-bordered planes.
         let [a_x, a_y, square, product] = coef.map(|plane| box_sums(&plane, h + 4, w + 4));
+        // One image's gradient from its own mean's coefficients, its values and the other's.
+        let gradient = |mean: &[f64], own: &[f64], other: &[f64]| {
+            let padded: Vec<f64> = (0..(h + 2) * wp)
+                .map(|i| mean[i] + 2.0 * own[i] * square[i] + other[i] * product[i])
+                .collect();
+            fold(&padded, h, w)
+        };
         let (xp, yp) = (&moments.xp, &moments.yp);
-        let gxp: Vec<f64> = (0..(h + 2) * wp)
-            .map(|i| a_x[i] + 2.0 * xp[i] * square[i] + yp[i] * product[i])
-            .collect();
-        let gyp: Vec<f64> = (0..(h + 2) * wp)
-            .map(|i| a_y[i] + 2.0 * yp[i] * square[i] + xp[i] * product[i])
-            .collect();
-        (fold(&gxp, h, w), fold(&gyp, h, w))
+        (gradient(&a_x, xp, yp), gradient(&a_y, yp, xp))
     }
 
     /// The gradient of [`reflect_pad`]: the padded plane's interior, with its border added
