@@ -257,6 +257,17 @@ impl ExperimentOptions {
         }
     }
 
+    /// The recipe the published code's logs must have been trained with.
+    fn published_recipe(&self) -> published::Recipe {
+        published::Recipe {
+            width: self.width,
+            height: self.height,
+            batch_size: self.batch_size,
+            freeze_step: self.freeze_step(),
+            learning_rate: self.learning_rate,
+        }
+    }
+
     fn run_name(variant: Variant, seed: u64) -> String {
         format!("{}_seed{seed}", variant.name())
     }
@@ -562,6 +573,11 @@ fn seed_run(
 
 /// Runs the whole experiment (or what is left of it).
 pub fn run_experiment(opts: &ExperimentOptions, device: &Device) -> Result<ExperimentResults> {
+    // Read first: a mismatched recipe is an error before hours of training, not after.
+    let published = match &opts.published_logs {
+        Some(dir) => published::read_logs(dir, &opts.published_recipe())?,
+        None => vec![],
+    };
     let prepared = prepare(opts, device)?;
     let mut runs = vec![];
     for variant in [Variant::Manydepth, Variant::NoMotionMasking] {
@@ -570,10 +586,6 @@ pub fn run_experiment(opts: &ExperimentOptions, device: &Device) -> Result<Exper
             runs.extend(seed_run(opts, &prepared, variant, seed, train, device)?);
         }
     }
-    let published = match &opts.published_logs {
-        Some(dir) => published::read_logs(dir)?,
-        None => vec![],
-    };
     let summary = summarise(&runs);
     let results = ExperimentResults {
         out: opts.out.clone(),

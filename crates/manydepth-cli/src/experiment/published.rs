@@ -1,5 +1,6 @@
 //! The published code's learning curves on the same data, from the logs of
-//! `../shared/bench/published_synth.py` (one `seedN.log` per seed).
+//! `../shared/bench/published_synth.py` (one `seedN.log` per seed), refused where their recipe
+//! is not the experiment's.
 
 use std::collections::BTreeMap;
 use std::path::Path;
@@ -18,11 +19,62 @@ pub struct PublishedPoint {
     pub scores: BTreeMap<String, [f64; 4]>,
 }
 
+/// The learning rate `published_synth.py` always trains with (its header does not print it).
+pub const LEARNING_RATE: f64 = 1e-4;
+
+/// What a published run was trained with: its log's first line, and the script's fixed
+/// learning rate.
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
+pub struct Recipe {
+    /// Network input width.
+    pub width: usize,
+    /// Network input height.
+    pub height: usize,
+    /// Samples per step.
+    pub batch_size: usize,
+    /// Step at which the teacher and pose network froze.
+    pub freeze_step: usize,
+    /// Adam's learning rate.
+    pub learning_rate: f64,
+}
+
+impl Recipe {
+    /// Reads `published code on ROOT: N train, M test, WxH bB, S steps, freeze at F, seed S`.
+    fn parse(header: &str) -> Option<Recipe> {
+        let rest = header.strip_prefix("published code on ")?;
+        let fields: Vec<&str> = rest.rsplit_once(": ")?.1.split(", ").collect();
+        let [_, _, size, _, freeze, _] = fields[..] else {
+            return None;
+        };
+        let (dims, batch) = size.split_once(" b")?;
+        let (width, height) = dims.split_once('x')?;
+        Some(Recipe {
+            width: width.parse().ok()?,
+            height: height.parse().ok()?,
+            batch_size: batch.parse().ok()?,
+            freeze_step: freeze.strip_prefix("freeze at ")?.parse().ok()?,
+            learning_rate: LEARNING_RATE,
+        })
+    }
+}
+
+impl std::fmt::Display for Recipe {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(
+            f,
+            "{}x{} batch {}, freeze at step {}, Adam {:e}",
+            self.width, self.height, self.batch_size, self.freeze_step, self.learning_rate
+        )
+    }
+}
+
 /// One seed's run of the published code.
 #[derive(Debug, Clone, serde::Serialize)]
 pub struct PublishedRun {
     /// The log it came from.
     pub log: String,
+    /// What it was trained with.
+    pub recipe: Recipe,
     /// Its evaluations in step order.
     pub curve: Vec<PublishedPoint>,
 }
@@ -52,8 +104,9 @@ pub fn parse_log(text: &str) -> Vec<PublishedPoint> {
         .collect()
 }
 
-/// Every `*.log` of a folder, in name order.
-pub fn read_logs(dir: &Path) -> Result<Vec<PublishedRun>> {
+/// Every `*.log` of a folder, in name order; an error where one was trained otherwise than
+/// `expected` (its curves would not be comparable).
+pub fn read_logs(dir: &Path, expected: &Recipe) -> Result<Vec<PublishedRun>> {
     let mut logs: Vec<_> = std::fs::read_dir(dir)
         .with_context(|| format!("{}: cannot list the published logs", dir.display()))?
         .filter_map(|e| e.ok().map(|e| e.path()))
@@ -65,8 +118,22 @@ pub fn read_logs(dir: &Path) -> Result<Vec<PublishedRun>> {
         .map(|path| {
             let text = std::fs::read_to_string(path)
                 .with_context(|| format!("{}: unreadable", path.display()))?;
+            let recipe = text.lines().find_map(Recipe::parse).with_context(|| {
+                format!(
+                    "{}: no `published code on ...` line giving the recipe",
+                    path.display()
+                )
+            })?;
+            if recipe != *expected {
+                anyhow::bail!(
+                    "{}: trained with {recipe}, this experiment with {expected}: the curves \
+                     would not be comparable (run published_synth.py with this recipe)",
+                    path.display()
+                );
+            }
             Ok(PublishedRun {
                 log: path.display().to_string(),
+                recipe,
                 curve: parse_log(&text),
             })
         })
@@ -91,5 +158,49 @@ mod tests {
         assert_eq!(curve.len(), 2);
         assert_eq!(curve[1].step, 50);
         assert_eq!(curve[1].scores["zero_cv"][0], 0.66);
+    }
+
+    const HEADER: &str =
+        "published code on /tmp/a: b/data: 990 train, 60 test, 192x64 b4, 300 steps, freeze at 450, seed 1";
+
+    #[test]
+    fn the_header_gives_the_recipe() {
+        let recipe = Recipe::parse(HEADER).unwrap();
+        assert_eq!(
+            recipe,
+            Recipe {
+                width: 192,
+                height: 64,
+                batch_size: 4,
+                freeze_step: 450,
+                learning_rate: LEARNING_RATE,
+            }
+        );
+        assert_eq!(Recipe::parse("published code on x: 990 train"), None);
+    }
+
+    #[test]
+    fn logs_of_another_recipe_are_refused() {
+        let dir = tempfile::tempdir().unwrap();
+        let log = dir.path().join("seed1.log");
+        std::fs::write(
+            &log,
+            format!("{HEADER}\nstep 0 [abs_rel, sq_rel, rmse, a1]: {{'multi': [0.7, 10.0, 17.0, 0.26]}}\n"),
+        )
+        .unwrap();
+        let same = Recipe::parse(HEADER).unwrap();
+        assert_eq!(read_logs(dir.path(), &same).unwrap()[0].curve.len(), 1);
+        let other = Recipe {
+            learning_rate: 3e-5,
+            ..same
+        };
+        let err = format!("{:#}", read_logs(dir.path(), &other).unwrap_err());
+        assert!(
+            err.contains("seed1.log") && err.contains("Adam 1e-4"),
+            "{err}"
+        );
+        std::fs::write(&log, "step 0 [abs_rel]: {'multi': [0.7, 1.0, 1.0, 0.2]}\n").unwrap();
+        let err = format!("{:#}", read_logs(dir.path(), &same).unwrap_err());
+        assert!(err.contains("no `published code on"), "{err}");
     }
 }
