@@ -433,13 +433,30 @@ fn curve_table(results: &ExperimentResults) -> String {
     steps.sort_unstable();
     steps.dedup();
     let published = |name: &str, step: usize| PublishedRun::abs_rel(&results.published, name, step);
+    // The paired difference of multi and `other` at `step`, `*` where beyond twice its error.
+    let paired = |other: Scored, step: usize| {
+        let multi = side(Variant::Manydepth, Scored::Network(Mode::Multi), step);
+        let other = side(Variant::Manydepth, other, step);
+        let abs_rel = |r: &EvalReport| r.metrics.map(|m| m.abs_rel);
+        compare(&results.runs, "", multi, other, "abs_rel", abs_rel).map_or("-".into(), |f| {
+            let beyond = if f.verdict == Verdict::NoClearDifference {
+                ""
+            } else {
+                " *"
+            };
+            format!("{:+.3} ± {:.3}{beyond}", f.difference, f.standard_error)
+        })
+    };
     let mut s = String::from(
-        "\n## Learning curves (abs_rel)\n\n| step | multi | mono | static | teacher | published multi | published zero cv | published teacher |\n\
-         |---|---|---|---|---|---|---|---|\n",
+        "\n## Learning curves (abs_rel)\n\nOurs and the published code's: mean ± standard \
+         deviation over seeds. The last two columns: the paired per-seed difference of ours \
+         ± its standard error, `*` where beyond twice it.\n\n\
+         | step | multi | mono | static | teacher | published multi | published zero cv | published teacher | multi - mono | multi - teacher |\n\
+         |---|---|---|---|---|---|---|---|---|---|\n",
     );
     for step in steps {
         s.push_str(&format!(
-            "| {step} | {} | {} | {} | {} | {} | {} | {} |\n",
+            "| {step} | {} | {} | {} | {} | {} | {} | {} | {} | {} |\n",
             cell(ours(Scored::Network(Mode::Multi), step)),
             cell(ours(Scored::Network(Mode::Mono), step)),
             cell(ours(Scored::Network(Mode::Static), step)),
@@ -447,6 +464,8 @@ fn curve_table(results: &ExperimentResults) -> String {
             cell(published("multi", step)),
             cell(published("zero_cv", step)),
             cell(published("teacher", step)),
+            paired(Scored::Network(Mode::Mono), step),
+            paired(Scored::Teacher, step),
         ));
     }
     s

@@ -37,6 +37,13 @@ fn the_experiment_runs_end_to_end_at_a_tiny_size() {
             "results.md lacks {row:?}:\n{results}"
         );
     }
+    // The curve table pairs multi with mono and with the teacher at every step.
+    let row = results.lines().find(|l| l.starts_with("| 1 |")).unwrap();
+    let cells: Vec<&str> = row.split('|').map(str::trim).collect();
+    assert!(
+        cells[9].contains('±') && cells[10].contains('±'),
+        "step 1 lacks its paired differences: {row}"
+    );
     let json: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(out.join("results.json")).unwrap()).unwrap();
     let runs = json["runs"].as_array().unwrap();
