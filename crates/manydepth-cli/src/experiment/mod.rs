@@ -18,7 +18,7 @@ use manydepth::{Device, Mode};
 use manydepth_train::eval::metrics::Scaling;
 use manydepth_train::eval::{export_gt, run_eval, EvalReport, EvalRequest, EvalSplit};
 use manydepth_train::trainer::checkpoint::{last_checkpoint, save_untrained, TrainState};
-use manydepth_train::trainer::options::{Dataset, Split};
+use manydepth_train::trainer::options::{Dataset, Split, WeightsInit};
 use manydepth_train::trainer::{initial_models, model_config};
 use manydepth_train::{run_train, TrainOptions};
 
@@ -126,6 +126,10 @@ pub struct ExperimentOptions {
     /// Which models to train in this invocation (the others are reported if already trained).
     #[arg(long, value_enum, value_delimiter = ',', default_values_t = [Variant::Manydepth, Variant::NoMotionMasking])]
     pub variants: Vec<Variant>,
+    /// torchvision's ImageNet ResNet-18 checkpoint (`resnet18-f37072fd.pth`): both encoders
+    /// start from it, as in the paper (`train --weights-init pretrained`); from scratch without.
+    #[arg(long)]
+    pub imagenet_weights: Option<PathBuf>,
     /// `published_synth.py` logs (`seedN.log`) of the published code on the same data, for
     /// the curves and the plot.
     #[arg(long)]
@@ -136,6 +140,38 @@ pub struct ExperimentOptions {
     pub prepare_only: bool,
     #[command(flatten)]
     pub device: DeviceArgs,
+}
+
+/// What every run of an experiment folder is trained with. A folder keeps the recipe it was
+/// started with (`recipe.json`): runs of two recipes would be averaged together.
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct Recipe {
+    /// Network input width.
+    pub width: usize,
+    /// Network input height.
+    pub height: usize,
+    /// Samples per step.
+    pub batch_size: usize,
+    /// Step at which the teacher and pose network freeze.
+    pub freeze_step: usize,
+    /// Adam's learning rate.
+    pub learning_rate: f64,
+    /// How the encoders start.
+    pub encoder_init: WeightsInit,
+}
+
+impl std::fmt::Display for Recipe {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        let init = match self.encoder_init {
+            WeightsInit::Pretrained => "ImageNet",
+            WeightsInit::Scratch => "scratch",
+        };
+        write!(
+            f,
+            "{}x{} batch {}, freeze at step {}, Adam {:e}, encoders from {init}",
+            self.width, self.height, self.batch_size, self.freeze_step, self.learning_rate
+        )
+    }
 }
 
 /// One evaluation of one model at one step.
@@ -192,14 +228,8 @@ pub struct ExperimentResults {
     pub data: SynthManifest,
     /// Test frames scored.
     pub test_frames: usize,
-    /// Network input width and height.
-    pub network_size: [usize; 2],
-    /// Samples per step.
-    pub batch_size: usize,
-    /// Adam's learning rate.
-    pub learning_rate: f64,
-    /// The freeze step asked for.
-    pub freeze_teacher_step: usize,
+    /// What every run was trained with.
+    pub recipe: Recipe,
     /// Training seeds.
     pub seeds: Vec<u64>,
     /// Every variant and seed, with its curve.
@@ -257,14 +287,18 @@ impl ExperimentOptions {
         }
     }
 
-    /// The recipe the published code's logs must have been trained with.
-    fn published_recipe(&self) -> published::Recipe {
-        published::Recipe {
+    /// What the runs are trained with.
+    fn recipe(&self) -> Recipe {
+        Recipe {
             width: self.width,
             height: self.height,
             batch_size: self.batch_size,
             freeze_step: self.freeze_step(),
             learning_rate: self.learning_rate,
+            encoder_init: match self.imagenet_weights {
+                Some(_) => WeightsInit::Pretrained,
+                None => WeightsInit::Scratch,
+            },
         }
     }
 
@@ -297,6 +331,8 @@ impl ExperimentOptions {
             resume: last_checkpoint(&models).is_some(),
             splits_dir: self.splits_dir(),
             max_steps: Some(steps),
+            weights_init: self.recipe().encoder_init,
+            imagenet_weights: self.imagenet_weights.clone(),
             ..TrainOptions::default()
         }
     }
@@ -357,6 +393,29 @@ fn data(opts: &ExperimentOptions) -> Result<SynthManifest> {
     })
 }
 
+/// Records the recipe of a new folder; refuses another recipe in a folder started with one.
+fn keep_recipe(opts: &ExperimentOptions) -> Result<()> {
+    let path = opts.out.join("recipe.json");
+    let wanted = opts.recipe();
+    if path.is_file() {
+        let text = std::fs::read_to_string(&path)
+            .with_context(|| format!("{}: unreadable", path.display()))?;
+        let have: Recipe = serde_json::from_str(&text)
+            .with_context(|| format!("{}: not a recipe", path.display()))?;
+        if have != wanted {
+            bail!(
+                "{}: this folder's runs are trained with {have}, not {wanted}; choose another --out",
+                path.display()
+            );
+        }
+        return Ok(());
+    }
+    std::fs::create_dir_all(&opts.out)
+        .with_context(|| format!("{}: cannot create", opts.out.display()))?;
+    atomic_write(&path, serde_json::to_string_pretty(&wanted)?.as_bytes())?;
+    Ok(())
+}
+
 /// What training and evaluation need: the data set, its test split and ground truth.
 pub struct Prepared {
     manifest: SynthManifest,
@@ -366,6 +425,7 @@ pub struct Prepared {
 
 /// Generates what is missing of the data, the ground truth and the untrained models.
 pub fn prepare(opts: &ExperimentOptions, device: &Device) -> Result<Prepared> {
+    keep_recipe(opts)?;
     let manifest = data(opts)?;
     let splits = opts.splits_dir();
     let lines_file = splits.join("synth/test_files.txt");
@@ -575,7 +635,7 @@ fn seed_run(
 pub fn run_experiment(opts: &ExperimentOptions, device: &Device) -> Result<ExperimentResults> {
     // Read first: a mismatched recipe is an error before hours of training, not after.
     let published = match &opts.published_logs {
-        Some(dir) => published::read_logs(dir, &opts.published_recipe())?,
+        Some(dir) => published::read_logs(dir, &opts.recipe())?,
         None => vec![],
     };
     let prepared = prepare(opts, device)?;
@@ -595,10 +655,7 @@ pub fn run_experiment(opts: &ExperimentOptions, device: &Device) -> Result<Exper
             .and_then(|p| p.scores.first())
             .map_or(0, |s| s.report.frames),
         data: prepared.manifest,
-        network_size: [opts.width, opts.height],
-        batch_size: opts.batch_size,
-        learning_rate: opts.learning_rate,
-        freeze_teacher_step: opts.freeze_step(),
+        recipe: opts.recipe(),
         seeds: opts.seeds.clone(),
         findings: findings(&runs, opts.steps),
         runs,

@@ -7,7 +7,10 @@ use std::path::Path;
 
 use anyhow::{Context, Result};
 
+use manydepth_train::trainer::options::WeightsInit;
+
 use super::report::Stat;
+use super::Recipe;
 
 /// One evaluation of the published code: `[abs_rel, sq_rel, rmse, a1]` by score name
 /// (`multi`, `zero_cv`, `teacher`).
@@ -20,52 +23,26 @@ pub struct PublishedPoint {
 }
 
 /// The learning rate `published_synth.py` always trains with (its header does not print it).
-pub const LEARNING_RATE: f64 = 1e-4;
+const LEARNING_RATE: f64 = 1e-4;
 
-/// What a published run was trained with: its log's first line, and the script's fixed
-/// learning rate.
-#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
-pub struct Recipe {
-    /// Network input width.
-    pub width: usize,
-    /// Network input height.
-    pub height: usize,
-    /// Samples per step.
-    pub batch_size: usize,
-    /// Step at which the teacher and pose network froze.
-    pub freeze_step: usize,
-    /// Adam's learning rate.
-    pub learning_rate: f64,
-}
-
-impl Recipe {
-    /// Reads `published code on ROOT: N train, M test, WxH bB, S steps, freeze at F, seed S`.
-    fn parse(header: &str) -> Option<Recipe> {
-        let rest = header.strip_prefix("published code on ")?;
-        let fields: Vec<&str> = rest.rsplit_once(": ")?.1.split(", ").collect();
-        let [_, _, size, _, freeze, _] = fields[..] else {
-            return None;
-        };
-        let (dims, batch) = size.split_once(" b")?;
-        let (width, height) = dims.split_once('x')?;
-        Some(Recipe {
-            width: width.parse().ok()?,
-            height: height.parse().ok()?,
-            batch_size: batch.parse().ok()?,
-            freeze_step: freeze.strip_prefix("freeze at ")?.parse().ok()?,
-            learning_rate: LEARNING_RATE,
-        })
-    }
-}
-
-impl std::fmt::Display for Recipe {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        write!(
-            f,
-            "{}x{} batch {}, freeze at step {}, Adam {:e}",
-            self.width, self.height, self.batch_size, self.freeze_step, self.learning_rate
-        )
-    }
+/// Reads the recipe from a log's first line, `published code on ROOT: N train, M test, WxH bB,
+/// S steps, freeze at F, seed S`, with the script's fixed learning rate and initialisation.
+fn parse_recipe(header: &str) -> Option<Recipe> {
+    let rest = header.strip_prefix("published code on ")?;
+    let fields: Vec<&str> = rest.rsplit_once(": ")?.1.split(", ").collect();
+    let [_, _, size, _, freeze, _] = fields[..] else {
+        return None;
+    };
+    let (dims, batch) = size.split_once(" b")?;
+    let (width, height) = dims.split_once('x')?;
+    Some(Recipe {
+        width: width.parse().ok()?,
+        height: height.parse().ok()?,
+        batch_size: batch.parse().ok()?,
+        freeze_step: freeze.strip_prefix("freeze at ")?.parse().ok()?,
+        learning_rate: LEARNING_RATE,
+        encoder_init: WeightsInit::Scratch,
+    })
 }
 
 /// One seed's run of the published code.
@@ -118,7 +95,7 @@ pub fn read_logs(dir: &Path, expected: &Recipe) -> Result<Vec<PublishedRun>> {
         .map(|path| {
             let text = std::fs::read_to_string(path)
                 .with_context(|| format!("{}: unreadable", path.display()))?;
-            let recipe = text.lines().find_map(Recipe::parse).with_context(|| {
+            let recipe = text.lines().find_map(parse_recipe).with_context(|| {
                 format!(
                     "{}: no `published code on ...` line giving the recipe",
                     path.display()
@@ -165,7 +142,7 @@ mod tests {
 
     #[test]
     fn the_header_gives_the_recipe() {
-        let recipe = Recipe::parse(HEADER).unwrap();
+        let recipe = parse_recipe(HEADER).unwrap();
         assert_eq!(
             recipe,
             Recipe {
@@ -174,9 +151,10 @@ mod tests {
                 batch_size: 4,
                 freeze_step: 450,
                 learning_rate: LEARNING_RATE,
+                encoder_init: WeightsInit::Scratch,
             }
         );
-        assert_eq!(Recipe::parse("published code on x: 990 train"), None);
+        assert_eq!(parse_recipe("published code on x: 990 train"), None);
     }
 
     #[test]
@@ -188,7 +166,7 @@ mod tests {
             format!("{HEADER}\nstep 0 [abs_rel, sq_rel, rmse, a1]: {{'multi': [0.7, 10.0, 17.0, 0.26]}}\n"),
         )
         .unwrap();
-        let same = Recipe::parse(HEADER).unwrap();
+        let same = parse_recipe(HEADER).unwrap();
         assert_eq!(read_logs(dir.path(), &same).unwrap()[0].curve.len(), 1);
         let other = Recipe {
             learning_rate: 3e-5,

@@ -4,6 +4,7 @@
 use manydepth::Mode;
 use manydepth_train::eval::metrics::DepthMetrics;
 use manydepth_train::eval::EvalReport;
+use manydepth_train::trainer::options::WeightsInit;
 
 use super::published::PublishedRun;
 use super::{ExperimentResults, Scored, SeedRun, Variant};
@@ -307,15 +308,16 @@ fn cell(stat: Option<Stat>) -> String {
 /// findings.
 pub fn markdown(results: &ExperimentResults, plot: Option<&str>) -> String {
     let d = &results.data.options;
+    let r = &results.recipe;
     let seeds: Vec<String> = results.seeds.iter().map(u64::to_string).collect();
     let mut s = format!(
         "# ManyDepth on synthetic driving sequences\n\n\
          Data: `manydepth synth`, {} sequences of {} frames rendered at {}x{} (data seed {}), {} \
          test frames from {} held-out sequences; eigen_benchmark protocol (every pixel with \
          ground truth, depth capped to [0.001, 80] m, per-image median scaling).\n\
-         Networks at {}x{}, batch {}, ResNet-18 from scratch, Adam {:e}, teacher and pose \
-         network frozen at step {}. Training seeds {}: every figure is the mean ± standard \
-         deviation over them.\n\n",
+         Networks at {}x{}, batch {}, ResNet-18 {}, Adam {:e}, teacher and pose network \
+         frozen at step {}. Training seeds {}: every figure is the mean ± standard deviation \
+         over them.\n\n",
         d.sequences,
         d.frames,
         d.width,
@@ -323,11 +325,15 @@ pub fn markdown(results: &ExperimentResults, plot: Option<&str>) -> String {
         d.seed,
         results.test_frames,
         d.test_sequences,
-        results.network_size[0],
-        results.network_size[1],
-        results.batch_size,
-        results.learning_rate,
-        results.freeze_teacher_step,
+        r.width,
+        r.height,
+        r.batch_size,
+        match r.encoder_init {
+            WeightsInit::Pretrained => "from ImageNet weights",
+            WeightsInit::Scratch => "from scratch",
+        },
+        r.learning_rate,
+        r.freeze_step,
         seeds.join(", "),
     );
     for r in &results.runs {

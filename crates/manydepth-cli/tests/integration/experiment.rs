@@ -7,8 +7,13 @@ use std::process::Command;
 use manydepth_testkit::assert_success;
 
 fn tiny_experiment(out: &Path) -> std::process::Output {
+    tiny_experiment_with(out, &[])
+}
+
+fn tiny_experiment_with(out: &Path, extra: &[&str]) -> std::process::Output {
     Command::new(env!("CARGO_BIN_EXE_manydepth"))
         .args(["experiment", "--out", out.to_str().unwrap()])
+        .args(extra)
         .args(["--sequences", "4", "--frames", "5"])
         .args(["--render-width", "64", "--render-height", "64"])
         .args(["--width", "64", "--height", "64"])
@@ -70,4 +75,12 @@ fn the_experiment_runs_end_to_end_at_a_tiny_size() {
     let again = tiny_experiment(&out);
     assert_success(&again);
     assert!(!String::from_utf8_lossy(&again.stderr).contains("training"));
+    // Another recipe in the same folder would mix runs: refused before anything runs.
+    let other = tiny_experiment_with(&out, &["--learning-rate", "3e-5"]);
+    assert!(!other.status.success());
+    let stderr = String::from_utf8_lossy(&other.stderr);
+    assert!(
+        stderr.contains("recipe.json") && stderr.contains("Adam 3e-5"),
+        "{stderr}"
+    );
 }
