@@ -666,10 +666,10 @@ pub fn run_experiment(opts: &ExperimentOptions, device: &Device) -> Result<Exper
         &opts.out.join("results.json"),
         serde_json::to_string_pretty(&results)?.as_bytes(),
     )?;
-    let plot = plot::learning_curves(&results, &opts.out.join("curves"))?;
+    let plots = plot::learning_curves(&results, &opts.out.join("curves"))?;
     atomic_write(
         &opts.out.join("results.md"),
-        markdown(&results, plot.as_deref()).as_bytes(),
+        markdown(&results, &plots).as_bytes(),
     )?;
     Ok(results)
 }

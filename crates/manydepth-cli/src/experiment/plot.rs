@@ -1,5 +1,6 @@
-//! The learning curves as a picture: abs_rel against step, this implementation's scores beside
-//! the published code's, each the mean over seeds with its range shaded.
+//! The learning curves as pictures: abs_rel against step, this implementation's scores beside
+//! the published code's, each the mean over seeds with its range shaded; and the paired
+//! differences of multi-frame and single-frame scores, with twice their standard error shaded.
 
 use std::path::Path;
 
@@ -18,34 +19,79 @@ const FONTS: &[&str] = &[
     "/Library/Fonts/Arial.ttf",
 ];
 
-/// One curve: its points (step, mean, low, high) and how it is drawn.
+/// One curve: its points (step, centre, low, high) and how it is drawn.
 struct Curve {
     label: String,
     points: Vec<(f64, f64, f64, f64)>,
     colour: RGBColor,
 }
 
-fn ours(results: &ExperimentResults, scored: Scored, colour: RGBColor) -> Curve {
-    let points = results
+/// The steps at which this implementation was scored.
+fn our_steps(results: &ExperimentResults) -> std::collections::BTreeSet<usize> {
+    results
         .runs
         .iter()
         .filter(|r| r.variant == Variant::Manydepth)
         .flat_map(|r| r.curve.iter().map(|p| p.step))
-        .collect::<std::collections::BTreeSet<_>>()
+        .collect()
+}
+
+/// abs_rel of `scored` at `step`, one per seed that has it, by seed.
+fn per_seed(results: &ExperimentResults, scored: Scored, step: usize) -> Vec<(u64, f64)> {
+    results
+        .runs
+        .iter()
+        .filter(|r| r.variant == Variant::Manydepth)
+        .filter_map(|r| {
+            let point = r.curve.iter().find(|p| p.step == step)?;
+            Some((r.seed, point.get(scored)?.metrics?.abs_rel))
+        })
+        .collect()
+}
+
+fn ours(results: &ExperimentResults, scored: Scored, colour: RGBColor) -> Curve {
+    let points = our_steps(results)
         .into_iter()
         .filter_map(|step| {
-            let values: Vec<f64> = results
-                .runs
-                .iter()
-                .filter(|r| r.variant == Variant::Manydepth)
-                .filter_map(|r| r.curve.iter().find(|p| p.step == step))
-                .filter_map(|p| p.get(scored)?.metrics.map(|m| m.abs_rel))
+            let values: Vec<f64> = per_seed(results, scored, step)
+                .into_iter()
+                .map(|(_, v)| v)
                 .collect();
             band(step, &values)
         })
         .collect();
     Curve {
         label: format!("ours, {}", scored.name()),
+        points,
+        colour,
+    }
+}
+
+/// Multi-frame minus `other`, paired by seed: the mean and twice its standard error.
+fn paired(results: &ExperimentResults, other: Scored, colour: RGBColor) -> Curve {
+    let points = our_steps(results)
+        .into_iter()
+        .filter_map(|step| {
+            let others = per_seed(results, other, step);
+            let diffs: Vec<f64> = per_seed(results, Scored::Network(Mode::Multi), step)
+                .into_iter()
+                .filter_map(|(seed, multi)| {
+                    let (_, o) = others.iter().find(|(s, _)| *s == seed)?;
+                    Some(multi - o)
+                })
+                .collect();
+            let stat = Stat::of(&diffs)?;
+            let twice_se = 2.0 * stat.std / (diffs.len() as f64).sqrt();
+            Some((
+                step as f64,
+                stat.mean,
+                stat.mean - twice_se,
+                stat.mean + twice_se,
+            ))
+        })
+        .collect();
+    Curve {
+        label: format!("multi - {}", other.name()),
         points,
         colour,
     }
@@ -83,8 +129,9 @@ fn band(step: usize, values: &[f64]) -> Option<(f64, f64, f64, f64)> {
     Some((step as f64, stat.mean, lo, hi))
 }
 
-/// Draws `<stem>.png` and returns its file name, or `None` when there is nothing to draw.
-pub fn learning_curves(results: &ExperimentResults, stem: &Path) -> Result<Option<String>> {
+/// Draws `<stem>.png` (the curves) and `<stem>_paired.png` (the paired differences) and
+/// returns each picture's description and file name; none when there is nothing to draw.
+pub fn learning_curves(results: &ExperimentResults, stem: &Path) -> Result<Vec<(String, String)>> {
     let mut curves = vec![
         ours(
             results,
@@ -101,10 +148,42 @@ pub fn learning_curves(results: &ExperimentResults, stem: &Path) -> Result<Optio
             published(results, "teacher", RGBColor(140, 86, 75)),
         ]);
     }
-    curves.retain(|c| !c.points.is_empty());
-    if curves.is_empty() {
-        return Ok(None);
+    let pictures = [
+        (
+            "abs_rel against training step (mean, range over seeds)",
+            "abs_rel",
+            curves,
+            stem.with_extension("png"),
+        ),
+        (
+            "multi-frame minus single-frame abs_rel, paired by seed (mean, ±2 standard errors)",
+            "abs_rel difference (below 0: multi-frame better)",
+            vec![
+                paired(results, Scored::Network(Mode::Mono), RGBColor(255, 127, 14)),
+                paired(results, Scored::Teacher, RGBColor(44, 160, 44)),
+            ],
+            stem.with_file_name(format!(
+                "{}_paired.png",
+                stem.file_name().unwrap_or_default().to_string_lossy()
+            )),
+        ),
+    ];
+    let mut drawn = vec![];
+    for (caption, y_desc, mut curves, path) in pictures {
+        curves.retain(|c| !c.points.is_empty());
+        if curves.is_empty() {
+            continue;
+        }
+        draw(&curves, caption, y_desc, &path)?;
+        if let Some(name) = path.file_name() {
+            drawn.push((caption.to_string(), name.to_string_lossy().into_owned()));
+        }
     }
+    Ok(drawn)
+}
+
+/// Draws `curves` (each a line through its centres over a shaded band) into the PNG `path`.
+fn draw(curves: &[Curve], caption: &str, y_desc: &str, path: &Path) -> Result<()> {
     let labels = FONTS
         .iter()
         .find_map(|f| std::fs::read(f).ok())
@@ -114,7 +193,6 @@ pub fn learning_curves(results: &ExperimentResults, stem: &Path) -> Result<Optio
             plotters::style::register_font("sans-serif", FontStyle::Normal, bytes).is_ok()
         })
         == Some(true);
-    let path = stem.with_extension("png");
     let (w, h) = (960u32, 600u32);
     let mut buffer = vec![0u8; (w * h * 3) as usize];
     {
@@ -135,10 +213,7 @@ pub fn learning_curves(results: &ExperimentResults, stem: &Path) -> Result<Optio
         builder.margin(20);
         if labels {
             builder
-                .caption(
-                    "abs_rel against training step (mean, range over seeds)",
-                    ("sans-serif", 22),
-                )
+                .caption(caption, ("sans-serif", 22))
                 .x_label_area_size(40)
                 .y_label_area_size(60);
         }
@@ -147,10 +222,13 @@ pub fn learning_curves(results: &ExperimentResults, stem: &Path) -> Result<Optio
             chart
                 .configure_mesh()
                 .x_desc("training step")
-                .y_desc("abs_rel")
+                .y_desc(y_desc)
                 .draw()?;
         }
-        for c in &curves {
+        if y_lo < 0.0 && y_hi > 0.0 {
+            chart.draw_series(LineSeries::new([(0.0, 0.0), (x_max, 0.0)], BLACK))?;
+        }
+        for c in curves {
             let band: Vec<(f64, f64)> = c
                 .points
                 .iter()
@@ -177,6 +255,7 @@ pub fn learning_curves(results: &ExperimentResults, stem: &Path) -> Result<Optio
         if labels {
             chart
                 .configure_series_labels()
+                .position(SeriesLabelPosition::UpperRight)
                 .background_style(WHITE.mix(0.8))
                 .border_style(BLACK)
                 .label_font(("sans-serif", 16))
@@ -185,8 +264,8 @@ pub fn learning_curves(results: &ExperimentResults, stem: &Path) -> Result<Optio
         root.present()?;
     }
     let image = image::RgbImage::from_raw(w, h, buffer).expect("one RGB pixel per buffer entry");
-    manydepth_train::viz::save_image(&image, &path)?;
-    Ok(path.file_name().map(|n| n.to_string_lossy().into_owned()))
+    manydepth_train::viz::save_image(&image, path)?;
+    Ok(())
 }
 
 #[cfg(test)]

@@ -304,9 +304,9 @@ fn cell(stat: Option<Stat>) -> String {
     stat.map_or("-".into(), |s| s.to_string())
 }
 
-/// `results.md`: the recipe, the final table, the curves beside the published code's, the
-/// findings.
-pub fn markdown(results: &ExperimentResults, plot: Option<&str>) -> String {
+/// `results.md`: the recipe, the final table, the curves (beside the published code's) with
+/// their paired differences, the pictures, the findings.
+pub fn markdown(results: &ExperimentResults, plots: &[(String, String)]) -> String {
     let d = &results.data.options;
     let r = &results.recipe;
     let seeds: Vec<String> = results.seeds.iter().map(u64::to_string).collect();
@@ -383,8 +383,8 @@ pub fn markdown(results: &ExperimentResults, plot: Option<&str>) -> String {
          (a camera standing still); teacher = the single-frame network trained alongside.\n",
     );
     s.push_str(&curve_table(results));
-    if let Some(plot) = plot {
-        s.push_str(&format!("\n![abs_rel against training step]({plot})\n"));
+    for (description, file) in plots {
+        s.push_str(&format!("\n![{description}]({file})\n"));
     }
     s.push_str(
         "\n## Findings\n\nEach compares paired per-seed results (the same test frames and \

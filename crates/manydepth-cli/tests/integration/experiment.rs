@@ -42,6 +42,12 @@ fn the_experiment_runs_end_to_end_at_a_tiny_size() {
             "results.md lacks {row:?}:\n{results}"
         );
     }
+    for picture in ["curves.png", "curves_paired.png"] {
+        assert!(
+            results.contains(&format!("]({picture})")) && out.join(picture).is_file(),
+            "{picture} drawn and shown"
+        );
+    }
     // The curve table pairs multi with mono and with the teacher at every step.
     let row = results.lines().find(|l| l.starts_with("| 1 |")).unwrap();
     let cells: Vec<&str> = row.split('|').map(str::trim).collect();
