@@ -184,15 +184,17 @@ pub fn learning_curves(results: &ExperimentResults, stem: &Path) -> Result<Vec<(
 
 /// Draws `curves` (each a line through its centres over a shaded band) into the PNG `path`.
 fn draw(curves: &[Curve], caption: &str, y_desc: &str, path: &Path) -> Result<()> {
-    let labels = FONTS
-        .iter()
-        .find_map(|f| std::fs::read(f).ok())
-        .map(|bytes| {
-            // ab_glyph keeps the font for the process.
-            let bytes: &'static [u8] = Box::leak(bytes.into_boxed_slice());
-            plotters::style::register_font("sans-serif", FontStyle::Normal, bytes).is_ok()
-        })
-        == Some(true);
+    // Registered once: ab_glyph keeps the font for the process.
+    static LABELS: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
+    let labels = *LABELS.get_or_init(|| {
+        FONTS
+            .iter()
+            .find_map(|f| std::fs::read(f).ok())
+            .is_some_and(|bytes| {
+                let bytes: &'static [u8] = Box::leak(bytes.into_boxed_slice());
+                plotters::style::register_font("sans-serif", FontStyle::Normal, bytes).is_ok()
+            })
+    });
     let (w, h) = (960u32, 600u32);
     let mut buffer = vec![0u8; (w * h * 3) as usize];
     {
