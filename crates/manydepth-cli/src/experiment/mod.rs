@@ -160,16 +160,27 @@ pub struct Recipe {
     pub encoder_init: WeightsInit,
 }
 
+impl Recipe {
+    /// Where the encoders start, in words.
+    pub fn encoders(&self) -> &'static str {
+        match self.encoder_init {
+            WeightsInit::Pretrained => "from ImageNet weights",
+            WeightsInit::Scratch => "from scratch",
+        }
+    }
+}
+
 impl std::fmt::Display for Recipe {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        let init = match self.encoder_init {
-            WeightsInit::Pretrained => "ImageNet",
-            WeightsInit::Scratch => "scratch",
-        };
         write!(
             f,
-            "{}x{} batch {}, freeze at step {}, Adam {:e}, encoders from {init}",
-            self.width, self.height, self.batch_size, self.freeze_step, self.learning_rate
+            "{}x{} batch {}, freeze at step {}, Adam {:e}, encoders {}",
+            self.width,
+            self.height,
+            self.batch_size,
+            self.freeze_step,
+            self.learning_rate,
+            self.encoders()
         )
     }
 }

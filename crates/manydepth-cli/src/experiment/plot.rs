@@ -8,7 +8,7 @@ use anyhow::Result;
 use manydepth::Mode;
 use plotters::prelude::*;
 
-use super::report::Stat;
+use super::report::{multi_against, Stat};
 use super::{ExperimentResults, Scored, Variant};
 
 /// Fonts tried for the labels (the picture is drawn without labels where none is found).
@@ -72,21 +72,13 @@ fn paired(results: &ExperimentResults, other: Scored, colour: RGBColor) -> Curve
     let points = our_steps(results)
         .into_iter()
         .filter_map(|step| {
-            let others = per_seed(results, other, step);
-            let diffs: Vec<f64> = per_seed(results, Scored::Network(Mode::Multi), step)
-                .into_iter()
-                .filter_map(|(seed, multi)| {
-                    let (_, o) = others.iter().find(|(s, _)| *s == seed)?;
-                    Some(multi - o)
-                })
-                .collect();
-            let stat = Stat::of(&diffs)?;
-            let twice_se = 2.0 * stat.std / (diffs.len() as f64).sqrt();
+            let f = multi_against(&results.runs, other, step)?;
+            let twice_se = 2.0 * f.standard_error;
             Some((
                 step as f64,
-                stat.mean,
-                stat.mean - twice_se,
-                stat.mean + twice_se,
+                f.difference,
+                f.difference - twice_se,
+                f.difference + twice_se,
             ))
         })
         .collect();

@@ -4,7 +4,6 @@
 use manydepth::Mode;
 use manydepth_train::eval::metrics::DepthMetrics;
 use manydepth_train::eval::EvalReport;
-use manydepth_train::trainer::options::WeightsInit;
 
 use super::published::PublishedRun;
 use super::{ExperimentResults, Scored, SeedRun, Variant};
@@ -238,6 +237,14 @@ fn compare(
     })
 }
 
+/// ManyDepth's multi-frame abs_rel against its `other` score at `step`, paired by seed.
+pub fn multi_against(runs: &[SeedRun], other: Scored, step: usize) -> Option<Finding> {
+    let multi = side(Variant::Manydepth, Scored::Network(Mode::Multi), step);
+    let other = side(Variant::Manydepth, other, step);
+    let abs_rel = |r: &EvalReport| r.metrics.map(|m| m.abs_rel);
+    compare(runs, "", multi, other, "abs_rel", abs_rel)
+}
+
 /// The paper's claims at the final step, each on paired per-seed differences.
 pub fn findings(runs: &[SeedRun], steps: usize) -> Vec<Finding> {
     let multi = Scored::Network(Mode::Multi);
@@ -328,10 +335,7 @@ pub fn markdown(results: &ExperimentResults, plots: &[(String, String)]) -> Stri
         r.width,
         r.height,
         r.batch_size,
-        match r.encoder_init {
-            WeightsInit::Pretrained => "from ImageNet weights",
-            WeightsInit::Scratch => "from scratch",
-        },
+        r.encoders(),
         r.learning_rate,
         r.freeze_step,
         seeds.join(", "),
@@ -441,10 +445,7 @@ fn curve_table(results: &ExperimentResults) -> String {
     let published = |name: &str, step: usize| PublishedRun::abs_rel(&results.published, name, step);
     // The paired difference of multi and `other` at `step`, `*` where beyond twice its error.
     let paired = |other: Scored, step: usize| {
-        let multi = side(Variant::Manydepth, Scored::Network(Mode::Multi), step);
-        let other = side(Variant::Manydepth, other, step);
-        let abs_rel = |r: &EvalReport| r.metrics.map(|m| m.abs_rel);
-        compare(&results.runs, "", multi, other, "abs_rel", abs_rel).map_or("-".into(), |f| {
+        multi_against(&results.runs, other, step).map_or("-".into(), |f| {
             let beyond = if f.verdict == Verdict::NoClearDifference {
                 ""
             } else {

@@ -4,8 +4,9 @@
 //! of its input) before one product, and its weight gradient is a convolution with the output's
 //! size as kernel. Here the output is cut into blocks of 256 pixels (whole images together
 //! where a plane is smaller); each block's patches are gathered into a buffer that stays in
-//! cache and multiplied by the weights at once, the blocks spread over the threads. The weights' gradient is the same per block (output gradient times
-//! patches, summed). The input's gradient of a stride-1 window is a correlation too: of the
+//! cache and multiplied by the weights at once, the blocks spread over the threads. The
+//! weights' gradient is the same per block (output gradient times patches, summed). The
+//! input's gradient of a stride-1 window is a correlation too: of the
 //! output's gradient, zero-padded, with the kernel flipped and its channels swapped; a reflected
 //! border's gradient is then folded back onto the pixels it copied. Strided windows take burn's
 //! input gradient.
