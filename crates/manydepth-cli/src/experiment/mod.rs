@@ -668,7 +668,7 @@ pub fn run_experiment(opts: &ExperimentOptions, device: &Device) -> Result<Exper
         data: prepared.manifest,
         recipe: opts.recipe(),
         seeds: opts.seeds.clone(),
-        findings: findings(&runs, opts.steps),
+        findings: findings(&runs, opts.steps, opts.freeze_step()),
         runs,
         published,
         summary,

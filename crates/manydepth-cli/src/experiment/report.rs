@@ -172,11 +172,13 @@ pub struct Finding {
     pub verdict: Verdict,
 }
 
-/// One side of a comparison: a variant's score at a step, on one metric.
+/// One side of a comparison: a variant's score on one metric, at a step or averaged per seed
+/// over several.
 struct Side {
     variant: Variant,
     scored: Scored,
-    step: usize,
+    /// The steps averaged (one for a comparison at a step).
+    steps: Vec<usize>,
     label: String,
 }
 
@@ -189,9 +191,45 @@ fn side(variant: Variant, scored: Scored, step: usize) -> Side {
     Side {
         variant,
         scored,
-        step,
+        steps: vec![step],
         label: format!("{} {} ({when})", variant.name(), scored.name()),
     }
+}
+
+/// The side averaged over `steps` (at least one).
+fn side_over(variant: Variant, scored: Scored, steps: &[usize]) -> Side {
+    Side {
+        variant,
+        scored,
+        steps: steps.to_vec(),
+        label: format!(
+            "{} {} (mean of steps {}-{})",
+            variant.name(),
+            scored.name(),
+            steps[0],
+            steps[steps.len() - 1]
+        ),
+    }
+}
+
+/// Each seed's value of `side`: `pick` averaged over its steps, for the seeds scored at all
+/// of them.
+fn per_seed(
+    runs: &[SeedRun],
+    side: &Side,
+    pick: fn(&EvalReport) -> Option<f64>,
+) -> Vec<(u64, f64)> {
+    runs.iter()
+        .filter(|r| r.variant == side.variant)
+        .filter_map(|r| {
+            let values = side
+                .steps
+                .iter()
+                .map(|&step| pick(r.curve.iter().find(|p| p.step == step)?.get(side.scored)?))
+                .collect::<Option<Vec<f64>>>()?;
+            Some((r.seed, values.iter().sum::<f64>() / values.len() as f64))
+        })
+        .collect()
 }
 
 fn compare(
@@ -202,14 +240,10 @@ fn compare(
     metric: &'static str,
     pick: fn(&EvalReport) -> Option<f64>,
 ) -> Option<Finding> {
-    let a = reports(runs, better.variant, better.scored, better.step);
-    let b = reports(runs, other.variant, other.scored, other.step);
-    let pairs: Vec<(f64, f64)> = a
-        .iter()
-        .filter_map(|(seed, ra)| {
-            let (_, rb) = b.iter().find(|(s, _)| s == seed)?;
-            Some((pick(ra)?, pick(rb)?))
-        })
+    let b = per_seed(runs, &other, pick);
+    let pairs: Vec<(f64, f64)> = per_seed(runs, &better, pick)
+        .into_iter()
+        .filter_map(|(seed, x)| Some((x, b.iter().find(|(s, _)| *s == seed)?.1)))
         .collect();
     if pairs.is_empty() {
         return None;
@@ -245,8 +279,10 @@ pub fn multi_against(runs: &[SeedRun], other: Scored, step: usize) -> Option<Fin
     compare(runs, "", multi, other, "abs_rel", abs_rel)
 }
 
-/// The paper's claims at the final step, each on paired per-seed differences.
-pub fn findings(runs: &[SeedRun], steps: usize) -> Vec<Finding> {
+/// The paper's claims at the final step and, where more than one step was scored after the
+/// teacher froze at `freeze`, averaged per seed over those steps (the steps' noise averages
+/// out, the seeds' does not), each on paired per-seed differences.
+pub fn findings(runs: &[SeedRun], steps: usize, freeze: usize) -> Vec<Finding> {
     let multi = Scored::Network(Mode::Multi);
     let abs_rel = |r: &EvalReport| r.metrics.map(|m| m.abs_rel);
     let moving = |r: &EvalReport| r.moving.map(|m| m.metrics.abs_rel);
@@ -303,7 +339,43 @@ pub fn findings(runs: &[SeedRun], steps: usize) -> Vec<Finding> {
         ),
     ]
     .into_iter()
+    .chain(frozen_phase(runs, steps, freeze))
     .flatten()
+    .collect()
+}
+
+/// Multi against each single-frame score, averaged per seed over the steps scored after the
+/// freeze (none where fewer than two were).
+fn frozen_phase(runs: &[SeedRun], steps: usize, freeze: usize) -> Vec<Option<Finding>> {
+    let md = Variant::Manydepth;
+    let mut after: Vec<usize> = runs
+        .iter()
+        .filter(|r| r.variant == md)
+        .flat_map(|r| r.curve.iter().map(|p| p.step))
+        .filter(|&step| step > freeze && step <= steps)
+        .collect();
+    after.sort_unstable();
+    after.dedup();
+    if after.len() < 2 {
+        return vec![];
+    }
+    let abs_rel = |r: &EvalReport| r.metrics.map(|m| m.abs_rel);
+    [
+        (Scored::Teacher, "its single-frame teacher"),
+        (Scored::Network(Mode::Mono), "its own mono mode"),
+        (Scored::Network(Mode::Static), "static mode"),
+    ]
+    .into_iter()
+    .map(|(other, name)| {
+        compare(
+            runs,
+            &format!("Multi-frame beats {name} over the frozen phase"),
+            side_over(md, Scored::Network(Mode::Multi), &after),
+            side_over(md, other, &after),
+            "abs_rel",
+            abs_rel,
+        )
+    })
     .collect()
 }
 
@@ -402,18 +474,13 @@ pub fn markdown(results: &ExperimentResults, plots: &[(String, String)]) -> Stri
             super::report::Verdict::No => "no (the opposite, beyond noise)",
             super::report::Verdict::NoClearDifference => "no clear difference",
         };
+        let spread = match f.seeds {
+            1 => "one seed: no standard error".to_string(),
+            n => format!("± {:.4} standard error, {n} seeds", f.standard_error),
+        };
         s.push_str(&format!(
-            "- {}: **{verdict}** — {} {:.4} vs {} {:.4} ({}; difference {:+.4} ± {:.4} \
-             standard error, {} seeds)\n",
-            f.claim,
-            f.sides[0],
-            f.means[0],
-            f.sides[1],
-            f.means[1],
-            f.metric,
-            f.difference,
-            f.standard_error,
-            f.seeds
+            "- {}: **{verdict}** — {} {:.4} vs {} {:.4} ({}; difference {:+.4} {spread})\n",
+            f.claim, f.sides[0], f.means[0], f.sides[1], f.means[1], f.metric, f.difference,
         ));
     }
     s
@@ -451,7 +518,10 @@ fn curve_table(results: &ExperimentResults) -> String {
             } else {
                 " *"
             };
-            format!("{:+.3} ± {:.3}{beyond}", f.difference, f.standard_error)
+            match f.seeds {
+                1 => format!("{:+.3}", f.difference),
+                _ => format!("{:+.3} ± {:.3}{beyond}", f.difference, f.standard_error),
+            }
         })
     };
     let mut s = String::from(
@@ -476,4 +546,77 @@ fn curve_table(results: &ExperimentResults) -> String {
         ));
     }
     s
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::experiment::{CurvePoint, Score};
+
+    /// A report whose only metric that matters is `abs_rel`.
+    fn report(mode: &str, abs_rel: f64) -> EvalReport {
+        let m = serde_json::json!({"abs_rel": abs_rel, "sq_rel": 0.0, "rmse": 0.0,
+            "rmse_log": 0.0, "a1": 0.0, "a2": 0.0, "a3": 0.0});
+        serde_json::from_value(
+            serde_json::json!({"split": "eigen_benchmark", "ttr_steps": 0,
+            "mode": mode, "eval_teacher": false, "frames": 1, "median_scaling": true,
+            "scale_factor": 1.0, "metrics": m}),
+        )
+        .unwrap()
+    }
+
+    /// Seeds 0 and 1 scored at steps 0-3: multi 0.5, mono 0.5 + (seed + 1) * step / 100.
+    fn runs() -> Vec<SeedRun> {
+        (0..2u64)
+            .map(|seed| SeedRun {
+                variant: Variant::Manydepth,
+                seed,
+                steps: 3,
+                teacher_frozen_at: Some(1),
+                seconds: 0.0,
+                curve: (0..4)
+                    .map(|step| CurvePoint {
+                        step,
+                        scores: Scored::ALL
+                            .map(|scored| {
+                                let gap = (seed + 1) as f64 * step as f64 / 100.0;
+                                let abs_rel = match scored {
+                                    Scored::Network(Mode::Multi) => 0.5,
+                                    _ => 0.5 + gap,
+                                };
+                                let mode = if scored == Scored::Teacher {
+                                    "mono"
+                                } else {
+                                    scored.name()
+                                };
+                                Score {
+                                    scored,
+                                    report: report(mode, abs_rel),
+                                }
+                            })
+                            .to_vec(),
+                    })
+                    .collect(),
+            })
+            .collect()
+    }
+
+    #[test]
+    fn frozen_phase_findings_average_each_seed_over_the_steps_after_the_freeze() {
+        let runs = runs();
+        let all = findings(&runs, 3, 1);
+        let mono = all
+            .iter()
+            .find(|f| f.claim == "Multi-frame beats its own mono mode over the frozen phase")
+            .expect("steps 2 and 3 follow the freeze");
+        assert_eq!(mono.sides[0], "manydepth multi (mean of steps 2-3)");
+        // Per seed: -(seed + 1) * 2.5 / 100, so -0.025 and -0.05.
+        assert!((mono.difference + 0.0375).abs() < 1e-12, "{mono:?}");
+        assert!((mono.standard_error - 0.0125).abs() < 1e-12, "{mono:?}");
+        assert_eq!((mono.seeds, mono.verdict), (2, Verdict::Yes));
+        // One step after the freeze is the final-step finding already: none added.
+        assert!(findings(&runs, 3, 2)
+            .iter()
+            .all(|f| !f.claim.ends_with("over the frozen phase")));
+    }
 }
