@@ -216,6 +216,7 @@ fn draw(curves: &[Curve], caption: &str, y_desc: &str, path: &Path) -> Result<()
             chart
                 .configure_mesh()
                 .x_desc("training step")
+                .x_label_formatter(&|step| format!("{step:.0}"))
                 .y_desc(y_desc)
                 .draw()?;
         }
