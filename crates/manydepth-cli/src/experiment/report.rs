@@ -565,7 +565,8 @@ mod tests {
         .unwrap()
     }
 
-    /// Seeds 0 and 1 scored at steps 0-3: multi 0.5, mono 0.5 + (seed + 1) * step / 100.
+    /// Seeds 0 and 1 scored at steps 0-3: multi 0.5, every other score
+    /// 0.5 + (seed + 1) * step / 100.
     fn runs() -> Vec<SeedRun> {
         (0..2u64)
             .map(|seed| SeedRun {
