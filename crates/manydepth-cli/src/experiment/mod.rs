@@ -230,6 +230,13 @@ pub struct SeedRun {
     pub curve: Vec<CurvePoint>,
 }
 
+impl SeedRun {
+    /// Its score of `scored` at `step`, where evaluated.
+    pub fn score(&self, step: usize, scored: Scored) -> Option<&EvalReport> {
+        self.curve.iter().find(|p| p.step == step)?.get(scored)
+    }
+}
+
 /// Everything `results.json` holds.
 #[derive(Debug, Clone, serde::Serialize)]
 pub struct ExperimentResults {

@@ -8,7 +8,7 @@ use anyhow::Result;
 use manydepth::Mode;
 use plotters::prelude::*;
 
-use super::report::{multi_against, Stat};
+use super::report::{multi_against, reports, scored_steps, Stat};
 use super::{ExperimentResults, Scored, Variant};
 
 /// Fonts tried for the labels (the picture is drawn without labels where none is found).
@@ -26,36 +26,13 @@ struct Curve {
     colour: RGBColor,
 }
 
-/// The steps at which this implementation was scored.
-fn our_steps(results: &ExperimentResults) -> std::collections::BTreeSet<usize> {
-    results
-        .runs
-        .iter()
-        .filter(|r| r.variant == Variant::Manydepth)
-        .flat_map(|r| r.curve.iter().map(|p| p.step))
-        .collect()
-}
-
-/// abs_rel of `scored` at `step`, one per seed that has it, by seed.
-fn per_seed(results: &ExperimentResults, scored: Scored, step: usize) -> Vec<(u64, f64)> {
-    results
-        .runs
-        .iter()
-        .filter(|r| r.variant == Variant::Manydepth)
-        .filter_map(|r| {
-            let point = r.curve.iter().find(|p| p.step == step)?;
-            Some((r.seed, point.get(scored)?.metrics?.abs_rel))
-        })
-        .collect()
-}
-
 fn ours(results: &ExperimentResults, scored: Scored, colour: RGBColor) -> Curve {
-    let points = our_steps(results)
+    let points = scored_steps(&results.runs, Variant::Manydepth)
         .into_iter()
         .filter_map(|step| {
-            let values: Vec<f64> = per_seed(results, scored, step)
+            let values: Vec<f64> = reports(&results.runs, Variant::Manydepth, scored, step)
                 .into_iter()
-                .map(|(_, v)| v)
+                .filter_map(|(_, r)| r.metrics.map(|m| m.abs_rel))
                 .collect();
             band(step, &values)
         })
@@ -69,7 +46,7 @@ fn ours(results: &ExperimentResults, scored: Scored, colour: RGBColor) -> Curve 
 
 /// Multi-frame minus `other`, paired by seed: the mean and twice its standard error.
 fn paired(results: &ExperimentResults, other: Scored, colour: RGBColor) -> Curve {
-    let points = our_steps(results)
+    let points = scored_steps(&results.runs, Variant::Manydepth)
         .into_iter()
         .filter_map(|step| {
             let f = multi_against(&results.runs, other, step)?;

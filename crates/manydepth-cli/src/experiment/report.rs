@@ -1,6 +1,8 @@
 //! The experiment's statistics over seeds, its findings with their uncertainty, and
 //! `results.md`.
 
+use std::collections::BTreeSet;
+
 use manydepth::Mode;
 use manydepth_train::eval::metrics::DepthMetrics;
 use manydepth_train::eval::EvalReport;
@@ -71,8 +73,8 @@ pub struct Summary {
     pub static_abs_rel: Option<Stat>,
 }
 
-/// The reports of `variant`'s seeds for `scored` at `step`.
-fn reports(
+/// The reports of `variant`'s seeds for `scored` at `step`, by seed.
+pub fn reports(
     runs: &[SeedRun],
     variant: Variant,
     scored: Scored,
@@ -80,10 +82,15 @@ fn reports(
 ) -> Vec<(u64, &EvalReport)> {
     runs.iter()
         .filter(|r| r.variant == variant)
-        .filter_map(|r| {
-            let point = r.curve.iter().find(|p| p.step == step)?;
-            Some((r.seed, point.get(scored)?))
-        })
+        .filter_map(|r| Some((r.seed, r.score(step, scored)?)))
+        .collect()
+}
+
+/// The steps at which any of `variant`'s seeds was scored.
+pub fn scored_steps(runs: &[SeedRun], variant: Variant) -> BTreeSet<usize> {
+    runs.iter()
+        .filter(|r| r.variant == variant)
+        .flat_map(|r| r.curve.iter().map(|p| p.step))
         .collect()
 }
 
@@ -225,7 +232,7 @@ fn per_seed(
             let values = side
                 .steps
                 .iter()
-                .map(|&step| pick(r.curve.iter().find(|p| p.step == step)?.get(side.scored)?))
+                .map(|&step| pick(r.score(step, side.scored)?))
                 .collect::<Option<Vec<f64>>>()?;
             Some((r.seed, values.iter().sum::<f64>() / values.len() as f64))
         })
@@ -348,14 +355,10 @@ pub fn findings(runs: &[SeedRun], steps: usize, freeze: usize) -> Vec<Finding> {
 /// freeze (none where fewer than two were).
 fn frozen_phase(runs: &[SeedRun], steps: usize, freeze: usize) -> Vec<Option<Finding>> {
     let md = Variant::Manydepth;
-    let mut after: Vec<usize> = runs
-        .iter()
-        .filter(|r| r.variant == md)
-        .flat_map(|r| r.curve.iter().map(|p| p.step))
+    let after: Vec<usize> = scored_steps(runs, md)
+        .into_iter()
         .filter(|&step| step > freeze && step <= steps)
         .collect();
-    after.sort_unstable();
-    after.dedup();
     if after.len() < 2 {
         return vec![];
     }
