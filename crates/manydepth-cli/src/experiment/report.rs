@@ -278,11 +278,15 @@ fn compare(
     })
 }
 
+/// A report's abs_rel over all pixels (none for the odometry splits).
+fn abs_rel(r: &EvalReport) -> Option<f64> {
+    r.metrics.map(|m| m.abs_rel)
+}
+
 /// ManyDepth's multi-frame abs_rel against its `other` score at `step`, paired by seed.
 pub fn multi_against(runs: &[SeedRun], other: Scored, step: usize) -> Option<Finding> {
     let multi = side(Variant::Manydepth, Scored::Network(Mode::Multi), step);
     let other = side(Variant::Manydepth, other, step);
-    let abs_rel = |r: &EvalReport| r.metrics.map(|m| m.abs_rel);
     compare(runs, "", multi, other, "abs_rel", abs_rel)
 }
 
@@ -291,7 +295,6 @@ pub fn multi_against(runs: &[SeedRun], other: Scored, step: usize) -> Option<Fin
 /// out, the seeds' does not), each on paired per-seed differences.
 pub fn findings(runs: &[SeedRun], steps: usize, freeze: usize) -> Vec<Finding> {
     let multi = Scored::Network(Mode::Multi);
-    let abs_rel = |r: &EvalReport| r.metrics.map(|m| m.abs_rel);
     let moving = |r: &EvalReport| r.moving.map(|m| m.metrics.abs_rel);
     let md = Variant::Manydepth;
     let nomm = Variant::NoMotionMasking;
@@ -362,7 +365,6 @@ fn frozen_phase(runs: &[SeedRun], steps: usize, freeze: usize) -> Vec<Option<Fin
     if after.len() < 2 {
         return vec![];
     }
-    let abs_rel = |r: &EvalReport| r.metrics.map(|m| m.abs_rel);
     [
         (Scored::Teacher, "its single-frame teacher"),
         (Scored::Network(Mode::Mono), "its own mono mode"),
