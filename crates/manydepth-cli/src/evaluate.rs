@@ -124,6 +124,10 @@ pub struct EvalArgs {
     /// Also report moving-object and static pixels apart (masks written by `synth`).
     #[arg(long)]
     moving_masks: bool,
+    /// KITTI layouts: the lookup frame is this many frames before (as the model was trained
+    /// with `train --frame-stride`); Cityscapes' is two frames back, as published.
+    #[arg(long, default_value_t = 1)]
+    frame_stride: usize,
     #[command(flatten)]
     device: DeviceArgs,
 }
@@ -181,6 +185,7 @@ impl EvalArgs {
             json: self.json.clone(),
             ttr_steps: self.ttr_steps,
             moving_masks: self.moving_masks,
+            frame_stride: self.frame_stride,
         })
     }
 }

@@ -30,4 +30,11 @@ impl Progress for Bar {
             bar.finish_and_clear();
         }
     }
+
+    fn note(&mut self, message: &str) {
+        match &self.bar {
+            Some(bar) => bar.suspend(|| eprintln!("{message}")),
+            None => eprintln!("{message}"),
+        }
+    }
 }

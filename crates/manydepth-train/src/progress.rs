@@ -14,6 +14,11 @@ pub trait Progress {
 
     /// The task ended.
     fn finish(&mut self) {}
+
+    /// Something the user should know that is not an error (a choice made, data left out).
+    fn note(&mut self, message: &str) {
+        let _ = message;
+    }
 }
 
 /// Reports nothing.

@@ -7,6 +7,7 @@
 
 mod plot;
 mod published;
+mod reference;
 mod report;
 
 use std::path::{Path, PathBuf};
@@ -17,7 +18,9 @@ use manydepth::io::atomic_write;
 use manydepth::{Device, Mode};
 use manydepth_train::eval::metrics::Scaling;
 use manydepth_train::eval::{export_gt, run_eval, EvalReport, EvalRequest, EvalSplit};
-use manydepth_train::trainer::checkpoint::{last_checkpoint, save_untrained, TrainState};
+use manydepth_train::trainer::checkpoint::{
+    last_checkpoint, save_folder_atomically, save_untrained, TrainState,
+};
 use manydepth_train::trainer::options::{Dataset, Split, WeightsInit};
 use manydepth_train::trainer::{initial_models, model_config};
 use manydepth_train::{run_train, TrainOptions};
@@ -26,6 +29,7 @@ use crate::progress::Bar;
 use crate::synth::{run_synth, SynthManifest, SynthOptions};
 use crate::DeviceArgs;
 use published::PublishedRun;
+use reference::ReferenceLines;
 use report::{findings, markdown, summarise, Finding, Summary};
 
 /// The trained models of the experiment.
@@ -119,6 +123,14 @@ pub struct ExperimentOptions {
     /// Seed of the synthetic data.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
+    /// The camera's speed in the rendered data, relative to 0.5-1.5 m per frame
+    /// (`synth --speed-scale`).
+    #[arg(long, default_value_t = 1.0)]
+    pub speed_scale: f32,
+    /// The supervising frames and the lookup frame are this many frames apart (-N, 0, +N), in
+    /// training and in the evaluation's lookup frame.
+    #[arg(long, default_value_t = 1)]
+    pub frame_stride: usize,
     /// Training seeds (initial weights, sampling order, augmentation): every figure is a mean
     /// over them.
     #[arg(long, value_delimiter = ',', default_values_t = [0, 1, 2])]
@@ -158,6 +170,13 @@ pub struct Recipe {
     pub learning_rate: f64,
     /// How the encoders start.
     pub encoder_init: WeightsInit,
+    /// The supervising and lookup frames are this many frames apart.
+    #[serde(default = "one")]
+    pub frame_stride: usize,
+}
+
+fn one() -> usize {
+    1
 }
 
 impl Recipe {
@@ -174,13 +193,14 @@ impl std::fmt::Display for Recipe {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         write!(
             f,
-            "{}x{} batch {}, freeze at step {}, Adam {:e}, encoders {}",
+            "{}x{} batch {}, freeze at step {}, Adam {:e}, encoders {}, frame stride {}",
             self.width,
             self.height,
             self.batch_size,
             self.freeze_step,
             self.learning_rate,
-            self.encoders()
+            self.encoders(),
+            self.frame_stride
         )
     }
 }
@@ -237,13 +257,13 @@ impl SeedRun {
     }
 }
 
-/// Everything `results.json` holds.
+/// Everything `results.json` holds; its paths are relative to the experiment's folder.
 #[derive(Debug, Clone, serde::Serialize)]
 pub struct ExperimentResults {
-    /// The experiment's folder; paths below are inside it.
-    pub out: PathBuf,
     /// What was rendered.
     pub data: SynthManifest,
+    /// What no network needs to learn, and whether the cost volume can see depth errors.
+    pub reference: ReferenceLines,
     /// Test frames scored.
     pub test_frames: usize,
     /// What every run was trained with.
@@ -296,6 +316,7 @@ impl ExperimentOptions {
             seed: self.seed,
             moving_cars: 4.0,
             stops: 1.0,
+            speed_scale: self.speed_scale,
             val_sequences: 1,
             test_sequences: 2,
             test_stride: 5,
@@ -317,6 +338,7 @@ impl ExperimentOptions {
                 Some(_) => WeightsInit::Pretrained,
                 None => WeightsInit::Scratch,
             },
+            frame_stride: self.frame_stride,
         }
     }
 
@@ -346,11 +368,14 @@ impl ExperimentOptions {
             seed: Some(seed),
             disable_motion_masking: variant == Variant::NoMotionMasking,
             log_frequency: 25,
+            // The newest is what the next stage resumes from; the best is copied (networks only).
+            keep_checkpoints: Some(1),
             resume: last_checkpoint(&models).is_some(),
             splits_dir: self.splits_dir(),
             max_steps: Some(steps),
             weights_init: self.recipe().encoder_init,
             imagenet_weights: self.imagenet_weights.clone(),
+            frame_stride: self.frame_stride,
             ..TrainOptions::default()
         }
     }
@@ -375,8 +400,16 @@ pub fn run(opts: &ExperimentOptions) -> Result<()> {
     opts.validate()?;
     let device = opts.device.open()?;
     if opts.prepare_only {
-        prepare(opts, &device)?;
-        println!("prepared {}", opts.out.display());
+        let prepared = prepare(opts, &device)?;
+        let r = &prepared.reference;
+        println!(
+            "prepared {}: test abs_rel of a constant depth {:.3}, of the training split's row \
+             medians {:.3}; {}",
+            opts.out.display(),
+            r.constant.abs_rel,
+            r.row_median.abs_rel,
+            r.parallax
+        );
         return Ok(());
     }
     run_experiment(opts, &device)?;
@@ -393,8 +426,8 @@ fn data(opts: &ExperimentOptions) -> Result<SynthManifest> {
         let have: SynthManifest = serde_json::from_str(&text)
             .with_context(|| format!("{}: unreadable", path.display()))?;
         let (a, b) = (&have.options, &wanted);
-        if (a.sequences, a.frames, a.width, a.height, a.seed)
-            != (b.sequences, b.frames, b.width, b.height, b.seed)
+        if (a.sequences, a.frames, a.width, a.height, a.seed, a.speed_scale)
+            != (b.sequences, b.frames, b.width, b.height, b.seed, b.speed_scale)
         {
             bail!(
                 "{}: data generated with other options; remove {} or choose another --out",
@@ -439,6 +472,7 @@ pub struct Prepared {
     manifest: SynthManifest,
     lines_file: PathBuf,
     gt: PathBuf,
+    reference: ReferenceLines,
 }
 
 /// Generates what is missing of the data, the ground truth and the untrained models.
@@ -465,10 +499,19 @@ pub fn prepare(opts: &ExperimentOptions, device: &Device) -> Result<Prepared> {
             save_untrained(&models, model_config(&options, bins)?, &dir)?;
         }
     }
+    let reference = reference::measure(
+        &opts.data_dir(),
+        &splits.join("synth"),
+        &gt,
+        opts.frame_stride,
+        opts.width,
+        opts.height,
+    )?;
     Ok(Prepared {
         manifest,
         lines_file,
         gt,
+        reference,
     })
 }
 
@@ -534,6 +577,26 @@ fn train_to(
         .context("training wrote no checkpoint")
 }
 
+/// Copies a checkpoint's networks (not its resume state) to `best`, replacing what is there.
+fn keep_best(checkpoint: &Path, best: &Path) -> Result<()> {
+    let io = |path: &Path| {
+        let path = path.to_path_buf();
+        move |source| manydepth_train::Error::Io { path, source }
+    };
+    save_folder_atomically(best, |tmp| {
+        std::fs::create_dir_all(tmp).map_err(io(tmp))?;
+        for entry in std::fs::read_dir(checkpoint).map_err(io(checkpoint))? {
+            let path = entry.map_err(io(checkpoint))?.path();
+            if path.is_file() {
+                let to = tmp.join(path.file_name().unwrap_or_default());
+                std::fs::copy(&path, &to).map_err(io(&to))?;
+            }
+        }
+        Ok(())
+    })?;
+    Ok(())
+}
+
 /// The file of one score.
 fn score_file(opts: &ExperimentOptions, name: &str, step: usize, scored: Scored) -> PathBuf {
     opts.out
@@ -588,6 +651,7 @@ fn score(
             json: Some(score_file(opts, name, step, scored)),
             ttr_steps: 0,
             moving_masks: true,
+            frame_stride: opts.frame_stride,
         };
         let report = run_eval(&req, device, &mut Bar::default())?;
         scores.push(Score { scored, report });
@@ -636,7 +700,16 @@ fn seed_run(
                 state.step
             );
         }
-        curve.push(score(opts, prepared, &name, &dir, step, device)?);
+        let point = score(opts, prepared, &name, &dir, step, device)?;
+        let multi = |p: &CurvePoint| {
+            p.get(Scored::Network(Mode::Multi))
+                .and_then(|r| r.metrics)
+                .map_or(f64::INFINITY, |m| m.abs_rel)
+        };
+        if curve[1..].iter().all(|p| multi(&point) < multi(p)) {
+            keep_best(&dir, &opts.run_dir(variant, seed).join("best"))?;
+        }
+        curve.push(point);
     }
     let state = checkpoint_at(opts, variant, seed)?.map(|(_, s)| s);
     Ok(Some(SeedRun {
@@ -665,14 +738,16 @@ pub fn run_experiment(opts: &ExperimentOptions, device: &Device) -> Result<Exper
         }
     }
     let summary = summarise(&runs);
+    let mut data = prepared.manifest;
+    data.options.out = "data".into();
     let results = ExperimentResults {
-        out: opts.out.clone(),
+        reference: prepared.reference,
         test_frames: runs
             .first()
             .and_then(|r| r.curve.first())
             .and_then(|p| p.scores.first())
             .map_or(0, |s| s.report.frames),
-        data: prepared.manifest,
+        data,
         recipe: opts.recipe(),
         seeds: opts.seeds.clone(),
         findings: findings(&runs, opts.steps, opts.freeze_step()),

@@ -110,6 +110,20 @@ pub fn learning_curves(results: &ExperimentResults, stem: &Path) -> Result<Vec<(
         ours(results, Scored::Network(Mode::Mono), RGBColor(255, 127, 14)),
         ours(results, Scored::Teacher, RGBColor(44, 160, 44)),
     ];
+    let last = scored_steps(&results.runs, Variant::Manydepth)
+        .last()
+        .copied()
+        .unwrap_or(1) as f64;
+    let level = |label: &str, value: f64, colour| Curve {
+        label: format!("{label} {value:.3}"),
+        points: vec![(0.0, value, value, value), (last, value, value, value)],
+        colour,
+    };
+    curves.push(level(
+        "no network: row medians",
+        results.reference.row_median.abs_rel,
+        RGBColor(80, 80, 80),
+    ));
     if !results.published.is_empty() {
         curves.extend([
             published(results, "multi", RGBColor(148, 103, 189)),

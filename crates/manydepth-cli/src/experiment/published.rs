@@ -22,16 +22,24 @@ pub struct PublishedPoint {
     pub scores: BTreeMap<String, [f64; 4]>,
 }
 
-/// The learning rate `published_synth.py` always trains with (its header does not print it).
+/// The learning rate of `published_synth.py` logs whose header does not print it (the
+/// script's versions before `LR` and `STRIDE`).
 const LEARNING_RATE: f64 = 1e-4;
 
 /// Reads the recipe from a log's first line, `published code on ROOT: N train, M test, WxH bB,
-/// S steps, freeze at F, seed S`, with the script's fixed learning rate and initialisation.
+/// S steps, freeze at F, seed S[, stride N, lr R]`; the script always starts from scratch.
 fn parse_recipe(header: &str) -> Option<Recipe> {
     let rest = header.strip_prefix("published code on ")?;
     let fields: Vec<&str> = rest.rsplit_once(": ")?.1.split(", ").collect();
-    let [_, _, size, _, freeze, _] = fields[..] else {
-        return None;
+    let (size, freeze, stride, learning_rate) = match fields[..] {
+        [_, _, size, _, freeze, _] => (size, freeze, 1, LEARNING_RATE),
+        [_, _, size, _, freeze, _, stride, lr] => (
+            size,
+            freeze,
+            stride.strip_prefix("stride ")?.parse().ok()?,
+            lr.strip_prefix("lr ")?.parse().ok()?,
+        ),
+        _ => return None,
     };
     let (dims, batch) = size.split_once(" b")?;
     let (width, height) = dims.split_once('x')?;
@@ -40,15 +48,16 @@ fn parse_recipe(header: &str) -> Option<Recipe> {
         height: height.parse().ok()?,
         batch_size: batch.parse().ok()?,
         freeze_step: freeze.strip_prefix("freeze at ")?.parse().ok()?,
-        learning_rate: LEARNING_RATE,
+        learning_rate,
         encoder_init: WeightsInit::Scratch,
+        frame_stride: stride,
     })
 }
 
 /// One seed's run of the published code.
 #[derive(Debug, Clone, serde::Serialize)]
 pub struct PublishedRun {
-    /// The log it came from.
+    /// The log it came from (its file name in `--published-logs`).
     pub log: String,
     /// What it was trained with.
     pub recipe: Recipe,
@@ -109,7 +118,9 @@ pub fn read_logs(dir: &Path, expected: &Recipe) -> Result<Vec<PublishedRun>> {
                 );
             }
             Ok(PublishedRun {
-                log: path.display().to_string(),
+                log: path
+                    .file_name()
+                    .map_or_else(String::new, |n| n.to_string_lossy().into_owned()),
                 recipe,
                 curve: parse_log(&text),
             })
@@ -152,9 +163,12 @@ mod tests {
                 freeze_step: 450,
                 learning_rate: LEARNING_RATE,
                 encoder_init: WeightsInit::Scratch,
+                frame_stride: 1,
             }
         );
         assert_eq!(parse_recipe("published code on x: 990 train"), None);
+        let now = parse_recipe(&format!("{HEADER}, stride 3, lr 3e-05")).unwrap();
+        assert_eq!((now.frame_stride, now.learning_rate), (3, 3e-5));
     }
 
     #[test]

@@ -400,8 +400,8 @@ pub fn markdown(results: &ExperimentResults, plots: &[(String, String)]) -> Stri
          test frames from {} held-out sequences; eigen_benchmark protocol (every pixel with \
          ground truth, depth capped to [0.001, 80] m, per-image median scaling).\n\
          Networks at {}x{}, batch {}, ResNet-18 {}, Adam {:e}, teacher and pose network \
-         frozen at step {}. Training seeds {}: every figure is the mean ± standard deviation \
-         over them.\n\n",
+         frozen at step {}, supervising and lookup frames {} frame(s) apart (camera speed x{}). \
+         Training seeds {}: every figure is the mean ± standard deviation over them.\n\n",
         d.sequences,
         d.frames,
         d.width,
@@ -415,8 +415,18 @@ pub fn markdown(results: &ExperimentResults, plots: &[(String, String)]) -> Stri
         r.encoders(),
         r.learning_rate,
         r.freeze_step,
+        r.frame_stride,
+        d.speed_scale,
         seeds.join(", "),
     );
+    let reference = &results.reference;
+    s.push_str(&format!(
+        "Reference lines on the same test frames, no network: a constant depth scores abs_rel \
+         {:.3}; each image row's median ground-truth depth over the training split scores \
+         {:.3} (a network that has learnt the street's layout beats it). Whether the cost \
+         volume can see depth errors here: {}.\n\n",
+        reference.constant.abs_rel, reference.row_median.abs_rel, reference.parallax
+    ));
     for r in &results.runs {
         let frozen = r
             .teacher_frozen_at
@@ -456,6 +466,15 @@ pub fn markdown(results: &ExperimentResults, plots: &[(String, String)]) -> Stri
             row.a1,
             cell(row.moving_abs_rel),
             cell(row.static_abs_rel),
+        ));
+    }
+    for (name, m) in [
+        ("constant depth", &reference.constant),
+        ("row medians", &reference.row_median),
+    ] {
+        s.push_str(&format!(
+            "| {name} (no network) | - | {:.3} | {:.3} | {:.3} | {:.3} | - | - |\n",
+            m.abs_rel, m.sq_rel, m.rmse, m.a1
         ));
     }
     s.push_str(
@@ -529,12 +548,14 @@ fn curve_table(results: &ExperimentResults) -> String {
             }
         })
     };
-    let mut s = String::from(
+    let mut s = format!(
         "\n## Learning curves (abs_rel)\n\nOurs and the published code's: mean ± standard \
          deviation over seeds. The last two columns: the paired per-seed difference of ours \
-         ± its standard error, `*` where beyond twice it.\n\n\
+         ± its standard error, `*` where beyond twice it. No network: a constant depth {:.3}, \
+         the training split's row medians {:.3}.\n\n\
          | step | multi | mono | static | teacher | published multi | published zero cv | published teacher | multi - mono | multi - teacher |\n\
          |---|---|---|---|---|---|---|---|---|---|\n",
+        results.reference.constant.abs_rel, results.reference.row_median.abs_rel
     );
     for step in steps {
         s.push_str(&format!(

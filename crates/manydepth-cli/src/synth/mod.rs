@@ -14,6 +14,7 @@
 //!     poses.txt                                    camera-to-first-camera, KITTI odometry rows
 //! ```
 
+pub mod parallax;
 pub mod render;
 #[cfg(test)]
 mod tests;
@@ -24,6 +25,7 @@ use std::path::{Path, PathBuf};
 use anyhow::{bail, Context, Result};
 use manydepth::io::atomic_write;
 use manydepth::Intrinsics;
+use manydepth_train::data::kitti::read_split;
 use manydepth_train::viz::save_image;
 use manydepth_train::Progress;
 
@@ -54,6 +56,11 @@ pub struct SynthOptions {
     /// Stops (camera still, traffic moving) per 100 frames.
     #[arg(long, default_value_t = 1.0)]
     pub stops: f32,
+    /// The camera's speed relative to the default 0.5-1.5 m per frame (KITTI's at 10 fps);
+    /// larger gives more parallax between neighbouring frames (at most 10).
+    #[arg(long, default_value_t = 1.0)]
+    #[serde(default = "one")]
+    pub speed_scale: f32,
     /// Sequences held out for validation (after the training ones).
     #[arg(long, default_value_t = 1)]
     pub val_sequences: usize,
@@ -72,6 +79,10 @@ pub struct SynthOptions {
     /// Replace an existing data set in --out.
     #[arg(long)]
     pub overwrite: bool,
+}
+
+fn one() -> f32 {
+    1.0
 }
 
 /// Where the calibration and the sequences live under the output folder.
@@ -107,6 +118,7 @@ pub fn world(opts: &SynthOptions, sequence: usize) -> World {
             moving_density: opts.moving_cars,
             stops_per_100_frames: opts.stops,
             scenery: true,
+            speed_scale: opts.speed_scale,
         },
     )
 }
@@ -234,6 +246,9 @@ pub fn run(opts: &SynthOptions) -> Result<()> {
         start.elapsed().as_secs_f64(),
         opts.out.join("splits/synth").display()
     );
+    let test = read_split(&opts.out.join("splits/synth/test_files.txt"))?;
+    let at_size = parallax::measure(&opts.out, &test, 1, opts.width, opts.height)?;
+    println!("test frames, for a network at {}x{}: {at_size}", opts.width, opts.height);
     Ok(())
 }
 
@@ -257,6 +272,12 @@ impl SynthOptions {
         let finite_positive = |v: f32| v.is_finite() && v >= 0.0;
         if !(finite_positive(self.moving_cars) && finite_positive(self.stops)) {
             bail!("--moving-cars and --stops must be finite and not negative");
+        }
+        if !(self.speed_scale.is_finite() && self.speed_scale > 0.0 && self.speed_scale <= 10.0) {
+            bail!(
+                "--speed-scale must be above 0 and at most 10 (got {})",
+                self.speed_scale
+            );
         }
         if !(self.max_gt_depth.is_finite() && self.max_gt_depth > 0.0) {
             bail!("--max-gt-depth must be finite and positive");

@@ -18,6 +18,7 @@ fn bare_road(frames: usize) -> World {
             moving_density: 0.0,
             stops_per_100_frames: 0.0,
             scenery: false,
+            speed_scale: 1.0,
         },
     )
 }
@@ -90,6 +91,7 @@ fn a_seed_reproduces_the_world_and_its_frames() {
         moving_density: 6.0,
         stops_per_100_frames: 3.0,
         scenery: true,
+        speed_scale: 1.0,
     };
     let (a, b, c) = (
         World::generate(3, &opts),

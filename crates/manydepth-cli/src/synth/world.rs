@@ -181,6 +181,9 @@ pub struct WorldOptions {
     pub stops_per_100_frames: f32,
     /// Static scenery (buildings, walls, parked cars, poles, trees); off gives a bare road.
     pub scenery: bool,
+    /// The camera's speed relative to the default 0.5-1.5 m per frame (2: twice as far per
+    /// frame, as a video at half the frame rate).
+    pub speed_scale: f32,
 }
 
 /// One sequence: the camera and everything it can see.
@@ -224,7 +227,8 @@ impl World {
     pub fn generate(seed: u64, opts: &WorldOptions) -> World {
         let mut rng = StdRng::seed_from_u64(seed);
         let n = opts.frames.max(1);
-        // Speed: a base in [0.5, 1.5] m/frame that wanders, brought to rest at each stop.
+        // Speed: a base in [0.5, 1.5] m/frame (times the scale) that wanders, brought to rest at
+        // each stop.
         let base = rng.random_range(0.6..1.3f32);
         let wander = rng.random_range(40.0..90.0f32);
         let n_stops = (opts.stops_per_100_frames * n as f32 / 100.0).round() as usize;
@@ -259,7 +263,7 @@ impl World {
                     }
                 })
                 .fold(1.0f32, f32::min);
-            v * factor
+            v * factor * opts.speed_scale
         };
         // Gentle weaving in the lane: x follows a sine of z, the heading its slope.
         let (amp, wavelength, phase) = (

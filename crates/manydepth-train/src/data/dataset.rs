@@ -53,6 +53,15 @@ pub struct KittiRawSource {
     pub raw: KittiRaw,
     /// The samples.
     pub lines: Vec<SplitLine>,
+    /// Neighbouring frames are this many frames apart (1 as published).
+    pub stride: usize,
+}
+
+impl KittiRawSource {
+    fn path(&self, i: usize, offset: i32) -> PathBuf {
+        self.raw
+            .image(&self.lines[i].offset(offset as i64 * self.stride as i64))
+    }
 }
 
 impl FrameSource for KittiRawSource {
@@ -61,7 +70,7 @@ impl FrameSource for KittiRawSource {
     }
 
     fn frame(&self, i: usize, offset: i32) -> Result<Option<RgbImage>> {
-        load_if_present(&self.raw.image(&self.lines[i].offset(offset as i64)))
+        load_if_present(&self.path(i, offset))
     }
 
     fn intrinsics(&self, _: usize) -> Result<Intrinsics> {
@@ -69,10 +78,7 @@ impl FrameSource for KittiRawSource {
     }
 
     fn describe(&self, i: usize, offset: i32) -> String {
-        self.raw
-            .image(&self.lines[i].offset(offset as i64))
-            .display()
-            .to_string()
+        self.path(i, offset).display().to_string()
     }
 }
 
@@ -82,6 +88,15 @@ pub struct KittiOdomSource {
     pub odom: KittiOdometry,
     /// The samples.
     pub lines: Vec<SplitLine>,
+    /// Neighbouring frames are this many frames apart (1 as published).
+    pub stride: usize,
+}
+
+impl KittiOdomSource {
+    fn path(&self, i: usize, offset: i32) -> Result<PathBuf> {
+        self.odom
+            .image(&self.lines[i].offset(offset as i64 * self.stride as i64))
+    }
 }
 
 impl FrameSource for KittiOdomSource {
@@ -90,7 +105,7 @@ impl FrameSource for KittiOdomSource {
     }
 
     fn frame(&self, i: usize, offset: i32) -> Result<Option<RgbImage>> {
-        load_if_present(&self.odom.image(&self.lines[i].offset(offset as i64))?)
+        load_if_present(&self.path(i, offset)?)
     }
 
     fn intrinsics(&self, _: usize) -> Result<Intrinsics> {
@@ -98,7 +113,7 @@ impl FrameSource for KittiOdomSource {
     }
 
     fn describe(&self, i: usize, offset: i32) -> String {
-        match self.odom.image(&self.lines[i].offset(offset as i64)) {
+        match self.path(i, offset) {
             Ok(p) => p.display().to_string(),
             Err(e) => e.to_string(),
         }

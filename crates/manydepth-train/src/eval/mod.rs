@@ -184,6 +184,8 @@ pub struct EvalRequest {
     /// Also score moving-object and static pixels apart, from the `moving_mask/` PNGs that
     /// `synth` writes beside each frame.
     pub moving_masks: bool,
+    /// KITTI layouts: the lookup frame is this many frames before the current one.
+    pub frame_stride: usize,
 }
 
 /// Metrics over one kind of pixel (on moving objects, or off them), averaged over the frames
@@ -267,6 +269,7 @@ enum Frames {
     Kitti {
         raw: KittiRaw,
         lines: Vec<SplitLine>,
+        stride: usize,
     },
     Cityscapes {
         cs: Cityscapes,
@@ -291,6 +294,7 @@ impl Frames {
                     root: req.data_path.clone(),
                 },
                 lines: read_split(&req.lines_file)?,
+                stride: req.frame_stride,
             }
         })
     }
@@ -304,7 +308,7 @@ impl Frames {
 
     fn target_path(&self, i: usize) -> PathBuf {
         match self {
-            Frames::Kitti { raw, lines } => raw.image(&lines[i]),
+            Frames::Kitti { raw, lines, .. } => raw.image(&lines[i]),
             Frames::Cityscapes { cs, lines } => cs.image(&lines[i]),
         }
     }
@@ -318,11 +322,11 @@ impl Frames {
         })
     }
 
-    /// The lookup frame: the previous KITTI frame, or the Cityscapes frame two before (as
-    /// published); `None` where the sequence has none.
+    /// The lookup frame: the KITTI frame `stride` before, or the Cityscapes frame two before
+    /// (as published); `None` where the sequence has none.
     fn previous(&self, i: usize) -> Result<Option<image::RgbImage>> {
         let path = match self {
-            Frames::Kitti { raw, lines } => raw.image(&lines[i].offset(-1)),
+            Frames::Kitti { raw, lines, stride } => raw.image(&lines[i].offset(-(*stride as i64))),
             Frames::Cityscapes { cs, lines } => {
                 let previous = lines[i]
                     .offset(-2)
@@ -343,7 +347,7 @@ impl Frames {
     /// The moving-object mask of a frame (`synth`'s `moving_mask/` beside `image_0X/`), which
     /// must be `w` x `h` like its ground truth.
     fn moving_mask(&self, i: usize, w: usize, h: usize) -> Result<Vec<bool>> {
-        let Frames::Kitti { raw, lines } = self else {
+        let Frames::Kitti { raw, lines, .. } = self else {
             return Err(Error::option(
                 "--moving-masks",
                 "moving-object masks exist for KITTI-layout data (manydepth synth) only",
@@ -513,6 +517,15 @@ fn check_depth_inputs(req: &EvalRequest, frames: &Frames, gts: usize) -> Result<
             ));
         }
     }
+    if req.frame_stride == 0 {
+        return Err(Error::option("--frame-stride", "must be at least 1"));
+    }
+    if req.frame_stride != 1 && matches!(frames, Frames::Cityscapes { .. }) {
+        return Err(Error::option(
+            "--frame-stride",
+            "Cityscapes' lookup frame is two frames back, as published",
+        ));
+    }
     if req.ttr_steps > 0 && !matches!(frames, Frames::Kitti { .. }) {
         return Err(Error::option(
             "--ttr-steps",
@@ -546,7 +559,7 @@ fn predict_disparity(
             (None, false) => (Some(target.zeros_like()), req.mode),
         };
         let active = match (refiner, frames) {
-            (Some(r), Frames::Kitti { raw, lines }) => r.refine(raw, &lines[i])?,
+            (Some(r), Frames::Kitti { raw, lines, .. }) => r.refine(raw, &lines[i])?,
             _ => model,
         };
         active.predict_tensors(target, source, &k, mode)?.disp[0].clone()

@@ -77,10 +77,12 @@ const STATE_FILE: &str = "train_state.json";
 const RESUME_MODELS: &str = "resume/train_models.bpk";
 const RESUME_OPTIMIZER: &str = "resume/optimizer.bpk";
 
-/// The newest complete `weights_N` folder of a run, if any.
-pub fn last_checkpoint(models_dir: &Path) -> Option<(usize, PathBuf)> {
-    std::fs::read_dir(models_dir)
-        .ok()?
+/// The complete `weights_N` folders of a run, oldest first.
+pub fn checkpoints(models_dir: &Path) -> Vec<(usize, PathBuf)> {
+    let Ok(entries) = std::fs::read_dir(models_dir) else {
+        return vec![];
+    };
+    let mut found: Vec<(usize, PathBuf)> = entries
         .filter_map(|e| e.ok())
         .filter_map(|e| {
             let n: usize = e
@@ -91,7 +93,23 @@ pub fn last_checkpoint(models_dir: &Path) -> Option<(usize, PathBuf)> {
                 .ok()?;
             e.path().join(STATE_FILE).is_file().then(|| (n, e.path()))
         })
-        .max_by_key(|(n, _)| *n)
+        .collect();
+    found.sort();
+    found
+}
+
+/// The newest complete `weights_N` folder of a run, if any.
+pub fn last_checkpoint(models_dir: &Path) -> Option<(usize, PathBuf)> {
+    checkpoints(models_dir).pop()
+}
+
+/// Removes all but the newest `keep` checkpoints of a run.
+pub fn prune_checkpoints(models_dir: &Path, keep: usize) -> Result<()> {
+    let all = checkpoints(models_dir);
+    for (_, dir) in &all[..all.len().saturating_sub(keep)] {
+        std::fs::remove_dir_all(dir).at(dir)?;
+    }
+    Ok(())
 }
 
 /// Writes a model folder atomically: into a temporary sibling, renamed into place.

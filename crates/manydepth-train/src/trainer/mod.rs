@@ -36,19 +36,19 @@ use crate::data::dataset::{
     CityscapesTriplets, FrameSource, KittiOdomSource, KittiRawSource, Loader, VideoFolderSource,
 };
 use crate::data::frames::list_frames;
-use crate::data::kitti::{read_split, KittiOdometry, KittiRaw};
+use crate::data::kitti::{read_split, KittiOdometry, KittiRaw, SplitLine};
 use crate::error::{Error, IoContext, Result};
 use crate::optim::Adam;
 use crate::progress::Progress;
 use crate::step::{update_trackers, MatchingAugmentation, StepConfig, StepContext, TrainModels};
-use checkpoint::{last_checkpoint, restore, save_checkpoint, TrainState};
+use checkpoint::{last_checkpoint, prune_checkpoints, restore, save_checkpoint, TrainState};
 use options::{Dataset, Network, TrainOptions, WeightsInit};
 use parallel::{data_parallel_step, Replicas};
 use tensorboard::EventWriter;
 
 /// The training frames of the options' data set.
 pub fn frame_source(opts: &TrainOptions) -> Result<Box<dyn FrameSource>> {
-    source_from(opts, "train_files.txt")
+    source_from(opts, "train_files.txt").map(|(source, _)| source)
 }
 
 /// The validation frames (`val_files.txt` of the split), where the data set has them.
@@ -60,10 +60,12 @@ pub fn validation_source(opts: &TrainOptions) -> Result<Option<Box<dyn FrameSour
     if opts.dataset == Dataset::VideoFolder || !file.is_file() {
         return Ok(None);
     }
-    source_from(opts, "val_files.txt").map(Some)
+    source_from(opts, "val_files.txt").map(|(source, _)| Some(source))
 }
 
-fn source_from(opts: &TrainOptions, file: &str) -> Result<Box<dyn FrameSource>> {
+/// The frames of a split file, and how many of its lines were left out because a frame
+/// `--frame-stride` away is outside their sequence.
+fn source_from(opts: &TrainOptions, file: &str) -> Result<(Box<dyn FrameSource>, usize)> {
     let data = opts
         .data_path
         .clone()
@@ -72,19 +74,58 @@ fn source_from(opts: &TrainOptions, file: &str) -> Result<Box<dyn FrameSource>> 
         return Err(Error::file(&data, "data path not found"));
     }
     let split_file = opts.splits_dir.join(opts.split.folder()).join(file);
+    let stride = opts.frame_stride;
+    // The published splits promise the adjacent frames; with a longer stride the lines near a
+    // sequence's ends have no neighbour that far, and are left out.
+    let reachable = |lines: Vec<SplitLine>, exists: &dyn Fn(&SplitLine) -> bool| {
+        let total = lines.len();
+        let kept: Vec<SplitLine> = if stride == 1 {
+            lines
+        } else {
+            lines
+                .into_iter()
+                .filter(|line| {
+                    opts.frame_ids
+                        .iter()
+                        .all(|&f| exists(&line.offset(f as i64 * stride as i64)))
+                })
+                .collect()
+        };
+        let left_out = total - kept.len();
+        (kept, left_out)
+    };
     Ok(match opts.dataset {
-        Dataset::Kitti => Box::new(KittiRawSource {
-            raw: KittiRaw { root: data },
-            lines: read_split(&split_file)?,
-        }),
-        Dataset::KittiOdom => Box::new(KittiOdomSource {
-            odom: KittiOdometry { root: data },
-            lines: read_split(&split_file)?,
-        }),
-        Dataset::CityscapesPreprocessed => Box::new(CityscapesTriplets {
-            root: data,
-            lines: crate::data::cityscapes::read_split(&split_file)?,
-        }),
+        Dataset::Kitti => {
+            let raw = KittiRaw { root: data };
+            let (lines, left_out) =
+                reachable(read_split(&split_file)?, &|l| raw.image(l).is_file());
+            (
+                Box::new(KittiRawSource { raw, lines, stride }) as Box<dyn FrameSource>,
+                left_out,
+            )
+        }
+        Dataset::KittiOdom => {
+            let odom = KittiOdometry { root: data };
+            let (lines, left_out) = reachable(read_split(&split_file)?, &|l| {
+                odom.image(l).is_ok_and(|p| p.is_file())
+            });
+            (Box::new(KittiOdomSource { odom, lines, stride }), left_out)
+        }
+        Dataset::CityscapesPreprocessed => {
+            if stride != 1 {
+                return Err(Error::option(
+                    "--frame-stride",
+                    "preprocessed Cityscapes triplets hold adjacent frames only",
+                ));
+            }
+            (
+                Box::new(CityscapesTriplets {
+                    root: data,
+                    lines: crate::data::cityscapes::read_split(&split_file)?,
+                }),
+                0,
+            )
+        }
         Dataset::VideoFolder => {
             let k = opts.intrinsics.as_deref().ok_or_else(|| {
                 Error::option("--dataset video-folder", "needs --intrinsics JSON")
@@ -101,7 +142,7 @@ fn source_from(opts: &TrainOptions, file: &str) -> Result<Box<dyn FrameSource>> 
                 .unwrap_or(1);
             let source = VideoFolderSource {
                 frames: list_frames(input)?,
-                stride: opts.frame_stride,
+                stride,
                 intrinsics: Intrinsics::from_json_file(k)?,
                 reach,
             };
@@ -114,7 +155,7 @@ fn source_from(opts: &TrainOptions, file: &str) -> Result<Box<dyn FrameSource>> 
                     ),
                 ));
             }
-            Box::new(source)
+            (Box::new(source), 0)
         }
     })
 }
@@ -311,6 +352,8 @@ pub struct Trainer {
     validation: Option<Loader>,
     run_dir: PathBuf,
     last_checkpoint: Option<PathBuf>,
+    /// Lines of the split left out for want of frames `--frame-stride` away.
+    left_out: usize,
 }
 
 impl Trainer {
@@ -348,7 +391,7 @@ impl Trainer {
             Some(dir) => TrainState::read(dir)?.continued(),
             None => TrainState::fresh(&options),
         };
-        let source = frame_source(&options)?;
+        let (source, left_out) = source_from(&options, "train_files.txt")?;
         let config = options.step_config();
         let frame_ids = config.frame_ids();
         let loss_ids: Vec<i32> = frame_ids[..=config.source_ids.len()].to_vec();
@@ -402,11 +445,21 @@ impl Trainer {
             validation,
             run_dir,
             last_checkpoint: resume,
+            left_out,
         })
     }
 
     /// Runs the remaining epochs (or steps), reporting each epoch's progress.
     pub fn run(mut self, progress: &mut dyn Progress) -> Result<TrainSummary> {
+        if self.left_out > 0 {
+            progress.note(&format!(
+                "{} training samples; {} lines of the split left out: a frame {} away lies \
+                 outside their sequence",
+                self.loader.source.len(),
+                self.left_out,
+                self.options.frame_stride
+            ));
+        }
         std::fs::create_dir_all(self.models_dir()).at(&self.models_dir())?;
         let mut logs = Logs::open(&self.run_dir)?;
         let mut final_loss = None;
@@ -430,6 +483,9 @@ impl Trainer {
             let last = epoch + 1 == self.options.num_epochs || done;
             if (epoch + 1) % self.options.save_frequency == 0 || last {
                 self.last_checkpoint = Some(self.save_checkpoint()?);
+                if let Some(keep) = self.options.keep_checkpoints {
+                    prune_checkpoints(&self.models_dir(), keep)?;
+                }
             }
             if done {
                 break;

@@ -207,6 +207,10 @@ pub struct TrainOptions {
     /// Save a checkpoint every this many epochs (and at the end).
     #[cfg_attr(feature = "clap", arg(long, default_value_t = 1))]
     pub save_frequency: usize,
+    /// Keep only the newest N checkpoints (each holds the networks, a copy for resuming and
+    /// Adam's moments: about 0.6 GB at ResNet-18); all of them without.
+    #[cfg_attr(feature = "clap", arg(long))]
+    pub keep_checkpoints: Option<usize>,
     /// Continue the run from the last checkpoint in its folder (which must exist).
     #[cfg_attr(feature = "clap", arg(long))]
     pub resume: bool,
@@ -216,7 +220,9 @@ pub struct TrainOptions {
     /// Normalised intrinsics JSON (3x3) for --dataset video-folder.
     #[cfg_attr(feature = "clap", arg(long))]
     pub intrinsics: Option<PathBuf>,
-    /// For --dataset video-folder: neighbouring frames are this many frames apart.
+    /// Neighbouring frames are this many frames apart: the supervising frames (-N, 0, +N) and
+    /// the lookup frame (KITTI raw, KITTI odometry, video folders; samples without frames that
+    /// far are left out).
     #[cfg_attr(feature = "clap", arg(long, default_value_t = 1))]
     pub frame_stride: usize,
     /// Stop after this many steps (none: run every epoch).
@@ -279,6 +285,7 @@ impl Default for TrainOptions {
             mono_weights_folder: None,
             log_frequency: 250,
             save_frequency: 1,
+            keep_checkpoints: None,
             resume: false,
             splits_dir: "splits".into(),
             intrinsics: None,
@@ -371,6 +378,12 @@ impl TrainOptions {
         }
         if self.max_steps == Some(0) {
             return fail("--max-steps", "must be at least 1".into());
+        }
+        if self.keep_checkpoints == Some(0) {
+            return fail(
+                "--keep-checkpoints",
+                "must be at least 1 (the newest checkpoint is what --resume continues from)".into(),
+            );
         }
         if !(self.learning_rate.is_finite() && self.learning_rate >= 0.0) {
             return fail(
