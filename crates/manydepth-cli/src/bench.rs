@@ -5,7 +5,7 @@ use std::time::{Duration, Instant};
 use anyhow::{bail, Result};
 use burn::optim::GradientsParams;
 use burn::tensor::{Device, Distribution, Tensor};
-use manydepth::model::matching_encoder::DepthBinning;
+use manydepth::model::matching_encoder::{DepthBinning, Lookup};
 use manydepth::model::resnet::ResnetDepth;
 use manydepth::{DepthRange, DepthStream, Intrinsics, ManyDepth, Mode, ModelConfig};
 use manydepth_train::data::batch::{camera_pyramid, Batch, FrameImages, SCALES};
@@ -200,21 +200,20 @@ pub fn bench_infer(
     for run in 0..=runs {
         let (pose, t_pose) = timed(device, || model.pose_trace(source.clone(), target.clone()))?;
         let ((f0, f1, src1), t_feat) = timed(device, || {
-            let (f0, f1) = model.encoder.extract(target.clone());
-            let (_, src1) = model.encoder.extract(source.clone());
+            let (f0, f1) = model.encoder().extract(target.clone());
+            let (_, src1) = model.encoder().extract(source.clone());
             (f0, f1, src1)
         })?;
-        let lookup = (
-            src1.unsqueeze_dim::<5>(1),
-            pose.cam_t_cam.unsqueeze_dim::<4>(1),
-        );
+        let lookup = Lookup::new(vec![src1], vec![pose.cam_t_cam]);
         let ((volume, missing), t_cv) = timed(device, || {
-            model.encoder.cost_volume(&f1, Some(lookup), &k, &bins)
+            model.encoder().cost_volume(&f1, Some(lookup), &k, &bins)
         })?;
         let (matching, t_rest) = timed(device, || {
-            model.encoder.encode_matched(f0, f1, volume, missing, &bins)
+            model
+                .encoder()
+                .encode_matched(f0, f1, volume, missing, &bins)
         })?;
-        let (_, t_dec) = timed(device, || model.depth.forward(&matching.features))?;
+        let (_, t_dec) = timed(device, || model.depth().forward(&matching.features))?;
         let (_, total) = timed(device, || {
             model.predict_tensors(target.clone(), Some(source.clone()), &k, Mode::Multi)
         })?;

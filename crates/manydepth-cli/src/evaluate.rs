@@ -9,6 +9,7 @@ use manydepth_train::eval::metrics::Scaling;
 use manydepth_train::eval::{export_gt, run_eval, split_file, EvalRequest, EvalSplit};
 
 use crate::progress::Bar;
+use crate::values::one_of;
 use crate::DeviceArgs;
 
 /// A benchmark split's data and split file.
@@ -18,7 +19,7 @@ pub struct SplitArgs {
     #[arg(long)]
     pub data_path: PathBuf,
     /// The benchmark.
-    #[arg(long, value_enum, default_value_t = EvalSplit::Eigen)]
+    #[arg(long, default_value_t = EvalSplit::Eigen, value_parser = one_of::<EvalSplit>())]
     pub split: EvalSplit,
     /// The split files' folder (the published `splits/`).
     #[arg(long, default_value = "splits")]

@@ -83,7 +83,7 @@ pub fn run(args: &InferArgs) -> Result<()> {
     ));
     let lowest = pred.matching.lowest_cost.clone().unsqueeze_dim::<4>(1);
     let argmin_full = to_vec(resize_bilinear(lowest, oh as usize, ow as usize));
-    let bins = model.config.depth_bins();
+    let bins = model.config().depth_bins();
     let (lo, hi) = (1.0 / bins[bins.len() - 1], 1.0 / bins[0]);
     write_npy(&files[0], pred.disp[0].clone())?;
     write_npy(&files[1], pred.depth)?;

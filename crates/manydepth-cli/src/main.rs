@@ -9,6 +9,7 @@ mod pointcloud;
 mod progress;
 mod synth;
 mod train;
+mod values;
 mod video;
 
 use anyhow::Result;
@@ -65,7 +66,7 @@ fn main() -> std::process::ExitCode {
     match run(Cli::parse()) {
         Ok(()) => std::process::ExitCode::SUCCESS,
         Err(e) => {
-            eprintln!("error: {e:#}");
+            eprintln!("error: {}", values::describe(&e));
             std::process::ExitCode::FAILURE
         }
     }

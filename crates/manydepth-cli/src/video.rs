@@ -185,7 +185,7 @@ fn run_video(req: &VideoArgs, device: &Device) -> Result<VideoSummary> {
     let frames = frames_of(&req.input, &scratch)?;
     std::fs::create_dir_all(&req.out).with_context(|| format!("creating {}", req.out.display()))?;
 
-    let (w, h) = (model.config.width, model.config.height);
+    let (w, h) = (model.config().width, model.config().height);
     let k = intrinsics.scaled(w as f64, h as f64);
     let camera = Pinhole {
         fx: k[0][0],

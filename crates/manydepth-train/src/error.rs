@@ -4,6 +4,7 @@ use std::path::{Path, PathBuf};
 
 /// What went wrong in training or evaluation.
 #[derive(Debug, thiserror::Error)]
+#[non_exhaustive]
 pub enum Error {
     /// A model folder, camera or input the model crate refused.
     #[error(transparent)]

@@ -11,14 +11,14 @@ use burn::tensor::{Device, Gradients, Tensor, TensorData};
 use manydepth::checkpoint::{
     official_name, NetworkFile, DEPTH, ENCODER, MONO_DEPTH, MONO_ENCODER, POSE, POSE_ENCODER,
 };
-use manydepth::geometry::{backproject, grid_sample_border, project, DepthRange};
+use manydepth::geometry::{backproject, chain_poses, grid_sample_border, project, DepthRange};
 use manydepth::image::resize_bilinear;
 use manydepth::model::depth_decoder::DepthDecoder;
 use manydepth::model::matching_encoder::{
-    depth_bins, DepthBinning, Lookup, MatchingIntrinsics, MatchingOutput, ResnetEncoderMatching,
+    depth_bins, DepthBinning, MatchingIntrinsics, MatchingOutput, ResnetEncoderMatching,
 };
 use manydepth::model::{pose_matrix, MonoDepth, PoseNet};
-use manydepth::{ManyDepth, ModelConfig};
+use manydepth::{ManyDepth, ModelConfig, ModelParts};
 
 use rand::rngs::StdRng;
 use rand::{RngExt, SeedableRng};
@@ -96,39 +96,50 @@ impl StepConfig {
         ids
     }
 
-    /// Checks what the step's indexing relies on.
+    /// Checks what the step's indexing relies on, naming the field and the rule.
     pub fn validate(&self) -> Result<()> {
         if self.scales.is_empty() || self.scales.iter().any(|&s| s >= SCALES) {
             return Err(Error::option(
-                "--scales",
+                "step.scales",
                 format!(
                     "each scale must be in 0..{SCALES}, and one at least (got {:?})",
                     self.scales
                 ),
             ));
         }
-        if self.source_ids.is_empty() || self.source_ids.contains(&0) {
+        let mut seen = std::collections::BTreeSet::new();
+        if let Some(dup) = self.scales.iter().find(|s| !seen.insert(**s)) {
+            return Err(Error::option("step.scales", format!("{dup} appears twice")));
+        }
+        let mut seen = std::collections::BTreeSet::new();
+        if self.source_ids.is_empty()
+            || self.source_ids.contains(&0)
+            || !self.source_ids.iter().all(|f| seen.insert(*f))
+        {
             return Err(Error::option(
-                "--frame-ids",
-                "0 (the current frame) first, then at least one other frame to reconstruct it from",
+                "step.source_ids",
+                format!(
+                    "the frames the current one is reconstructed from: at least one, none of \
+                     them 0 (the current frame), each once (got {:?})",
+                    self.source_ids
+                ),
             ));
         }
         if self.lookup_ids.is_empty() || self.lookup_ids.contains(&0) {
-            return Err(Error::option("--num-matching-frames", "must be at least 1"));
-        }
-        let DepthRange { min, max } = self.depth;
-        if !(min.is_finite() && max.is_finite() && min > 0.0 && min < max) {
             return Err(Error::option(
-                "--min-depth/--max-depth",
-                format!("must be finite with 0 < min < max (got {min}, {max})"),
+                "step.lookup_ids",
+                "at least one lookup frame, not the current one",
             ));
         }
+        self.depth
+            .check()
+            .map_err(|problem| Error::option("step.depth", problem))?;
         if self.num_depth_bins == 0 {
-            return Err(Error::option("--num-depth-bins", "must be at least 1"));
+            return Err(Error::option("step.num_depth_bins", "must be at least 1"));
         }
         if !(self.disparity_smoothness.is_finite() && self.disparity_smoothness >= 0.0) {
             return Err(Error::option(
-                "--disparity-smoothness",
+                "step.disparity_smoothness",
                 "must be finite and not negative",
             ));
         }
@@ -158,11 +169,12 @@ impl TrainModels {
 
     /// The networks of a loaded model, which must have its teacher.
     pub fn from_model(model: ManyDepth) -> Option<Self> {
+        let parts = model.into_parts();
         Some(TrainModels {
-            encoder: model.encoder,
-            depth: model.depth,
-            pose: model.pose,
-            mono: model.mono?,
+            encoder: parts.encoder,
+            depth: parts.depth,
+            pose: parts.pose,
+            mono: parts.mono?,
         })
     }
 
@@ -171,14 +183,14 @@ impl TrainModels {
     pub fn to_model(&self, config: ModelConfig) -> ManyDepth {
         let encoder = self.encoder.valid();
         let device = encoder.devices().into_iter().next().unwrap_or_default();
-        ManyDepth {
+        ManyDepth::from_parts(ModelParts {
             config,
             encoder,
             depth: self.depth.valid(),
             pose: self.pose.valid(),
             mono: Some(self.mono.valid()),
             device,
-        }
+        })
     }
 }
 
@@ -401,16 +413,19 @@ impl TrainModels {
         relative_poses: &BTreeMap<i32, Tensor<3>>,
     ) -> (MatchingOutput, Tensor<4>) {
         let opts = ctx.config;
-        let (lookup, augmentation) = augmented_lookup(batch, ctx, relative_poses);
+        let (images, poses, augmentation) = augmented_lookup(batch, ctx, relative_poses);
         let bins = depth_bins(ctx.trackers, opts.num_depth_bins, opts.binning);
         let intrinsics = MatchingIntrinsics {
             k: batch.k[2].clone(),
             inv_k: batch.inv_k[2].clone(),
         };
-        let current = batch.frames[&0].color_aug.clone();
+        // The current frame first, as published: each pass updates BatchNorm's running
+        // statistics, which depend on the order.
+        let (f0, f1) = self.encoder.extract(batch.frames[&0].color_aug.clone());
+        let lookup = self.encoder.lookup(images, poses);
         let matching = self
             .encoder
-            .forward(current, Some(lookup), &intrinsics, &bins);
+            .match_and_encode(f0, f1, Some(lookup), &intrinsics, &bins);
         (matching, augmentation)
     }
 
@@ -442,33 +457,39 @@ impl TrainModels {
     /// where the lookup image is black (a missing frame).
     fn matching_poses(&self, batch: &Batch, opts: &StepConfig) -> BTreeMap<i32, Tensor<3>> {
         let aug = |f: i32| batch.frames[&f].color_aug.clone();
-        let mut relative_poses: BTreeMap<i32, Tensor<3>> = BTreeMap::new();
-        for &fi in &opts.lookup_ids {
-            let (step, link) = if fi < 0 {
+        // The pose network runs in the order of `lookup_ids` (the future frame first): each
+        // pass updates its BatchNorm running statistics.
+        let mut poses: BTreeMap<i32, Tensor<3>> = opts
+            .lookup_ids
+            .iter()
+            .filter(|&&f| f > 0)
+            .map(|&f| {
                 (
-                    pose_matrix(&self.pose.forward(aug(fi), aug(fi + 1)), true),
-                    fi + 1,
+                    f,
+                    pose_matrix(&self.pose.forward(aug(f - 1), aug(f)), false),
                 )
-            } else {
-                (
-                    pose_matrix(&self.pose.forward(aug(fi - 1), aug(fi)), false),
-                    fi - 1,
-                )
-            };
-            let pose = match relative_poses.get(&link) {
-                Some(prev) if link != 0 => step.matmul(prev.clone()),
-                _ => step,
-            };
-            let present = aug(fi)
-                .sum_dim(3)
-                .sum_dim(2)
-                .sum_dim(1)
-                .not_equal_elem(0.0)
-                .float(); // (B,1,1,1)
-            let [b, _, _, _] = present.dims();
-            relative_poses.insert(fi, (pose * present.reshape([b, 1, 1])).detach());
+            })
+            .collect();
+        let past: Vec<i32> = opts.lookup_ids.iter().copied().filter(|&f| f < 0).collect();
+        // Each past frame's link maps the frame after it into it.
+        let link = |f: i32| pose_matrix(&self.pose.forward(aug(f), aug(f + 1)), true);
+        if let Some(&first) = past.first() {
+            let chained = chain_poses(link(first), past[1..].iter().map(|&f| link(f)));
+            poses.extend(past.iter().copied().zip(chained));
         }
-        relative_poses
+        poses
+            .into_iter()
+            .map(|(f, pose)| {
+                let present = aug(f)
+                    .sum_dim(3)
+                    .sum_dim(2)
+                    .sum_dim(1)
+                    .not_equal_elem(0.0)
+                    .float(); // (B,1,1,1)
+                let [b, _, _, _] = present.dims();
+                (f, (pose * present.reshape([b, 1, 1])).detach())
+            })
+            .collect()
     }
 
     /// Depth at each scale and the sources warped into the current frame with it.
@@ -643,14 +664,15 @@ impl Losses {
     }
 }
 
-/// The student's lookup frames after the per-sample matching augmentation (static camera: the
-/// plain current frame instead, the estimated pose kept; zero cost volume: all poses zero), and
-/// the mask `[batch, 1, 1, 1]` of augmented samples.
+/// The student's lookup images `[batch, frames, 3, h, w]` and poses `[batch, frames, 4, 4]`
+/// after the per-sample matching augmentation (static camera: the plain current frame instead,
+/// the estimated pose kept; zero cost volume: all poses zero), and the mask `[batch, 1, 1, 1]`
+/// of augmented samples.
 fn augmented_lookup(
     batch: &Batch,
     ctx: &StepContext,
     relative_poses: &BTreeMap<i32, Tensor<3>>,
-) -> (Lookup, Tensor<4>) {
+) -> (Tensor<5>, Tensor<4>, Tensor<4>) {
     let current = batch.frames[&0].color[0].clone();
     let device = current.device();
     let [b, _, _, _] = current.dims();
@@ -679,7 +701,7 @@ fn augmented_lookup(
     let poses = Tensor::stack::<4>(ids.iter().map(|f| relative_poses[f].clone()).collect(), 1);
     let poses = poses * zero_cv.clone().reshape([b, 1, 1, 1]).neg().add_scalar(1.0);
     let augmentation = (static_cam + zero_cv).reshape([b, 1, 1, 1]);
-    (Lookup { images, poses }, augmentation)
+    (images, poses, augmentation)
 }
 
 /// The batch means of the per-image minimum and maximum depth, `[2]`.

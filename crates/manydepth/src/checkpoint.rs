@@ -12,6 +12,7 @@ use burn::store::{
 use burn::tensor::{Device, Tensor};
 
 use crate::error::{CheckpointProblem, Error, Result};
+#[cfg(feature = "pytorch")]
 use crate::geometry::DepthRange;
 use crate::io::atomic_write;
 use crate::model::depth_decoder::DEPTH_KEYS;

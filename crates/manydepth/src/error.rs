@@ -6,6 +6,7 @@ use crate::predict::Mode;
 
 /// What went wrong; every variant that concerns a file carries its path.
 #[derive(Debug, thiserror::Error)]
+#[non_exhaustive]
 pub enum Error {
     /// A file or folder could not be read or written.
     #[error("{}: {source}", path.display())]
@@ -68,6 +69,7 @@ pub enum Error {
 
 /// Why a model folder or network file cannot be used.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
+#[non_exhaustive]
 pub enum CheckpointProblem {
     /// The folder does not exist.
     #[error("model folder not found")]
@@ -120,6 +122,7 @@ pub enum CheckpointProblem {
 
 /// Why a camera description cannot be used.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
+#[non_exhaustive]
 pub enum IntrinsicsProblem {
     /// The file is not a 3x3 JSON array of numbers.
     #[error("intrinsics must be a 3x3 JSON array of numbers ({0})")]
@@ -134,6 +137,7 @@ pub enum IntrinsicsProblem {
 
 /// Why a device cannot be used.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
+#[non_exhaustive]
 pub enum DeviceError {
     /// The name is not one of the known devices.
     #[error("unknown device '{0}' (expected cpu, cuda, cuda:N, wgpu, wgpu:N or vulkan)")]

@@ -8,6 +8,7 @@ use std::path::Path;
 use burn::tensor::{Device, Int, Tensor, TensorData};
 
 use crate::error::IntrinsicsProblem;
+#[cfg(feature = "train")]
 pub use crate::ops::grid_sample_border;
 
 /// A depth interval: the network's output range, or the cost volume's learned plane range.
@@ -31,6 +32,18 @@ impl DepthRange {
         min: 0.1,
         max: 10.0,
     };
+
+    /// Checks that the range is positive, finite and increasing, saying why not.
+    pub fn check(&self) -> Result<(), String> {
+        let DepthRange { min, max } = *self;
+        if min.is_finite() && max.is_finite() && min > 0.0 && min < max {
+            Ok(())
+        } else {
+            Err(format!(
+                "must be finite with 0 < min < max (got {min}..{max})"
+            ))
+        }
+    }
 
     /// Converts a sigmoid output to (scaled disparity, depth) in this range.
     ///
@@ -141,6 +154,24 @@ pub fn transformation_from_parameters(
     } else {
         translation_matrix(translation).matmul(r)
     }
+}
+
+/// The transforms from the current frame into each earlier frame, from the one into the frame
+/// before it (`to_previous`) and each earlier frame's own link into the frame before that:
+/// T(0 -> -k) = T(-(k-1) -> -k) · T(0 -> -(k-1)). Stops where `links` ends.
+///
+/// # Shapes
+/// - `to_previous`, each link, each output: `[batch, 4, 4]`
+pub fn chain_poses(
+    to_previous: Tensor<3>,
+    links: impl IntoIterator<Item = Tensor<3>>,
+) -> Vec<Tensor<3>> {
+    let mut chained = vec![to_previous];
+    for link in links {
+        let last = chained.last().expect("starts with one").clone();
+        chained.push(link.matmul(last));
+    }
+    chained
 }
 
 /// Homogeneous camera points of pixel centres at the given depths.

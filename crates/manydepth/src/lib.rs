@@ -43,6 +43,6 @@ pub use checkpoint::{LoadOptions, Teacher};
 pub use device::DeviceSpec;
 pub use error::{Error, Result};
 pub use geometry::{DepthRange, Intrinsics};
-pub use model::{ManyDepth, ModelConfig};
-pub use predict::{Mode, PoseTrace, Prediction};
+pub use model::{ManyDepth, ModelConfig, ModelParts};
+pub use predict::{Mode, PastFrame, PoseTrace, Prediction};
 pub use stream::{DepthStream, StreamOptions};

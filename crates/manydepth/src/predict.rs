@@ -4,9 +4,9 @@ use burn::tensor::Tensor;
 use image::RgbImage;
 
 use crate::error::{Error, IntrinsicsProblem, Result};
-use crate::geometry::{invert4, matrix_tensor, DepthRange, Intrinsics};
+use crate::geometry::{chain_poses, invert4, matrix_tensor, DepthRange, Intrinsics};
 use crate::image::{resize_lanczos, to_tensor};
-use crate::model::matching_encoder::{MatchingIntrinsics, MatchingOutput};
+use crate::model::matching_encoder::{Lookup, MatchingIntrinsics, MatchingOutput};
 use crate::model::{pose_matrix, ManyDepth};
 
 /// What the cost volume is built from.
@@ -49,6 +49,30 @@ impl std::str::FromStr for Mode {
             .into_iter()
             .find(|m| m.name() == s)
             .ok_or_else(|| format!("'{s}' is not a mode (multi, mono or static)"))
+    }
+}
+
+/// A frame before the current one, as [`ManyDepth::predict_frames`] takes it.
+#[derive(Debug, Clone)]
+pub struct PastFrame {
+    /// The image at the network's size, `[batch, 3, height, width]` in [0, 1].
+    pub image: Tensor<4>,
+    /// Its layer-1 features where already computed (a stream keeps them from the frame's own
+    /// prediction), `[batch, C1, height / 4, width / 4]`.
+    pub features: Option<Tensor<4>>,
+    /// Maps its points into the frame before it (its own prediction's pose), where known: the
+    /// link that chains the poses of several matching frames, `[batch, 4, 4]`.
+    pub to_previous: Option<Tensor<3>>,
+}
+
+impl PastFrame {
+    /// A past frame known only by its image.
+    pub fn image(image: Tensor<4>) -> Self {
+        Self {
+            image,
+            features: None,
+            to_previous: None,
+        }
     }
 }
 
@@ -163,10 +187,8 @@ impl ManyDepth {
         to_tensor(&resize_lanczos(image, w, h), &self.device)
     }
 
-    /// Predicts depth for `target` using `source`, the frame before it, as `mode` says.
-    ///
-    /// The pose network and the feature extraction are independent, so they run side by side
-    /// (the CPU backend keeps about one core busy per graph).
+    /// Predicts depth for `target` using `source`, the frame before it, as `mode` says:
+    /// [`Self::predict_frames`] with at most one past frame.
     ///
     /// # Shapes
     /// - `target`, `source`: `[batch, 3, height, width]` in [0, 1], the network's size
@@ -178,38 +200,82 @@ impl ManyDepth {
         intrinsics: &MatchingIntrinsics,
         mode: Mode,
     ) -> Result<Prediction> {
+        if mode == Mode::Multi && source.is_none() {
+            return Err(Error::NeedsSource(mode));
+        }
+        let past: Vec<PastFrame> = source.into_iter().map(PastFrame::image).collect();
+        self.predict_frames(target, &past, 1, intrinsics, mode)
+    }
+
+    /// The inference core every caller goes through (one prediction, a stream, evaluation):
+    /// depth for `target` matched, as `mode` says, against up to `matching_frames` of `past`
+    /// (newest first).
+    ///
+    /// - Mono: no cost volume.
+    /// - Static: `target` against itself, with the pose the network gives for `past[0]` and
+    ///   `target` (or for `target` twice, without a past frame), as the published static
+    ///   evaluation does.
+    /// - Multi: `past[0]` with the estimated pose; further frames with their poses chained
+    ///   through each frame's `to_previous`. Without a past frame it falls back to mono.
+    ///
+    /// The pose network and the feature extraction are independent, so they run side by side
+    /// (the CPU backend keeps about one core busy per graph).
+    ///
+    /// # Shapes
+    /// - `target`, each past image: `[batch, 3, height, width]` in [0, 1], the network's size
+    /// - past features: `[batch, C1, height / 4, width / 4]`
+    /// - `intrinsics`: `[batch, 4, 4]` at a quarter of the network's size
+    pub fn predict_frames(
+        &self,
+        target: Tensor<4>,
+        past: &[PastFrame],
+        matching_frames: usize,
+        intrinsics: &MatchingIntrinsics,
+        mode: Mode,
+    ) -> Result<Prediction> {
         let [b, _, _, _] = target.dims();
         let image_shape = vec![b, 3, self.config.height, self.config.width];
         check_shape("the target", target.dims().to_vec(), &image_shape)?;
-        if let Some(s) = &source {
-            check_shape("the source", s.dims().to_vec(), &image_shape)?;
+        for frame in past {
+            check_shape("a past frame", frame.image.dims().to_vec(), &image_shape)?;
         }
         check_shape("K", intrinsics.k.dims().to_vec(), &[b, 4, 4])?;
         check_shape("inverse K", intrinsics.inv_k.dims().to_vec(), &[b, 4, 4])?;
-        let source = match (mode, source) {
-            (Mode::Mono, _) => None,
-            (Mode::Multi, None) => return Err(Error::NeedsSource(mode)),
-            (Mode::Static, None) => Some(target.clone()),
-            (_, Some(s)) => Some(s),
+        let mode = match (mode, past.first()) {
+            (Mode::Multi, None) => Mode::Mono,
+            (m, _) => m,
         };
-        let (pose, ((f0, f1), source_f1)) = match &source {
-            None => (None, (self.encoder.extract(target.clone()), None)),
-            Some(src) => rayon::join(
-                || Some(self.pose_trace(src.clone(), target.clone())),
-                || {
-                    let current = self.encoder.extract(target.clone());
-                    let lookup = (mode == Mode::Multi).then(|| self.encoder.extract(src.clone()).1);
-                    (current, lookup)
-                },
-            ),
+        let matched = &past[..past.len().min(matching_frames.max(1))];
+        let pose_source = match mode {
+            Mode::Mono => None,
+            _ => Some(past.first().map_or(&target, |f| &f.image)),
         };
-        // In static mode the lookup frame is the target itself, whose features are at hand.
-        let lookup = pose.as_ref().map(|p| {
-            let feats = source_f1.unwrap_or_else(|| f1.clone());
-            (
-                feats.unsqueeze_dim::<5>(1),
-                p.cam_t_cam.clone().unsqueeze_dim::<4>(1),
-            )
+        let features = |frame: &PastFrame| {
+            frame
+                .features
+                .clone()
+                .unwrap_or_else(|| self.encoder.extract(frame.image.clone()).1)
+        };
+        let (pose, ((f0, f1), lookup_features)) = rayon::join(
+            || pose_source.map(|src| self.pose_trace(src.clone(), target.clone())),
+            || {
+                let current = self.encoder.extract(target.clone());
+                let lookup = match mode {
+                    Mode::Multi => matched.iter().map(features).collect(),
+                    _ => vec![],
+                };
+                (current, lookup)
+            },
+        );
+        let lookup = pose.as_ref().map(|p| match mode {
+            // In static mode the lookup frame is the target itself, whose features are at hand.
+            Mode::Static => Lookup::new(vec![f1.clone()], vec![p.cam_t_cam.clone()]),
+            _ => {
+                let steps = matched[..matched.len() - 1]
+                    .iter()
+                    .map_while(|f| f.to_previous.clone());
+                Lookup::new(lookup_features, chain_poses(p.cam_t_cam.clone(), steps))
+            }
         });
         let bins = self.config.depth_bins();
         let matching = self

@@ -10,7 +10,7 @@ use crate::error::{Error, Result};
 use crate::geometry::Intrinsics;
 use crate::model::matching_encoder::MatchingIntrinsics;
 use crate::model::ManyDepth;
-use crate::predict::{Mode, Prediction};
+use crate::predict::{Mode, PastFrame, Prediction};
 
 /// How a stream matches frames.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -31,23 +31,14 @@ impl Default for StreamOptions {
     }
 }
 
-/// What is kept of a frame for the frames after it.
-struct Remembered {
-    image: Tensor<4>,
-    /// Layer-1 features, the cost volume's lookup input.
-    f1: Tensor<4>,
-    /// Maps this frame's points into its stride-predecessor's camera (None: it had none).
-    to_previous: Option<Tensor<3>>,
-}
-
 /// A stateful predictor over a sequence of frames of the network's size.
 pub struct DepthStream<'m> {
     model: &'m ManyDepth,
     intrinsics: MatchingIntrinsics,
-    bins: Vec<f32>,
     options: StreamOptions,
-    /// The last `stride * matching_frames` frames, newest last.
-    history: VecDeque<Remembered>,
+    /// The last `stride * matching_frames` frames, newest last, each with its layer-1 features
+    /// and the pose into its stride-predecessor (from its own prediction).
+    history: VecDeque<PastFrame>,
 }
 
 impl<'m> DepthStream<'m> {
@@ -69,7 +60,6 @@ impl<'m> DepthStream<'m> {
         Ok(Self {
             model,
             intrinsics: model.matching_intrinsics(intrinsics, 1)?,
-            bins: model.config.depth_bins(),
             options,
             history: VecDeque::new(),
         })
@@ -80,10 +70,16 @@ impl<'m> DepthStream<'m> {
         self.history.clear();
     }
 
-    /// The frame `k` strides back (k >= 1), if the stream has seen it.
-    fn back(&self, k: usize) -> Option<&Remembered> {
-        let offset = k * self.options.stride;
-        (offset <= self.history.len()).then(|| &self.history[self.history.len() - offset])
+    /// The frames 1, 2, ... strides back that the stream has seen, newest first.
+    fn past(&self) -> Vec<PastFrame> {
+        let stride = self.options.stride;
+        (1..=self.options.matching_frames)
+            .map_while(|k| {
+                let offset = k * stride;
+                (offset <= self.history.len())
+                    .then(|| self.history[self.history.len() - offset].clone())
+            })
+            .collect()
     }
 
     /// Predicts depth for the next frame, an image of any size (resized as the published demo
@@ -104,8 +100,8 @@ impl<'m> DepthStream<'m> {
     /// # Shapes
     /// - `image`: `[1, 3, height, width]` in [0, 1], the network's size
     pub fn push(&mut self, image: Tensor<4>, mode: Option<Mode>) -> Result<Prediction> {
-        let model = self.model;
-        let expected = [1, 3, model.config.height, model.config.width];
+        let config = self.model.config();
+        let expected = [1, 3, config.height, config.width];
         if image.dims() != expected {
             return Err(Error::InputShape {
                 what: "the frame",
@@ -113,53 +109,27 @@ impl<'m> DepthStream<'m> {
                 expected: expected.to_vec(),
             });
         }
-        let mode = mode.unwrap_or(Mode::Multi);
-        let previous = self.back(1).map(|p| p.image.clone());
-        let ((f0, f1), pose) = rayon::join(
-            || model.encoder.extract(image.clone()),
-            || previous.map(|p| model.pose_trace(p, image.clone())),
-        );
-        let to_previous = pose.as_ref().map(|p| p.cam_t_cam.clone());
-
-        let lookup = match (mode, &to_previous) {
-            (Mode::Mono, _) | (_, None) => None,
-            (Mode::Static, Some(t)) => Some((
-                f1.clone().unsqueeze_dim::<5>(1),
-                t.clone().unsqueeze_dim::<4>(1),
-            )),
-            (Mode::Multi, Some(t)) => {
-                // Chain poses back through the history: T(0 -> -k) = T(-(k-1) -> -k) · T(0 -> -(k-1)).
-                let mut feats = vec![];
-                let mut poses = vec![];
-                let mut pose = t.clone();
-                for k in 1..=self.options.matching_frames {
-                    let Some(frame) = self.back(k) else { break };
-                    if k > 1 {
-                        let Some(step) = &self.back(k - 1).and_then(|f| f.to_previous.clone())
-                        else {
-                            break;
-                        };
-                        pose = step.clone().matmul(pose);
-                    }
-                    feats.push(frame.f1.clone().unsqueeze_dim::<5>(1));
-                    poses.push(pose.clone().unsqueeze_dim::<4>(1));
-                }
-                Some((Tensor::cat(feats, 1), Tensor::cat(poses, 1)))
-            }
+        let past = self.past();
+        // Without a past frame there is nothing to match, in any mode.
+        let mode = match past.is_empty() {
+            true => Mode::Mono,
+            false => mode.unwrap_or(Mode::Multi),
         };
-        let matching =
-            model
-                .encoder
-                .match_and_encode(f0, f1.clone(), lookup, &self.intrinsics, &self.bins);
-        let used = match (mode, &to_previous) {
-            (_, None) => Mode::Mono,
-            (m, Some(_)) => m,
-        };
-        let prediction = model.decode(used, matching, pose);
-        self.history.push_back(Remembered {
+        let mut prediction = self.model.predict_frames(
+            image.clone(),
+            &past,
+            self.options.matching_frames,
+            &self.intrinsics,
+            mode,
+        )?;
+        // A frame predicted in mono mode still links the chain of poses for the frames after it.
+        if let (None, Some(previous)) = (&prediction.pose, past.first()) {
+            prediction.pose = Some(self.model.pose_trace(previous.image.clone(), image.clone()));
+        }
+        self.history.push_back(PastFrame {
             image,
-            f1,
-            to_previous,
+            features: Some(prediction.matching.features[1].clone()),
+            to_previous: prediction.pose.as_ref().map(|p| p.cam_t_cam.clone()),
         });
         while self.history.len() > self.options.stride * self.options.matching_frames {
             self.history.pop_front();

@@ -18,15 +18,19 @@ use manydepth::io::atomic_write;
 use manydepth::{Device, Mode};
 use manydepth_train::eval::metrics::Scaling;
 use manydepth_train::eval::{export_gt, run_eval, EvalReport, EvalRequest, EvalSplit};
+use manydepth_train::step::StepConfig;
 use manydepth_train::trainer::checkpoint::{
     last_checkpoint, save_folder_atomically, save_untrained, TrainState,
 };
-use manydepth_train::trainer::options::{Dataset, Split, WeightsInit};
-use manydepth_train::trainer::{initial_models, model_config};
+use manydepth_train::trainer::initial_models;
+use manydepth_train::trainer::options::{
+    DataOptions, Dataset, EncoderInit, ModelOptions, RunOptions, Schedule, Split,
+};
 use manydepth_train::{run_train, TrainOptions};
 
 use crate::progress::Bar;
 use crate::synth::{run_synth, SynthManifest, SynthOptions};
+use crate::train::WeightsInit;
 use crate::DeviceArgs;
 use published::PublishedRun;
 use reference::ReferenceLines;
@@ -353,30 +357,48 @@ impl ExperimentOptions {
     /// The trainer's options for `variant` from `seed`, stopping at `steps`.
     fn train_options(&self, variant: Variant, seed: u64, steps: usize) -> TrainOptions {
         let models = self.run_dir(variant, seed).join("models");
+        let defaults = TrainOptions::default();
         TrainOptions {
-            data_path: Some(self.data_dir()),
-            log_dir: self.out.join("runs"),
-            model_name: Self::run_name(variant, seed),
-            split: Split::Synth,
-            dataset: Dataset::Kitti,
-            height: self.height,
-            width: self.width,
-            batch_size: self.batch_size,
-            learning_rate: self.learning_rate,
-            num_epochs: usize::MAX / 2,
-            freeze_teacher_step: Some(self.freeze_step()),
-            seed: Some(seed),
-            disable_motion_masking: variant == Variant::NoMotionMasking,
-            log_frequency: 25,
-            // The newest is what the next stage resumes from; the best is copied (networks only).
-            keep_checkpoints: Some(1),
-            resume: last_checkpoint(&models).is_some(),
-            splits_dir: self.splits_dir(),
-            max_steps: Some(steps),
-            weights_init: self.recipe().encoder_init,
-            imagenet_weights: self.imagenet_weights.clone(),
-            frame_stride: self.frame_stride,
-            ..TrainOptions::default()
+            model: ModelOptions {
+                height: self.height,
+                width: self.width,
+                encoder_init: match &self.imagenet_weights {
+                    Some(file) => EncoderInit::ImageNet(file.clone()),
+                    None => EncoderInit::Scratch,
+                },
+                ..defaults.model
+            },
+            step: StepConfig {
+                motion_masking: variant != Variant::NoMotionMasking,
+                ..defaults.step
+            },
+            data: DataOptions {
+                data_path: self.data_dir(),
+                dataset: Dataset::Kitti,
+                split: Split::Synth,
+                splits_dir: self.splits_dir(),
+                intrinsics: None,
+                frame_stride: self.frame_stride,
+            },
+            schedule: Schedule {
+                batch_size: self.batch_size,
+                learning_rate: self.learning_rate,
+                num_epochs: usize::MAX / 2,
+                freeze_teacher_step: Some(self.freeze_step()),
+                max_steps: Some(steps),
+                seed,
+                ..defaults.schedule
+            },
+            run: RunOptions {
+                log_dir: self.out.join("runs"),
+                model_name: Self::run_name(variant, seed),
+                log_frequency: 25,
+                // The newest is what the next stage resumes from; the best is copied (networks
+                // only).
+                keep_checkpoints: Some(1),
+                resume: last_checkpoint(&models).is_some(),
+                ..defaults.run
+            },
         }
     }
 
@@ -426,9 +448,21 @@ fn data(opts: &ExperimentOptions) -> Result<SynthManifest> {
         let have: SynthManifest = serde_json::from_str(&text)
             .with_context(|| format!("{}: unreadable", path.display()))?;
         let (a, b) = (&have.options, &wanted);
-        if (a.sequences, a.frames, a.width, a.height, a.seed, a.speed_scale)
-            != (b.sequences, b.frames, b.width, b.height, b.seed, b.speed_scale)
-        {
+        if (
+            a.sequences,
+            a.frames,
+            a.width,
+            a.height,
+            a.seed,
+            a.speed_scale,
+        ) != (
+            b.sequences,
+            b.frames,
+            b.width,
+            b.height,
+            b.seed,
+            b.speed_scale,
+        ) {
             bail!(
                 "{}: data generated with other options; remove {} or choose another --out",
                 path.display(),
@@ -496,7 +530,7 @@ pub fn prepare(opts: &ExperimentOptions, device: &Device) -> Result<Prepared> {
         if !dir.join("encoder.safetensors").is_file() {
             let options = opts.train_options(Variant::Manydepth, seed, opts.steps);
             let (models, bins) = initial_models(&options, &device.clone().autodiff())?;
-            save_untrained(&models, model_config(&options, bins)?, &dir)?;
+            save_untrained(&models, options.model_config(bins), &dir)?;
         }
     }
     let reference = reference::measure(

@@ -7,7 +7,7 @@ use std::path::Path;
 
 use anyhow::{Context, Result};
 
-use manydepth_train::trainer::options::WeightsInit;
+use crate::train::WeightsInit;
 
 use super::report::Stat;
 use super::Recipe;

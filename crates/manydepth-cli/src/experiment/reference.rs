@@ -72,7 +72,10 @@ fn row_medians(data: &Path, split: &Path, h: usize, w: usize) -> Result<Vec<f32>
         let path = raw.improved_gt(&line);
         let (gh, gw, depth) = read_depth_png(&path)?;
         if (gh, gw) != (h, w) {
-            anyhow::bail!("{}: {gw}x{gh}, the test ground truth is {w}x{h}", path.display());
+            anyhow::bail!(
+                "{}: {gw}x{gh}, the test ground truth is {w}x{h}",
+                path.display()
+            );
         }
         for (row, values) in rows.iter_mut().zip(depth.chunks(w)) {
             for &d in values.iter().filter(|&&d| d > 0.0) {
@@ -80,7 +83,9 @@ fn row_medians(data: &Path, split: &Path, h: usize, w: usize) -> Result<Vec<f32>
             }
         }
     }
-    let all: Vec<u64> = (0..LEVELS).map(|l| rows.iter().map(|r| r[l]).sum()).collect();
+    let all: Vec<u64> = (0..LEVELS)
+        .map(|l| rows.iter().map(|r| r[l]).sum())
+        .collect();
     let fallback = histogram_median(&all).unwrap_or(1.0);
     Ok(rows
         .iter()

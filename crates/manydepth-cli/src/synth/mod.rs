@@ -248,7 +248,10 @@ pub fn run(opts: &SynthOptions) -> Result<()> {
     );
     let test = read_split(&opts.out.join("splits/synth/test_files.txt"))?;
     let at_size = parallax::measure(&opts.out, &test, 1, opts.width, opts.height)?;
-    println!("test frames, for a network at {}x{}: {at_size}", opts.width, opts.height);
+    println!(
+        "test frames, for a network at {}x{}: {at_size}",
+        opts.width, opts.height
+    );
     Ok(())
 }
 

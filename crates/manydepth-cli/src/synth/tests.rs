@@ -137,6 +137,7 @@ fn tiny_synth(out: &Path) -> SynthOptions {
         seed: 1,
         moving_cars: 6.0,
         stops: 0.0,
+        speed_scale: 1.0,
         val_sequences: 1,
         test_sequences: 2,
         test_stride: 2,

@@ -5,6 +5,7 @@ use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 
 use manydepth::checkpoint::{load_model, LoadOptions, Teacher};
+use manydepth::ManyDepth;
 use manydepth_testkit::*;
 
 fn manydepth(args: &[&str]) -> Output {
@@ -127,12 +128,15 @@ fn non_finite_weights_are_refused_naming_the_tensor() {
         teacher: Teacher::Skip,
         binning: None,
     };
-    let mut model = load_model(&sm.demo.weights, options, &device).unwrap();
-    model.depth.dispconv[0].conv.weight = model.depth.dispconv[0]
+    let mut parts = load_model(&sm.demo.weights, options, &device)
+        .unwrap()
+        .into_parts();
+    parts.depth.dispconv[0].conv.weight = parts.depth.dispconv[0]
         .conv
         .weight
         .clone()
         .map(|w| w.mul_scalar(f32::NAN));
+    let model = ManyDepth::from_parts(parts);
     let nan_model = tmp.path().join("nan_model");
     model.save(&nan_model).unwrap();
     let out = tmp.path().join("out");

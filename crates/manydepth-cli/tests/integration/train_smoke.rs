@@ -49,7 +49,7 @@ fn trains_checkpoints_and_resumes() {
         &test_device(),
     )
     .unwrap();
-    assert_eq!((model.config.width, model.config.height), (96, 64));
+    assert_eq!((model.config().width, model.config().height), (96, 64));
     assert!(std::fs::read_to_string(runs.join("smoke/log.jsonl"))
         .unwrap()
         .contains("\"loss\""));
@@ -360,25 +360,25 @@ fn imagenet_weights_initialise_every_encoder() {
     let same = |a: Tensor<4>, b: Tensor<4>| values(a).1 == values(b).1;
     assert!(
         same(
-            m.mono.unwrap().encoder.encoder.conv1.weight.val(),
+            m.teacher().unwrap().encoder.encoder.conv1.weight.val(),
             w.clone()
         ),
         "teacher conv1"
     );
     assert!(
-        same(m.encoder.layer0.conv.weight.val(), w.clone()),
+        same(m.encoder().layer0.conv.weight.val(), w.clone()),
         "matching encoder stem"
     );
     assert!(
         same(
-            m.pose.encoder.encoder.conv1.weight.val(),
+            m.pose().encoder.encoder.conv1.weight.val(),
             Tensor::cat(vec![w.clone(), w], 1).div_scalar(2.0)
         ),
         "pose conv1: RGB kernels repeated and halved"
     );
     assert!(
         same(
-            m.encoder.layer4[1].conv2.weight.val(),
+            m.encoder().layer4[1].conv2.weight.val(),
             imagenet.encoder.layer4[1].conv2.weight.val()
         ),
         "matching encoder layer4"

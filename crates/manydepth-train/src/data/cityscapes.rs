@@ -63,6 +63,11 @@ pub fn parse_split(text: &str) -> Result<Vec<CityscapesLine>, String> {
 }
 
 impl CityscapesLine {
+    /// The city and sequence number of the frame (`ulm_000019` of `ulm_000019_000005`).
+    pub fn sequence(&self) -> &str {
+        self.frame.rsplit_once('_').map_or(&self.frame, |(s, _)| s)
+    }
+
     /// The frame `offset` frames away in its sequence (the published evaluation uses -2).
     pub fn offset(&self, offset: i64) -> Result<String, String> {
         let no_number = || format!("frame name {:?} has no frame number", self.frame);

@@ -3,6 +3,7 @@
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
+use std::sync::Arc;
 
 use burn::tensor::{Device, Tensor};
 use image::RgbImage;
@@ -14,12 +15,14 @@ use rayon::prelude::*;
 
 use super::augment::ColorJitter;
 use super::batch::{camera_pyramid, Batch, FrameImages, SCALES};
-use super::cityscapes::CityscapesLine;
+use super::cityscapes::{crop_ego_car, Cityscapes, CityscapesLine};
 use super::kitti::{KittiOdometry, KittiRaw, SplitLine};
 use super::{load_rgb, pyramid};
 use crate::error::{Error, IoContext, Result};
 
-/// Where the frames of training samples come from.
+/// Where the frames of samples come from: training batches, the frames evaluation predicts
+/// and test-time refinement trains on. Offsets count the source's own frame spacing (the
+/// stride, or Cityscapes' two sequence frames), and a frame is the image as the networks see it.
 pub trait FrameSource: Send + Sync {
     /// The number of samples.
     fn len(&self) -> usize;
@@ -32,11 +35,23 @@ pub trait FrameSource: Send + Sync {
     /// The image of sample `i` at frame `offset` (None when the frame does not exist).
     fn frame(&self, i: usize, offset: i32) -> Result<Option<RgbImage>>;
 
+    /// Whether frame `offset` of sample `i` exists (without decoding it).
+    fn has_frame(&self, i: usize, offset: i32) -> bool;
+
     /// The sample's normalised intrinsics.
     fn intrinsics(&self, i: usize) -> Result<Intrinsics>;
 
     /// Where frame `offset` of sample `i` is (or would be), for messages.
     fn describe(&self, i: usize, offset: i32) -> String;
+
+    /// The sequence sample `i` belongs to (test-time refinement starts afresh at each).
+    fn sequence(&self, i: usize) -> String;
+
+    /// The moving-object mask of sample `i`, where the data set has one (`synth` data).
+    fn moving_mask(&self, i: usize) -> Option<PathBuf> {
+        let _ = i;
+        None
+    }
 }
 
 fn load_if_present(path: &Path) -> Result<Option<RgbImage>> {
@@ -73,12 +88,31 @@ impl FrameSource for KittiRawSource {
         load_if_present(&self.path(i, offset))
     }
 
+    fn has_frame(&self, i: usize, offset: i32) -> bool {
+        self.path(i, offset).is_file()
+    }
+
     fn intrinsics(&self, _: usize) -> Result<Intrinsics> {
         Ok(Intrinsics::KITTI)
     }
 
     fn describe(&self, i: usize, offset: i32) -> String {
         self.path(i, offset).display().to_string()
+    }
+
+    fn sequence(&self, i: usize) -> String {
+        self.lines[i].folder.clone()
+    }
+
+    fn moving_mask(&self, i: usize) -> Option<PathBuf> {
+        let line = &self.lines[i];
+        Some(
+            self.raw
+                .root
+                .join(&line.folder)
+                .join(format!("moving_mask/image_0{}", line.camera()))
+                .join(format!("{:010}.png", line.frame)),
+        )
     }
 }
 
@@ -108,6 +142,10 @@ impl FrameSource for KittiOdomSource {
         load_if_present(&self.path(i, offset)?)
     }
 
+    fn has_frame(&self, i: usize, offset: i32) -> bool {
+        self.path(i, offset).is_ok_and(|p| p.is_file())
+    }
+
     fn intrinsics(&self, _: usize) -> Result<Intrinsics> {
         Ok(Intrinsics::KITTI)
     }
@@ -117,6 +155,10 @@ impl FrameSource for KittiOdomSource {
             Ok(p) => p.display().to_string(),
             Err(e) => e.to_string(),
         }
+    }
+
+    fn sequence(&self, i: usize) -> String {
+        self.lines[i].folder.clone()
     }
 }
 
@@ -135,19 +177,23 @@ impl FrameSource for CityscapesTriplets {
     }
 
     fn frame(&self, i: usize, offset: i32) -> Result<Option<RgbImage>> {
-        if !(-1..=1).contains(&offset) {
+        if !self.has_frame(i, offset) {
             return Ok(None);
         }
-        let line = &self.lines[i];
-        let path = self
-            .root
-            .join(&line.city)
-            .join(format!("{}.jpg", line.frame));
-        let img = load_rgb(&path)?;
+        let img = load_rgb(&self.triplet(i))?;
         let w = img.width() / 3;
         Ok(Some(
             image::imageops::crop_imm(&img, (offset + 1) as u32 * w, 0, w, img.height()).to_image(),
         ))
+    }
+
+    fn has_frame(&self, i: usize, offset: i32) -> bool {
+        (-1..=1).contains(&offset) && self.triplet(i).is_file()
+    }
+
+    fn sequence(&self, i: usize) -> String {
+        let line = &self.lines[i];
+        format!("{}/{}", line.city, line.sequence())
     }
 
     fn intrinsics(&self, i: usize) -> Result<Intrinsics> {
@@ -161,12 +207,72 @@ impl FrameSource for CityscapesTriplets {
     }
 
     fn describe(&self, i: usize, offset: i32) -> String {
+        format!("frame {offset:+} of {}", self.triplet(i).display())
+    }
+}
+
+impl CityscapesTriplets {
+    fn triplet(&self, i: usize) -> PathBuf {
         let line = &self.lines[i];
-        let file = self
-            .root
+        self.root
             .join(&line.city)
-            .join(format!("{}.jpg", line.frame));
-        format!("frame {offset:+} of {}", file.display())
+            .join(format!("{}.jpg", line.frame))
+    }
+}
+
+/// The Cityscapes test frames as the published evaluation reads them: the frame from
+/// `leftImg8bit`, its neighbours two sequence frames apart from `leftImg8bit_sequence`, each
+/// without the ego car (the bottom quarter).
+pub struct CityscapesTestSource {
+    /// The raw layout.
+    pub cs: Cityscapes,
+    /// The test frames.
+    pub lines: Vec<CityscapesLine>,
+}
+
+impl CityscapesTestSource {
+    /// Neighbouring frames are this many sequence frames apart, as published.
+    pub const SPACING: i64 = 2;
+
+    fn path(&self, i: usize, offset: i32) -> Result<PathBuf> {
+        let line = &self.lines[i];
+        if offset == 0 {
+            return Ok(self.cs.image(line));
+        }
+        let name = line
+            .offset(offset as i64 * Self::SPACING)
+            .map_err(|e| Error::file(self.cs.image(line), e))?;
+        Ok(self.cs.sequence_image(&line.city, &name))
+    }
+}
+
+impl FrameSource for CityscapesTestSource {
+    fn len(&self) -> usize {
+        self.lines.len()
+    }
+
+    fn frame(&self, i: usize, offset: i32) -> Result<Option<RgbImage>> {
+        Ok(load_if_present(&self.path(i, offset)?)?.map(|img| crop_ego_car(&img)))
+    }
+
+    fn has_frame(&self, i: usize, offset: i32) -> bool {
+        self.path(i, offset).is_ok_and(|p| p.is_file())
+    }
+
+    fn intrinsics(&self, i: usize) -> Result<Intrinsics> {
+        Ok(self.cs.read_camera(&self.lines[i])?.0)
+    }
+
+    fn describe(&self, i: usize, offset: i32) -> String {
+        match self.path(i, offset) {
+            Ok(p) => p.display().to_string(),
+            Err(e) => e.to_string(),
+        }
+    }
+
+    fn sequence(&self, i: usize) -> String {
+        let line = &self.lines[i];
+        format!("{}/{}", line.city, line.sequence())
     }
 }
 
@@ -204,8 +310,17 @@ impl FrameSource for VideoFolderSource {
         }
     }
 
+    fn has_frame(&self, i: usize, offset: i32) -> bool {
+        let idx = self.centre(i) as i64 + offset as i64 * self.stride as i64;
+        usize::try_from(idx).is_ok_and(|j| j < self.frames.len())
+    }
+
     fn intrinsics(&self, _: usize) -> Result<Intrinsics> {
         Ok(self.intrinsics)
+    }
+
+    fn sequence(&self, _: usize) -> String {
+        String::new()
     }
 
     fn describe(&self, i: usize, offset: i32) -> String {
@@ -223,7 +338,7 @@ impl FrameSource for VideoFolderSource {
 /// Turns a frame source into batches at the network's size.
 pub struct Loader {
     /// Where the frames come from.
-    pub source: Box<dyn FrameSource>,
+    pub source: Arc<dyn FrameSource>,
     /// Network input width.
     pub width: usize,
     /// Network input height.

@@ -123,7 +123,7 @@ impl Scaling {
     pub fn validate(&self) -> crate::Result<()> {
         if !(self.factor.is_finite() && self.factor > 0.0) {
             return Err(crate::Error::option(
-                "--pred-depth-scale-factor",
+                "scaling.factor",
                 format!("must be finite and positive (got {})", self.factor),
             ));
         }

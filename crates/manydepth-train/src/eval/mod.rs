@@ -6,14 +6,16 @@ pub mod pose;
 pub mod ttr;
 
 use std::path::{Path, PathBuf};
+use std::sync::Arc;
 
 use burn::tensor::{Device, Tensor};
 use manydepth::checkpoint::{load_model, LoadOptions, Teacher};
 use manydepth::image::{resize_bilinear, resize_lanczos};
-use manydepth::{DepthRange, Intrinsics, ManyDepth, Mode};
+use manydepth::{DepthRange, ManyDepth, Mode};
 use ndarray::Array2;
 
-use crate::data::cityscapes::{self, crop_ego_car, Cityscapes, CityscapesLine};
+use crate::data::cityscapes::{self, Cityscapes};
+use crate::data::dataset::{CityscapesTestSource, FrameSource, KittiRawSource};
 use crate::data::kitti::{read_split, KittiOdometry, KittiRaw, SplitLine};
 use crate::data::load_rgb;
 use crate::error::{Error, IoContext, Result};
@@ -23,20 +25,31 @@ use gt::{read_depth_png, read_gt, read_velodyne, write_gt, VeloToImage};
 use metrics::{evaluate_frame, format_table, ratio_summary, DepthMetrics, Protocol, Scaling};
 
 /// The benchmark splits.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
-#[cfg_attr(feature = "clap", derive(clap::ValueEnum))]
+#[derive(
+    Debug,
+    Clone,
+    Copy,
+    PartialEq,
+    Eq,
+    serde::Serialize,
+    serde::Deserialize,
+    strum::EnumString,
+    strum::Display,
+    strum::VariantNames,
+)]
 #[serde(rename_all = "snake_case")]
+#[strum(serialize_all = "kebab-case")]
 pub enum EvalSplit {
     /// The 697 Eigen test frames against projected Velodyne scans.
     Eigen,
     /// The 652 of them with the improved (annotated) KITTI ground truth.
     EigenBenchmark,
     /// Pose: trajectory error on KITTI odometry sequence 09.
-    #[cfg_attr(feature = "clap", value(name = "odom_9"))]
+    #[strum(serialize = "odom_9")]
     #[serde(rename = "odom_9")]
     Odom9,
     /// Pose: trajectory error on KITTI odometry sequence 10.
-    #[cfg_attr(feature = "clap", value(name = "odom_10"))]
+    #[strum(serialize = "odom_10")]
     #[serde(rename = "odom_10")]
     Odom10,
     /// The 1525 Cityscapes test frames, ground truth from their disparity.
@@ -76,7 +89,7 @@ pub fn export_gt(
 ) -> Result<usize> {
     if matches!(split, EvalSplit::Odom9 | EvalSplit::Odom10) {
         return Err(Error::option(
-            "--split",
+            "split",
             "the odometry splits are scored against poses/NN.txt, which eval reads directly",
         ));
     }
@@ -264,123 +277,70 @@ impl std::fmt::Display for EvalReport {
     }
 }
 
-/// The frames of a depth split: where each frame, its lookup frame and its camera come from.
-enum Frames {
-    Kitti {
-        raw: KittiRaw,
-        lines: Vec<SplitLine>,
-        stride: usize,
-    },
-    Cityscapes {
-        cs: Cityscapes,
-        lines: Vec<CityscapesLine>,
-    },
+/// The frames of a depth split's request: each test frame, its neighbours (the lookup frame
+/// and, for test-time refinement, the next) and its camera, as training reads frames.
+fn test_frames(req: &EvalRequest) -> Result<Arc<dyn FrameSource>> {
+    if req.frame_stride == 0 {
+        return Err(Error::option("frame_stride", "must be at least 1"));
+    }
+    Ok(if req.split == EvalSplit::Cityscapes {
+        if req.frame_stride != 1 {
+            return Err(Error::option(
+                "frame_stride",
+                "Cityscapes' lookup frame is two frames back, as published",
+            ));
+        }
+        Arc::new(CityscapesTestSource {
+            cs: Cityscapes {
+                root: req.data_path.clone(),
+                split: "test".into(),
+            },
+            lines: cityscapes::read_split(&req.lines_file)?,
+        })
+    } else {
+        Arc::new(KittiRawSource {
+            raw: KittiRaw {
+                root: req.data_path.clone(),
+            },
+            lines: read_split(&req.lines_file)?,
+            stride: req.frame_stride,
+        })
+    })
 }
 
-impl Frames {
-    /// The frames of a depth split's request.
-    fn of(req: &EvalRequest) -> Result<Self> {
-        Ok(if req.split == EvalSplit::Cityscapes {
-            Frames::Cityscapes {
-                cs: Cityscapes {
-                    root: req.data_path.clone(),
-                    split: "test".into(),
-                },
-                lines: cityscapes::read_split(&req.lines_file)?,
-            }
-        } else {
-            Frames::Kitti {
-                raw: KittiRaw {
-                    root: req.data_path.clone(),
-                },
-                lines: read_split(&req.lines_file)?,
-                stride: req.frame_stride,
-            }
-        })
+/// The moving-object mask of a frame (`synth`'s `moving_mask/` beside `image_0X/`), which must
+/// be `w` x `h` like its ground truth.
+fn moving_mask(frames: &dyn FrameSource, i: usize, w: usize, h: usize) -> Result<Vec<bool>> {
+    let Some(path) = frames.moving_mask(i) else {
+        return Err(Error::option(
+            "moving_masks",
+            "moving-object masks exist for KITTI-layout data (manydepth synth) only",
+        ));
+    };
+    let mask = image::open(&path)
+        .map_err(|e| Error::file(&path, format!("cannot read moving-object mask: {e}")))?
+        .to_luma8();
+    if mask.dimensions() != (w as u32, h as u32) {
+        return Err(Error::file(
+            &path,
+            format!(
+                "mask is {}x{}, its ground truth {w}x{h}",
+                mask.width(),
+                mask.height()
+            ),
+        ));
     }
+    Ok(mask.pixels().map(|p| p[0] > 127).collect())
+}
 
-    fn len(&self) -> usize {
-        match self {
-            Frames::Kitti { lines, .. } => lines.len(),
-            Frames::Cityscapes { lines, .. } => lines.len(),
-        }
-    }
-
-    fn target_path(&self, i: usize) -> PathBuf {
-        match self {
-            Frames::Kitti { raw, lines, .. } => raw.image(&lines[i]),
-            Frames::Cityscapes { cs, lines } => cs.image(&lines[i]),
-        }
-    }
-
-    /// The frame as the network sees it (Cityscapes without the ego car).
-    fn target(&self, i: usize) -> Result<image::RgbImage> {
-        let img = load_rgb(&self.target_path(i))?;
-        Ok(match self {
-            Frames::Kitti { .. } => img,
-            Frames::Cityscapes { .. } => crop_ego_car(&img),
-        })
-    }
-
-    /// The lookup frame: the KITTI frame `stride` before, or the Cityscapes frame two before
-    /// (as published); `None` where the sequence has none.
-    fn previous(&self, i: usize) -> Result<Option<image::RgbImage>> {
-        let path = match self {
-            Frames::Kitti { raw, lines, stride } => raw.image(&lines[i].offset(-(*stride as i64))),
-            Frames::Cityscapes { cs, lines } => {
-                let previous = lines[i]
-                    .offset(-2)
-                    .map_err(|e| Error::file(self.target_path(i), e))?;
-                cs.sequence_image(&lines[i].city, &previous)
-            }
-        };
-        if !path.is_file() {
-            return Ok(None);
-        }
-        let img = load_rgb(&path)?;
-        Ok(Some(match self {
-            Frames::Kitti { .. } => img,
-            Frames::Cityscapes { .. } => crop_ego_car(&img),
-        }))
-    }
-
-    /// The moving-object mask of a frame (`synth`'s `moving_mask/` beside `image_0X/`), which
-    /// must be `w` x `h` like its ground truth.
-    fn moving_mask(&self, i: usize, w: usize, h: usize) -> Result<Vec<bool>> {
-        let Frames::Kitti { raw, lines, .. } = self else {
-            return Err(Error::option(
-                "--moving-masks",
-                "moving-object masks exist for KITTI-layout data (manydepth synth) only",
-            ));
-        };
-        let line = &lines[i];
-        let path = raw
-            .root
-            .join(&line.folder)
-            .join(format!("moving_mask/image_0{}", line.camera()))
-            .join(format!("{:010}.png", line.frame));
-        let mask = image::open(&path)
-            .map_err(|e| Error::file(&path, format!("cannot read moving-object mask: {e}")))?
-            .to_luma8();
-        if mask.dimensions() != (w as u32, h as u32) {
-            return Err(Error::file(
-                &path,
-                format!(
-                    "mask is {}x{}, its ground truth {w}x{h}",
-                    mask.width(),
-                    mask.height()
-                ),
-            ));
-        }
-        Ok(mask.pixels().map(|p| p[0] > 127).collect())
-    }
-
-    fn intrinsics(&self, i: usize) -> Result<Intrinsics> {
-        match self {
-            Frames::Kitti { .. } => Ok(Intrinsics::KITTI),
-            Frames::Cityscapes { cs, lines } => Ok(cs.read_camera(&lines[i])?.0),
-        }
-    }
+/// A frame that must exist.
+fn required_frame(frames: &dyn FrameSource, i: usize, offset: i32) -> Result<image::RgbImage> {
+    frames.frame(i, offset)?.ok_or_else(|| {
+        Error::file(
+            frames.describe(i, offset),
+            format!("frame {offset:+} of test sample {i} not found"),
+        )
+    })
 }
 
 /// Scores a model on a split: depth metrics, or trajectory error for the odometry splits.
@@ -407,9 +367,9 @@ fn run_depth_eval(
     device: &Device,
     progress: &mut dyn Progress,
 ) -> Result<EvalReport> {
-    let frames = Frames::of(req)?;
+    let frames = test_frames(req)?;
     let gts = read_gt(&req.gt)?;
-    check_depth_inputs(req, &frames, gts.len())?;
+    check_depth_inputs(req, frames.as_ref(), gts.len())?;
     let teacher = if req.eval_teacher {
         Teacher::Required
     } else {
@@ -431,7 +391,7 @@ fn run_depth_eval(
     progress.start("frames", frames.len() as u64);
     let mut scores = Scores::default();
     for (i, gt) in gts.iter().enumerate() {
-        let rgb = frames.target(i)?;
+        let rgb = required_frame(frames.as_ref(), i, 0)?;
         if gt.dim() != (rgb.height() as usize, rgb.width() as usize) {
             return Err(Error::file(
                 &req.gt,
@@ -439,7 +399,7 @@ fn run_depth_eval(
                     "ground truth {i} is {}x{}, but its frame {} is {}x{}",
                     gt.dim().1,
                     gt.dim().0,
-                    frames.target_path(i).display(),
+                    frames.describe(i, 0),
                     rgb.width(),
                     rgb.height()
                 ),
@@ -467,7 +427,7 @@ fn run_depth_eval(
             save_error_map(&path, &rgb, &pred_disp, &gt_values, gw, gh, scale)?;
         }
         if req.moving_masks {
-            let mask = frames.moving_mask(i, gw, gh)?;
+            let mask = moving_mask(frames.as_ref(), i, gw, gh)?;
             let fixed = Scaling {
                 median: false,
                 factor: scale,
@@ -497,7 +457,7 @@ fn run_depth_eval(
 }
 
 /// The split's frames exist and match the ground truth in number.
-fn check_depth_inputs(req: &EvalRequest, frames: &Frames, gts: usize) -> Result<()> {
+fn check_depth_inputs(req: &EvalRequest, frames: &dyn FrameSource, gts: usize) -> Result<()> {
     if gts != frames.len() {
         return Err(Error::file(
             &req.gt,
@@ -509,28 +469,12 @@ fn check_depth_inputs(req: &EvalRequest, frames: &Frames, gts: usize) -> Result<
         ));
     }
     for i in 0..frames.len() {
-        let p = frames.target_path(i);
-        if !p.is_file() {
+        if !frames.has_frame(i, 0) {
             return Err(Error::file(
-                &p,
+                frames.describe(i, 0),
                 format!("frame {i} of {} not found", req.lines_file.display()),
             ));
         }
-    }
-    if req.frame_stride == 0 {
-        return Err(Error::option("--frame-stride", "must be at least 1"));
-    }
-    if req.frame_stride != 1 && matches!(frames, Frames::Cityscapes { .. }) {
-        return Err(Error::option(
-            "--frame-stride",
-            "Cityscapes' lookup frame is two frames back, as published",
-        ));
-    }
-    if req.ttr_steps > 0 && !matches!(frames, Frames::Kitti { .. }) {
-        return Err(Error::option(
-            "--ttr-steps",
-            "is implemented for the KITTI splits",
-        ));
     }
     Ok(())
 }
@@ -541,26 +485,26 @@ fn predict_disparity(
     req: &EvalRequest,
     model: &ManyDepth,
     refiner: Option<&mut ttr::Refiner>,
-    frames: &Frames,
+    frames: &Arc<dyn FrameSource>,
     i: usize,
     rgb: &image::RgbImage,
 ) -> Result<Tensor<4>> {
     let target = model.prepare(rgb);
-    let disp = if let (true, Some(teacher)) = (req.eval_teacher, &model.mono) {
+    let disp = if let (true, Some(teacher)) = (req.eval_teacher, model.teacher()) {
         teacher.forward(target)[0].clone()
     } else {
         let k = model.matching_intrinsics(&frames.intrinsics(i)?, 1)?;
         // Without a previous frame the published evaluation matches against a black image.
-        let (source, mode) = match (frames.previous(i)?, req.mono_at_start) {
+        let (source, mode) = match (frames.frame(i, -1)?, req.mono_at_start) {
             // A static camera, as published: every input frame is the current one.
             _ if req.mode == Mode::Static => (Some(target.clone()), Mode::Static),
             (Some(prev), _) => (Some(model.prepare(&prev)), req.mode),
             (None, true) => (None, Mode::Mono),
             (None, false) => (Some(target.zeros_like()), req.mode),
         };
-        let active = match (refiner, frames) {
-            (Some(r), Frames::Kitti { raw, lines, .. }) => r.refine(raw, &lines[i])?,
-            _ => model,
+        let active = match refiner {
+            Some(r) => r.refine(frames, i)?,
+            None => model,
         };
         active.predict_tensors(target, source, &k, mode)?.disp[0].clone()
     };
@@ -637,7 +581,7 @@ fn run_pose_eval(
     progress.start("pairs", lines.len() as u64);
     let mut pred = Vec::with_capacity(lines.len());
     for line in &lines {
-        let out = model.pose.forward(load(line)?, load(&line.offset(1))?);
+        let out = model.pose().forward(load(line)?, load(&line.offset(1))?);
         let m = to_vec(manydepth::model::pose_matrix(&out, false));
         pred.push(std::array::from_fn(|r| {
             std::array::from_fn(|c| m[r * 4 + c] as f64)

@@ -1,30 +1,31 @@
-//! Test-time refinement (the paper's "+TTR"): before predicting a test frame, a few steps of
-//! the self-supervised loss on it and its neighbours update the depth and pose encoders; the
-//! weights are restored at the start of each sequence.
+//! Test-time refinement (the paper's "+TTR"): before predicting a frame, a few steps of the
+//! self-supervised loss on it and its neighbours update the depth and pose encoders; the
+//! weights are restored at the start of each sequence. Frames come from any [`FrameSource`],
+//! so every benchmark split and a user's own video can be refined.
 
-use std::collections::BTreeMap;
+use std::sync::Arc;
 
 use burn::module::Module;
 use burn::optim::GradientsParams;
 use burn::tensor::Device;
 use manydepth::checkpoint::{load_model, LoadOptions, Teacher};
-use manydepth::{Intrinsics, ManyDepth};
+use manydepth::{ManyDepth, ModelConfig, ModelParts};
 
-use crate::data::batch::{camera_pyramid, Batch, FrameImages};
-use crate::data::kitti::{KittiRaw, SplitLine};
-use crate::data::{load_rgb, pyramid, pyramid_tensors};
+use crate::data::dataset::{FrameSource, Loader};
 use crate::error::{Error, Result};
 use crate::optim::Adam;
 use crate::step::{MatchingAugmentation, StepConfig, StepContext, TrainModels};
 
-/// Refines a model on each test frame before it is predicted.
+/// Refines a model on each frame before it is predicted.
 pub struct Refiner {
     initial: TrainModels,
     current: TrainModels,
+    config: ModelConfig,
     sequence: Option<String>,
     steps: usize,
     learning_rate: f64,
-    model: ManyDepth,
+    /// The refined networks without autodiff, as the last frame left them.
+    model: Option<ManyDepth>,
     device: Device,
 }
 
@@ -37,72 +38,77 @@ impl Refiner {
         learning_rate: f64,
         device: &Device,
     ) -> Result<Self> {
-        let plain = device.clone().without_autodiff();
         let device = device.clone().autodiff();
         let options = LoadOptions {
             teacher: Teacher::Required,
             binning: None,
         };
         let m = load_model(model_dir, options, &device)?;
-        let config = m.config;
+        let config = *m.config();
         let initial = TrainModels::from_model(m).ok_or_else(|| {
             Error::file(
                 model_dir,
                 "test-time refinement needs the teacher (mono_encoder, mono_depth)",
             )
         })?;
-        let model = ManyDepth::new(config, false, &plain);
         Ok(Self {
             current: initial.clone(),
             initial,
+            config,
             sequence: None,
             steps,
             learning_rate,
-            model,
+            model: None,
             device,
         })
     }
 
-    /// Refines on `line` (with its previous and, when present, next frame) and returns the model
-    /// to predict it with. Frames without a previous frame are predicted unrefined.
-    pub fn refine(&mut self, raw: &KittiRaw, line: &SplitLine) -> Result<&ManyDepth> {
-        if self.sequence.as_deref() != Some(line.folder.as_str()) {
+    /// Refines on sample `i` of `frames` (with its previous and, when present, next frame)
+    /// and returns the model to predict it with; the first sample of a sequence starts from
+    /// the loaded weights again. A sample without a previous frame is predicted with the
+    /// weights as they are.
+    pub fn refine(&mut self, frames: &Arc<dyn FrameSource>, i: usize) -> Result<&ManyDepth> {
+        let sequence = frames.sequence(i);
+        if self.sequence.as_ref() != Some(&sequence) {
             self.current = self.initial.clone();
-            self.sequence = Some(line.folder.clone());
+            self.sequence = Some(sequence);
+            self.model = None;
         }
-        let prev = line.offset(-1);
-        if raw.image(&prev).is_file() {
-            let next = line.offset(1);
+        if frames.has_frame(i, -1) {
             let mut ids = vec![0, -1];
-            if raw.image(&next).is_file() {
+            if frames.has_frame(i, 1) {
                 ids.push(1);
             }
-            self.steps_on(raw, line, &ids)?;
+            self.steps_on(frames, i, &ids)?;
+            self.model = None;
         }
         let c = &self.current;
-        self.model.encoder = c.encoder.valid();
-        self.model.depth = c.depth.valid();
-        self.model.pose = c.pose.valid();
-        Ok(&self.model)
+        let config = self.config;
+        Ok(self.model.get_or_insert_with(|| {
+            let encoder = c.encoder.valid();
+            let device = encoder.devices().into_iter().next().unwrap_or_default();
+            ManyDepth::from_parts(ModelParts {
+                config,
+                encoder,
+                depth: c.depth.valid(),
+                pose: c.pose.valid(),
+                mono: None,
+                device,
+            })
+        }))
     }
 
-    fn steps_on(&mut self, raw: &KittiRaw, line: &SplitLine, ids: &[i32]) -> Result<()> {
-        let config = self.model.config;
-        let (w, h) = (config.width as u32, config.height as u32);
-        let mut frames = BTreeMap::new();
-        for &f in ids {
-            let levels = pyramid(&load_rgb(&raw.image(&line.offset(f as i64)))?, w, h);
-            let color = pyramid_tensors(&levels, &self.device);
-            let color_aug = color[0].clone();
-            frames.insert(f, FrameImages { color, color_aug });
-        }
-        let (k, inv_k) = camera_pyramid(
-            &[Intrinsics::KITTI],
-            config.width,
-            config.height,
-            &self.device,
-        )?;
-        let batch = Batch { frames, k, inv_k };
+    fn steps_on(&mut self, frames: &Arc<dyn FrameSource>, i: usize, ids: &[i32]) -> Result<()> {
+        let config = self.config;
+        let loader = Loader {
+            source: frames.clone(),
+            width: config.width,
+            height: config.height,
+            loss_ids: ids.to_vec(),
+            matching_only_ids: vec![],
+            augment: false,
+        };
+        let batch = loader.batch(&[i], 0, &self.device)?;
         let step_config = StepConfig {
             source_ids: ids[1..].to_vec(),
             num_depth_bins: config.num_depth_bins,

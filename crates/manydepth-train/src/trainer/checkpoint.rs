@@ -34,8 +34,18 @@ pub struct TrainState {
     pub teacher_frozen_at: Option<usize>,
     /// The epoch the learning-rate schedule counts from (the freeze restarts it).
     pub lr_base_epoch: usize,
-    /// The options the run was started with.
-    pub options: TrainOptions,
+    /// The options the run was last saved with (none in checkpoints written before the options
+    /// took their present form: a resume from one cannot check them).
+    #[serde(default, deserialize_with = "options_if_readable")]
+    pub options: Option<TrainOptions>,
+}
+
+/// The stored options where they are of the present layout; none otherwise.
+fn options_if_readable<'de, D: serde::Deserializer<'de>>(
+    d: D,
+) -> std::result::Result<Option<TrainOptions>, D::Error> {
+    let value = <serde_json::Value as serde::Deserialize>::deserialize(d)?;
+    Ok(serde_json::from_value(value).ok())
 }
 
 impl TrainState {
@@ -47,10 +57,10 @@ impl TrainState {
             epoch_start_step: 0,
             epoch_done: false,
             trackers: DepthRange::INITIAL_BINS,
-            teacher_frozen: options.freeze_teacher_and_pose,
-            teacher_frozen_at: options.freeze_teacher_and_pose.then_some(0),
+            teacher_frozen: options.schedule.freeze_teacher_and_pose,
+            teacher_frozen_at: options.schedule.freeze_teacher_and_pose.then_some(0),
             lr_base_epoch: 0,
-            options: options.clone(),
+            options: Some(options.clone()),
         }
     }
 
@@ -73,7 +83,8 @@ impl TrainState {
     }
 }
 
-const STATE_FILE: &str = "train_state.json";
+/// The state's file in a checkpoint.
+pub const STATE_FILE: &str = "train_state.json";
 const RESUME_MODELS: &str = "resume/train_models.bpk";
 const RESUME_OPTIMIZER: &str = "resume/optimizer.bpk";
 

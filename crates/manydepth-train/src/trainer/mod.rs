@@ -26,7 +26,7 @@ use burn::tensor::{Device, Tensor};
 use manydepth::checkpoint::{load_imagenet, load_model, LoadOptions, Teacher};
 use manydepth::geometry::DepthRange;
 use manydepth::model::resnet::ResnetDepth;
-use manydepth::{Intrinsics, ModelConfig};
+use manydepth::Intrinsics;
 use rand::rngs::StdRng;
 use rand::seq::SliceRandom;
 use rand::{RngExt, SeedableRng};
@@ -40,24 +40,25 @@ use crate::data::kitti::{read_split, KittiOdometry, KittiRaw, SplitLine};
 use crate::error::{Error, IoContext, Result};
 use crate::optim::Adam;
 use crate::progress::Progress;
-use crate::step::{update_trackers, MatchingAugmentation, StepConfig, StepContext, TrainModels};
+use crate::step::{update_trackers, MatchingAugmentation, StepContext, TrainModels};
 use checkpoint::{last_checkpoint, prune_checkpoints, restore, save_checkpoint, TrainState};
-use options::{Dataset, Network, TrainOptions, WeightsInit};
+use options::{Dataset, EncoderInit, LoadWeights, Network, TrainOptions};
 use parallel::{data_parallel_step, Replicas};
 use tensorboard::EventWriter;
 
 /// The training frames of the options' data set.
-pub fn frame_source(opts: &TrainOptions) -> Result<Box<dyn FrameSource>> {
+pub fn frame_source(opts: &TrainOptions) -> Result<Arc<dyn FrameSource>> {
     source_from(opts, "train_files.txt").map(|(source, _)| source)
 }
 
 /// The validation frames (`val_files.txt` of the split), where the data set has them.
-pub fn validation_source(opts: &TrainOptions) -> Result<Option<Box<dyn FrameSource>>> {
+pub fn validation_source(opts: &TrainOptions) -> Result<Option<Arc<dyn FrameSource>>> {
     let file = opts
+        .data
         .splits_dir
-        .join(opts.split.folder())
+        .join(opts.data.split.folder())
         .join("val_files.txt");
-    if opts.dataset == Dataset::VideoFolder || !file.is_file() {
+    if opts.data.dataset == Dataset::VideoFolder || !file.is_file() {
         return Ok(None);
     }
     source_from(opts, "val_files.txt").map(|(source, _)| Some(source))
@@ -65,16 +66,17 @@ pub fn validation_source(opts: &TrainOptions) -> Result<Option<Box<dyn FrameSour
 
 /// The frames of a split file, and how many of its lines were left out because a frame
 /// `--frame-stride` away is outside their sequence.
-fn source_from(opts: &TrainOptions, file: &str) -> Result<(Box<dyn FrameSource>, usize)> {
-    let data = opts
-        .data_path
-        .clone()
-        .ok_or_else(|| Error::option("--data-path", "is required"))?;
+fn source_from(opts: &TrainOptions, file: &str) -> Result<(Arc<dyn FrameSource>, usize)> {
+    let data = opts.data.data_path.clone();
     if !data.exists() {
         return Err(Error::file(&data, "data path not found"));
     }
-    let split_file = opts.splits_dir.join(opts.split.folder()).join(file);
-    let stride = opts.frame_stride;
+    let split_file = opts
+        .data
+        .splits_dir
+        .join(opts.data.split.folder())
+        .join(file);
+    let stride = opts.data.frame_stride;
     // The published splits promise the adjacent frames; with a longer stride the lines near a
     // sequence's ends have no neighbour that far, and are left out.
     let reachable = |lines: Vec<SplitLine>, exists: &dyn Fn(&SplitLine) -> bool| {
@@ -85,8 +87,8 @@ fn source_from(opts: &TrainOptions, file: &str) -> Result<(Box<dyn FrameSource>,
             lines
                 .into_iter()
                 .filter(|line| {
-                    opts.frame_ids
-                        .iter()
+                    std::iter::once(&0)
+                        .chain(&opts.step.source_ids)
                         .all(|&f| exists(&line.offset(f as i64 * stride as i64)))
                 })
                 .collect()
@@ -94,13 +96,13 @@ fn source_from(opts: &TrainOptions, file: &str) -> Result<(Box<dyn FrameSource>,
         let left_out = total - kept.len();
         (kept, left_out)
     };
-    Ok(match opts.dataset {
+    Ok(match opts.data.dataset {
         Dataset::Kitti => {
             let raw = KittiRaw { root: data };
             let (lines, left_out) =
                 reachable(read_split(&split_file)?, &|l| raw.image(l).is_file());
             (
-                Box::new(KittiRawSource { raw, lines, stride }) as Box<dyn FrameSource>,
+                Arc::new(KittiRawSource { raw, lines, stride }) as Arc<dyn FrameSource>,
                 left_out,
             )
         }
@@ -109,17 +111,24 @@ fn source_from(opts: &TrainOptions, file: &str) -> Result<(Box<dyn FrameSource>,
             let (lines, left_out) = reachable(read_split(&split_file)?, &|l| {
                 odom.image(l).is_ok_and(|p| p.is_file())
             });
-            (Box::new(KittiOdomSource { odom, lines, stride }), left_out)
+            (
+                Arc::new(KittiOdomSource {
+                    odom,
+                    lines,
+                    stride,
+                }),
+                left_out,
+            )
         }
         Dataset::CityscapesPreprocessed => {
             if stride != 1 {
                 return Err(Error::option(
-                    "--frame-stride",
+                    "data.frame_stride",
                     "preprocessed Cityscapes triplets hold adjacent frames only",
                 ));
             }
             (
-                Box::new(CityscapesTriplets {
+                Arc::new(CityscapesTriplets {
                     root: data,
                     lines: crate::data::cityscapes::read_split(&split_file)?,
                 }),
@@ -127,19 +136,16 @@ fn source_from(opts: &TrainOptions, file: &str) -> Result<(Box<dyn FrameSource>,
             )
         }
         Dataset::VideoFolder => {
-            let k = opts.intrinsics.as_deref().ok_or_else(|| {
-                Error::option("--dataset video-folder", "needs --intrinsics JSON")
+            let k = opts.data.intrinsics.as_deref().ok_or_else(|| {
+                Error::option(
+                    "data.intrinsics",
+                    "a video folder needs the intrinsics JSON of its camera",
+                )
             })?;
             let input = data
                 .to_str()
                 .ok_or_else(|| Error::file(&data, "not a UTF-8 path"))?;
-            let reach = opts
-                .frame_ids
-                .iter()
-                .map(|f| f.unsigned_abs() as usize)
-                .chain([opts.num_matching_frames])
-                .max()
-                .unwrap_or(1);
+            let reach = opts.reach();
             let source = VideoFolderSource {
                 frames: list_frames(input)?,
                 stride,
@@ -155,20 +161,8 @@ fn source_from(opts: &TrainOptions, file: &str) -> Result<(Box<dyn FrameSource>,
                     ),
                 ));
             }
-            (Box::new(source), 0)
+            (Arc::new(source), 0)
         }
-    })
-}
-
-/// The model configuration the options describe, with the cost volume's range.
-pub fn model_config(opts: &TrainOptions, bins: DepthRange) -> Result<ModelConfig> {
-    Ok(ModelConfig {
-        resnet: opts.resnet()?,
-        height: opts.height,
-        width: opts.width,
-        num_depth_bins: opts.num_depth_bins,
-        binning: opts.depth_binning,
-        bins,
     })
 }
 
@@ -176,26 +170,23 @@ pub fn model_config(opts: &TrainOptions, bins: DepthRange) -> Result<ModelConfig
 /// the networks `--models-to-load` names from `--load-weights-folder` and the teacher of
 /// `--mono-weights-folder`. Returns them with the cost volume's range to start from.
 pub fn initial_models(opts: &TrainOptions, device: &Device) -> Result<(TrainModels, DepthRange)> {
-    device.seed(opts.seed.unwrap_or(0));
-    let config = model_config(opts, DepthRange::INITIAL_BINS)?;
+    device.seed(opts.schedule.seed);
+    let config = opts.model_config(DepthRange::INITIAL_BINS);
     let mut models = TrainModels::new(config, device);
-    if opts.weights_init == WeightsInit::Pretrained {
-        let file = opts.imagenet_weights.as_deref().ok_or_else(|| {
-            Error::option("--weights-init pretrained", "needs --imagenet-weights")
-        })?;
+    if let EncoderInit::ImageNet(file) = &opts.model.encoder_init {
         init_from_imagenet(&mut models, file, config.resnet, device)?;
     }
     let mut bins = DepthRange::INITIAL_BINS;
     let load = |dir: &Path, teacher| {
         let options = LoadOptions {
             teacher,
-            binning: Some(opts.depth_binning),
+            binning: Some(opts.step.binning),
         };
         load_model(dir, options, device)
     };
-    if let Some(dir) = &opts.load_weights_folder {
-        let m = load(dir, Teacher::IfPresent)?;
-        let wanted = |n: Network| opts.models_to_load.contains(&n);
+    if let Some(LoadWeights { folder, networks }) = &opts.model.load_weights {
+        let m = load(folder, Teacher::IfPresent)?.into_parts();
+        let wanted = |n: Network| networks.contains(&n);
         bins = m.config.bins;
         if wanted(Network::Encoder) {
             models.encoder = m.encoder;
@@ -218,8 +209,8 @@ pub fn initial_models(opts: &TrainOptions, device: &Device) -> Result<(TrainMode
             }
         }
     }
-    if let Some(dir) = &opts.mono_weights_folder {
-        if let Some(mono) = load(dir, Teacher::Required)?.mono {
+    if let Some(dir) = &opts.model.mono_weights_folder {
+        if let Some(mono) = load(dir, Teacher::Required)?.into_parts().mono {
             models.mono = mono;
         }
     }
@@ -269,20 +260,19 @@ pub struct TrainSummary {
 /// Per-sample random draws of one step, derived from the seed and the step alone so that a
 /// resumed run, or one on more devices, draws what an uninterrupted single-device run would.
 fn sample_draws(opts: &TrainOptions, step: usize) -> (Vec<MatchingAugmentation>, Vec<u64>) {
-    let seed = opts.seed.unwrap_or(0);
+    let seed = opts.schedule.seed;
     let batch_seed = batch_seed(seed, step);
     let mut rng = StdRng::seed_from_u64(batch_seed ^ 0x5bd1_e995);
-    let augmentation = (0..opts.batch_size)
-        .map(
-            |_| match (opts.no_matching_augmentation, rng.random::<f32>()) {
-                (true, _) => MatchingAugmentation::None,
-                (false, r) if r < 0.25 => MatchingAugmentation::StaticCamera,
-                (false, r) if r < 0.5 => MatchingAugmentation::ZeroCostVolume,
-                _ => MatchingAugmentation::None,
-            },
-        )
+    let augmented = opts.step.matching_augmentation;
+    let augmentation = (0..opts.schedule.batch_size)
+        .map(|_| match (augmented, rng.random::<f32>()) {
+            (false, _) => MatchingAugmentation::None,
+            (true, r) if r < 0.25 => MatchingAugmentation::StaticCamera,
+            (true, r) if r < 0.5 => MatchingAugmentation::ZeroCostVolume,
+            _ => MatchingAugmentation::None,
+        })
         .collect();
-    let noise = (0..opts.batch_size as u64)
+    let noise = (0..opts.schedule.batch_size as u64)
         .map(|j| {
             seed ^ (step as u64).wrapping_mul(0x2545_f491) ^ j.wrapping_mul(0x9e37_79b9_7f4a_7c15)
         })
@@ -338,7 +328,6 @@ fn in_place(models: &Option<TrainModels>) -> &TrainModels {
 /// A training run: the networks, the optimiser, the data and the run's state.
 pub struct Trainer {
     options: TrainOptions,
-    config: StepConfig,
     /// Autodiff devices; the networks and the optimiser live on the first.
     devices: Vec<Device>,
     /// The networks; taken out only while the optimiser updates them, so that it holds the
@@ -352,90 +341,110 @@ pub struct Trainer {
     validation: Option<Loader>,
     run_dir: PathBuf,
     last_checkpoint: Option<PathBuf>,
-    /// Lines of the split left out for want of frames `--frame-stride` away.
+    /// Lines of the split left out for want of frames `frame_stride` away.
     left_out: usize,
 }
 
+/// Batches of `source` for the frames `options`' step reads: the loss's frames, which must
+/// exist, and the frames only matched against.
+fn loader_of(options: &TrainOptions, source: Arc<dyn FrameSource>, augment: bool) -> Loader {
+    let frame_ids = options.step.frame_ids();
+    let loss_ids: Vec<i32> = frame_ids[..=options.step.source_ids.len()].to_vec();
+    let matching_only_ids = frame_ids[loss_ids.len()..].to_vec();
+    Loader {
+        source,
+        width: options.model.width,
+        height: options.model.height,
+        loss_ids,
+        matching_only_ids,
+        augment,
+    }
+}
+
+/// The checkpoint a resumed run continues from and its state, after checking that the run's
+/// stored options agree with `options` where a change would make it another run.
+fn resume_point(
+    options: &TrainOptions,
+    models_dir: &Path,
+) -> Result<Option<(PathBuf, TrainState)>> {
+    if !options.run.resume {
+        return Ok(None);
+    }
+    let Some((_, dir)) = last_checkpoint(models_dir) else {
+        return Err(Error::option(
+            "run.resume",
+            format!("no checkpoint to resume in {}", models_dir.display()),
+        ));
+    };
+    let state = TrainState::read(&dir)?;
+    if let Some(field) = state
+        .options
+        .as_ref()
+        .and_then(|s| options.resume_conflict(s))
+    {
+        return Err(Error::option(
+            field,
+            format!(
+                "differs from the run being resumed ({}): a resumed run keeps its networks, \
+                 data and batches; start a new run (another model name) to change it",
+                dir.join(checkpoint::STATE_FILE).display()
+            ),
+        ));
+    }
+    Ok(Some((dir, state.continued())))
+}
+
 impl Trainer {
-    /// Checks the options, the data and (with `--resume`) the checkpoint, and builds the
+    /// Checks the options, the data and (when resuming) the checkpoint, and builds the
     /// networks on `devices` (each step's batch is split between them). Nothing is written.
     pub fn new(options: TrainOptions, devices: &[Device]) -> Result<Self> {
         options.validate()?;
+        let batch = options.schedule.batch_size;
         if devices.is_empty() {
-            return Err(Error::option("--devices", "at least one device"));
+            return Err(Error::option("devices", "at least one device"));
         }
-        if !options.batch_size.is_multiple_of(devices.len()) {
+        if !batch.is_multiple_of(devices.len()) {
             return Err(Error::option(
-                "--batch-size",
+                "schedule.batch_size",
                 format!(
-                    "{} does not split evenly over {} devices",
-                    options.batch_size,
+                    "{batch} does not split evenly over {} devices",
                     devices.len()
                 ),
             ));
         }
         let devices: Vec<Device> = devices.iter().map(|d| d.clone().autodiff()).collect();
-        let run_dir = options.log_dir.join(&options.model_name);
-        let models_dir = run_dir.join("models");
-        let resume = match (options.resume, last_checkpoint(&models_dir)) {
-            (false, _) => None,
-            (true, Some((_, dir))) => Some(dir),
-            (true, None) => {
-                return Err(Error::option(
-                    "--resume",
-                    format!("no checkpoint to resume in {}", models_dir.display()),
-                ))
-            }
-        };
-        let state = match &resume {
-            Some(dir) => TrainState::read(dir)?.continued(),
-            None => TrainState::fresh(&options),
-        };
+        let run_dir = options.run.log_dir.join(&options.run.model_name);
+        let resume = resume_point(&options, &run_dir.join("models"))?;
+
         let (source, left_out) = source_from(&options, "train_files.txt")?;
-        let config = options.step_config();
-        let frame_ids = config.frame_ids();
-        let loss_ids: Vec<i32> = frame_ids[..=config.source_ids.len()].to_vec();
-        let matching_only_ids = frame_ids[loss_ids.len()..].to_vec();
-        let loader = Arc::new(Loader {
-            source,
-            width: options.width,
-            height: options.height,
-            loss_ids,
-            matching_only_ids,
-            augment: true,
-        });
-        let n = loader.source.len();
-        if n < options.batch_size {
+        if source.len() < batch {
             return Err(Error::option(
-                "--batch-size",
+                "schedule.batch_size",
                 format!(
-                    "{n} training samples, fewer than one batch of {}",
-                    options.batch_size
+                    "{} training samples, fewer than one batch of {batch}",
+                    source.len()
                 ),
             ));
         }
-        let validation = validation_source(&options)?.map(|source| Loader {
-            source,
-            width: options.width,
-            height: options.height,
-            loss_ids: loader.loss_ids.clone(),
-            matching_only_ids: loader.matching_only_ids.clone(),
-            augment: false,
-        });
-        let mut state = state;
+        let loader = Arc::new(loader_of(&options, source, true));
+        let validation = validation_source(&options)?.map(|v| loader_of(&options, v, false));
+
         let (models, bins) = initial_models(&options, &devices[0])?;
-        let (models, optim) = match &resume {
-            Some(dir) => restore(models, Adam::init(), dir)?,
+        let (models, optim, state, last_checkpoint) = match resume {
+            Some((dir, state)) => {
+                let (models, optim) = restore(models, Adam::init(), &dir)?;
+                (models, optim, state, Some(dir))
+            }
             None => {
+                let mut state = TrainState::fresh(&options);
                 state.trackers = bins;
-                (models, Adam::init())
+                (models, Adam::init(), state, None)
             }
         };
-        let shape = model_config(&options, bins)?;
+        let shape = options.model_config(bins);
         let replicas = Replicas::new(|d| TrainModels::new(shape, d), &devices[1..]);
         Ok(Trainer {
             options,
-            config,
             devices,
             models: Some(models),
             replicas,
@@ -444,7 +453,7 @@ impl Trainer {
             loader,
             validation,
             run_dir,
-            last_checkpoint: resume,
+            last_checkpoint,
             left_out,
         })
     }
@@ -457,19 +466,19 @@ impl Trainer {
                  outside their sequence",
                 self.loader.source.len(),
                 self.left_out,
-                self.options.frame_stride
+                self.options.data.frame_stride
             ));
         }
         std::fs::create_dir_all(self.models_dir()).at(&self.models_dir())?;
         let mut logs = Logs::open(&self.run_dir)?;
         let mut final_loss = None;
-        for epoch in self.state.epoch..self.options.num_epochs {
+        for epoch in self.state.epoch..self.options.schedule.num_epochs {
             if epoch != self.state.epoch {
                 self.state.epoch = epoch;
                 self.state.epoch_start_step = self.state.step;
             }
-            let by_epoch = self.options.freeze_teacher_step.is_none()
-                && epoch >= self.options.freeze_teacher_epoch;
+            let by_epoch = self.options.schedule.freeze_teacher_step.is_none()
+                && epoch >= self.options.schedule.freeze_teacher_epoch;
             if by_epoch && !self.state.teacher_frozen {
                 self.freeze_teacher();
             }
@@ -479,11 +488,11 @@ impl Trainer {
             let done = self.steps_done();
             // A run stopped by --max-steps may end mid-epoch: its checkpoint resumes there.
             self.state.epoch_done = self.state.step - self.state.epoch_start_step
-                == self.loader.source.len() / self.options.batch_size;
-            let last = epoch + 1 == self.options.num_epochs || done;
-            if (epoch + 1) % self.options.save_frequency == 0 || last {
+                == self.loader.source.len() / self.options.schedule.batch_size;
+            let last = epoch + 1 == self.options.schedule.num_epochs || done;
+            if (epoch + 1) % self.options.run.save_frequency == 0 || last {
                 self.last_checkpoint = Some(self.save_checkpoint()?);
-                if let Some(keep) = self.options.keep_checkpoints {
+                if let Some(keep) = self.options.run.keep_checkpoints {
                     prune_checkpoints(&self.models_dir(), keep)?;
                 }
             }
@@ -507,13 +516,17 @@ impl Trainer {
     }
 
     fn steps_done(&self) -> bool {
-        self.options.max_steps.is_some_and(|m| self.state.step >= m)
+        self.options
+            .schedule
+            .max_steps
+            .is_some_and(|m| self.state.step >= m)
     }
 
     /// The learning rate of the current epoch: StepLR from the schedule's origin.
     fn learning_rate(&self) -> f64 {
         let epochs = self.state.epoch - self.state.lr_base_epoch;
-        self.options.learning_rate * 0.1f64.powi((epochs / self.options.scheduler_step_size) as i32)
+        self.options.schedule.learning_rate
+            * 0.1f64.powi((epochs / self.options.schedule.scheduler_step_size) as i32)
     }
 
     /// The published freeze: teacher, pose network and bins fixed from now on, and a fresh Adam
@@ -531,22 +544,22 @@ impl Trainer {
     fn run_epoch(&mut self, logs: &mut Logs, progress: &mut dyn Progress) -> Result<Option<f64>> {
         let opts = &self.options;
         let n = self.loader.source.len();
-        let seed = opts.seed.unwrap_or(0);
+        let seed = opts.schedule.seed;
         let mut order: Vec<usize> = (0..n).collect();
         order.shuffle(&mut StdRng::seed_from_u64(
             seed ^ (self.state.epoch as u64).wrapping_mul(0x9e37_79b9),
         ));
         let done = self.state.step - self.state.epoch_start_step;
         let chunks: Vec<Vec<usize>> = order
-            .chunks_exact(opts.batch_size)
+            .chunks_exact(opts.schedule.batch_size)
             .skip(done)
             .map(<[usize]>::to_vec)
             .collect();
         progress.start(
             &format!("epoch {}", self.state.epoch),
-            ((done + chunks.len()) * opts.batch_size) as u64,
+            ((done + chunks.len()) * opts.schedule.batch_size) as u64,
         );
-        progress.advance((done * opts.batch_size) as u64, "");
+        progress.advance((done * opts.schedule.batch_size) as u64, "");
         let (tx, rx) = std::sync::mpsc::sync_channel::<Result<Vec<Batch>>>(2);
         let (producer, devices, step0) =
             (self.loader.clone(), self.devices.clone(), self.state.step);
@@ -564,14 +577,14 @@ impl Trainer {
             let start = Instant::now();
             // The published schedule: every log_frequency batches early on, then every 2000.
             let step = self.state.step + 1;
-            let log_now =
-                (b % self.options.log_frequency == 0 && step < 2000) || step.is_multiple_of(2000);
+            let log_now = (b % self.options.run.log_frequency == 0 && step < 2000)
+                || step.is_multiple_of(2000);
             let result = self.train_step(shards?, log_now)?;
             if let Some(scalars) = result.scalars {
                 self.log(logs, scalars, start.elapsed().as_secs_f64())?;
             }
             progress.advance(
-                self.options.batch_size as u64,
+                self.options.schedule.batch_size as u64,
                 &format!("loss {:.4}", result.loss),
             );
             last = Some(result.loss);
@@ -587,13 +600,13 @@ impl Trainer {
     /// trackers' update and the step-based freeze.
     fn train_step(&mut self, shards: Vec<Batch>, log_now: bool) -> Result<StepResult> {
         let (augmentation, noise) = sample_draws(&self.options, self.state.step);
-        let per_device = self.options.batch_size / self.devices.len();
+        let per_device = self.options.schedule.batch_size / self.devices.len();
         let train_teacher = !self.state.teacher_frozen;
         let contexts: Vec<StepContext> = (0..self.devices.len())
             .map(|i| {
                 let range = i * per_device..(i + 1) * per_device;
                 StepContext {
-                    config: &self.config,
+                    config: &self.options.step,
                     trackers: self.state.trackers,
                     train_teacher_and_pose: train_teacher,
                     augmentation: &augmentation[range.clone()],
@@ -623,6 +636,7 @@ impl Trainer {
         self.state.step += 1;
         if self
             .options
+            .schedule
             .freeze_teacher_step
             .is_some_and(|s| !self.state.teacher_frozen && self.state.step >= s)
         {
@@ -644,7 +658,7 @@ impl Trainer {
         scalars.push(("learning_rate".into(), self.learning_rate()));
         scalars.push((
             "examples_per_s".into(),
-            self.options.batch_size as f64 / seconds.max(1e-9),
+            self.options.schedule.batch_size as f64 / seconds.max(1e-9),
         ));
         let mut line: serde_json::Map<String, serde_json::Value> = scalars
             .iter()
@@ -668,15 +682,15 @@ impl Trainer {
             return Ok(None);
         };
         let n = loader.source.len();
-        let indices: Vec<usize> = (0..self.options.batch_size.min(n))
-            .map(|i| (self.state.step * self.options.batch_size + i) % n)
+        let indices: Vec<usize> = (0..self.options.schedule.batch_size.min(n))
+            .map(|i| (self.state.step * self.options.schedule.batch_size + i) % n)
             .collect();
         let plain = self.devices[0].clone().without_autodiff();
         let batch = loader.batch(&indices, self.state.step as u64, &plain)?;
         let augmentation = vec![MatchingAugmentation::None; indices.len()];
         let noise: Vec<u64> = (0..indices.len() as u64).collect();
         let ctx = StepContext {
-            config: &self.config,
+            config: &self.options.step,
             trackers: self.state.trackers,
             train_teacher_and_pose: true,
             augmentation: &augmentation,
@@ -688,10 +702,12 @@ impl Trainer {
     }
 
     /// Saves `weights_{epoch}`.
-    fn save_checkpoint(&self) -> Result<PathBuf> {
-        let config = model_config(&self.options, self.state.trackers)?;
+    /// Saves `weights_{epoch}`, with the options this invocation runs with.
+    fn save_checkpoint(&mut self) -> Result<PathBuf> {
+        let config = self.options.model_config(self.state.trackers);
+        self.state.options = Some(self.options.clone());
         save_checkpoint(
-            self.models(),
+            in_place(&self.models),
             config,
             &self.optim,
             &self.state,

@@ -1,19 +1,33 @@
-//! Every option of the published trainer, with its default. With the `clap` feature the same
-//! struct is the `manydepth train` command line.
+//! The options of a training run, in the parts each phase of the trainer reads: the networks
+//! ([`ModelOptions`]), what a step computes ([`StepConfig`]), the data ([`DataOptions`]), the
+//! schedule ([`Schedule`]) and the run's folder ([`RunOptions`]). Each default is the published
+//! trainer's and is written once, in the parts' `Default`; each rule once, in
+//! [`TrainOptions::validate`] (or the model crate's for the networks' shapes). Errors name the
+//! field (`schedule.batch_size`); a command line maps that to its flag.
 
 use std::path::PathBuf;
 
-use manydepth::model::matching_encoder::DepthBinning;
 use manydepth::model::resnet::ResnetDepth;
-use manydepth::DepthRange;
+use manydepth::{DepthRange, ModelConfig};
 
 use crate::error::{Error, Result};
 use crate::step::StepConfig;
 
-/// The published split folders under `--splits-dir`.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
-#[cfg_attr(feature = "clap", derive(clap::ValueEnum))]
+/// The published split folders under the splits folder.
+#[derive(
+    Debug,
+    Clone,
+    Copy,
+    PartialEq,
+    Eq,
+    serde::Serialize,
+    serde::Deserialize,
+    strum::EnumString,
+    strum::Display,
+    strum::VariantNames,
+)]
 #[serde(rename_all = "snake_case")]
+#[strum(serialize_all = "kebab-case")]
 pub enum Split {
     /// `eigen_zhou`: KITTI raw without static frames (the published default).
     EigenZhou,
@@ -30,7 +44,7 @@ pub enum Split {
 }
 
 impl Split {
-    /// The split's folder under `--splits-dir`.
+    /// The split's folder under the splits folder.
     pub fn folder(self) -> &'static str {
         match self {
             Split::EigenZhou => "eigen_zhou",
@@ -44,9 +58,20 @@ impl Split {
 }
 
 /// The layout of the training data.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
-#[cfg_attr(feature = "clap", derive(clap::ValueEnum))]
+#[derive(
+    Debug,
+    Clone,
+    Copy,
+    PartialEq,
+    Eq,
+    serde::Serialize,
+    serde::Deserialize,
+    strum::EnumString,
+    strum::Display,
+    strum::VariantNames,
+)]
 #[serde(rename_all = "snake_case")]
+#[strum(serialize_all = "kebab-case")]
 pub enum Dataset {
     /// KITTI raw, stereo-rectified colour frames (`kitti` in the published code).
     Kitti,
@@ -58,21 +83,21 @@ pub enum Dataset {
     VideoFolder,
 }
 
-/// How the encoders start.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
-#[cfg_attr(feature = "clap", derive(clap::ValueEnum))]
-#[serde(rename_all = "snake_case")]
-pub enum WeightsInit {
-    /// ImageNet ResNet weights (`--imagenet-weights`, torchvision's file).
-    Pretrained,
-    /// Random.
-    Scratch,
-}
-
 /// A network of a model folder, as `--models-to-load` names it.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
-#[cfg_attr(feature = "clap", derive(clap::ValueEnum))]
+#[derive(
+    Debug,
+    Clone,
+    Copy,
+    PartialEq,
+    Eq,
+    serde::Serialize,
+    serde::Deserialize,
+    strum::EnumString,
+    strum::Display,
+    strum::VariantNames,
+)]
 #[serde(rename_all = "snake_case")]
+#[strum(serialize_all = "kebab-case")]
 pub enum Network {
     /// The student's matching encoder.
     Encoder,
@@ -88,179 +113,115 @@ pub enum Network {
     MonoDepth,
 }
 
-/// The options of a training run (the published trainer's, same names and defaults).
-#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
-#[cfg_attr(feature = "clap", derive(clap::Args))]
-pub struct TrainOptions {
-    /// Root of the training data.
-    #[cfg_attr(feature = "clap", arg(long))]
-    pub data_path: Option<PathBuf>,
-    /// Where runs are written (a folder per --model-name).
-    #[cfg_attr(feature = "clap", arg(long, default_value = "runs"))]
-    pub log_dir: PathBuf,
-    /// The run's folder under --log-dir.
-    #[cfg_attr(feature = "clap", arg(long, default_value = "mdp"))]
-    pub model_name: String,
-    /// Which split's `train_files.txt` (and `val_files.txt`) to read.
-    #[cfg_attr(feature = "clap", arg(long, value_enum, default_value_t = Split::EigenZhou))]
-    pub split: Split,
-    /// The layout of --data-path.
-    #[cfg_attr(feature = "clap", arg(long, value_enum, default_value_t = Dataset::Kitti))]
-    pub dataset: Dataset,
-    /// ResNet depth: 18, 34, 50, 101 or 152.
-    #[cfg_attr(feature = "clap", arg(long, default_value_t = 18, value_parser = parse_layers))]
-    pub num_layers: usize,
-    /// How the cost volume's planes are spaced: linear or inverse.
-    #[cfg_attr(feature = "clap", arg(long, default_value_t = DepthBinning::Linear))]
-    pub depth_binning: DepthBinning,
-    /// Cost-volume planes.
-    #[cfg_attr(feature = "clap", arg(long, default_value_t = 96))]
-    pub num_depth_bins: usize,
-    /// Input height (a multiple of 32, at least 64).
-    #[cfg_attr(feature = "clap", arg(long, default_value_t = 192))]
-    pub height: usize,
-    /// Input width (a multiple of 32, at least 64).
-    #[cfg_attr(feature = "clap", arg(long, default_value_t = 640))]
-    pub width: usize,
-    /// Weight of the edge-aware smoothness.
-    #[cfg_attr(feature = "clap", arg(long, default_value_t = 1e-3))]
-    pub disparity_smoothness: f64,
-    /// Loss scales.
-    #[cfg_attr(feature = "clap", arg(long, num_args = 1.., value_delimiter = ',', default_values_t = vec![0, 1, 2, 3]))]
-    pub scales: Vec<usize>,
-    /// Nearest depth of the network's output.
-    #[cfg_attr(feature = "clap", arg(long, default_value_t = 0.1))]
-    pub min_depth: f64,
-    /// Farthest depth of the network's output.
-    #[cfg_attr(feature = "clap", arg(long, default_value_t = 100.0))]
-    pub max_depth: f64,
-    /// Frames the loss reconstructs the current frame from (0 first).
-    #[cfg_attr(feature = "clap", arg(long, num_args = 1.., value_delimiter = ',', allow_negative_numbers = true, default_values_t = vec![0, -1, 1]))]
-    pub frame_ids: Vec<i32>,
-    /// Previous frames in the cost volume.
-    #[cfg_attr(feature = "clap", arg(long, default_value_t = 1))]
-    pub num_matching_frames: usize,
-    /// Also match against the next frame (not online).
-    #[cfg_attr(feature = "clap", arg(long))]
-    pub use_future_frame: bool,
-    /// No static-camera or zero-cost-volume augmentation.
-    #[cfg_attr(feature = "clap", arg(long))]
-    pub no_matching_augmentation: bool,
-    /// No consistency mask: the reprojection loss everywhere.
-    #[cfg_attr(feature = "clap", arg(long))]
-    pub disable_motion_masking: bool,
-    /// Samples per step (split evenly over --devices).
-    #[cfg_attr(feature = "clap", arg(long, default_value_t = 12))]
-    pub batch_size: usize,
-    /// Adam's learning rate.
-    #[cfg_attr(feature = "clap", arg(long, default_value_t = 1e-4))]
-    pub learning_rate: f64,
-    /// Epochs to train.
-    #[cfg_attr(feature = "clap", arg(long, default_value_t = 20))]
-    pub num_epochs: usize,
-    /// The learning rate drops tenfold every this many epochs.
-    #[cfg_attr(feature = "clap", arg(long, default_value_t = 15))]
-    pub scheduler_step_size: usize,
-    /// Freeze the teacher and pose networks from the start.
-    #[cfg_attr(feature = "clap", arg(long))]
-    pub freeze_teacher_and_pose: bool,
-    /// Freeze the teacher and pose networks at this epoch.
-    #[cfg_attr(feature = "clap", arg(long, default_value_t = 15))]
-    pub freeze_teacher_epoch: usize,
-    /// Freeze at this step instead of by epoch.
-    #[cfg_attr(feature = "clap", arg(long))]
-    pub freeze_teacher_step: Option<usize>,
-    /// Seed of the initial weights, the sampling order and the augmentations (default 0).
-    #[cfg_attr(feature = "clap", arg(long))]
-    pub seed: Option<u64>,
-    /// Losses at every scale's own resolution (Monodepth v1).
-    #[cfg_attr(feature = "clap", arg(long))]
-    pub v1_multiscale: bool,
-    /// Average the reprojection over sources instead of the minimum.
-    #[cfg_attr(feature = "clap", arg(long))]
-    pub avg_reprojection: bool,
-    /// No automasking of static pixels in the teacher's loss.
-    #[cfg_attr(feature = "clap", arg(long))]
-    pub disable_automasking: bool,
-    /// L1 alone as the photometric error.
-    #[cfg_attr(feature = "clap", arg(long))]
-    pub no_ssim: bool,
-    /// How the encoders start.
-    #[cfg_attr(feature = "clap", arg(long, value_enum, default_value_t = WeightsInit::Scratch))]
-    pub weights_init: WeightsInit,
-    /// torchvision's ImageNet checkpoint for --weights-init pretrained (e.g. resnet18-f37072fd.pth).
-    #[cfg_attr(feature = "clap", arg(long))]
-    pub imagenet_weights: Option<PathBuf>,
-    /// Start from this model folder (official .pth or ours).
-    #[cfg_attr(feature = "clap", arg(long))]
-    pub load_weights_folder: Option<PathBuf>,
-    /// Networks taken from --load-weights-folder.
-    #[cfg_attr(feature = "clap", arg(long, value_enum, num_args = 1.., value_delimiter = ',',
-        default_values_t = [Network::Encoder, Network::Depth, Network::PoseEncoder, Network::Pose]))]
-    pub models_to_load: Vec<Network>,
-    /// Take the teacher from this folder.
-    #[cfg_attr(feature = "clap", arg(long))]
-    pub mono_weights_folder: Option<PathBuf>,
-    /// Log every this many batches in the first 2000 steps (then every 2000 steps).
-    #[cfg_attr(feature = "clap", arg(long, default_value_t = 250))]
-    pub log_frequency: usize,
-    /// Save a checkpoint every this many epochs (and at the end).
-    #[cfg_attr(feature = "clap", arg(long, default_value_t = 1))]
-    pub save_frequency: usize,
-    /// Keep only the newest N checkpoints (each holds the networks, a copy for resuming and
-    /// Adam's moments: about 0.6 GB at ResNet-18); all of them without.
-    #[cfg_attr(feature = "clap", arg(long))]
-    pub keep_checkpoints: Option<usize>,
-    /// Continue the run from the last checkpoint in its folder (which must exist).
-    #[cfg_attr(feature = "clap", arg(long))]
-    pub resume: bool,
-    /// The split files' folder (the published `splits/`).
-    #[cfg_attr(feature = "clap", arg(long, default_value = "splits"))]
-    pub splits_dir: PathBuf,
-    /// Normalised intrinsics JSON (3x3) for --dataset video-folder.
-    #[cfg_attr(feature = "clap", arg(long))]
-    pub intrinsics: Option<PathBuf>,
-    /// Neighbouring frames are this many frames apart: the supervising frames (-N, 0, +N) and
-    /// the lookup frame (KITTI raw, KITTI odometry, video folders; samples without frames that
-    /// far are left out).
-    #[cfg_attr(feature = "clap", arg(long, default_value_t = 1))]
-    pub frame_stride: usize,
-    /// Stop after this many steps (none: run every epoch).
-    #[cfg_attr(feature = "clap", arg(long))]
-    pub max_steps: Option<usize>,
+/// Where the encoders' weights start.
+#[derive(Debug, Clone, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum EncoderInit {
+    /// Random (this project's default; the published code downloads ImageNet weights).
+    Scratch,
+    /// torchvision's ImageNet ResNet checkpoint (e.g. `resnet18-f37072fd.pth`).
+    ImageNet(PathBuf),
 }
 
-#[cfg(feature = "clap")]
-fn parse_layers(s: &str) -> Result<usize, String> {
-    match s.parse::<usize>().ok().and_then(ResnetDepth::from_layers) {
-        Some(r) => Ok(r.layers()),
-        None => Err(format!("'{s}' is not one of 18, 34, 50, 101, 152")),
+/// Networks taken from an earlier model folder.
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct LoadWeights {
+    /// The folder (official `.pth` or ours).
+    pub folder: PathBuf,
+    /// Which of its networks.
+    pub networks: Vec<Network>,
+}
+
+/// The networks: their shapes and where their weights start.
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct ModelOptions {
+    /// The ResNet of every encoder.
+    pub resnet: ResnetDepth,
+    /// Input height (a multiple of 32, at least 64).
+    pub height: usize,
+    /// Input width (a multiple of 32, at least 64).
+    pub width: usize,
+    /// Where the encoders start.
+    pub encoder_init: EncoderInit,
+    /// Networks taken from an earlier model folder.
+    pub load_weights: Option<LoadWeights>,
+    /// The teacher taken from this model folder.
+    pub mono_weights_folder: Option<PathBuf>,
+}
+
+impl Default for ModelOptions {
+    /// The published defaults (encoders from scratch: see [`EncoderInit::Scratch`]).
+    fn default() -> Self {
+        ModelOptions {
+            resnet: ResnetDepth::R18,
+            height: 192,
+            width: 640,
+            encoder_init: EncoderInit::Scratch,
+            load_weights: None,
+            mono_weights_folder: None,
+        }
     }
 }
 
-impl Default for TrainOptions {
+/// Where the frames come from.
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct DataOptions {
+    /// Root of the training data.
+    pub data_path: PathBuf,
+    /// Its layout.
+    pub dataset: Dataset,
+    /// Which split's `train_files.txt` (and `val_files.txt`) to read.
+    pub split: Split,
+    /// The split files' folder (the published `splits/`).
+    pub splits_dir: PathBuf,
+    /// Normalised intrinsics JSON (3x3) of a video folder.
+    pub intrinsics: Option<PathBuf>,
+    /// Neighbouring frames are this many frames apart: the supervising frames and the lookup
+    /// frame (KITTI raw, KITTI odometry, video folders).
+    pub frame_stride: usize,
+}
+
+impl Default for DataOptions {
+    /// The published defaults, with the data in `data`.
+    fn default() -> Self {
+        DataOptions {
+            data_path: "data".into(),
+            dataset: Dataset::Kitti,
+            split: Split::EigenZhou,
+            splits_dir: "splits".into(),
+            intrinsics: None,
+            frame_stride: 1,
+        }
+    }
+}
+
+/// How long and how fast: the batch, the optimiser's schedule and the freeze.
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct Schedule {
+    /// Samples per step (split evenly over the devices).
+    pub batch_size: usize,
+    /// Adam's learning rate.
+    pub learning_rate: f64,
+    /// Epochs to train.
+    pub num_epochs: usize,
+    /// The learning rate drops tenfold every this many epochs.
+    pub scheduler_step_size: usize,
+    /// The teacher and pose networks frozen from the start.
+    pub freeze_teacher_and_pose: bool,
+    /// The epoch at which they freeze.
+    pub freeze_teacher_epoch: usize,
+    /// The step at which they freeze instead of by epoch.
+    pub freeze_teacher_step: Option<usize>,
+    /// Stop after this many steps (none: run every epoch).
+    pub max_steps: Option<usize>,
+    /// Seed of the initial weights, the sampling order and the augmentations.
+    pub seed: u64,
+}
+
+impl Default for Schedule {
     /// The published defaults.
     fn default() -> Self {
-        TrainOptions {
-            data_path: None,
-            log_dir: "runs".into(),
-            model_name: "mdp".into(),
-            split: Split::EigenZhou,
-            dataset: Dataset::Kitti,
-            num_layers: 18,
-            depth_binning: DepthBinning::Linear,
-            num_depth_bins: 96,
-            height: 192,
-            width: 640,
-            disparity_smoothness: 1e-3,
-            scales: vec![0, 1, 2, 3],
-            min_depth: 0.1,
-            max_depth: 100.0,
-            frame_ids: vec![0, -1, 1],
-            num_matching_frames: 1,
-            use_future_frame: false,
-            no_matching_augmentation: false,
-            disable_motion_masking: false,
+        Schedule {
             batch_size: 12,
             learning_rate: 1e-4,
             num_epochs: 20,
@@ -268,276 +229,253 @@ impl Default for TrainOptions {
             freeze_teacher_and_pose: false,
             freeze_teacher_epoch: 15,
             freeze_teacher_step: None,
-            seed: None,
-            v1_multiscale: false,
-            avg_reprojection: false,
-            disable_automasking: false,
-            no_ssim: false,
-            weights_init: WeightsInit::Scratch,
-            imagenet_weights: None,
-            load_weights_folder: None,
-            models_to_load: vec![
-                Network::Encoder,
-                Network::Depth,
-                Network::PoseEncoder,
-                Network::Pose,
-            ],
-            mono_weights_folder: None,
+            max_steps: None,
+            seed: 0,
+        }
+    }
+}
+
+/// Where the run is written, and how often.
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct RunOptions {
+    /// Where runs are written (a folder per model name).
+    pub log_dir: PathBuf,
+    /// The run's folder under `log_dir`.
+    pub model_name: String,
+    /// Log every this many batches in the first 2000 steps (then every 2000 steps).
+    pub log_frequency: usize,
+    /// Save a checkpoint every this many epochs (and at the end).
+    pub save_frequency: usize,
+    /// Keep only the newest N checkpoints (each holds the networks, a copy for resuming and
+    /// Adam's moments: about 0.6 GB at ResNet-18); all of them without.
+    pub keep_checkpoints: Option<usize>,
+    /// Continue from the last checkpoint in the run's folder (which must exist).
+    pub resume: bool,
+}
+
+impl Default for RunOptions {
+    /// The published defaults.
+    fn default() -> Self {
+        RunOptions {
+            log_dir: "runs".into(),
+            model_name: "mdp".into(),
             log_frequency: 250,
             save_frequency: 1,
             keep_checkpoints: None,
             resume: false,
-            splits_dir: "splits".into(),
-            intrinsics: None,
-            frame_stride: 1,
-            max_steps: None,
         }
     }
+}
+
+/// The options of a training run (the published trainer's, with its defaults).
+#[derive(Debug, Clone, Default, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct TrainOptions {
+    /// The networks.
+    pub model: ModelOptions,
+    /// What each step computes: the losses and the cost volume's planes.
+    pub step: StepConfig,
+    /// The data.
+    pub data: DataOptions,
+    /// The schedule.
+    pub schedule: Schedule,
+    /// The run's folder.
+    pub run: RunOptions,
 }
 
 impl TrainOptions {
-    /// The step's configuration.
-    pub fn step_config(&self) -> StepConfig {
-        let mut lookup_ids = vec![];
-        if self.use_future_frame {
-            lookup_ids.push(1);
-        }
-        lookup_ids.extend((1..=self.num_matching_frames as i32).map(|i| -i));
-        StepConfig {
-            scales: self.scales.clone(),
-            source_ids: self.frame_ids.iter().skip(1).copied().collect(),
-            lookup_ids,
-            depth: DepthRange {
-                min: self.min_depth,
-                max: self.max_depth,
-            },
-            num_depth_bins: self.num_depth_bins,
-            binning: self.depth_binning,
-            disparity_smoothness: self.disparity_smoothness,
-            v1_multiscale: self.v1_multiscale,
-            avg_reprojection: self.avg_reprojection,
-            automasking: !self.disable_automasking,
-            ssim: !self.no_ssim,
-            motion_masking: !self.disable_motion_masking,
-            matching_augmentation: !self.no_matching_augmentation,
+    /// The model configuration the options describe, with the cost volume's range.
+    pub fn model_config(&self, bins: DepthRange) -> ModelConfig {
+        ModelConfig {
+            resnet: self.model.resnet,
+            height: self.model.height,
+            width: self.model.width,
+            num_depth_bins: self.step.num_depth_bins,
+            binning: self.step.binning,
+            bins,
         }
     }
 
-    /// The ResNet the options name.
-    pub fn resnet(&self) -> Result<ResnetDepth> {
-        ResnetDepth::from_layers(self.num_layers).ok_or_else(|| {
-            Error::option(
-                "--num-layers",
-                format!("{} is not one of 18, 34, 50, 101, 152", self.num_layers),
-            )
-        })
+    /// The frames furthest from the current one that a sample needs, counted in the data's
+    /// frame spacing.
+    pub fn reach(&self) -> usize {
+        self.step
+            .frame_ids()
+            .iter()
+            .map(|f| f.unsigned_abs() as usize)
+            .max()
+            .unwrap_or(1)
     }
 
-    /// Checks every number and combination before any work, naming the option and the rule.
+    /// Checks every number and combination before any work, naming the field and the rule.
     pub fn validate(&self) -> Result<()> {
-        let fail = |option: &str, problem: String| Err(Error::option(option, problem));
-        self.resnet()?;
-        if self.frame_ids.first() != Some(&0) {
-            return fail(
-                "--frame-ids",
-                format!(
-                    "must start with 0, the current frame (got {:?})",
-                    self.frame_ids
-                ),
-            );
-        }
-        let mut seen = std::collections::BTreeSet::new();
-        if let Some(dup) = self.frame_ids.iter().find(|f| !seen.insert(**f)) {
-            return fail("--frame-ids", format!("{dup} appears twice"));
-        }
-        self.step_config().validate()?;
-        if !self.width.is_multiple_of(32)
-            || !self.height.is_multiple_of(32)
-            || self.width.min(self.height) < 64
-        {
-            return fail(
-                "--width/--height",
-                format!(
-                    "must be multiples of 32, at least 64 (got {}x{})",
-                    self.width, self.height
-                ),
-            );
-        }
+        let fail = |field: &str, problem: String| Err(Error::option(field, problem));
+        self.step.validate()?;
+        self.model_config(DepthRange::INITIAL_BINS)
+            .validate()
+            .map_err(|e| match e {
+                manydepth::Error::Invalid { problem, .. } => {
+                    Error::option("model.width/model.height", problem)
+                }
+                other => other.into(),
+            })?;
         let positive = [
-            ("--batch-size", self.batch_size),
-            ("--num-epochs", self.num_epochs),
-            ("--scheduler-step-size", self.scheduler_step_size),
-            ("--log-frequency", self.log_frequency),
-            ("--save-frequency", self.save_frequency),
-            ("--frame-stride", self.frame_stride),
+            ("schedule.batch_size", self.schedule.batch_size),
+            ("schedule.num_epochs", self.schedule.num_epochs),
+            (
+                "schedule.scheduler_step_size",
+                self.schedule.scheduler_step_size,
+            ),
+            ("run.log_frequency", self.run.log_frequency),
+            ("run.save_frequency", self.run.save_frequency),
+            ("data.frame_stride", self.data.frame_stride),
         ];
-        for (option, value) in positive {
+        for (field, value) in positive {
             if value == 0 {
-                return fail(option, "must be at least 1".into());
+                return fail(field, "must be at least 1".into());
             }
         }
-        if self.max_steps == Some(0) {
-            return fail("--max-steps", "must be at least 1".into());
+        if self.schedule.max_steps == Some(0) {
+            return fail("schedule.max_steps", "must be at least 1".into());
         }
-        if self.keep_checkpoints == Some(0) {
+        if self.run.keep_checkpoints == Some(0) {
             return fail(
-                "--keep-checkpoints",
-                "must be at least 1 (the newest checkpoint is what --resume continues from)".into(),
-            );
-        }
-        if !(self.learning_rate.is_finite() && self.learning_rate >= 0.0) {
-            return fail(
-                "--learning-rate",
-                format!(
-                    "must be finite and not negative (got {})",
-                    self.learning_rate
-                ),
-            );
-        }
-        if self.model_name.is_empty()
-            || self.model_name.contains(['/', '\\'])
-            || self.model_name == ".."
-        {
-            return fail(
-                "--model-name",
-                format!("must be a plain folder name (got {:?})", self.model_name),
-            );
-        }
-        if self.weights_init == WeightsInit::Pretrained && self.imagenet_weights.is_none() {
-            return fail(
-                "--weights-init pretrained",
-                "needs --imagenet-weights FILE: torchvision's ImageNet checkpoint \
-                 (resnet18-f37072fd.pth for ResNet-18, from download.pytorch.org/models); \
-                 or use --weights-init scratch"
+                "run.keep_checkpoints",
+                "must be at least 1 (the newest checkpoint is what a resumed run continues from)"
                     .into(),
             );
         }
-        if self.dataset == Dataset::VideoFolder && self.intrinsics.is_none() {
+        let lr = self.schedule.learning_rate;
+        if !(lr.is_finite() && lr >= 0.0) {
             return fail(
-                "--dataset video-folder",
-                "needs --intrinsics JSON (the camera of the frames)".into(),
+                "schedule.learning_rate",
+                format!("must be finite and not negative (got {lr})"),
             );
         }
-        if self.data_path.is_none() {
-            return fail("--data-path", "is required".into());
+        let name = &self.run.model_name;
+        if name.is_empty() || name.contains(['/', '\\']) || name == ".." || name == "." {
+            return fail(
+                "run.model_name",
+                format!("must be a plain folder name (got {name:?})"),
+            );
+        }
+        if self.data.dataset == Dataset::VideoFolder && self.data.intrinsics.is_none() {
+            return fail(
+                "data.intrinsics",
+                "a video folder needs the intrinsics JSON of its camera".into(),
+            );
+        }
+        if let Some(load) = &self.model.load_weights {
+            if load.networks.is_empty() {
+                return fail(
+                    "model.load_weights",
+                    "names no network to take from the folder".into(),
+                );
+            }
         }
         Ok(())
     }
-}
 
-#[cfg(all(test, feature = "clap"))]
-mod tests {
-    use super::*;
-
-    #[test]
-    fn the_command_line_defaults_are_the_published_ones() {
-        #[derive(clap::Parser)]
-        struct Cli {
-            #[command(flatten)]
-            options: TrainOptions,
-        }
-        let parsed = <Cli as clap::Parser>::parse_from(["manydepth"]).options;
-        assert_eq!(parsed, TrainOptions::default());
+    /// The fields whose change would make a resumed run another run: the networks' shapes, the
+    /// data and what a step reads from it, and the batches' composition (batch size and seed
+    /// fix every epoch's order). Returns the first that differs, by its field name.
+    pub fn resume_conflict(&self, stored: &TrainOptions) -> Option<&'static str> {
+        let (a, b) = (self, stored);
+        let fields: [(&'static str, bool); 14] = [
+            ("model.resnet", a.model.resnet == b.model.resnet),
+            ("model.height", a.model.height == b.model.height),
+            ("model.width", a.model.width == b.model.width),
+            (
+                "step.num_depth_bins",
+                a.step.num_depth_bins == b.step.num_depth_bins,
+            ),
+            ("step.binning", a.step.binning == b.step.binning),
+            ("step.source_ids", a.step.source_ids == b.step.source_ids),
+            ("step.lookup_ids", a.step.lookup_ids == b.step.lookup_ids),
+            ("data.data_path", a.data.data_path == b.data.data_path),
+            ("data.dataset", a.data.dataset == b.data.dataset),
+            ("data.split", a.data.split == b.data.split),
+            ("data.intrinsics", a.data.intrinsics == b.data.intrinsics),
+            (
+                "data.frame_stride",
+                a.data.frame_stride == b.data.frame_stride,
+            ),
+            (
+                "schedule.batch_size",
+                a.schedule.batch_size == b.schedule.batch_size,
+            ),
+            ("schedule.seed", a.schedule.seed == b.schedule.seed),
+        ];
+        fields.into_iter().find(|(_, same)| !same).map(|(f, _)| f)
     }
 }
 
 #[cfg(test)]
-mod validation_tests {
+mod tests {
     use super::*;
 
     fn valid() -> TrainOptions {
-        TrainOptions {
-            data_path: Some("data".into()),
-            ..TrainOptions::default()
+        TrainOptions::default()
+    }
+
+    #[test]
+    fn bad_numbers_are_refused_naming_the_field() {
+        assert!(valid().validate().is_ok());
+        let mut cases: Vec<(TrainOptions, &str)> = vec![];
+        let mut case = |field: &'static str, edit: &dyn Fn(&mut TrainOptions)| {
+            let mut o = valid();
+            edit(&mut o);
+            cases.push((o, field));
+        };
+        case("schedule.batch_size", &|o| o.schedule.batch_size = 0);
+        case("step.num_depth_bins", &|o| o.step.num_depth_bins = 0);
+        case("step.source_ids", &|o| o.step.source_ids = vec![]);
+        case("step.scales", &|o| o.step.scales = vec![9]);
+        case("schedule.learning_rate", &|o| {
+            o.schedule.learning_rate = f64::NAN
+        });
+        case("schedule.num_epochs", &|o| o.schedule.num_epochs = 0);
+        case("step.depth", &|o| {
+            o.step.depth = DepthRange {
+                min: 10.0,
+                max: 1.0,
+            }
+        });
+        case("model.width", &|o| o.model.width = 100);
+        case("step.lookup_ids", &|o| o.step.lookup_ids = vec![]);
+        case("data.intrinsics", &|o| {
+            o.data.dataset = Dataset::VideoFolder
+        });
+        case("run.keep_checkpoints", &|o| {
+            o.run.keep_checkpoints = Some(0)
+        });
+        for (options, field) in cases {
+            let err = options.validate().unwrap_err().to_string();
+            assert!(err.starts_with(field), "{field}: {err}");
         }
     }
 
     #[test]
-    fn bad_numbers_are_refused_naming_the_option() {
-        assert!(valid().validate().is_ok());
-        let cases: Vec<(TrainOptions, &str)> = vec![
-            (
-                TrainOptions {
-                    batch_size: 0,
-                    ..valid()
-                },
-                "--batch-size",
-            ),
-            (
-                TrainOptions {
-                    num_depth_bins: 0,
-                    ..valid()
-                },
-                "--num-depth-bins",
-            ),
-            (
-                TrainOptions {
-                    frame_ids: vec![0],
-                    ..valid()
-                },
-                "--frame-ids",
-            ),
-            (
-                TrainOptions {
-                    frame_ids: vec![-1, 0],
-                    ..valid()
-                },
-                "--frame-ids",
-            ),
-            (
-                TrainOptions {
-                    scales: vec![9],
-                    ..valid()
-                },
-                "--scales",
-            ),
-            (
-                TrainOptions {
-                    learning_rate: f64::NAN,
-                    ..valid()
-                },
-                "--learning-rate",
-            ),
-            (
-                TrainOptions {
-                    num_epochs: 0,
-                    ..valid()
-                },
-                "--num-epochs",
-            ),
-            (
-                TrainOptions {
-                    min_depth: 10.0,
-                    max_depth: 1.0,
-                    ..valid()
-                },
-                "--min-depth",
-            ),
-            (
-                TrainOptions {
-                    width: 100,
-                    ..valid()
-                },
-                "--width",
-            ),
-            (
-                TrainOptions {
-                    num_matching_frames: 0,
-                    ..valid()
-                },
-                "--num-matching-frames",
-            ),
-            (
-                TrainOptions {
-                    data_path: None,
-                    ..valid()
-                },
-                "--data-path",
-            ),
-        ];
-        for (options, option) in cases {
-            let err = options.validate().unwrap_err().to_string();
-            assert!(err.starts_with(option), "{option}: {err}");
-        }
+    fn a_resume_that_changes_the_networks_or_the_data_is_named() {
+        let stored = valid();
+        let mut given = valid();
+        given.schedule.learning_rate = 3e-5;
+        given.schedule.num_epochs = 40;
+        assert_eq!(given.resume_conflict(&stored), None);
+        given.model.resnet = ResnetDepth::R34;
+        assert_eq!(given.resume_conflict(&stored), Some("model.resnet"));
+        let mut given = valid();
+        given.data.frame_stride = 3;
+        assert_eq!(given.resume_conflict(&stored), Some("data.frame_stride"));
+    }
+
+    #[test]
+    fn value_names_are_the_command_lines() {
+        assert_eq!("eigen-zhou".parse::<Split>().unwrap(), Split::EigenZhou);
+        assert_eq!(Dataset::KittiOdom.to_string(), "kitti-odom");
+        assert_eq!(
+            "mono-encoder".parse::<Network>().unwrap(),
+            Network::MonoEncoder
+        );
+        assert!("nonsense".parse::<Dataset>().is_err());
     }
 }

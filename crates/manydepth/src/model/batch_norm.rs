@@ -9,8 +9,6 @@ use burn::module::{Flag, Module, Param, RunningState};
 use burn::tensor::module::batch_norm;
 use burn::tensor::{Device, Tensor};
 
-use crate::ops::batch_norm_train;
-
 /// BatchNorm2d over channels, with PyTorch's running-statistics update.
 #[derive(Module, Debug)]
 pub struct BatchNorm {
@@ -51,19 +49,28 @@ impl BatchNorm {
     /// - `input`, output: `[batch, channels, height, width]`
     pub fn forward(&self, input: Tensor<4>) -> Tensor<4> {
         let device = input.device();
-        if !(device.is_autodiff() && self.training.val().is_enabled()) {
-            return batch_norm(
-                input,
-                self.gamma.val(),
-                self.beta.val(),
-                self.running_mean.value().to_device(&device),
-                self.running_var.value().to_device(&device),
-                self.epsilon,
-            );
+        #[cfg(feature = "train")]
+        if device.is_autodiff() && self.training.val().is_enabled() {
+            return self.forward_train(input);
         }
+        batch_norm(
+            input,
+            self.gamma.val(),
+            self.beta.val(),
+            self.running_mean.value().to_device(&device),
+            self.running_var.value().to_device(&device),
+            self.epsilon,
+        )
+    }
+
+    /// Batch statistics, and the running statistics updated with them.
+    #[cfg(feature = "train")]
+    fn forward_train(&self, input: Tensor<4>) -> Tensor<4> {
+        let device = input.device();
         let [b, _, h, w] = input.dims();
         let n = (b * h * w) as f64;
-        let result = batch_norm_train(input, self.gamma.val(), self.beta.val(), self.epsilon);
+        let result =
+            crate::ops::batch_norm_train(input, self.gamma.val(), self.beta.val(), self.epsilon);
         let m = self.momentum;
         let unbiased = result.variance.detach().mul_scalar(n / (n - 1.0).max(1.0));
         let mean = self

@@ -119,13 +119,28 @@ impl MatchingConfig {
     }
 }
 
-/// The frames matched against the current one.
+/// The frames matched against the current one: their layer-1 features (see
+/// [`ResnetEncoderMatching::lookup`] for images) and where current-frame points land in them.
+#[derive(Debug, Clone)]
 pub struct Lookup {
-    /// The lookup images, `[batch, frames, 3, height, width]` in [0, 1].
-    pub images: Tensor<5>,
+    /// Layer-1 features of each lookup frame, `[batch, frames, C1, h, w]`.
+    pub features: Tensor<5>,
     /// The transforms that map current-frame points into each lookup frame,
     /// `[batch, frames, 4, 4]`; all zeros skips that frame.
     pub poses: Tensor<4>,
+}
+
+impl Lookup {
+    /// Lookup frames from one feature map and one pose per frame.
+    ///
+    /// # Shapes
+    /// - each feature map: `[batch, C1, h, w]`; each pose: `[batch, 4, 4]`
+    pub fn new(features: Vec<Tensor<4>>, poses: Vec<Tensor<3>>) -> Self {
+        Self {
+            features: Tensor::stack(features, 1),
+            poses: Tensor::stack(poses, 1),
+        }
+    }
 }
 
 /// Intrinsics at the matching (1/4) resolution.
@@ -166,6 +181,23 @@ impl ResnetEncoderMatching {
         (f0, f1)
     }
 
+    /// The lookup frames of `images` (features without gradient) and `poses`.
+    ///
+    /// # Shapes
+    /// - `images`: `[batch, frames, 3, height, width]` in [0, 1]
+    /// - `poses`: `[batch, frames, 4, 4]`
+    pub fn lookup(&self, images: Tensor<5>, poses: Tensor<4>) -> Lookup {
+        let [b, n, c, h, w] = images.dims();
+        // The lookup features need no gradient; in training mode they still pass through
+        // BatchNorm with batch statistics, as the published code's no_grad block does.
+        let (_, feats) = self.extract(images.reshape([b * n, c, h, w]));
+        let [_, fc, fh, fw] = feats.dims();
+        Lookup {
+            features: feats.detach().reshape([b, n, fc, fh, fw]),
+            poses,
+        }
+    }
+
     /// Encodes `current`; without `lookup` the cost volume is zero (mono mode).
     ///
     /// # Shapes
@@ -179,28 +211,19 @@ impl ResnetEncoderMatching {
         bins: &[f32],
     ) -> MatchingOutput {
         let (f0, f1) = self.extract(current);
-        let lookup_feats = lookup.map(|l| {
-            let [b, n, c, h, w] = l.images.dims();
-            // The lookup features need no gradient; in training mode they still pass through
-            // BatchNorm with batch statistics, as the published code's no_grad block does.
-            let (_, feats) = self.extract(l.images.reshape([b * n, c, h, w]));
-            let [_, fc, fh, fw] = feats.dims();
-            (feats.detach().reshape([b, n, fc, fh, fw]), l.poses)
-        });
-        self.match_and_encode(f0, f1, lookup_feats, intrinsics, bins)
+        self.match_and_encode(f0, f1, lookup, intrinsics, bins)
     }
 
     /// The cost volume and missing mask from the current layer-1 features and, when there are
-    /// lookup frames, their layer-1 features and poses.
+    /// lookup frames, theirs.
     ///
     /// # Shapes
     /// - `f1`: `[batch, C1, h, w]`
-    /// - `lookup`: `([batch, frames, C1, h, w], [batch, frames, 4, 4])`
     /// - output: `([batch, planes, h, w], [batch, planes, h, w])`
     pub fn cost_volume(
         &self,
         f1: &Tensor<4>,
-        lookup: Option<(Tensor<5>, Tensor<4>)>,
+        lookup: Option<Lookup>,
         intrinsics: &MatchingIntrinsics,
         bins: &[f32],
     ) -> (Tensor<4>, Tensor<4>) {
@@ -208,9 +231,9 @@ impl ResnetEncoderMatching {
         let [b, _, h, w] = f1.dims();
         let d = bins.len();
         match lookup {
-            Some((feats, poses)) => cost_volume(
+            Some(Lookup { features, poses }) => cost_volume(
                 f1.clone(),
-                feats,
+                features,
                 poses,
                 intrinsics.k.clone(),
                 intrinsics.inv_k.clone(),
@@ -229,7 +252,7 @@ impl ResnetEncoderMatching {
         &self,
         f0: Tensor<4>,
         f1: Tensor<4>,
-        lookup: Option<(Tensor<5>, Tensor<4>)>,
+        lookup: Option<Lookup>,
         intrinsics: &MatchingIntrinsics,
         bins: &[f32],
     ) -> MatchingOutput {

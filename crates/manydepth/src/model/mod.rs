@@ -109,14 +109,10 @@ impl ModelConfig {
         if self.num_depth_bins == 0 {
             return invalid("depth bins", "there must be at least one".into());
         }
-        let DepthRange { min, max } = self.bins;
-        if !(min.is_finite() && max.is_finite() && min > 0.0 && min < max) {
-            return invalid(
-                "depth-bin range",
-                format!("must be finite with 0 < min < max (got {min}..{max})"),
-            );
-        }
-        Ok(())
+        self.bins.check().map_err(|problem| crate::Error::Invalid {
+            what: "depth-bin range",
+            problem,
+        })
     }
 }
 
@@ -209,9 +205,21 @@ impl MonoDepth {
 }
 
 /// A complete ManyDepth model: the multi-frame depth network, the pose network and, when the
-/// folder has it, the single-frame teacher.
+/// folder has it, the single-frame teacher. Its networks agree with its configuration; to
+/// change them, take the model apart ([`Self::into_parts`]) and build it again.
 #[derive(Debug)]
 pub struct ManyDepth {
+    pub(crate) config: ModelConfig,
+    pub(crate) encoder: ResnetEncoderMatching,
+    pub(crate) depth: DepthDecoder,
+    pub(crate) pose: PoseNet,
+    pub(crate) mono: Option<MonoDepth>,
+    pub(crate) device: Device,
+}
+
+/// The networks of a [`ManyDepth`] model, taken apart.
+#[derive(Debug)]
+pub struct ModelParts {
     /// Shapes and the cost volume's depth range.
     pub config: ModelConfig,
     /// The matching encoder (feature extraction, cost volume, layers 2-4).
@@ -220,7 +228,7 @@ pub struct ManyDepth {
     pub depth: DepthDecoder,
     /// The pose network.
     pub pose: PoseNet,
-    /// The single-frame teacher, where loaded.
+    /// The single-frame teacher, where there is one.
     pub mono: Option<MonoDepth>,
     /// Where the networks live.
     pub device: Device,
@@ -237,5 +245,67 @@ impl ManyDepth {
             mono: with_mono.then(|| MonoDepth::new(config.resnet, device)),
             device: device.clone(),
         }
+    }
+
+    /// A model from its networks (trained elsewhere, or edited).
+    pub fn from_parts(parts: ModelParts) -> Self {
+        let ModelParts {
+            config,
+            encoder,
+            depth,
+            pose,
+            mono,
+            device,
+        } = parts;
+        Self {
+            config,
+            encoder,
+            depth,
+            pose,
+            mono,
+            device,
+        }
+    }
+
+    /// The model's networks.
+    pub fn into_parts(self) -> ModelParts {
+        ModelParts {
+            config: self.config,
+            encoder: self.encoder,
+            depth: self.depth,
+            pose: self.pose,
+            mono: self.mono,
+            device: self.device,
+        }
+    }
+
+    /// Shapes and the cost volume's depth range.
+    pub fn config(&self) -> &ModelConfig {
+        &self.config
+    }
+
+    /// The matching encoder (feature extraction, cost volume, layers 2-4).
+    pub fn encoder(&self) -> &ResnetEncoderMatching {
+        &self.encoder
+    }
+
+    /// The multi-frame depth decoder.
+    pub fn depth(&self) -> &DepthDecoder {
+        &self.depth
+    }
+
+    /// The pose network.
+    pub fn pose(&self) -> &PoseNet {
+        &self.pose
+    }
+
+    /// The single-frame teacher, where the model folder has it.
+    pub fn teacher(&self) -> Option<&MonoDepth> {
+        self.mono.as_ref()
+    }
+
+    /// Where the networks live.
+    pub fn device(&self) -> &Device {
+        &self.device
     }
 }

@@ -5,10 +5,6 @@
 //! finds each window's maximum again from the input (the first in scan order, as PyTorch's).
 //! Other backends use burn's.
 
-use burn::backend::autodiff::checkpoint::{base::Checkpointer, strategy::CheckpointStrategy};
-use burn::backend::autodiff::grads::Gradients;
-use burn::backend::autodiff::ops::{Backward, Ops, OpsKind};
-use burn::backend::autodiff::{Autodiff, NodeId};
 use burn::backend::backend_extension;
 use burn::backend::tensor::FloatTensor;
 use burn::nn::pool::MaxPool2dConfig;
@@ -21,7 +17,7 @@ const STRIDE: usize = 2;
 const PADDING: usize = 1;
 
 /// Backends with a fused [`max_pool_3x3_s2`].
-#[backend_extension(Autodiff, Flex: cfg(feature = "flex"))]
+#[backend_extension(Autodiff: cfg(feature = "train"), Flex: cfg(feature = "flex"))]
 pub trait MaxPoolBackend: burn::backend::Backend {
     /// See [`max_pool_3x3_s2`].
     fn max_pool_3x3_s2(x: FloatTensor<Self>) -> FloatTensor<Self>;
@@ -61,51 +57,62 @@ pub fn max_pool_3x3_s2(x: Tensor<4>) -> Tensor<4> {
         .forward(x)
 }
 
-#[derive(Debug)]
-struct MaxPoolBackward;
+/// The op on autodiff tensors: the forward pass recorded with its backward (training only).
+#[cfg(feature = "train")]
+mod autodiff {
+    use burn::backend::autodiff::checkpoint::{base::Checkpointer, strategy::CheckpointStrategy};
+    use burn::backend::autodiff::grads::Gradients;
+    use burn::backend::autodiff::ops::{Backward, Ops, OpsKind};
+    use burn::backend::autodiff::{Autodiff, NodeId};
 
-impl<B: MaxPoolBackend> Backward<B, 1> for MaxPoolBackward {
-    type State = NodeId;
+    use super::*;
 
-    fn backward(
-        self,
-        ops: Ops<Self::State, 1>,
-        grads: &mut Gradients,
-        checkpointer: &mut Checkpointer,
-    ) {
-        let [node] = ops.parents;
-        let grad = grads.consume::<B>(&ops.node);
-        let x: FloatTensor<B> = checkpointer.retrieve_node_output(ops.state);
-        if let Some(node) = node {
-            grads.register::<B>(node.id, B::max_pool_3x3_s2_backward(x, grad));
-        }
-    }
-}
+    #[derive(Debug)]
+    struct MaxPoolBackward;
 
-impl<B: MaxPoolBackend, C: CheckpointStrategy> MaxPoolBackend for Autodiff<B, C> {
-    fn max_pool_3x3_s2(x: FloatTensor<Self>) -> FloatTensor<Self> {
-        match MaxPoolBackward
-            .prepare::<C>([x.node()])
-            .compute_bound()
-            .stateful()
-        {
-            OpsKind::Tracked(mut prep) => {
-                let state = prep.checkpoint(&x);
-                prep.finish(state, B::max_pool_3x3_s2(x.into_primitive()))
+    impl<B: MaxPoolBackend> Backward<B, 1> for MaxPoolBackward {
+        type State = NodeId;
+
+        fn backward(
+            self,
+            ops: Ops<Self::State, 1>,
+            grads: &mut Gradients,
+            checkpointer: &mut Checkpointer,
+        ) {
+            let [node] = ops.parents;
+            let grad = grads.consume::<B>(&ops.node);
+            let x: FloatTensor<B> = checkpointer.retrieve_node_output(ops.state);
+            if let Some(node) = node {
+                grads.register::<B>(node.id, B::max_pool_3x3_s2_backward(x, grad));
             }
-            OpsKind::UnTracked(prep) => prep.finish(B::max_pool_3x3_s2(x.into_primitive())),
         }
     }
 
-    /// The gradient as a constant: there is no second derivative.
-    fn max_pool_3x3_s2_backward(
-        x: FloatTensor<Self>,
-        grad: FloatTensor<Self>,
-    ) -> FloatTensor<Self> {
-        FloatTensor::<Self>::new(B::max_pool_3x3_s2_backward(
-            x.into_primitive(),
-            grad.into_primitive(),
-        ))
+    impl<B: MaxPoolBackend, C: CheckpointStrategy> MaxPoolBackend for Autodiff<B, C> {
+        fn max_pool_3x3_s2(x: FloatTensor<Self>) -> FloatTensor<Self> {
+            match MaxPoolBackward
+                .prepare::<C>([x.node()])
+                .compute_bound()
+                .stateful()
+            {
+                OpsKind::Tracked(mut prep) => {
+                    let state = prep.checkpoint(&x);
+                    prep.finish(state, B::max_pool_3x3_s2(x.into_primitive()))
+                }
+                OpsKind::UnTracked(prep) => prep.finish(B::max_pool_3x3_s2(x.into_primitive())),
+            }
+        }
+
+        /// The gradient as a constant: there is no second derivative.
+        fn max_pool_3x3_s2_backward(
+            x: FloatTensor<Self>,
+            grad: FloatTensor<Self>,
+        ) -> FloatTensor<Self> {
+            FloatTensor::<Self>::new(B::max_pool_3x3_s2_backward(
+                x.into_primitive(),
+                grad.into_primitive(),
+            ))
+        }
     }
 }
 

@@ -2,22 +2,31 @@
 //! the cost volume (a flex kernel and a CubeCL kernel), the networks' convolutions (patch-block
 //! products on flex, the weights' gradient by taps on CubeCL), and the photometric loss's SSIM and
 //! bilinear warping, BatchNorm with batch statistics, the stem's max pool and the Adam update
-//! (flex kernels; burn's own ops elsewhere).
+//! (flex kernels; burn's own ops elsewhere). The backward passes and the kernels only training
+//! uses are compiled with the `train` feature.
 
+#[cfg(feature = "train")]
 pub use adam::{adam_step, has_adam_step, AdamStep};
+#[cfg(feature = "train")]
 pub use batch_norm::batch_norm_train;
 pub use conv::{conv, conv_elu, Border, ConvWindow};
+#[cfg(feature = "train")]
 pub use dssim::dssim;
+#[cfg(feature = "train")]
 pub use grid_sample::grid_sample_border;
 pub use max_pool::max_pool_3x3_s2;
 
+#[cfg(feature = "train")]
 pub mod adam;
+#[cfg(feature = "train")]
 pub mod batch_norm;
 pub mod conv;
 pub mod cost_volume;
 #[cfg(feature = "cubecl")]
 mod cube;
+#[cfg(feature = "train")]
 pub mod dssim;
+#[cfg(feature = "train")]
 pub mod grid_sample;
 pub mod max_pool;
 

@@ -78,7 +78,7 @@ fn saved_folder_uses_official_names_and_predicts_the_same() {
         &device,
     )
     .unwrap();
-    assert_eq!(again.config, model.config);
+    assert_eq!(again.config(), model.config());
 
     let r = |n: &str| reference(&shared, &format!("infer/{n}.npy"));
     let target: Tensor<4> = tensor(&r("target"), &device);
@@ -121,7 +121,7 @@ fn resnet50_models_round_trip() {
         &device,
     )
     .unwrap();
-    assert_eq!(again.config, config);
+    assert_eq!(*again.config(), config);
     let image = Tensor::<4>::ones([1, 3, 64, 96], &device).mul_scalar(0.5);
     let k = model.matching_intrinsics(&Intrinsics::KITTI, 1).unwrap();
     let a = model

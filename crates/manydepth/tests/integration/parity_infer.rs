@@ -49,7 +49,7 @@ fn setup() -> Option<Setup> {
 #[test]
 fn config_and_intrinsics_match_the_checkpoint() {
     let Some(s) = setup() else { return };
-    let c = s.model.config;
+    let c = *s.model.config();
     assert_eq!((c.width, c.height, c.num_depth_bins), (640, 192, 96));
     assert_eq!((c.bins.min, c.bins.max), (0.75, 23.5));
     let r = |n: &str| reference(&s.shared, &format!("infer/{n}.npy"));
@@ -70,7 +70,7 @@ fn pose_network_matches() {
     let r = |n: &str| reference(&s.shared, &format!("infer/{n}.npy"));
     let feats = s
         .model
-        .pose
+        .pose()
         .encoder
         .forward(Tensor::cat(vec![s.source.clone(), s.target.clone()], 1));
     assert_rel_max(
@@ -163,8 +163,7 @@ fn teacher_loads_and_runs() {
     let Some(s) = setup() else { return };
     let mono = s
         .model
-        .mono
-        .as_ref()
+        .teacher()
         .expect("mono_encoder.pth and mono_depth.pth load");
     let disp = mono.forward(s.target.clone());
     assert_eq!(disp[0].dims(), [1, 1, 192, 640]);
