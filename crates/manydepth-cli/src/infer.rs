@@ -3,11 +3,11 @@
 use std::path::PathBuf;
 
 use anyhow::{bail, Context, Result};
+use manydepth::image::load_rgb;
 use manydepth::image::resize_bilinear;
 use manydepth::io::check_writable;
+use manydepth::viz::{colorize, colorize_disparity, save_image, to_vec};
 use manydepth::{Intrinsics, ManyDepth, Mode};
-use manydepth_train::data::load_rgb;
-use manydepth_train::viz::{colorize, colorize_disparity, save_image, to_vec};
 
 use crate::npy::write_npy;
 use crate::DeviceArgs;

@@ -4,8 +4,8 @@ use std::path::Path;
 
 use anyhow::{Context, Result};
 use manydepth::io::atomic_write_with;
+use manydepth::viz::to_vec;
 use manydepth::Tensor;
-use manydepth_train::viz::to_vec;
 use ndarray::{ArrayD, IxDyn};
 
 /// Reads a float32 `.npy` file.

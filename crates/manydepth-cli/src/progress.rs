@@ -9,8 +9,9 @@ pub struct Bar {
     bar: Option<ProgressBar>,
 }
 
-impl Progress for Bar {
-    fn start(&mut self, what: &str, total: u64) {
+impl Bar {
+    /// A task of `total` units begins; `what` names it.
+    pub fn start(&mut self, what: &str, total: u64) {
         let style = ProgressStyle::with_template(&format!(
             "{what} {{bar:30}} {{pos}}/{{len}}  {{per_sec}}  eta {{eta}}  {{msg}}"
         ))
@@ -18,23 +19,45 @@ impl Progress for Bar {
         self.bar = Some(ProgressBar::new(total).with_style(style));
     }
 
-    fn advance(&mut self, units: u64, message: &str) {
+    /// `units` more are done; `message` is the latest news.
+    pub fn advance(&mut self, units: u64, message: &str) {
         if let Some(bar) = &self.bar {
             bar.set_message(message.to_string());
             bar.inc(units);
         }
     }
 
-    fn finish(&mut self) {
+    /// The task ended.
+    pub fn finish(&mut self) {
         if let Some(bar) = self.bar.take() {
             bar.finish_and_clear();
         }
     }
 
-    fn note(&mut self, message: &str) {
+    /// A line above the bar.
+    pub fn note(&mut self, message: &str) {
         match &self.bar {
             Some(bar) => bar.suspend(|| eprintln!("{message}")),
             None => eprintln!("{message}"),
         }
+    }
+}
+
+/// The libraries report through the same bar.
+impl Progress for Bar {
+    fn start(&mut self, what: &str, total: u64) {
+        Bar::start(self, what, total)
+    }
+
+    fn advance(&mut self, units: u64, message: &str) {
+        Bar::advance(self, units, message)
+    }
+
+    fn finish(&mut self) {
+        Bar::finish(self)
+    }
+
+    fn note(&mut self, message: &str) {
+        Bar::note(self, message)
     }
 }

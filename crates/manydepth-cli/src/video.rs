@@ -6,13 +6,12 @@ use std::time::Instant;
 
 use anyhow::{bail, Context, Result};
 use image::RgbImage;
+use manydepth::frames::{has_extension, list_frames};
+use manydepth::image::load_rgb;
 use manydepth::image::{resize_bilinear, resize_lanczos, to_tensor};
 use manydepth::io::{atomic_write_with, check_writable};
+use manydepth::viz::{colorize, percentile, save_image, to_vec};
 use manydepth::{DepthStream, Device, Intrinsics, ManyDepth, Mode, StreamOptions, Tensor};
-use manydepth_train::data::frames::{has_extension, list_frames};
-use manydepth_train::data::load_rgb;
-use manydepth_train::viz::{colorize, percentile, save_image, to_vec};
-use manydepth_train::Progress;
 
 use crate::npy::{read_npy, write_npy};
 use crate::pointcloud::{ground_plane_scale, write_ply, Pinhole};

@@ -15,7 +15,6 @@ pub mod optim;
 pub mod progress;
 pub mod step;
 pub mod trainer;
-pub mod viz;
 
 pub use error::{Error, Result};
 pub use progress::{Progress, Silent};

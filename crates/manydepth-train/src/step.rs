@@ -18,6 +18,7 @@ use manydepth::model::matching_encoder::{
     depth_bins, DepthBinning, MatchingIntrinsics, MatchingOutput, ResnetEncoderMatching,
 };
 use manydepth::model::{pose_matrix, MonoDepth, PoseNet};
+use manydepth::paths::{self, PathVisitor};
 use manydepth::{ManyDepth, ModelConfig, ModelParts};
 
 use rand::rngs::StdRng;
@@ -29,7 +30,7 @@ use crate::error::{Error, Result};
 use crate::loss::{
     automask, combine_sources, matching_mask, mean_normalised, reprojection_loss, smooth_loss,
 };
-use crate::viz::to_vec;
+use manydepth::viz::to_vec;
 
 /// What one step computes and how: the published trainer's loss options.
 #[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
@@ -764,27 +765,14 @@ impl ModuleVisitor for MoveGrads<'_> {
 struct GradNorms<'a> {
     grads: &'a Gradients,
     net: NetworkFile,
-    path: Vec<String>,
     out: BTreeMap<String, f64>,
 }
 
-impl ModuleVisitor for GradNorms<'_> {
-    fn enter_module(&mut self, name: &str, _container_type: &str) {
-        self.path.push(name.to_string());
-    }
-
-    fn exit_module(&mut self, _name: &str, _container_type: &str) {
-        self.path.pop();
-    }
-
-    fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
+impl PathVisitor for GradNorms<'_> {
+    fn float<const D: usize>(&mut self, path: &str, param: &Param<Tensor<D>>) {
         if let Some(grad) = param.val().grad(self.grads) {
             let norm: f32 = grad.powi_scalar(2).sum().sqrt().into_scalar();
-            let name = format!(
-                "{}.{}",
-                self.net.stem,
-                official_name(&self.path.join("."), self.net)
-            );
+            let name = format!("{}.{}", self.net.stem, official_name(path, self.net));
             self.out.insert(name, norm as f64);
         }
     }
@@ -793,22 +781,20 @@ impl ModuleVisitor for GradNorms<'_> {
 /// The gradient norm of every trained parameter, keyed `network.official.key` (e.g.
 /// `mono_encoder.encoder.conv1.weight`), as the published trainer's parameters are named.
 pub fn grad_norms(models: &TrainModels, grads: &Gradients) -> BTreeMap<String, f64> {
-    let mut out = BTreeMap::new();
-    let mut visit = |module: &dyn Fn(&mut GradNorms), net: NetworkFile| {
-        let mut v = GradNorms {
-            grads,
-            net,
-            path: vec![],
-            out: BTreeMap::new(),
-        };
-        module(&mut v);
-        out.extend(v.out);
+    let norms = |net| GradNorms {
+        grads,
+        net,
+        out: BTreeMap::new(),
     };
-    visit(&|v| models.encoder.visit(v), ENCODER);
-    visit(&|v| models.depth.visit(v), DEPTH);
-    visit(&|v| models.pose.encoder.visit(v), POSE_ENCODER);
-    visit(&|v| models.pose.decoder.visit(v), POSE);
-    visit(&|v| models.mono.encoder.visit(v), MONO_ENCODER);
-    visit(&|v| models.mono.decoder.visit(v), MONO_DEPTH);
-    out
+    [
+        paths::visit(&models.encoder, norms(ENCODER)).out,
+        paths::visit(&models.depth, norms(DEPTH)).out,
+        paths::visit(&models.pose.encoder, norms(POSE_ENCODER)).out,
+        paths::visit(&models.pose.decoder, norms(POSE)).out,
+        paths::visit(&models.mono.encoder, norms(MONO_ENCODER)).out,
+        paths::visit(&models.mono.decoder, norms(MONO_DEPTH)).out,
+    ]
+    .into_iter()
+    .flatten()
+    .collect()
 }

@@ -4,7 +4,7 @@
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 
-use burn::module::{Module, ModuleVisitor, Param};
+use burn::module::{Module, Param};
 use burn::store::{
     ApplyError, ApplyResult, BurnToPyTorchAdapter, KeyRemapper, ModuleSnapshot,
     PyTorchToBurnAdapter, SafetensorsStore,
@@ -19,6 +19,7 @@ use crate::model::depth_decoder::DEPTH_KEYS;
 use crate::model::matching_encoder::{DepthBinning, MATCHING_KEYS};
 use crate::model::resnet::{ResnetDepth, ResnetEncoder, RESNET_KEYS};
 use crate::model::{mono_encoder, ManyDepth, ModelConfig, MonoDepth, PoseNet};
+use crate::paths::{self, PathVisitor};
 
 /// How one network's official key names map onto this crate's module paths. Each rule is a
 /// literal fragment pair (official, ours); a leading `^` anchors it at the start of the key.
@@ -207,27 +208,15 @@ fn load_pth<M: Module>(_: &mut M, path: &Path, _: NetworkFile) -> Result<ApplyRe
 
 /// The module path of the first parameter or running statistic with a NaN or infinity.
 fn first_non_finite<M: Module>(module: &M) -> Option<String> {
-    #[derive(Default)]
-    struct Finder {
-        path: Vec<String>,
-        found: Option<String>,
-    }
-    impl ModuleVisitor for Finder {
-        fn enter_module(&mut self, name: &str, _: &str) {
-            self.path.push(name.to_string());
-        }
-        fn exit_module(&mut self, _: &str, _: &str) {
-            self.path.pop();
-        }
-        fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
-            if self.found.is_none() && !param.val().is_finite().all().into_scalar::<bool>() {
-                self.found = Some(self.path.join("."));
+    struct Finder(Option<String>);
+    impl PathVisitor for Finder {
+        fn float<const D: usize>(&mut self, path: &str, param: &Param<Tensor<D>>) {
+            if self.0.is_none() && !param.val().is_finite().all().into_scalar::<bool>() {
+                self.0 = Some(path.to_string());
             }
         }
     }
-    let mut finder = Finder::default();
-    module.visit(&mut finder);
-    finder.found
+    paths::visit(module, Finder(None)).0
 }
 
 /// The official name of one of our module paths (for messages).

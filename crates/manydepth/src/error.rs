@@ -25,6 +25,14 @@ pub enum Error {
         /// What is wrong with it.
         problem: CheckpointProblem,
     },
+    /// An image file cannot be read, decoded or written.
+    #[error("{}: {problem}", path.display())]
+    Image {
+        /// The file.
+        path: PathBuf,
+        /// What is wrong.
+        problem: String,
+    },
     /// A camera description is unusable.
     #[error("{}: {problem}", path.as_ref().map_or("intrinsics".into(), |p| p.display().to_string()))]
     Intrinsics {

@@ -1,5 +1,5 @@
-//! Image preparation for the networks: Pillow-compatible Lanczos resizing, conversion to
-//! tensors, and bilinear resizing of predicted maps.
+//! Images in and out of the networks: strict decoding of image files, Pillow-compatible
+//! Lanczos resizing, conversion to tensors, and bilinear resizing of predicted maps.
 
 use burn::tensor::module::interpolate;
 use burn::tensor::ops::{InterpolateMode, InterpolateOptions};
@@ -7,6 +7,57 @@ use burn::tensor::{Device, Tensor, TensorData};
 use fast_image_resize::images::Image;
 use fast_image_resize::{FilterType, PixelType, ResizeAlg, ResizeOptions, Resizer};
 use image::RgbImage;
+use std::path::Path;
+
+/// Decodes an image file as 8-bit RGB. The whole file must decode: a truncated or corrupt image
+/// is an error naming the file, never a partly grey frame.
+pub fn load_rgb(path: &Path) -> crate::Result<RgbImage> {
+    let fail = |problem: String| crate::Error::Image {
+        path: path.to_path_buf(),
+        problem,
+    };
+    if path.is_dir() {
+        return Err(fail("is a folder, not an image".into()));
+    }
+    if !path.is_file() {
+        return Err(fail("image not found".into()));
+    }
+    let bytes = std::fs::read(path).map_err(|e| fail(format!("cannot read: {e}")))?;
+    decode_rgb(&bytes).map_err(fail)
+}
+
+/// Decodes an image held in memory (any format the `image` crate reads here: PNG, JPEG).
+pub fn decode_rgb(bytes: &[u8]) -> Result<RgbImage, String> {
+    let reader = image::ImageReader::new(std::io::Cursor::new(bytes))
+        .with_guessed_format()
+        .map_err(|e| format!("cannot read: {e}"))?;
+    let format = reader
+        .format()
+        .ok_or("not an image (unrecognised format)")?;
+    if format == image::ImageFormat::Jpeg {
+        check_jpeg_complete(bytes)?;
+    }
+    let img = reader
+        .decode()
+        .map_err(|e| format!("not a readable image: {e}"))?;
+    if img.width() == 0 || img.height() == 0 {
+        return Err("the image is empty (0 pixels)".into());
+    }
+    Ok(img.to_rgb8())
+}
+
+/// JPEG decoders fill a cut-off scan with grey and report success, so a truncated file is
+/// recognised by its missing end-of-image marker after the last start-of-scan (both markers
+/// cannot occur inside entropy-coded data, where 0xFF is always escaped).
+fn check_jpeg_complete(bytes: &[u8]) -> Result<(), String> {
+    let last_scan = bytes.windows(2).rposition(|w| w == [0xff, 0xda]);
+    let ends = last_scan.is_some_and(|p| bytes[p..].windows(2).any(|w| w == [0xff, 0xd9]));
+    if ends {
+        Ok(())
+    } else {
+        Err("truncated JPEG (no end-of-image marker after its last scan)".into())
+    }
+}
 
 /// Resizes with the Lanczos (a = 3) convolution of Pillow's `Image.LANCZOS`, pixel for pixel.
 ///
@@ -125,5 +176,32 @@ mod tests {
             let diff: f32 = (want - got).abs().max().into_scalar();
             assert!(diff < 1e-5, "{height}x{width}: differs by {diff}");
         }
+    }
+}
+
+#[cfg(test)]
+mod decoding_tests {
+    use super::*;
+
+    fn jpeg() -> Vec<u8> {
+        let img = RgbImage::from_fn(64, 48, |x, y| image::Rgb([x as u8 * 3, y as u8 * 5, 90]));
+        let mut bytes = vec![];
+        image::DynamicImage::ImageRgb8(img)
+            .write_to(
+                &mut std::io::Cursor::new(&mut bytes),
+                image::ImageFormat::Jpeg,
+            )
+            .unwrap();
+        bytes
+    }
+
+    #[test]
+    fn whole_jpegs_decode_and_truncated_ones_are_refused() {
+        let bytes = jpeg();
+        assert_eq!(decode_rgb(&bytes).unwrap().dimensions(), (64, 48));
+        let err = decode_rgb(&bytes[..bytes.len() / 2]).unwrap_err();
+        assert!(err.contains("truncated"), "{err}");
+        assert!(decode_rgb(b"not an image").is_err());
+        assert!(decode_rgb(&[]).is_err());
     }
 }

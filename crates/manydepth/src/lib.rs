@@ -30,13 +30,16 @@
 pub mod checkpoint;
 pub mod device;
 pub mod error;
+pub mod frames;
 pub mod geometry;
 pub mod image;
 pub mod io;
 pub mod model;
 pub mod ops;
+pub mod paths;
 pub mod predict;
 pub mod stream;
+pub mod viz;
 
 pub use burn::tensor::{Device, Tensor};
 pub use checkpoint::{LoadOptions, Teacher};

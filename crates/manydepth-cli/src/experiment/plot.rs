@@ -250,7 +250,7 @@ fn draw(curves: &[Curve], caption: &str, y_desc: &str, path: &Path) -> Result<()
         root.present()?;
     }
     let image = image::RgbImage::from_raw(w, h, buffer).expect("one RGB pixel per buffer entry");
-    manydepth_train::viz::save_image(&image, path)?;
+    manydepth::viz::save_image(&image, path)?;
     Ok(())
 }
 

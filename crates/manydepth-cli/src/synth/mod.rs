@@ -24,10 +24,9 @@ use std::path::{Path, PathBuf};
 
 use anyhow::{bail, Context, Result};
 use manydepth::io::atomic_write;
+use manydepth::viz::save_image;
 use manydepth::Intrinsics;
 use manydepth_train::data::kitti::read_split;
-use manydepth_train::viz::save_image;
-use manydepth_train::Progress;
 
 use crate::progress::Bar;
 pub use render::{Camera, Frame};

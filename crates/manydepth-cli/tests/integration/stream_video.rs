@@ -6,11 +6,11 @@ use std::process::Command;
 use burn::tensor::Tensor;
 use manydepth::checkpoint::{load_model, LoadOptions, Teacher};
 use manydepth::geometry::Intrinsics;
+use manydepth::image::load_rgb;
 use manydepth::image::{resize_lanczos, to_tensor};
 use manydepth::stream::{DepthStream, StreamOptions};
 use manydepth::Mode;
 use manydepth_testkit::*;
-use manydepth_train::data::load_rgb;
 
 fn odometry_frames(shared: &Path) -> Vec<PathBuf> {
     (12..=14)

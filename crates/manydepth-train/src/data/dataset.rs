@@ -56,7 +56,7 @@ pub trait FrameSource: Send + Sync {
 
 fn load_if_present(path: &Path) -> Result<Option<RgbImage>> {
     if path.is_file() {
-        load_rgb(path).map(Some)
+        Ok(Some(load_rgb(path)?))
     } else {
         Ok(None)
     }
@@ -305,7 +305,7 @@ impl FrameSource for VideoFolderSource {
     fn frame(&self, i: usize, offset: i32) -> Result<Option<RgbImage>> {
         let idx = self.centre(i) as i64 + offset as i64 * self.stride as i64;
         match usize::try_from(idx).ok().and_then(|j| self.frames.get(j)) {
-            Some(p) => load_rgb(p).map(Some),
+            Some(p) => Ok(Some(load_rgb(p)?)),
             None => Ok(None),
         }
     }

@@ -20,8 +20,8 @@ use crate::data::kitti::{read_split, KittiOdometry, KittiRaw, SplitLine};
 use crate::data::load_rgb;
 use crate::error::{Error, IoContext, Result};
 use crate::progress::Progress;
-use crate::viz::{colorize, colorize_disparity, save_image, to_vec};
 use gt::{read_depth_png, read_gt, read_velodyne, write_gt, VeloToImage};
+use manydepth::viz::{colorize, colorize_disparity, save_image, to_vec};
 use metrics::{evaluate_frame, format_table, ratio_summary, DepthMetrics, Protocol, Scaling};
 
 /// The benchmark splits.
@@ -695,5 +695,5 @@ fn save_error_map(
     image::imageops::overlay(&mut out, &rgb, 0, 0);
     image::imageops::overlay(&mut out, &disp_img, 0, h as i64);
     image::imageops::overlay(&mut out, &err_img, 0, 2 * h as i64);
-    save_image(&out, path)
+    Ok(save_image(&out, path)?)
 }

@@ -35,13 +35,13 @@ use crate::data::batch::Batch;
 use crate::data::dataset::{
     CityscapesTriplets, FrameSource, KittiOdomSource, KittiRawSource, Loader, VideoFolderSource,
 };
-use crate::data::frames::list_frames;
 use crate::data::kitti::{read_split, KittiOdometry, KittiRaw, SplitLine};
 use crate::error::{Error, IoContext, Result};
 use crate::optim::Adam;
 use crate::progress::Progress;
 use crate::step::{update_trackers, MatchingAugmentation, StepContext, TrainModels};
 use checkpoint::{last_checkpoint, prune_checkpoints, restore, save_checkpoint, TrainState};
+use manydepth::frames::list_frames;
 use options::{Dataset, EncoderInit, LoadWeights, Network, TrainOptions};
 use parallel::{data_parallel_step, Replicas};
 use tensorboard::EventWriter;

@@ -9,13 +9,14 @@
 
 use std::collections::HashMap;
 
-use burn::module::{Flag, Module, ModuleMapper, ModuleVisitor, Param, ParamId};
+use burn::module::{Flag, Module, Param, ParamId};
 use burn::optim::{GradientsAccumulator, GradientsParams};
 use burn::tensor::{Device, Tensor};
+use manydepth::paths::{self, PathMapper, PathVisitor};
 
 use crate::data::batch::Batch;
 use crate::step::{StepContext, TrainModels};
-use crate::viz::to_vec;
+use manydepth::viz::to_vec;
 
 /// A float tensor of the source, flattened, with its shape and parameter id.
 struct Stored {
@@ -28,26 +29,17 @@ struct Stored {
 /// path.
 #[derive(Default)]
 struct Collect {
-    path: Vec<String>,
     tensors: HashMap<String, Stored>,
     flags: HashMap<String, bool>,
 }
 
-impl ModuleVisitor for Collect {
-    fn enter_module(&mut self, name: &str, _: &str) {
-        self.path.push(name.to_string());
-    }
-
-    fn exit_module(&mut self, _: &str, _: &str) {
-        self.path.pop();
-    }
-
-    fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
+impl PathVisitor for Collect {
+    fn float<const D: usize>(&mut self, path: &str, param: &Param<Tensor<D>>) {
         let tensor = param.val();
         let dims = tensor.dims().to_vec();
         let n = dims.iter().product::<usize>();
         self.tensors.insert(
-            self.path.join("."),
+            path.to_string(),
             Stored {
                 id: param.id,
                 dims,
@@ -56,30 +48,20 @@ impl ModuleVisitor for Collect {
         );
     }
 
-    fn visit_flag(&mut self, flag: &Param<Flag>) {
-        self.flags
-            .insert(self.path.join("."), flag.val().is_enabled());
+    fn flag(&mut self, path: &str, flag: &Param<Flag>) {
+        self.flags.insert(path.to_string(), flag.val().is_enabled());
     }
 }
 
 /// Replaces every float tensor of the target by the source's at the same path.
 struct Assign<'a> {
-    path: Vec<String>,
     source: &'a Collect,
     device: &'a Device,
 }
 
-impl ModuleMapper for Assign<'_> {
-    fn enter_module(&mut self, name: &str, _: &str) {
-        self.path.push(name.to_string());
-    }
-
-    fn exit_module(&mut self, _: &str, _: &str) {
-        self.path.pop();
-    }
-
-    fn map_float<const D: usize>(&mut self, param: Param<Tensor<D>>) -> Param<Tensor<D>> {
-        let stored = &self.source.tensors[&self.path.join(".")];
+impl PathMapper for Assign<'_> {
+    fn float<const D: usize>(&mut self, path: &str, param: Param<Tensor<D>>) -> Param<Tensor<D>> {
+        let stored = &self.source.tensors[path];
         let dims: [usize; D] = std::array::from_fn(|i| stored.dims[i]);
         let plain = self.device.clone().without_autodiff();
         let tensor = stored.values.clone().reshape(dims).to_device(&plain);
@@ -91,8 +73,8 @@ impl ModuleMapper for Assign<'_> {
         Param::initialized(stored.id, tensor)
     }
 
-    fn map_flag(&mut self, flag: Param<Flag>) -> Param<Flag> {
-        let enabled = self.source.flags[&self.path.join(".")];
+    fn flag(&mut self, path: &str, flag: Param<Flag>) -> Param<Flag> {
+        let enabled = self.source.flags[path];
         flag.with_value(enabled)
     }
 }
@@ -113,15 +95,13 @@ impl Replicas {
 
     /// Copies the first device's networks into every replica, which then returns them.
     pub fn sync(&mut self, main: &TrainModels) -> Vec<&TrainModels> {
-        let mut collect = Collect::default();
-        main.visit(&mut collect);
+        let collect = paths::visit(main, Collect::default());
         for (replica, device) in &mut self.models {
-            let mut assign = Assign {
-                path: vec![],
+            let assign = Assign {
                 source: &collect,
                 device,
             };
-            *replica = replica.clone().map(&mut assign);
+            *replica = paths::map(replica.clone(), assign);
         }
         self.models.iter().map(|(m, _)| m).collect()
     }

@@ -9,7 +9,7 @@ use manydepth_testkit::mutation::{apply, cases, edits};
 use manydepth_testkit::shared;
 use manydepth_train::data::cityscapes;
 use manydepth_train::data::dataset::parse_triplet_camera;
-use manydepth_train::data::{decode_rgb, kitti};
+use manydepth_train::data::kitti;
 use manydepth_train::eval::gt::{parse_calib, parse_depth_png, parse_gt, parse_velodyne, write_gt};
 use manydepth_train::eval::pose::parse_poses;
 use proptest::prelude::*;
@@ -62,18 +62,6 @@ fn depth_png_seed() -> &'static [u8] {
         });
         image::DynamicImage::ImageLuma16(img)
             .write_to(&mut Cursor::new(&mut bytes), image::ImageFormat::Png)
-            .unwrap();
-        bytes
-    })
-}
-
-fn jpeg_seed() -> &'static [u8] {
-    static SEED: OnceLock<Vec<u8>> = OnceLock::new();
-    SEED.get_or_init(|| {
-        let img = image::RgbImage::from_fn(48, 32, |x, y| image::Rgb([x as u8, y as u8, 7]));
-        let mut bytes = vec![];
-        image::DynamicImage::ImageRgb8(img)
-            .write_to(&mut Cursor::new(&mut bytes), image::ImageFormat::Jpeg)
             .unwrap();
         bytes
     })
@@ -138,11 +126,6 @@ proptest! {
     }
 
     #[test]
-    fn colour_images(e in edits(6)) {
-        let _ = decode_rgb(&apply(jpeg_seed(), &e));
-    }
-
-    #[test]
     fn ground_truth_npz(e in edits(6)) {
         if let Ok(maps) = parse_gt(Cursor::new(apply(npz_seed(), &e))) {
             prop_assert!(!maps.is_empty());
@@ -156,7 +139,6 @@ proptest! {
 fn the_seeds_parse() {
     assert!(kitti::parse_split(&text(split_seed())).is_ok());
     assert!(parse_depth_png(depth_png_seed()).is_ok());
-    assert!(decode_rgb(jpeg_seed()).is_ok());
     assert_eq!(parse_gt(Cursor::new(npz_seed())).unwrap().len(), 2);
     if shared().is_some() {
         assert!(parse_calib(&text(calib_seed())).contains_key("P_rect_02"));

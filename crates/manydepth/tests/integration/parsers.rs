@@ -1,11 +1,12 @@
-//! Property tests of the parsers of a user's files here: the intrinsics JSON, safetensors
-//! headers and files, and official `.pth` checkpoints. Random text and random edits of real
+//! Property tests of the parsers of a user's files here: the intrinsics JSON, colour images,
+//! safetensors headers and files, and official `.pth` checkpoints. Random text and random edits of real
 //! files must give a value or an error, never a panic. Cases per parser: `MANYDEPTH_FUZZ_CASES`.
 
 use std::path::Path;
 use std::sync::OnceLock;
 
 use manydepth::checkpoint::{load_network, safetensors_metadata, POSE};
+use manydepth::image::decode_rgb;
 use manydepth::model::pose::PoseDecoderConfig;
 use manydepth::{Intrinsics, ManyDepth};
 use manydepth_testkit::mutation::{apply, cases, edits};
@@ -41,6 +42,22 @@ fn safetensors_seed() -> &'static [u8] {
     })
 }
 
+/// A small JPEG frame.
+fn jpeg_seed() -> &'static [u8] {
+    static SEED: OnceLock<Vec<u8>> = OnceLock::new();
+    SEED.get_or_init(|| {
+        let img = image::RgbImage::from_fn(48, 32, |x, y| image::Rgb([x as u8, y as u8, 7]));
+        let mut bytes = vec![];
+        image::DynamicImage::ImageRgb8(img)
+            .write_to(
+                &mut std::io::Cursor::new(&mut bytes),
+                image::ImageFormat::Jpeg,
+            )
+            .unwrap();
+        bytes
+    })
+}
+
 /// Loads mutated checkpoint bytes as the pose decoder, from a file with `extension`.
 fn load_pose(bytes: &[u8], extension: &str) {
     let dir = tempfile::tempdir().unwrap();
@@ -72,6 +89,16 @@ proptest! {
     fn safetensors_headers(e in edits(8)) {
         let _ = safetensors_metadata(&apply(safetensors_seed(), &e));
     }
+
+    #[test]
+    fn colour_images(e in edits(6)) {
+        let _ = decode_rgb(&apply(jpeg_seed(), &e));
+    }
+}
+
+#[test]
+fn the_image_seed_decodes() {
+    assert!(decode_rgb(jpeg_seed()).is_ok());
 }
 
 proptest! {

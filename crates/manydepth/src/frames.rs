@@ -3,7 +3,7 @@
 use std::cmp::Ordering;
 use std::path::{Path, PathBuf};
 
-use crate::error::{Error, IoContext, Result};
+use crate::error::{Error, Result};
 
 /// File extensions read as frames.
 pub const IMAGE_EXTENSIONS: &[&str] = &["png", "jpg", "jpeg", "bmp", "ppm", "tif", "tiff"];
@@ -51,7 +51,7 @@ pub fn list_frames(input: &str) -> Result<Vec<PathBuf>> {
     let path = Path::new(input);
     let mut frames: Vec<PathBuf> = if path.is_dir() {
         std::fs::read_dir(path)
-            .at(path)?
+            .map_err(|e| Error::io(path, e))?
             .filter_map(|e| e.ok().map(|e| e.path()))
             .filter(|p| p.is_file() && has_extension(p, IMAGE_EXTENSIONS))
             .collect()
@@ -59,15 +59,24 @@ pub fn list_frames(input: &str) -> Result<Vec<PathBuf>> {
         vec![path.to_path_buf()]
     } else if input.contains(['*', '?', '[']) {
         glob::glob(input)
-            .map_err(|e| Error::file(path, format!("bad glob pattern: {e}")))?
+            .map_err(|e| Error::Image {
+                path: path.to_path_buf(),
+                problem: format!("bad glob pattern: {e}"),
+            })?
             .filter_map(|p| p.ok())
             .filter(|p| p.is_file())
             .collect()
     } else {
-        return Err(Error::file(path, "no such folder, file or glob"));
+        return Err(Error::Image {
+            path: path.to_path_buf(),
+            problem: "no such folder, file or glob".into(),
+        });
     };
     if frames.is_empty() {
-        return Err(Error::file(path, "no frames found"));
+        return Err(Error::Image {
+            path: path.to_path_buf(),
+            problem: "no frames found".into(),
+        });
     }
     frames.sort_by(|a, b| natural_cmp(&a.to_string_lossy(), &b.to_string_lossy()));
     Ok(frames)

@@ -7,6 +7,7 @@ use burn::tensor::Tensor;
 use image::RgbImage;
 
 use crate::error::{Error, Result};
+use crate::io::atomic_write_with;
 
 /// The q-th percentile (0..100) with linear interpolation, as numpy computes it.
 pub fn percentile(values: &[f32], q: f64) -> f32 {
@@ -56,11 +57,15 @@ where
     P: image::PixelWithColorType,
     [P::Subpixel]: image::EncodableLayout,
 {
+    let fail = |problem: String| Error::Image {
+        path: path.to_path_buf(),
+        problem,
+    };
     let format = image::ImageFormat::from_path(path)
-        .map_err(|_| Error::file(path, "unknown image format (use .png)"))?;
-    manydepth::io::atomic_write_with(path, |tmp| {
+        .map_err(|_| fail("unknown image format (use .png)".into()))?;
+    atomic_write_with(path, |tmp| {
         img.save_with_format(tmp, format)
-            .map_err(|e| Error::file(path, format!("cannot write: {e}")))
+            .map_err(|e| fail(format!("cannot write: {e}")))
     })
 }
 
