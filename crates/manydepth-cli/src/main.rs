@@ -3,10 +3,12 @@
 mod bench;
 mod evaluate;
 mod experiment;
+mod export;
 mod infer;
 mod npy;
 mod pointcloud;
 mod progress;
+mod refine;
 mod synth;
 mod train;
 mod values;
@@ -49,6 +51,9 @@ enum Command {
     ExportGt(evaluate::ExportGtArgs),
     /// Evaluate a model on a benchmark split and print the standard metrics.
     Eval(evaluate::EvalArgs),
+    /// Write a model's network as an ONNX graph (cost volume included) for onnxruntime,
+    /// TensorRT, OpenVINO or CoreML.
+    ExportOnnx(export::ExportOnnxArgs),
     /// Train ManyDepth from monocular video (every option of the published trainer).
     Train(train::TrainArgs),
     /// Render synthetic driving sequences with ground truth, in the KITTI raw layout.
@@ -97,6 +102,7 @@ fn run(cli: Cli) -> Result<()> {
         Command::Video(args) => video::run(&args),
         Command::ExportGt(args) => evaluate::export(&args),
         Command::Eval(args) => evaluate::run(&args),
+        Command::ExportOnnx(args) => export::run(&args),
         Command::Train(args) => train::run(&args),
         Command::Synth(opts) => synth::run(&opts),
         Command::Experiment(opts) => experiment::run(&opts),

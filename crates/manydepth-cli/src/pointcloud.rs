@@ -6,31 +6,8 @@ use std::path::Path;
 use anyhow::Result;
 use image::RgbImage;
 
+use manydepth::geometry::{point_cloud, Pinhole};
 use manydepth::io::atomic_write_with;
-
-/// A pinhole camera in pixels of the depth map.
-#[derive(Debug, Clone, Copy)]
-pub struct Pinhole {
-    /// Focal length along x, pixels.
-    pub fx: f64,
-    /// Focal length along y, pixels.
-    pub fy: f64,
-    /// Principal point x.
-    pub cx: f64,
-    /// Principal point y.
-    pub cy: f64,
-}
-
-impl Pinhole {
-    /// The camera point of pixel (x, y) at `depth` (x right, y down, z forward).
-    pub fn backproject(&self, x: usize, y: usize, depth: f64) -> [f64; 3] {
-        [
-            (x as f64 - self.cx) / self.fx * depth,
-            (y as f64 - self.cy) / self.fy * depth,
-            depth,
-        ]
-    }
-}
 
 /// Writes the pixels with depth in (0, max_depth] as a binary PLY (x, y, z, red, green, blue)
 /// that MeshLab and CloudCompare open. `colors` has the depth map's size. Returns the count.
@@ -42,19 +19,14 @@ pub fn write_ply(
     colors: &RgbImage,
     max_depth: f64,
 ) -> Result<usize> {
-    let mut body = Vec::with_capacity(depth.len() * 15);
-    let mut count = 0;
-    for (i, &d) in depth.iter().enumerate() {
-        let d = d as f64;
-        if !(d > 0.0 && d <= max_depth) {
-            continue;
-        }
-        let (x, y) = (i % width, i / width);
-        for v in camera.backproject(x, y, d) {
-            body.extend_from_slice(&(v as f32).to_le_bytes());
+    let points = point_cloud(depth, width, camera, max_depth);
+    let count = points.len();
+    let mut body = Vec::with_capacity(count * 15);
+    for ((x, y), point) in points {
+        for v in point {
+            body.extend_from_slice(&v.to_le_bytes());
         }
         body.extend_from_slice(&colors.get_pixel(x as u32, y as u32).0);
-        count += 1;
     }
     atomic_write_with(path, |tmp| -> Result<()> {
         let mut f = std::io::BufWriter::new(std::fs::File::create(tmp)?);

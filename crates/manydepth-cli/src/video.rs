@@ -11,12 +11,15 @@ use manydepth::image::load_rgb;
 use manydepth::image::{resize_bilinear, resize_lanczos, to_tensor};
 use manydepth::io::{atomic_write_with, check_writable};
 use manydepth::viz::{colorize, percentile, save_image, to_vec};
-use manydepth::{DepthStream, Device, Intrinsics, ManyDepth, Mode, StreamOptions, Tensor};
+use manydepth::{
+    DepthStream, Device, Intrinsics, ManyDepth, Mode, Prediction, StreamOptions, Tensor,
+};
 
 use crate::npy::{read_npy, write_npy};
-use crate::pointcloud::{ground_plane_scale, write_ply, Pinhole};
+use crate::pointcloud::{ground_plane_scale, write_ply};
 use crate::progress::Bar;
 use crate::DeviceArgs;
+use manydepth::geometry::Pinhole;
 
 const VIDEO_EXTENSIONS: &[&str] = &["mp4", "mkv", "avi", "mov", "webm", "m4v", "mpg", "mpeg"];
 
@@ -107,6 +110,11 @@ pub struct VideoArgs {
     /// metres above it (KITTI: 1.65).
     #[arg(long, conflicts_with = "metric_scale")]
     pub camera_height: Option<f64>,
+    /// Test-time refinement (the paper's +TTR, 50 steps): before each frame is predicted, the
+    /// depth and pose encoders take this many self-supervised steps on it and its neighbours
+    /// (the frames `stride` before and after); needs the model's teacher. 0: none.
+    #[arg(long, default_value_t = 0)]
+    pub ttr_steps: usize,
     #[command(flatten)]
     pub device: DeviceArgs,
 }
@@ -174,94 +182,161 @@ pub fn run(args: &VideoArgs) -> Result<()> {
     Ok(())
 }
 
-/// Runs the stream over every frame. A frame that cannot be read or has another size than the
-/// first ends the run with its name; the outputs of the frames before it are kept and the
-/// colour images, video and GIF are still made from them.
+/// Depth for the frames of a sequence, one after the other.
+pub trait FramePredictor {
+    /// The prediction for frame `index` of the sequence, `[1, 3, height, width]` at the
+    /// network's size.
+    fn next(&mut self, index: usize, frame: Tensor<4>) -> Result<Prediction>;
+}
+
+/// The online stream: each frame matched against the one `stride` before, whose features it
+/// kept.
+struct Streamed<'m> {
+    stream: DepthStream<&'m ManyDepth>,
+    mode: Option<Mode>,
+}
+
+impl FramePredictor for Streamed<'_> {
+    fn next(&mut self, _: usize, frame: Tensor<4>) -> Result<Prediction> {
+        Ok(self.stream.push(frame, self.mode)?)
+    }
+}
+
+/// What is written for each frame, and what the rest of the run needs of it.
+struct FrameOutputs<'a> {
+    req: &'a VideoArgs,
+    camera: Pinhole,
+    size: (usize, usize),
+    files: Vec<PathBuf>,
+    done: Vec<Done>,
+    /// The last metric scale the ground plane gave (for frames whose ground is hidden).
+    last_scale: Option<f64>,
+    without_ground: Vec<String>,
+}
+
+impl FrameOutputs<'_> {
+    /// Writes the disparity and depth arrays (and the point cloud) of one frame.
+    fn write(
+        &mut self,
+        path: &Path,
+        img: &RgbImage,
+        small: &RgbImage,
+        pred: Prediction,
+    ) -> Result<()> {
+        let req = self.req;
+        let stem = path
+            .file_stem()
+            .map(|s| s.to_string_lossy().into_owned())
+            .unwrap_or_default();
+        let disp_path = req.out.join(format!("{stem}_disp.npy"));
+        let depth_path = req.out.join(format!("{stem}_depth.npy"));
+        let disp = to_vec(pred.disp[0].clone());
+        write_npy(&disp_path, pred.disp[0].clone())?;
+        write_npy(&depth_path, pred.depth.clone())?;
+        self.files.extend([disp_path.clone(), depth_path]);
+        if req.save_ply {
+            self.write_point_cloud(&stem, &to_vec(pred.depth), small)?;
+        }
+        self.done.push(Done {
+            stem,
+            disp: disp_path,
+            source: path.to_path_buf(),
+            size: img.dimensions(),
+            min: disp.iter().copied().fold(f32::INFINITY, f32::min),
+            p95: percentile(&disp, 95.0),
+        });
+        Ok(())
+    }
+
+    /// The frame's point cloud at the scale the options give.
+    fn write_point_cloud(&mut self, stem: &str, depth: &[f32], small: &RgbImage) -> Result<()> {
+        let req = self.req;
+        let w = self.size.0;
+        let scale = match (req.camera_height, req.metric_scale) {
+            // A frame whose ground is hidden keeps the last frame's scale.
+            (Some(height), _) => {
+                ground_plane_scale(depth, w, &self.camera, height).or(self.last_scale)
+            }
+            (None, Some(s)) => Some(s),
+            (None, None) => Some(1.0),
+        };
+        self.last_scale = scale;
+        match scale {
+            Some(scale) => {
+                let scaled: Vec<f32> = depth.iter().map(|d| d * scale as f32).collect();
+                let ply = req.out.join(format!("{stem}.ply"));
+                write_ply(&ply, &scaled, w, &self.camera, small, req.max_depth)?;
+                self.files.push(ply);
+            }
+            None => self.without_ground.push(stem.to_string()),
+        }
+        Ok(())
+    }
+}
+
+/// Reads frame `path`, which must have the sequence's first frame's size.
+fn read_frame(path: &Path, first: Option<&Done>) -> Result<RgbImage> {
+    let img = load_rgb(path)?;
+    if let Some(first) = first {
+        if img.dimensions() != first.size {
+            bail!(
+                "{}: frame is {}x{}, the sequence's first frame {}x{}",
+                path.display(),
+                img.width(),
+                img.height(),
+                first.size.0,
+                first.size.1
+            );
+        }
+    }
+    Ok(img)
+}
+
+/// Predicts every frame. A frame that cannot be read or has another size than the first ends
+/// the run with its name; the outputs of the frames before it are kept and the colour images,
+/// video and GIF are still made from them.
 fn run_video(req: &VideoArgs, device: &Device) -> Result<VideoSummary> {
     let intrinsics = Intrinsics::from_json_file(&req.intrinsics)?;
     let model = ManyDepth::load(&req.model, device)?;
     let scratch = req.out.join(".frames");
     let frames = frames_of(&req.input, &scratch)?;
     std::fs::create_dir_all(&req.out).with_context(|| format!("creating {}", req.out.display()))?;
-
+    let mut predictor: Box<dyn FramePredictor + '_> = match req.ttr_steps {
+        0 => Box::new(Streamed {
+            stream: DepthStream::new(
+                &model,
+                &intrinsics,
+                StreamOptions {
+                    matching_frames: req.matching_frames,
+                    stride: req.stride,
+                },
+            )?,
+            mode: req.mode,
+        }),
+        steps => Box::new(crate::refine::Refined::new(
+            req, &frames, intrinsics, steps, device,
+        )?),
+    };
     let (w, h) = (model.config().width, model.config().height);
-    let k = intrinsics.scaled(w as f64, h as f64);
-    let camera = Pinhole {
-        fx: k[0][0],
-        fy: k[1][1],
-        cx: k[0][2],
-        cy: k[1][2],
+    let mut out = FrameOutputs {
+        req,
+        camera: intrinsics.pinhole(w, h),
+        size: (w, h),
+        files: vec![],
+        done: vec![],
+        last_scale: None,
+        without_ground: vec![],
     };
-    let options = StreamOptions {
-        matching_frames: req.matching_frames,
-        stride: req.stride,
-    };
-    let mut stream = DepthStream::new(&model, &intrinsics, options)?;
     let mut bar = Bar::default();
     bar.start("frames", frames.len() as u64);
     let start = Instant::now();
-    let mut done: Vec<Done> = vec![];
-    let mut files = vec![];
     let mut failure = None;
-    let mut last_scale = None;
-    let mut without_ground = vec![];
-    for path in &frames {
+    for (index, path) in frames.iter().enumerate() {
         let step = (|| -> Result<()> {
-            let img = load_rgb(path)?;
-            if let Some(first) = done.first() {
-                if img.dimensions() != first.size {
-                    bail!(
-                        "{}: frame is {}x{}, the sequence's first frame {}x{}",
-                        path.display(),
-                        img.width(),
-                        img.height(),
-                        first.size.0,
-                        first.size.1
-                    );
-                }
-            }
+            let img = read_frame(path, out.done.first())?;
             let small = resize_lanczos(&img, w as u32, h as u32);
-            let pred = stream.push(to_tensor(&small, device), req.mode)?;
-            let stem = path
-                .file_stem()
-                .map(|s| s.to_string_lossy().into_owned())
-                .unwrap_or_default();
-            let disp_path = req.out.join(format!("{stem}_disp.npy"));
-            let depth_path = req.out.join(format!("{stem}_depth.npy"));
-            let disp = to_vec(pred.disp[0].clone());
-            write_npy(&disp_path, pred.disp[0].clone())?;
-            write_npy(&depth_path, pred.depth.clone())?;
-            files.extend([disp_path.clone(), depth_path]);
-            if req.save_ply {
-                let depth = to_vec(pred.depth);
-                let scale = match (req.camera_height, req.metric_scale) {
-                    // A frame whose ground is hidden keeps the last frame's scale.
-                    (Some(height), _) => {
-                        ground_plane_scale(&depth, w, &camera, height).or(last_scale)
-                    }
-                    (None, Some(s)) => Some(s),
-                    (None, None) => Some(1.0),
-                };
-                last_scale = scale;
-                match scale {
-                    Some(scale) => {
-                        let scaled: Vec<f32> = depth.iter().map(|d| d * scale as f32).collect();
-                        let ply = req.out.join(format!("{stem}.ply"));
-                        write_ply(&ply, &scaled, w, &camera, &small, req.max_depth)?;
-                        files.push(ply);
-                    }
-                    None => without_ground.push(stem.clone()),
-                }
-            }
-            done.push(Done {
-                stem,
-                disp: disp_path,
-                source: path.clone(),
-                size: img.dimensions(),
-                min: disp.iter().copied().fold(f32::INFINITY, f32::min),
-                p95: percentile(&disp, 95.0),
-            });
-            Ok(())
+            let pred = predictor.next(index, to_tensor(&small, device))?;
+            out.write(path, &img, &small, pred)
         })();
         if let Err(e) = step {
             failure = Some(e);
@@ -270,24 +345,25 @@ fn run_video(req: &VideoArgs, device: &Device) -> Result<VideoSummary> {
         bar.advance(1, "");
     }
     bar.finish();
-    if !without_ground.is_empty() {
+    if !out.without_ground.is_empty() {
         eprintln!(
             "warning: no ground plane found in {} frame(s) before a scale was known, so no point cloud for: {}",
-            without_ground.len(),
-            without_ground.join(", ")
+            out.without_ground.len(),
+            out.without_ground.join(", ")
         );
     }
     let seconds = start.elapsed().as_secs_f64();
-    files.extend(render(req, &done, device)?);
+    let mut files = out.files;
+    files.extend(render(req, &out.done, device)?);
     let _ = std::fs::remove_dir_all(&scratch);
     if let Some(e) = failure {
         return Err(e.context(format!(
             "stopped after {} frames (their outputs are kept)",
-            done.len()
+            out.done.len()
         )));
     }
     Ok(VideoSummary {
-        frames: done.len(),
+        frames: out.done.len(),
         seconds,
         files,
     })

@@ -240,6 +240,49 @@ fn pixel_grid(batch: usize, height: usize, width: usize, device: &Device) -> Ten
         .repeat_dim(0, batch)
 }
 
+/// A pinhole camera in pixels of a depth map.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Pinhole {
+    /// Focal length along x, pixels.
+    pub fx: f64,
+    /// Focal length along y, pixels.
+    pub fy: f64,
+    /// Principal point x.
+    pub cx: f64,
+    /// Principal point y.
+    pub cy: f64,
+}
+
+impl Pinhole {
+    /// The camera point of pixel (x, y) at `depth` (x right, y down, z forward).
+    pub fn backproject(&self, x: usize, y: usize, depth: f64) -> [f64; 3] {
+        [
+            (x as f64 - self.cx) / self.fx * depth,
+            (y as f64 - self.cy) / self.fy * depth,
+            depth,
+        ]
+    }
+}
+
+/// The camera points of the pixels of a row-major depth map `width` wide whose depth lies in
+/// (0, `max_depth`], each with its pixel (x, y).
+pub fn point_cloud(
+    depth: &[f32],
+    width: usize,
+    camera: &Pinhole,
+    max_depth: f64,
+) -> Vec<((usize, usize), [f32; 3])> {
+    depth
+        .iter()
+        .enumerate()
+        .filter(|(_, &d)| d as f64 > 0.0 && d as f64 <= max_depth)
+        .map(|(i, &d)| {
+            let (x, y) = (i % width, i / width);
+            ((x, y), camera.backproject(x, y, d as f64).map(|v| v as f32))
+        })
+        .collect()
+}
+
 /// A 4x4 matrix on the host, row-major.
 pub type Mat4 = [[f64; 4]; 4];
 
@@ -267,6 +310,17 @@ impl Intrinsics {
             return Err(IntrinsicsProblem::Singular);
         }
         Ok(intrinsics)
+    }
+
+    /// The camera in pixels of an image `width` x `height`.
+    pub fn pinhole(&self, width: usize, height: usize) -> Pinhole {
+        let k = self.scaled(width as f64, height as f64);
+        Pinhole {
+            fx: k[0][0],
+            fy: k[1][1],
+            cx: k[0][2],
+            cy: k[1][2],
+        }
     }
 
     /// Parses the published demo's format: a 3x3 JSON array of arrays of numbers.

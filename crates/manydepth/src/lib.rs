@@ -35,6 +35,8 @@ pub mod geometry;
 pub mod image;
 pub mod io;
 pub mod model;
+#[cfg(feature = "onnx")]
+pub mod onnx;
 pub mod ops;
 pub mod paths;
 pub mod predict;

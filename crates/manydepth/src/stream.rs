@@ -2,6 +2,7 @@
 //! one pose pass and one cost volume, because the lookup features of frame t are those frame
 //! t - stride already computed.
 
+use std::borrow::Borrow;
 use std::collections::VecDeque;
 
 use burn::tensor::Tensor;
@@ -31,9 +32,10 @@ impl Default for StreamOptions {
     }
 }
 
-/// A stateful predictor over a sequence of frames of the network's size.
-pub struct DepthStream<'m> {
-    model: &'m ManyDepth,
+/// A stateful predictor over a sequence of frames of the network's size. It holds the model by
+/// any handle: a reference (`DepthStream<&ManyDepth>`) or a shared one (`Arc<ManyDepth>`).
+pub struct DepthStream<M: Borrow<ManyDepth>> {
+    model: M,
     intrinsics: MatchingIntrinsics,
     options: StreamOptions,
     /// The last `stride * matching_frames` frames, newest last, each with its layer-1 features
@@ -41,13 +43,9 @@ pub struct DepthStream<'m> {
     history: VecDeque<PastFrame>,
 }
 
-impl<'m> DepthStream<'m> {
+impl<M: Borrow<ManyDepth>> DepthStream<M> {
     /// A stream over frames of one camera with these intrinsics.
-    pub fn new(
-        model: &'m ManyDepth,
-        intrinsics: &Intrinsics,
-        options: StreamOptions,
-    ) -> Result<Self> {
+    pub fn new(model: M, intrinsics: &Intrinsics, options: StreamOptions) -> Result<Self> {
         let at_least_one = |what, v: usize| match v {
             0 => Err(Error::Invalid {
                 what,
@@ -58,8 +56,8 @@ impl<'m> DepthStream<'m> {
         at_least_one("matching frames", options.matching_frames)?;
         at_least_one("stride", options.stride)?;
         Ok(Self {
+            intrinsics: model.borrow().matching_intrinsics(intrinsics, 1)?,
             model,
-            intrinsics: model.matching_intrinsics(intrinsics, 1)?,
             options,
             history: VecDeque::new(),
         })
@@ -89,7 +87,7 @@ impl<'m> DepthStream<'m> {
         image: &image::RgbImage,
         mode: Option<Mode>,
     ) -> Result<Prediction> {
-        let tensor = self.model.prepare(image);
+        let tensor = self.model.borrow().prepare(image);
         self.push(tensor, mode)
     }
 
@@ -100,7 +98,8 @@ impl<'m> DepthStream<'m> {
     /// # Shapes
     /// - `image`: `[1, 3, height, width]` in [0, 1], the network's size
     pub fn push(&mut self, image: Tensor<4>, mode: Option<Mode>) -> Result<Prediction> {
-        let config = self.model.config();
+        let model = self.model.borrow();
+        let config = model.config();
         let expected = [1, 3, config.height, config.width];
         if image.dims() != expected {
             return Err(Error::InputShape {
@@ -115,7 +114,7 @@ impl<'m> DepthStream<'m> {
             true => Mode::Mono,
             false => mode.unwrap_or(Mode::Multi),
         };
-        let mut prediction = self.model.predict_frames(
+        let mut prediction = model.predict_frames(
             image.clone(),
             &past,
             self.options.matching_frames,
@@ -124,7 +123,7 @@ impl<'m> DepthStream<'m> {
         )?;
         // A frame predicted in mono mode still links the chain of poses for the frames after it.
         if let (None, Some(previous)) = (&prediction.pose, past.first()) {
-            prediction.pose = Some(self.model.pose_trace(previous.image.clone(), image.clone()));
+            prediction.pose = Some(model.pose_trace(previous.image.clone(), image.clone()));
         }
         self.history.push_back(PastFrame {
             image,

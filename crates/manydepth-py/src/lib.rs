@@ -1,0 +1,661 @@
+//! `manydepth_rs`: ManyDepth from Python, without PyTorch. The model crate's inference core
+//! behind a small API: numpy arrays (or image files) in, numpy arrays out, the online stream,
+//! and one exception class per kind of error. The interpreter's lock is released while the
+//! networks run, so a model serves several Python threads at once.
+
+use std::panic::{catch_unwind, AssertUnwindSafe};
+use std::path::PathBuf;
+use std::sync::{Arc, Mutex};
+
+use image::RgbImage;
+use manydepth::geometry::point_cloud as cloud;
+use manydepth::image::{load_rgb, resize_bilinear};
+use manydepth::predict::check_pair_sizes;
+use manydepth::viz::{colorize_disparity, to_vec};
+use manydepth::{
+    DepthRange, DepthStream, DeviceSpec, Intrinsics, ManyDepth, Mode, StreamOptions, Tensor,
+};
+use numpy::ndarray::{Array2, Array3};
+use numpy::{IntoPyArray, PyArray2, PyArray3, PyReadonlyArray2, PyUntypedArrayMethods};
+use pyo3::exceptions::{PyException, PyTypeError, PyValueError};
+use pyo3::prelude::*;
+use pyo3::types::{PyList, PyString};
+use pyo3::{create_exception, IntoPyObjectExt};
+
+create_exception!(
+    manydepth_rs,
+    ManyDepthError,
+    PyException,
+    "Base class of every manydepth_rs error. `path` is the file concerned (or None), `problem` what is wrong."
+);
+create_exception!(
+    manydepth_rs,
+    CheckpointError,
+    ManyDepthError,
+    "A model folder or one of its network files is missing, unreadable or of the wrong shape."
+);
+create_exception!(
+    manydepth_rs,
+    ImageError,
+    ManyDepthError,
+    "An image file cannot be read or decoded."
+);
+create_exception!(
+    manydepth_rs,
+    IntrinsicsError,
+    ManyDepthError,
+    "The intrinsics do not describe a camera (not finite, singular, or not normalised)."
+);
+create_exception!(
+    manydepth_rs,
+    InputShapeError,
+    ManyDepthError,
+    "An input has a shape the model cannot take, or two frames of a pair differ in size."
+);
+create_exception!(
+    manydepth_rs,
+    DeviceError,
+    ManyDepthError,
+    "A device name is not understood, its backend is not compiled in, or it cannot be opened."
+);
+create_exception!(
+    manydepth_rs,
+    InvalidValueError,
+    ManyDepthError,
+    "A value is outside the range the model accepts."
+);
+create_exception!(
+    manydepth_rs,
+    FileError,
+    ManyDepthError,
+    "A file or folder cannot be read or written."
+);
+
+/// The Python exception of a library error, with its `path` and `problem`.
+fn py_error(py: Python<'_>, error: manydepth::Error) -> PyErr {
+    use manydepth::Error as E;
+    let message = error.to_string();
+    let (err, path, problem) = match &error {
+        E::Checkpoint { path, problem } => (
+            CheckpointError::new_err(message),
+            Some(path.clone()),
+            problem.to_string(),
+        ),
+        E::Image { path, problem } => (
+            ImageError::new_err(message),
+            Some(path.clone()),
+            problem.clone(),
+        ),
+        E::Intrinsics { path, problem } => (
+            IntrinsicsError::new_err(message),
+            path.clone(),
+            problem.to_string(),
+        ),
+        E::InputShape { .. } | E::FrameSizes { .. } | E::NeedsSource(_) => {
+            (InputShapeError::new_err(message.clone()), None, message)
+        }
+        E::Device(_) => (DeviceError::new_err(message.clone()), None, message),
+        E::Invalid { problem, .. } => (InvalidValueError::new_err(message), None, problem.clone()),
+        E::Io { path, source } => (
+            FileError::new_err(message),
+            Some(path.clone()),
+            source.to_string(),
+        ),
+        _ => (ManyDepthError::new_err(message.clone()), None, message),
+    };
+    let value = err.value(py);
+    let path = path.map(|p| p.display().to_string());
+    // Setting attributes on a fresh exception instance cannot fail.
+    let _ = value.setattr("path", path);
+    let _ = value.setattr("problem", problem);
+    err
+}
+
+/// Runs `work` without the interpreter's lock; a library error becomes its exception and a
+/// panic (a bug) a ManyDepthError, never a PanicException.
+fn without_gil<T: Send>(
+    py: Python<'_>,
+    work: impl FnOnce() -> manydepth::Result<T> + Send,
+) -> PyResult<T> {
+    match py.detach(|| catch_unwind(AssertUnwindSafe(work))) {
+        Ok(Ok(value)) => Ok(value),
+        Ok(Err(error)) => Err(py_error(py, error)),
+        Err(panic) => {
+            let what = panic
+                .downcast_ref::<String>()
+                .cloned()
+                .or_else(|| panic.downcast_ref::<&str>().map(|s| s.to_string()))
+                .unwrap_or_else(|| "unknown".into());
+            Err(ManyDepthError::new_err(format!(
+                "internal error (please report it): {what}"
+            )))
+        }
+    }
+}
+
+/// A frame as Python gives it: a file to decode, or pixels already copied out of an array.
+enum Frame {
+    File(PathBuf),
+    Pixels(RgbImage),
+}
+
+impl Frame {
+    /// A path (`str` or `os.PathLike`) or an `HxWx3` `uint8` array; `what` names the argument.
+    fn extract(obj: &Bound<'_, PyAny>, what: &str) -> PyResult<Frame> {
+        if obj.is_instance_of::<PyString>() || obj.hasattr("__fspath__")? {
+            return Ok(Frame::File(obj.extract()?));
+        }
+        let Ok(array) = obj.cast::<numpy::PyUntypedArray>() else {
+            return Err(PyTypeError::new_err(format!(
+                "{what}: expected an HxWx3 uint8 numpy array or an image path, got {}",
+                obj.get_type().name()?
+            )));
+        };
+        let shape = array.shape().to_vec();
+        let Ok(pixels) = obj.extract::<numpy::PyReadonlyArray3<'_, u8>>() else {
+            return Err(PyTypeError::new_err(format!(
+                "{what}: expected a uint8 array of shape (H, W, 3), got {} of shape {shape:?}",
+                array.dtype()
+            )));
+        };
+        let [h, w, c] = shape[..] else {
+            return Err(PyValueError::new_err(format!(
+                "{what}: expected shape (H, W, 3), got {shape:?}"
+            )));
+        };
+        if c != 3 || h == 0 || w == 0 {
+            return Err(PyValueError::new_err(format!(
+                "{what}: expected shape (H, W, 3) with H, W >= 1, got {shape:?}"
+            )));
+        }
+        let (Ok(h32), Ok(w32)) = (u32::try_from(h), u32::try_from(w)) else {
+            return Err(PyValueError::new_err(format!(
+                "{what}: too large, {shape:?}"
+            )));
+        };
+        // The one copy in: from numpy's buffer (any strides) into the image.
+        let values: Vec<u8> = match pixels.as_slice() {
+            Ok(contiguous) => contiguous.to_vec(),
+            Err(_) => pixels.as_array().iter().copied().collect(),
+        };
+        let image = RgbImage::from_raw(w32, h32, values).expect("H x W x 3 values");
+        Ok(Frame::Pixels(image))
+    }
+
+    /// The image, decoding a file.
+    fn image(self) -> manydepth::Result<RgbImage> {
+        match self {
+            Frame::File(path) => load_rgb(&path),
+            Frame::Pixels(image) => Ok(image),
+        }
+    }
+}
+
+/// The published 3x3 intrinsics normalised by the image size, as a numpy array or nested lists.
+fn intrinsics_arg(py: Python<'_>, obj: &Bound<'_, PyAny>) -> PyResult<Intrinsics> {
+    if obj.is_instance_of::<PyString>() {
+        return Err(PyTypeError::new_err(
+            "intrinsics: expected a 3x3 matrix (numpy array or nested lists), got a string",
+        ));
+    }
+    let k: [[f64; 3]; 3] = obj.extract().map_err(|_| {
+        PyTypeError::new_err(
+            "intrinsics: expected a 3x3 matrix of numbers (numpy array or nested lists), \
+             normalised by the image width (row 0) and height (row 1)",
+        )
+    })?;
+    Intrinsics::new(k).map_err(|problem| {
+        py_error(
+            py,
+            manydepth::Error::Intrinsics {
+                path: None,
+                problem,
+            },
+        )
+    })
+}
+
+fn mode_arg(mode: &str) -> PyResult<Mode> {
+    mode.parse::<Mode>().map_err(PyValueError::new_err)
+}
+
+fn resize_arg(resize_to: Option<(usize, usize)>) -> PyResult<Option<(usize, usize)>> {
+    match resize_to {
+        Some((h, w)) if h == 0 || w == 0 || h > 16384 || w > 16384 => Err(PyValueError::new_err(
+            format!("resize_to: (height, width) from 1 to 16384 each, got ({h}, {w})"),
+        )),
+        other => Ok(other),
+    }
+}
+
+/// One sample of a prediction, read back from the device: each map once.
+struct Maps {
+    mode: Mode,
+    disparity: Vec<f32>,
+    depth: Vec<f32>,
+    size: (usize, usize),
+    pose: Option<Vec<f32>>,
+    cost_argmin: Vec<f32>,
+    cost_size: (usize, usize),
+}
+
+impl Maps {
+    /// Sample `b` of `prediction`, its maps resized to `resize_to` (height, width) if given.
+    fn of(prediction: &manydepth::Prediction, b: usize, resize_to: Option<(usize, usize)>) -> Self {
+        let disp = prediction.disp[0].clone().narrow(0, b, 1);
+        let disp = match resize_to {
+            Some((h, w)) => resize_bilinear(disp, h, w),
+            None => disp,
+        };
+        let [_, _, h, w] = disp.dims();
+        let (_, depth) = DepthRange::OUTPUT.disp_to_depth(disp.clone());
+        let lowest = prediction.matching.lowest_cost.clone().narrow(0, b, 1);
+        let [_, ch, cw] = lowest.dims();
+        Maps {
+            mode: prediction.mode,
+            disparity: to_vec(disp),
+            depth: to_vec(depth),
+            size: (h, w),
+            pose: prediction
+                .pose
+                .as_ref()
+                .map(|p| to_vec(p.cam_t_cam.clone().narrow(0, b, 1))),
+            cost_argmin: to_vec(lowest),
+            cost_size: (ch, cw),
+        }
+    }
+
+    fn into_py(self, py: Python<'_>) -> Prediction {
+        let array = |values: Vec<f32>, (h, w): (usize, usize)| {
+            Array2::from_shape_vec((h, w), values)
+                .expect("one value per pixel")
+                .into_pyarray(py)
+                .unbind()
+        };
+        Prediction {
+            mode: self.mode,
+            disparity: array(self.disparity, self.size),
+            depth: array(self.depth, self.size),
+            pose: self.pose.map(|p| array(p, (4, 4))),
+            cost_argmin: array(self.cost_argmin, self.cost_size),
+        }
+    }
+}
+
+/// One prediction: float32 maps at the network's resolution (or `resize_to`).
+#[pyclass(frozen, module = "manydepth_rs")]
+pub struct Prediction {
+    mode: Mode,
+    disparity: Py<PyArray2<f32>>,
+    depth: Py<PyArray2<f32>>,
+    pose: Option<Py<PyArray2<f32>>>,
+    cost_argmin: Py<PyArray2<f32>>,
+}
+
+#[pymethods]
+impl Prediction {
+    /// The sigmoid disparity (H, W) in [0, 1], as the published code's `disp0`.
+    #[getter]
+    fn disparity(&self, py: Python<'_>) -> Py<PyArray2<f32>> {
+        self.disparity.clone_ref(py)
+    }
+
+    /// Depth (H, W) in [0.1, 100], network units (scale it for metres).
+    #[getter]
+    fn depth(&self, py: Python<'_>) -> Py<PyArray2<f32>> {
+        self.depth.clone_ref(py)
+    }
+
+    /// The estimated 4x4 transform from the current camera into the previous one (None in
+    /// mono mode).
+    #[getter]
+    fn pose(&self, py: Python<'_>) -> Option<Py<PyArray2<f32>>> {
+        self.pose.as_ref().map(|p| p.clone_ref(py))
+    }
+
+    /// The disparity of each pixel's lowest-cost depth plane (H/4, W/4).
+    #[getter]
+    fn cost_argmin(&self, py: Python<'_>) -> Py<PyArray2<f32>> {
+        self.cost_argmin.clone_ref(py)
+    }
+
+    /// The mode the cost volume was built in: "multi", "mono" or "static".
+    #[getter]
+    fn mode(&self) -> &'static str {
+        self.mode.name()
+    }
+
+    fn __repr__(&self, py: Python<'_>) -> String {
+        let shape = self.disparity.bind(py).shape().to_vec();
+        format!("Prediction(mode={:?}, shape={shape:?})", self.mode.name())
+    }
+}
+
+/// A ManyDepth model: the multi-frame depth network, the pose network and, where the folder has
+/// them, the single-frame teacher.
+#[pyclass(frozen, module = "manydepth_rs")]
+pub struct Model {
+    inner: Arc<ManyDepth>,
+    device: String,
+}
+
+#[pymethods]
+impl Model {
+    /// Loads a model folder: the official `.pth` files (encoder.pth, depth.pth, pose_encoder.pth,
+    /// pose.pth) or this project's safetensors. `device`: "cpu", "cuda[:N]", "wgpu[:N]" or
+    /// "vulkan" (GPU backends need their cargo feature when the module is built).
+    #[staticmethod]
+    #[pyo3(signature = (path, device = "cpu"))]
+    fn load(py: Python<'_>, path: PathBuf, device: &str) -> PyResult<Model> {
+        let spec: DeviceSpec = device
+            .parse()
+            .map_err(|e: manydepth::error::DeviceError| py_error(py, e.into()))?;
+        let model = without_gil(py, || {
+            let device = spec.open()?;
+            ManyDepth::load(&path, &device)
+        })?;
+        Ok(Model {
+            inner: Arc::new(model),
+            device: spec.to_string(),
+        })
+    }
+
+    /// Input height in pixels.
+    #[getter]
+    fn height(&self) -> usize {
+        self.inner.config().height
+    }
+
+    /// Input width in pixels.
+    #[getter]
+    fn width(&self) -> usize {
+        self.inner.config().width
+    }
+
+    /// ResNet depth of the encoders (18, 34, 50, 101 or 152).
+    #[getter]
+    fn num_layers(&self) -> usize {
+        self.inner.config().resnet.layers()
+    }
+
+    /// Planes of the cost volume.
+    #[getter]
+    fn num_depth_bins(&self) -> usize {
+        self.inner.config().num_depth_bins
+    }
+
+    /// The learned depth of the cost volume's nearest plane.
+    #[getter]
+    fn min_depth_bin(&self) -> f64 {
+        self.inner.config().bins.min
+    }
+
+    /// The learned depth of its farthest plane.
+    #[getter]
+    fn max_depth_bin(&self) -> f64 {
+        self.inner.config().bins.max
+    }
+
+    /// Whether the folder had the single-frame teacher.
+    #[getter]
+    fn has_teacher(&self) -> bool {
+        self.inner.teacher().is_some()
+    }
+
+    /// The device the networks run on.
+    #[getter]
+    fn device(&self) -> &str {
+        &self.device
+    }
+
+    /// Depth for `target` (an HxWx3 uint8 array of any size, resized as the published demo
+    /// does, or an image path), matched against `source`, the frame before it, in `mode`
+    /// ("multi", "mono" or "static"; without a source, mono unless static is asked for).
+    /// `intrinsics`: the published 3x3 matrix normalised by width and height. A list of
+    /// targets (and of sources) predicts them as one batch and returns a list.
+    #[pyo3(signature = (target, source = None, *, intrinsics, mode = None, resize_to = None))]
+    fn predict(
+        &self,
+        py: Python<'_>,
+        target: &Bound<'_, PyAny>,
+        source: Option<&Bound<'_, PyAny>>,
+        intrinsics: &Bound<'_, PyAny>,
+        mode: Option<&str>,
+        resize_to: Option<(usize, usize)>,
+    ) -> PyResult<Py<PyAny>> {
+        let k = intrinsics_arg(py, intrinsics)?;
+        let resize_to = resize_arg(resize_to)?;
+        let batched = target.is_instance_of::<PyList>();
+        let frames = |obj: &Bound<'_, PyAny>, what: &str| -> PyResult<Vec<Frame>> {
+            match batched {
+                true => obj
+                    .cast::<PyList>()
+                    .map_err(|_| PyTypeError::new_err(format!("{what}: a list, as the target is")))?
+                    .iter()
+                    .enumerate()
+                    .map(|(i, f)| Frame::extract(&f, &format!("{what}[{i}]")))
+                    .collect(),
+                false => Ok(vec![Frame::extract(obj, what)?]),
+            }
+        };
+        let targets = frames(target, "target")?;
+        if targets.is_empty() {
+            return Err(PyValueError::new_err("target: an empty list"));
+        }
+        let sources = source.map(|s| frames(s, "source")).transpose()?;
+        if let Some(s) = &sources {
+            if s.len() != targets.len() {
+                return Err(PyValueError::new_err(format!(
+                    "source: {} frames for {} targets",
+                    s.len(),
+                    targets.len()
+                )));
+            }
+        }
+        let mode = match (mode, &sources) {
+            (Some(m), _) => mode_arg(m)?,
+            (None, Some(_)) => Mode::Multi,
+            (None, None) => Mode::Mono,
+        };
+        let model = self.inner.clone();
+        let maps = without_gil(py, move || {
+            predict_batch(&model, targets, sources, &k, mode, resize_to)
+        })?;
+        let predictions: Vec<Prediction> = maps.into_iter().map(|m| m.into_py(py)).collect();
+        match batched {
+            true => predictions.into_py_any(py),
+            false => predictions
+                .into_iter()
+                .next()
+                .expect("one target")
+                .into_py_any(py),
+        }
+    }
+
+    /// An online stream over the frames of one camera: each pushed frame is matched against
+    /// the one `stride` frames before it, whose features the stream kept.
+    #[pyo3(signature = (intrinsics, stride = 1, matching_frames = 1))]
+    fn stream(
+        &self,
+        py: Python<'_>,
+        intrinsics: &Bound<'_, PyAny>,
+        stride: usize,
+        matching_frames: usize,
+    ) -> PyResult<Stream> {
+        let k = intrinsics_arg(py, intrinsics)?;
+        for (name, value) in [("stride", stride), ("matching_frames", matching_frames)] {
+            if !(1..=64).contains(&value) {
+                return Err(PyValueError::new_err(format!(
+                    "{name}: from 1 to 64, got {value}"
+                )));
+            }
+        }
+        let options = StreamOptions {
+            matching_frames,
+            stride,
+        };
+        let stream =
+            DepthStream::new(self.inner.clone(), &k, options).map_err(|e| py_error(py, e))?;
+        Ok(Stream {
+            inner: Mutex::new(stream),
+        })
+    }
+
+    fn __repr__(&self) -> String {
+        let c = self.inner.config();
+        format!(
+            "Model(ResNet-{}, {}x{}, {} depth bins {:.3}-{:.3}, device={:?})",
+            c.resnet.layers(),
+            c.width,
+            c.height,
+            c.num_depth_bins,
+            c.bins.min,
+            c.bins.max,
+            self.device
+        )
+    }
+}
+
+/// The frames of one batch through the inference core.
+fn predict_batch(
+    model: &ManyDepth,
+    targets: Vec<Frame>,
+    sources: Option<Vec<Frame>>,
+    k: &Intrinsics,
+    mode: Mode,
+    resize_to: Option<(usize, usize)>,
+) -> manydepth::Result<Vec<Maps>> {
+    let targets: Vec<RgbImage> = targets
+        .into_iter()
+        .map(Frame::image)
+        .collect::<Result<_, _>>()?;
+    let sources: Option<Vec<RgbImage>> = sources
+        .map(|s| s.into_iter().map(Frame::image).collect())
+        .transpose()?;
+    if let Some(sources) = &sources {
+        for (s, t) in sources.iter().zip(&targets) {
+            check_pair_sizes(s.dimensions(), t.dimensions())?;
+        }
+    }
+    let stack =
+        |images: &[RgbImage]| Tensor::cat(images.iter().map(|i| model.prepare(i)).collect(), 0);
+    let batch = targets.len();
+    let prediction = model.predict_tensors(
+        stack(&targets),
+        sources.as_deref().map(stack),
+        &model.matching_intrinsics(k, batch)?,
+        mode,
+    )?;
+    Ok((0..batch)
+        .map(|b| Maps::of(&prediction, b, resize_to))
+        .collect())
+}
+
+/// Online depth for a video (see `Model.stream`).
+#[pyclass(frozen, module = "manydepth_rs")]
+pub struct Stream {
+    inner: Mutex<DepthStream<Arc<ManyDepth>>>,
+}
+
+#[pymethods]
+impl Stream {
+    /// Predicts the next frame (an HxWx3 uint8 array or an image path); `mode` overrides
+    /// multi-frame matching for this frame. The first frame, and the first after `reset()`,
+    /// are predicted in mono mode.
+    #[pyo3(signature = (frame, mode = None, resize_to = None))]
+    fn push(
+        &self,
+        py: Python<'_>,
+        frame: &Bound<'_, PyAny>,
+        mode: Option<&str>,
+        resize_to: Option<(usize, usize)>,
+    ) -> PyResult<Prediction> {
+        let frame = Frame::extract(frame, "frame")?;
+        let mode = mode.map(mode_arg).transpose()?;
+        let resize_to = resize_arg(resize_to)?;
+        let maps = without_gil(py, || {
+            let image = frame.image()?;
+            let mut stream = self
+                .inner
+                .lock()
+                .unwrap_or_else(|poisoned| poisoned.into_inner());
+            let prediction = stream.push_image(&image, mode)?;
+            Ok(Maps::of(&prediction, 0, resize_to))
+        })?;
+        Ok(maps.into_py(py))
+    }
+
+    /// Forgets the past (a cut in the video): the next frame is predicted in mono mode.
+    fn reset(&self) {
+        self.inner
+            .lock()
+            .unwrap_or_else(|poisoned| poisoned.into_inner())
+            .reset();
+    }
+}
+
+/// The colours `manydepth infer` writes for a disparity map (magma from its minimum to its 95th
+/// percentile), as an (H, W, 3) uint8 array.
+#[pyfunction]
+fn colorize<'py>(
+    py: Python<'py>,
+    disparity: PyReadonlyArray2<'py, f32>,
+) -> PyResult<Bound<'py, PyArray3<u8>>> {
+    let [h, w] = [disparity.shape()[0], disparity.shape()[1]];
+    let (Ok(h32), Ok(w32)) = (u32::try_from(h), u32::try_from(w)) else {
+        return Err(PyValueError::new_err("disparity: too large"));
+    };
+    let values: Vec<f32> = disparity.as_array().iter().copied().collect();
+    let image = py.detach(|| colorize_disparity(&values, w32, h32));
+    Ok(Array3::from_shape_vec((h, w, 3), image.into_raw())
+        .expect("three values per pixel")
+        .into_pyarray(py))
+}
+
+/// The camera points (N, 3), float32, of the pixels of an (H, W) depth map with depth in
+/// (0, max_depth], back-projected with the normalised intrinsics (x right, y down, z forward).
+#[pyfunction]
+#[pyo3(signature = (depth, intrinsics, max_depth = f64::INFINITY))]
+fn point_cloud<'py>(
+    py: Python<'py>,
+    depth: PyReadonlyArray2<'py, f32>,
+    intrinsics: &Bound<'py, PyAny>,
+    max_depth: f64,
+) -> PyResult<Bound<'py, PyArray2<f32>>> {
+    let k = intrinsics_arg(py, intrinsics)?;
+    if max_depth.is_nan() || max_depth <= 0.0 {
+        return Err(PyValueError::new_err(format!(
+            "max_depth: must be positive, got {max_depth}"
+        )));
+    }
+    let [h, w] = [depth.shape()[0], depth.shape()[1]];
+    let values: Vec<f32> = depth.as_array().iter().copied().collect();
+    let points = py.detach(|| cloud(&values, w, &k.pinhole(w, h), max_depth));
+    let flat: Vec<f32> = points.into_iter().flat_map(|(_, p)| p).collect();
+    let n = flat.len() / 3;
+    Ok(Array2::from_shape_vec((n, 3), flat)
+        .expect("three coordinates per point")
+        .into_pyarray(py))
+}
+
+/// ManyDepth (Watson et al., CVPR 2021): self-supervised multi-frame monocular depth, from
+/// Rust, without PyTorch. Loads the authors' checkpoints and gives their depth.
+#[pymodule]
+fn manydepth_rs(m: &Bound<'_, PyModule>) -> PyResult<()> {
+    let py = m.py();
+    m.add_class::<Model>()?;
+    m.add_class::<Prediction>()?;
+    m.add_class::<Stream>()?;
+    m.add_function(wrap_pyfunction!(colorize, m)?)?;
+    m.add_function(wrap_pyfunction!(point_cloud, m)?)?;
+    m.add("ManyDepthError", py.get_type::<ManyDepthError>())?;
+    m.add("CheckpointError", py.get_type::<CheckpointError>())?;
+    m.add("ImageError", py.get_type::<ImageError>())?;
+    m.add("IntrinsicsError", py.get_type::<IntrinsicsError>())?;
+    m.add("InputShapeError", py.get_type::<InputShapeError>())?;
+    m.add("DeviceError", py.get_type::<DeviceError>())?;
+    m.add("InvalidValueError", py.get_type::<InvalidValueError>())?;
+    m.add("FileError", py.get_type::<FileError>())?;
+    m.add("__version__", env!("CARGO_PKG_VERSION"))?;
+    Ok(())
+}
