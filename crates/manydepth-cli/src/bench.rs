@@ -11,7 +11,8 @@ use manydepth::{DepthRange, DepthStream, Intrinsics, ManyDepth, Mode, ModelConfi
 use manydepth_train::data::batch::{camera_pyramid, Batch, FrameImages, SCALES};
 use manydepth_train::step::{MatchingAugmentation, StepConfig, StepContext, TrainModels};
 
-use crate::DeviceArgs;
+use crate::values::count;
+use crate::{memory, DeviceArgs};
 
 /// What `manydepth bench` times.
 #[derive(Debug, Clone, clap::Args)]
@@ -26,28 +27,28 @@ pub struct BenchArgs {
 enum BenchWhat {
     /// Multi-frame inference at 640x192 and 1024x320, split into its parts.
     Infer {
-        /// Timed repetitions per size (after one warm-up).
-        #[arg(long, default_value_t = 5)]
+        /// Timed repetitions per size (after one warm-up; 1 to 1000).
+        #[arg(long, default_value_t = 5, value_parser = count(1, 1000))]
         runs: usize,
-        /// Sizes as WIDTHxHEIGHT.
+        /// Sizes as WIDTHxHEIGHT (multiples of 32, 64 to 4096 each).
         #[arg(long, value_delimiter = ',', default_value = "640x192,1024x320")]
         sizes: Vec<String>,
     },
     /// Seconds per training step (forward, backward, Adam), random weights.
     Train {
-        /// Timed steps per configuration (after one warm-up).
-        #[arg(long, default_value_t = 2)]
+        /// Timed steps per configuration (after one warm-up; 1 to 1000).
+        #[arg(long, default_value_t = 2, value_parser = count(1, 1000))]
         runs: usize,
-        /// Configurations as BATCHxWIDTHxHEIGHT.
+        /// Configurations as BATCHxWIDTHxHEIGHT (batch 1 to 1024).
         #[arg(long, value_delimiter = ',', default_value = "4x320x96,12x640x192")]
         configs: Vec<String>,
     },
     /// Frames per second of `DepthStream` against pairwise prediction.
     Stream {
-        /// Frames timed per size.
-        #[arg(long, default_value_t = 8)]
+        /// Frames timed per size (1 to 10 000).
+        #[arg(long, default_value_t = 8, value_parser = count(1, 10_000))]
         frames: usize,
-        /// Sizes as WIDTHxHEIGHT.
+        /// Sizes as WIDTHxHEIGHT (multiples of 32, 64 to 4096 each).
         #[arg(long, value_delimiter = ',', default_value = "640x192,1024x320")]
         sizes: Vec<String>,
     },
@@ -60,8 +61,8 @@ fn parse_size(s: &str) -> Result<(usize, usize)> {
     let Some((w, h)) = parsed else {
         bail!("size '{s}' is not WIDTHxHEIGHT");
     };
-    if w % 32 != 0 || h % 32 != 0 || w.min(h) < 64 {
-        bail!("size '{s}': width and height must be multiples of 32, at least 64");
+    if w % 32 != 0 || h % 32 != 0 || w.min(h) < 64 || w.max(h) > 4096 {
+        bail!("size '{s}': width and height must be multiples of 32, from 64 to 4096");
     }
     Ok((w, h))
 }
@@ -71,7 +72,7 @@ pub fn run(args: &BenchArgs) -> Result<()> {
     let device = args.device.open()?;
     println!(
         "device: {:?}, threads: {}",
-        args.device.device,
+        args.device.spec()?,
         rayon::current_num_threads()
     );
     match &args.what {
@@ -81,8 +82,12 @@ pub fn run(args: &BenchArgs) -> Result<()> {
             sizes,
         } => {
             let sizes: Vec<_> = sizes.iter().map(|s| parse_size(s)).collect::<Result<_>>()?;
-            if *runs == 0 {
-                bail!("--runs/--frames must be at least 1");
+            for &(w, h) in &sizes {
+                let bins = StepConfig::default().num_depth_bins;
+                memory::check_fits(
+                    &format!("inference at {w}x{h}"),
+                    memory::inference(w, h, bins, 1),
+                )?;
             }
             for (w, h) in sizes {
                 match &args.what {
@@ -92,22 +97,27 @@ pub fn run(args: &BenchArgs) -> Result<()> {
             }
         }
         BenchWhat::Train { runs, configs } => {
-            if *runs == 0 {
-                bail!("--runs must be at least 1");
-            }
             let configs: Vec<(usize, (usize, usize))> = configs
                 .iter()
                 .map(|c| {
                     let (batch, size) = c
                         .split_once('x')
                         .ok_or_else(|| anyhow::anyhow!("'{c}' is not BATCHxWIDTHxHEIGHT"))?;
-                    let batch: usize =
-                        batch.parse().ok().filter(|&b| b > 0).ok_or_else(|| {
-                            anyhow::anyhow!("'{c}': the batch must be at least 1")
+                    let batch: usize = batch
+                        .parse()
+                        .ok()
+                        .filter(|b| (1..=1024).contains(b))
+                        .ok_or_else(|| {
+                            anyhow::anyhow!("'{c}': the batch must be from 1 to 1024")
                         })?;
                     Ok((batch, parse_size(size)?))
                 })
                 .collect::<Result<_>>()?;
+            for &(batch, (w, h)) in &configs {
+                let bins = StepConfig::default().num_depth_bins;
+                let need = memory::training(w, h, bins, batch);
+                memory::check_fits(&format!("a training step of {batch}x{w}x{h}"), need)?;
+            }
             for (batch, (w, h)) in configs {
                 println!("{}", bench_train(w, h, batch, *runs, &device)?);
             }
@@ -167,7 +177,7 @@ fn bench_config(width: usize, height: usize) -> ModelConfig {
         resnet: ResnetDepth::R18,
         height,
         width,
-        num_depth_bins: 96,
+        num_depth_bins: StepConfig::default().num_depth_bins,
         binning: DepthBinning::Linear,
         bins: DepthRange {
             min: 0.75,
@@ -199,6 +209,7 @@ pub fn bench_infer(
     let mut parts: [Vec<Duration>; 7] = Default::default();
     for run in 0..=runs {
         let (pose, t_pose) = timed(device, || model.pose_trace(source.clone(), target.clone()))?;
+        let pose = pose?;
         let ((f0, f1, src1), t_feat) = timed(device, || {
             let (f0, f1) = model.encoder().extract(target.clone());
             let (_, src1) = model.encoder().extract(source.clone());

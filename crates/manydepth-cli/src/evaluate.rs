@@ -8,8 +8,9 @@ use manydepth::Mode;
 use manydepth_train::eval::metrics::Scaling;
 use manydepth_train::eval::{export_gt, run_eval, split_file, EvalRequest, EvalSplit};
 
+use crate::guard;
 use crate::progress::Bar;
-use crate::values::one_of;
+use crate::values::{count, number, one_of};
 use crate::DeviceArgs;
 
 /// A benchmark split's data and split file.
@@ -64,6 +65,13 @@ pub fn export(args: &ExportGtArgs) -> Result<()> {
         .out
         .clone()
         .unwrap_or_else(|| lines.with_file_name("gt_depths.npz"));
+    guard::outputs_apart(
+        &[
+            ("--split-file", &lines),
+            ("--data-path", &args.data.data_path),
+        ],
+        &[("--out", &out)],
+    )?;
     check_writable(&out)?;
     let n = export_gt(
         &args.data.data_path,
@@ -104,7 +112,7 @@ pub struct EvalArgs {
     #[arg(long)]
     disable_median_scaling: bool,
     /// Multiply predicted depths by this (finite, positive).
-    #[arg(long, default_value_t = 1.0)]
+    #[arg(long, default_value_t = 1.0, value_parser = number(0.0, 1e6, true))]
     pred_depth_scale_factor: f64,
     /// Write the predicted disparities (network resolution) to this .npz.
     #[arg(long)]
@@ -113,21 +121,21 @@ pub struct EvalArgs {
     #[arg(long)]
     save_error_maps: Option<PathBuf>,
     /// How many frames get an error map.
-    #[arg(long, default_value_t = 20)]
+    #[arg(long, default_value_t = 20, value_parser = count(0, 100_000))]
     error_maps: usize,
     /// Write the report as JSON here.
     #[arg(long)]
     json: Option<PathBuf>,
     /// Test-time refinement: self-supervised steps on each frame and its neighbours before
     /// predicting it (the paper's +TTR uses 50); weights are restored per sequence.
-    #[arg(long, default_value_t = 0)]
+    #[arg(long, default_value_t = 0, value_parser = count(0, 1000))]
     ttr_steps: usize,
     /// Also report moving-object and static pixels apart (masks written by `synth`).
     #[arg(long)]
     moving_masks: bool,
     /// KITTI layouts: the lookup frame is this many frames before (as the model was trained
     /// with `train --frame-stride`); Cityscapes' is two frames back, as published.
-    #[arg(long, default_value_t = 1)]
+    #[arg(long, default_value_t = 1, value_parser = count(1, 100))]
     frame_stride: usize,
     #[command(flatten)]
     device: DeviceArgs,
@@ -164,6 +172,13 @@ impl EvalArgs {
             .into_iter()
             .flatten()
             .collect();
+        let inputs = [
+            ("--split-file", lines_file.as_path()),
+            ("--gt", gt.as_path()),
+            ("--model", self.model.as_path()),
+        ];
+        let named: Vec<(&str, &Path)> = outputs.iter().map(|p| ("an output", *p)).collect();
+        guard::outputs_apart(&inputs, &named)?;
         for path in outputs {
             check_writable(path)?;
         }

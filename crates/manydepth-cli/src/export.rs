@@ -51,6 +51,7 @@ pub fn run(args: &ExportOnnxArgs) -> Result<()> {
     let options = LoadOptions {
         teacher,
         binning: None,
+        ..LoadOptions::default()
     };
     let model = load_model(&args.model, options, &DeviceSpec::Cpu.open()?)?;
     let export = OnnxExport {

@@ -1,16 +1,18 @@
 //! `manydepth infer`: depth for one frame and, when given, the frame before it.
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 
 use anyhow::{bail, Context, Result};
+use manydepth::checkpoint::{load_model, LoadOptions, Need};
 use manydepth::image::load_rgb;
 use manydepth::image::resize_bilinear;
 use manydepth::io::check_writable;
 use manydepth::viz::{colorize, colorize_disparity, save_image, to_vec};
-use manydepth::{Intrinsics, ManyDepth, Mode};
+use manydepth::{Intrinsics, Mode};
 
 use crate::npy::write_npy;
 use crate::DeviceArgs;
+use crate::{guard, memory};
 
 /// What `manydepth infer` is asked to do.
 #[derive(Debug, Clone, clap::Args)]
@@ -38,6 +40,37 @@ pub struct InferArgs {
     pub device: DeviceArgs,
 }
 
+/// Warns about a frame much smaller than the network's input or of a very different shape:
+/// the depth will be of the stretched image.
+pub fn warn_on_size(image: &image::RgbImage, width: usize, height: usize) {
+    let (w, h) = (image.width() as f64, image.height() as f64);
+    let aspect = (w / h) / (width as f64 / height as f64);
+    if w < width as f64 / 2.0 || h < height as f64 / 2.0 {
+        eprintln!(
+            "warning: the frame is {w}x{h}, less than half the network's {width}x{height} in a \
+             side: it is enlarged, and the depth is of the enlarged image"
+        );
+    }
+    if !(0.5..=2.0).contains(&aspect) {
+        eprintln!(
+            "warning: the frame ({w}x{h}) is {aspect:.1} times as wide for its height as the \
+             network's input ({width}x{height}): it is stretched to that shape"
+        );
+    }
+}
+
+/// Refuses a prediction with NaN or infinite values (a model whose weights overflow).
+pub fn finite(disparity: &manydepth::Tensor<4>, model: &Path) -> Result<()> {
+    if !disparity.clone().is_finite().all().into_scalar::<bool>() {
+        bail!(
+            "{}: the model's prediction is not finite (NaN or infinite disparity): its weights \
+             overflow, as those of a diverged training run do",
+            model.display()
+        );
+    }
+    Ok(())
+}
+
 /// Checks everything, predicts, then writes `<name>_disp_<mode>.npy` (network resolution, as the
 /// published demo), `<name>_depth_<mode>.npy`, and colour images of the disparity at the input's
 /// size and of the cost-volume argmin.
@@ -48,9 +81,6 @@ pub fn run(args: &InferArgs) -> Result<()> {
         (None, Some(_)) => Mode::Multi,
         (None, None) => Mode::Mono,
     };
-    let target_img = load_rgb(&args.target)?;
-    let source_img = args.source.as_deref().map(load_rgb).transpose()?;
-    let intrinsics = Intrinsics::from_json_file(&args.intrinsics)?;
     let name = args
         .target
         .file_stem()
@@ -63,17 +93,42 @@ pub fn run(args: &InferArgs) -> Result<()> {
         out("disp", "png"),
         out("cost_argmin", "png"),
     ];
+    let mut inputs = vec![("--target", args.target.as_path())];
+    inputs.extend(args.source.as_deref().map(|s| ("--source", s)));
+    inputs.push(("--intrinsics", args.intrinsics.as_path()));
+    let outputs: Vec<(&str, &Path)> = files.iter().map(|f| ("--out", f.as_path())).collect();
+    guard::outputs_apart(&inputs, &outputs)?;
     for f in &files {
         check_writable(f)?;
     }
+    let target_img = load_rgb(&args.target)?;
+    let source_img = args.source.as_deref().map(load_rgb).transpose()?;
+    let intrinsics =
+        Intrinsics::from_json_file_for_image(&args.intrinsics, target_img.dimensions())?;
     let device = args.device.open()?;
-    let model = ManyDepth::load(&args.model, &device)?;
+    // Mono mode needs no pose network: a folder without one still predicts.
+    let pose = match mode {
+        Mode::Mono => Need::IfPresent,
+        _ => Need::Required,
+    };
+    let options = LoadOptions {
+        pose,
+        ..LoadOptions::default()
+    };
+    let model = load_model(&args.model, options, &device)?;
+    let (w, h) = (model.config().width, model.config().height);
+    memory::check_fits(
+        "this prediction",
+        memory::inference(w, h, model.config().num_depth_bins, 1),
+    )?;
+    warn_on_size(&target_img, w, h);
     let pred = model
         .predict_mode(&target_img, source_img.as_ref(), &intrinsics, mode)
         .with_context(|| match &args.source {
             Some(s) => format!("{} and {}", s.display(), args.target.display()),
             None => args.target.display().to_string(),
         })?;
+    finite(&pred.disp[0], &args.model)?;
 
     let (ow, oh) = target_img.dimensions();
     let disp_full = to_vec(resize_bilinear(

@@ -4,7 +4,9 @@ mod bench;
 mod evaluate;
 mod experiment;
 mod export;
+mod guard;
 mod infer;
+mod memory;
 mod npy;
 mod pointcloud;
 mod progress;
@@ -29,15 +31,45 @@ struct Cli {
 /// Where the networks run.
 #[derive(Debug, Clone, clap::Args)]
 pub struct DeviceArgs {
-    /// cpu, cuda, cuda:N, wgpu, wgpu:N or vulkan (GPU backends need their cargo feature).
-    #[arg(long, env = "MANYDEPTH_DEVICE", default_value = "cpu")]
-    pub device: DeviceSpec,
+    /// cpu, cuda, cuda:N, wgpu, wgpu:N or vulkan (GPU backends need their cargo feature);
+    /// without it, MANYDEPTH_DEVICE, else cpu.
+    #[arg(long)]
+    pub device: Option<DeviceSpec>,
+}
+
+/// The variable that names the device where no option does.
+pub const DEVICE_VARIABLE: &str = "MANYDEPTH_DEVICE";
+
+/// The devices `MANYDEPTH_DEVICE` names (comma-separated), or none where it is unset or empty;
+/// a bad value is an error naming the variable.
+pub fn devices_from_env() -> Result<Option<Vec<DeviceSpec>>> {
+    let Ok(value) = std::env::var(DEVICE_VARIABLE) else {
+        return Ok(None);
+    };
+    if value.trim().is_empty() {
+        return Ok(None);
+    }
+    let specs = value
+        .split(',')
+        .map(|s| s.trim().parse::<DeviceSpec>())
+        .collect::<Result<Vec<_>, _>>()
+        .map_err(|e| anyhow::anyhow!("{DEVICE_VARIABLE}={value}: {e}"))?;
+    Ok(Some(specs))
 }
 
 impl DeviceArgs {
+    /// The device asked for: the option, else the variable, else the CPU.
+    pub fn spec(&self) -> Result<DeviceSpec> {
+        Ok(match (&self.device, devices_from_env()?) {
+            (Some(spec), _) => spec.clone(),
+            (None, Some(specs)) => specs[0].clone(),
+            (None, None) => DeviceSpec::Cpu,
+        })
+    }
+
     /// Opens the device, naming it when it cannot be opened.
     pub fn open(&self) -> Result<Device> {
-        Ok(self.device.open()?)
+        Ok(self.spec()?.open()?)
     }
 }
 

@@ -2,6 +2,8 @@
 //! options (every default comes from them).
 
 use std::path::PathBuf;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
 
 use anyhow::{bail, Result};
 use manydepth::model::matching_encoder::DepthBinning;
@@ -12,10 +14,11 @@ use manydepth_train::trainer::options::{
     DataOptions, Dataset, EncoderInit, LoadWeights, ModelOptions, Network, RunOptions, Schedule,
     Split,
 };
-use manydepth_train::{run_train, TrainOptions};
+use manydepth_train::{TrainOptions, Trainer};
 
+use crate::memory;
 use crate::progress::Bar;
-use crate::values::one_of;
+use crate::values::{count, number, one_of};
 
 /// How the encoders start, as the published `--weights-init` names it.
 #[derive(
@@ -57,33 +60,33 @@ pub struct TrainFlags {
     /// How the cost volume's planes are spaced: linear or inverse.
     #[arg(long, default_value_t = defaults().step.binning)]
     pub depth_binning: DepthBinning,
-    /// Cost-volume planes (at most 1024).
-    #[arg(long, default_value_t = defaults().step.num_depth_bins)]
+    /// Cost-volume planes (1 to 1024).
+    #[arg(long, default_value_t = defaults().step.num_depth_bins, value_parser = count(1, 1024))]
     pub num_depth_bins: usize,
-    /// Input height (a multiple of 32, at least 64).
-    #[arg(long, default_value_t = defaults().model.height)]
+    /// Input height (a multiple of 32, 64 to 4096).
+    #[arg(long, default_value_t = defaults().model.height, value_parser = count(64, 4096))]
     pub height: usize,
-    /// Input width (a multiple of 32, at least 64).
-    #[arg(long, default_value_t = defaults().model.width)]
+    /// Input width (a multiple of 32, 64 to 4096).
+    #[arg(long, default_value_t = defaults().model.width, value_parser = count(64, 4096))]
     pub width: usize,
     /// Weight of the edge-aware smoothness.
-    #[arg(long, default_value_t = defaults().step.disparity_smoothness)]
+    #[arg(long, default_value_t = defaults().step.disparity_smoothness, value_parser = number(0.0, 10.0, false))]
     pub disparity_smoothness: f64,
     /// Loss scales.
-    #[arg(long, num_args = 1.., value_delimiter = ',', default_values_t = defaults().step.scales)]
+    #[arg(long, num_args = 1.., value_delimiter = ',', default_values_t = defaults().step.scales, value_parser = count(0, 3))]
     pub scales: Vec<usize>,
     /// Nearest depth of the network's output.
-    #[arg(long, default_value_t = defaults().step.depth.min)]
+    #[arg(long, default_value_t = defaults().step.depth.min, value_parser = number(0.0, 1000.0, true))]
     pub min_depth: f64,
     /// Farthest depth of the network's output.
-    #[arg(long, default_value_t = defaults().step.depth.max)]
+    #[arg(long, default_value_t = defaults().step.depth.max, value_parser = number(0.0, 10000.0, true))]
     pub max_depth: f64,
-    /// Frames the loss reconstructs the current frame from (0 first).
+    /// Frames the loss reconstructs the current frame from (0 first, each within -16..=16).
     #[arg(long, num_args = 1.., value_delimiter = ',', allow_negative_numbers = true,
-        default_values_t = std::iter::once(0).chain(defaults().step.source_ids).collect::<Vec<i32>>())]
+        default_values_t = std::iter::once(0).chain(defaults().step.source_ids).collect::<Vec<i32>>(), value_parser = clap::value_parser!(i32).range(-16..=16))]
     pub frame_ids: Vec<i32>,
-    /// Previous frames in the cost volume (at most 8).
-    #[arg(long, default_value_t = 1)]
+    /// Previous frames in the cost volume (1 to 8).
+    #[arg(long, default_value_t = 1, value_parser = count(1, 8))]
     pub num_matching_frames: usize,
     /// Also match against the next frame (not online).
     #[arg(long)]
@@ -94,26 +97,26 @@ pub struct TrainFlags {
     /// No consistency mask: the reprojection loss everywhere.
     #[arg(long)]
     pub disable_motion_masking: bool,
-    /// Samples per step (split evenly over --devices).
-    #[arg(long, default_value_t = defaults().schedule.batch_size)]
+    /// Samples per step (split evenly over --devices; 1 to 1024).
+    #[arg(long, default_value_t = defaults().schedule.batch_size, value_parser = count(1, 1024))]
     pub batch_size: usize,
-    /// Adam's learning rate.
-    #[arg(long, default_value_t = defaults().schedule.learning_rate)]
+    /// Adam's learning rate (0 to 1).
+    #[arg(long, default_value_t = defaults().schedule.learning_rate, value_parser = number(0.0, 1.0, false))]
     pub learning_rate: f64,
     /// Epochs to train.
-    #[arg(long, default_value_t = defaults().schedule.num_epochs)]
+    #[arg(long, default_value_t = defaults().schedule.num_epochs, value_parser = count(1, 100_000))]
     pub num_epochs: usize,
     /// The learning rate drops tenfold every this many epochs.
-    #[arg(long, default_value_t = defaults().schedule.scheduler_step_size)]
+    #[arg(long, default_value_t = defaults().schedule.scheduler_step_size, value_parser = count(1, 100_000))]
     pub scheduler_step_size: usize,
     /// Freeze the teacher and pose networks from the start.
     #[arg(long)]
     pub freeze_teacher_and_pose: bool,
     /// Freeze the teacher and pose networks at this epoch.
-    #[arg(long, default_value_t = defaults().schedule.freeze_teacher_epoch)]
+    #[arg(long, default_value_t = defaults().schedule.freeze_teacher_epoch, value_parser = count(0, 100_000))]
     pub freeze_teacher_epoch: usize,
     /// Freeze at this step instead of by epoch.
-    #[arg(long)]
+    #[arg(long, value_parser = count(0, 1_000_000_000))]
     pub freeze_teacher_step: Option<usize>,
     /// Seed of the initial weights, the sampling order and the augmentations.
     #[arg(long, default_value_t = defaults().schedule.seed)]
@@ -146,17 +149,20 @@ pub struct TrainFlags {
     #[arg(long)]
     pub mono_weights_folder: Option<PathBuf>,
     /// Log every this many batches in the first 2000 steps (then every 2000 steps).
-    #[arg(long, default_value_t = defaults().run.log_frequency)]
+    #[arg(long, default_value_t = defaults().run.log_frequency, value_parser = count(1, 1_000_000))]
     pub log_frequency: usize,
     /// Save a checkpoint every this many epochs (and at the end).
-    #[arg(long, default_value_t = defaults().run.save_frequency)]
+    #[arg(long, default_value_t = defaults().run.save_frequency, value_parser = count(1, 100_000))]
     pub save_frequency: usize,
     /// Keep only the newest N checkpoints (about 0.6 GB each at ResNet-18); all without.
-    #[arg(long)]
+    #[arg(long, value_parser = count(1, 10_000))]
     pub keep_checkpoints: Option<usize>,
     /// Continue the run from the last checkpoint in its folder (which must exist).
     #[arg(long)]
     pub resume: bool,
+    /// Replace an earlier run in the run folder (a new run there is refused without it).
+    #[arg(long, conflicts_with = "resume")]
+    pub overwrite: bool,
     /// The split files' folder (the published `splits/`).
     #[arg(long, default_value_os_t = defaults().data.splits_dir)]
     pub splits_dir: PathBuf,
@@ -166,10 +172,10 @@ pub struct TrainFlags {
     /// Neighbouring frames are this many frames apart: the supervising frames (-N, 0, +N) and
     /// the lookup frame (KITTI raw, KITTI odometry, video folders; samples without frames that
     /// far are left out).
-    #[arg(long, default_value_t = defaults().data.frame_stride)]
+    #[arg(long, default_value_t = defaults().data.frame_stride, value_parser = count(1, 100))]
     pub frame_stride: usize,
     /// Stop after this many steps (none: run every epoch).
-    #[arg(long)]
+    #[arg(long, value_parser = count(1, 1_000_000_000))]
     pub max_steps: Option<usize>,
 }
 
@@ -221,12 +227,6 @@ impl TrainFlags {
             bail!(
                 "--frame-ids: must start with 0, the current frame (got {:?})",
                 self.frame_ids
-            );
-        }
-        if !(1..=8).contains(&self.num_matching_frames) {
-            bail!(
-                "--num-matching-frames: must be from 1 to 8 (got {})",
-                self.num_matching_frames
             );
         }
         let mut lookup_ids = vec![];
@@ -288,6 +288,7 @@ impl TrainFlags {
                 save_frequency: self.save_frequency,
                 keep_checkpoints: self.keep_checkpoints,
                 resume: self.resume,
+                overwrite: self.overwrite,
             },
         };
         options.validate()?;
@@ -301,26 +302,44 @@ pub struct TrainArgs {
     #[command(flatten)]
     pub flags: Box<TrainFlags>,
     /// Devices to split each batch over, e.g. `cuda:0,cuda:1` (gradients are summed on the
-    /// first, which keeps the networks and the optimiser).
-    #[arg(
-        long,
-        visible_alias = "device",
-        env = "MANYDEPTH_DEVICE",
-        value_delimiter = ',',
-        default_value = "cpu"
-    )]
-    pub devices: Vec<DeviceSpec>,
+    /// first, which keeps the networks and the optimiser); without it, MANYDEPTH_DEVICE, else
+    /// cpu.
+    #[arg(long, visible_alias = "device", value_delimiter = ',')]
+    pub devices: Option<Vec<DeviceSpec>>,
 }
 
 /// Trains and prints where the run ended.
 pub fn run(args: &TrainArgs) -> Result<()> {
     let options = args.flags.options()?;
-    let devices = args
-        .devices
+    let need = memory::training(
+        options.model.width,
+        options.model.height,
+        options.step.num_depth_bins,
+        options.schedule.batch_size,
+    );
+    memory::check_fits("a training step at these sizes", need)?;
+    let specs = match (&args.devices, crate::devices_from_env()?) {
+        (Some(specs), _) => specs.clone(),
+        (None, Some(specs)) => specs,
+        (None, None) => vec![DeviceSpec::Cpu],
+    };
+    let devices = specs
         .iter()
         .map(|d| d.open())
         .collect::<Result<Vec<_>, _>>()?;
-    let summary = run_train(&options, &devices, &mut Bar::default())?;
+    // Ctrl-C ends the run after the step under way, with a checkpoint there; a second one ends
+    // it at once.
+    let stop = Arc::new(AtomicBool::new(false));
+    let flag = stop.clone();
+    ctrlc::set_handler(move || {
+        if flag.swap(true, Ordering::SeqCst) {
+            std::process::exit(130);
+        }
+        eprintln!("\ninterrupted: stopping after this step and saving a checkpoint (Ctrl-C again to quit now)");
+    })?;
+    let summary = Trainer::new(options, &devices)?
+        .stop_when(stop)
+        .run(&mut Bar::default())?;
     println!(
         "{} steps, last loss {}; checkpoint: {}",
         summary.steps,

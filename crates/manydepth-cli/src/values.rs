@@ -15,6 +15,36 @@ where
     PossibleValuesParser::new(T::VARIANTS).try_map(|s| s.parse::<T>().map_err(|e| e.to_string()))
 }
 
+/// A whole number from `lo` to `hi`: every count an option takes has a bound no real use
+/// reaches, so that a typo cannot ask for all the machine's memory or time.
+pub fn count(lo: u64, hi: u64) -> impl TypedValueParser<Value = usize> {
+    clap::value_parser!(u64)
+        .range(lo..=hi)
+        .map(|v| usize::try_from(v).unwrap_or(usize::MAX))
+}
+
+/// A finite number in `lo..=hi` (`open_lo`: above `lo`, not equal to it).
+pub fn number(lo: f64, hi: f64, open_lo: bool) -> impl TypedValueParser<Value = f64> {
+    clap::builder::StringValueParser::new().try_map(move |s: String| {
+        let v: f64 = s
+            .trim()
+            .parse()
+            .map_err(|_| format!("'{s}' is not a number"))?;
+        let above = if open_lo { v > lo } else { v >= lo };
+        if v.is_finite() && above && v <= hi {
+            Ok(v)
+        } else {
+            let open = if open_lo { "(" } else { "[" };
+            Err(format!("{v} is not in {open}{lo}, {hi}]"))
+        }
+    })
+}
+
+/// [`number`] as an f32.
+pub fn number32(lo: f64, hi: f64, open_lo: bool) -> impl TypedValueParser<Value = f32> {
+    number(lo, hi, open_lo).map(|v| v as f32)
+}
+
 /// The flag that sets a library field (`schedule.batch_size` is `--batch-size`).
 pub fn flag(field: &str) -> String {
     let renamed = [

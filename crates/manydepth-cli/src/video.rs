@@ -18,7 +18,8 @@ use manydepth::{
 use crate::npy::{read_npy, write_npy};
 use crate::pointcloud::{ground_plane_scale, write_ply};
 use crate::progress::Bar;
-use crate::DeviceArgs;
+use crate::values::{count, number};
+use crate::{guard, DeviceArgs};
 use manydepth::geometry::Pinhole;
 
 const VIDEO_EXTENSIONS: &[&str] = &["mp4", "mkv", "avi", "mov", "webm", "m4v", "mpg", "mpeg"];
@@ -79,11 +80,11 @@ pub struct VideoArgs {
     #[arg(long)]
     pub mode: Option<Mode>,
     /// Previous frames matched in the cost volume (the published models use 1).
-    #[arg(long, default_value_t = 1)]
+    #[arg(long, default_value_t = 1, value_parser = count(1, 8))]
     pub matching_frames: usize,
     /// The lookup frame of frame t is t - stride (skip frames of fast video to reach the
     /// ~10 fps motion KITTI-trained models expect).
-    #[arg(long, default_value_t = 1)]
+    #[arg(long, default_value_t = 1, value_parser = count(1, 1000))]
     pub stride: usize,
     /// Show each input frame above its depth.
     #[arg(long)]
@@ -95,25 +96,25 @@ pub struct VideoArgs {
     #[arg(long)]
     pub gif: Option<PathBuf>,
     /// Frame rate of the video and GIF.
-    #[arg(long, default_value_t = 10.0)]
+    #[arg(long, default_value_t = 10.0, value_parser = number(0.0, 240.0, true))]
     pub fps: f64,
     /// Write a coloured point cloud (.ply) per frame.
     #[arg(long)]
     pub save_ply: bool,
     /// Points farther than this (after scaling) are left out of the point clouds.
-    #[arg(long, default_value_t = 80.0)]
+    #[arg(long, default_value_t = 80.0, value_parser = number(0.0, 100_000.0, true))]
     pub max_depth: f64,
     /// Multiply network depth by this to get metres.
-    #[arg(long)]
+    #[arg(long, value_parser = number(0.0, 1e6, true))]
     pub metric_scale: Option<f64>,
     /// Estimate the metric scale per frame from the ground plane, the camera being this many
     /// metres above it (KITTI: 1.65).
-    #[arg(long, conflicts_with = "metric_scale")]
+    #[arg(long, conflicts_with = "metric_scale", value_parser = number(0.0, 100.0, true))]
     pub camera_height: Option<f64>,
     /// Test-time refinement (the paper's +TTR, 50 steps): before each frame is predicted, the
     /// depth and pose encoders take this many self-supervised steps on it and its neighbours
     /// (the frames `stride` before and after); needs the model's teacher. 0: none.
-    #[arg(long, default_value_t = 0)]
+    #[arg(long, default_value_t = 0, value_parser = count(0, 1000))]
     pub ttr_steps: usize,
     #[command(flatten)]
     pub device: DeviceArgs,
@@ -142,6 +143,17 @@ impl VideoArgs {
         check_writable(&self.out.join("probe"))?;
         for path in self.video.iter().chain(&self.gif) {
             check_writable(path)?;
+        }
+        let input = Path::new(&self.input);
+        let mut outputs = vec![("--out", self.out.as_path())];
+        outputs.extend(self.video.as_deref().map(|v| ("--video", v)));
+        outputs.extend(self.gif.as_deref().map(|g| ("--gif", g)));
+        guard::outputs_apart(
+            &[("--input", input), ("--intrinsics", &self.intrinsics)],
+            &outputs,
+        )?;
+        if !(input.is_file() && has_extension(input, VIDEO_EXTENSIONS)) {
+            guard::folder_apart("--out", &self.out, &list_frames(&self.input)?)?;
         }
         if self.video.is_some() {
             ffmpeg()?;
@@ -274,6 +286,40 @@ impl FrameOutputs<'_> {
     }
 }
 
+/// Every frame's name and size before any is predicted: the frames must exist, have readable
+/// headers and one size, and the stride must leave some frame a lookup frame. Returns the size.
+fn scan_frames(req: &VideoArgs, frames: &[PathBuf]) -> Result<(u32, u32)> {
+    let size = |path: &Path| {
+        image::image_dimensions(path)
+            .with_context(|| format!("{}: not a readable image", path.display()))
+    };
+    let first = size(&frames[0])?;
+    for path in &frames[1..] {
+        let other = size(path)?;
+        if other != first {
+            bail!(
+                "{}: frame is {}x{}, the sequence's first frame ({}) {}x{}",
+                path.display(),
+                other.0,
+                other.1,
+                frames[0].display(),
+                first.0,
+                first.1
+            );
+        }
+    }
+    if req.stride >= frames.len() && req.mode != Some(Mode::Mono) {
+        bail!(
+            "--stride {}: the sequence has {} frames, so no frame has one {} before it to match \
+             (every frame would be predicted in mono mode; use --mode mono for that)",
+            req.stride,
+            frames.len(),
+            req.stride
+        );
+    }
+    Ok(first)
+}
+
 /// Reads frame `path`, which must have the sequence's first frame's size.
 fn read_frame(path: &Path, first: Option<&Done>) -> Result<RgbImage> {
     let img = load_rgb(path)?;
@@ -296,10 +342,11 @@ fn read_frame(path: &Path, first: Option<&Done>) -> Result<RgbImage> {
 /// the run with its name; the outputs of the frames before it are kept and the colour images,
 /// video and GIF are still made from them.
 fn run_video(req: &VideoArgs, device: &Device) -> Result<VideoSummary> {
-    let intrinsics = Intrinsics::from_json_file(&req.intrinsics)?;
-    let model = ManyDepth::load(&req.model, device)?;
     let scratch = req.out.join(".frames");
     let frames = frames_of(&req.input, &scratch)?;
+    let size = scan_frames(req, &frames)?;
+    let intrinsics = Intrinsics::from_json_file_for_image(&req.intrinsics, size)?;
+    let model = ManyDepth::load(&req.model, device)?;
     std::fs::create_dir_all(&req.out).with_context(|| format!("creating {}", req.out.display()))?;
     let mut predictor: Box<dyn FramePredictor + '_> = match req.ttr_steps {
         0 => Box::new(Streamed {
@@ -336,6 +383,7 @@ fn run_video(req: &VideoArgs, device: &Device) -> Result<VideoSummary> {
             let img = read_frame(path, out.done.first())?;
             let small = resize_lanczos(&img, w as u32, h as u32);
             let pred = predictor.next(index, to_tensor(&small, device))?;
+            crate::infer::finite(&pred.disp[0], &req.model)?;
             out.write(path, &img, &small, pred)
         })();
         if let Err(e) = step {

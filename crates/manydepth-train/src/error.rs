@@ -34,11 +34,29 @@ pub enum Error {
         /// The rule it breaks.
         problem: String,
     },
-    /// Training produced a non-finite loss.
-    #[error("the loss became {loss} at step {step} (epoch {epoch}); the last good checkpoint is {}",
+    /// Training was interrupted (Ctrl-C); it stopped after a step and saved a checkpoint there.
+    #[error("interrupted after step {step}; saved {} (continue with --resume)", checkpoint.display())]
+    Interrupted {
+        /// The last step taken.
+        step: usize,
+        /// The checkpoint written at that step.
+        checkpoint: PathBuf,
+    },
+    /// Another process is training into the same run folder.
+    #[error("{}: another training run (process {pid}) is writing this run folder; wait for it, or choose another model name", path.display())]
+    RunInUse {
+        /// The run folder.
+        path: PathBuf,
+        /// The process holding it (as it wrote itself in the lock file).
+        pid: String,
+    },
+    /// Training produced a non-finite loss or non-finite weights.
+    #[error("{what} became {loss} at step {step} (epoch {epoch}); nothing was saved after it, the last good checkpoint is {}",
             last_checkpoint.as_ref().map_or("none".into(), |p| p.display().to_string()))]
     Diverged {
-        /// The loss value.
+        /// What: the loss, or a parameter by its module path.
+        what: String,
+        /// The loss value (NaN for a parameter).
         loss: f64,
         /// The step that produced it.
         step: usize,

@@ -174,7 +174,7 @@ impl TrainModels {
         Some(TrainModels {
             encoder: parts.encoder,
             depth: parts.depth,
-            pose: parts.pose,
+            pose: parts.pose?,
             mono: parts.mono?,
         })
     }
@@ -188,7 +188,7 @@ impl TrainModels {
             config,
             encoder,
             depth: self.depth.valid(),
-            pose: self.pose.valid(),
+            pose: Some(self.pose.valid()),
             mono: Some(self.mono.valid()),
             device,
         })

@@ -207,7 +207,7 @@ fn load_pth<M: Module>(_: &mut M, path: &Path, _: NetworkFile) -> Result<ApplyRe
 }
 
 /// The module path of the first parameter or running statistic with a NaN or infinity.
-fn first_non_finite<M: Module>(module: &M) -> Option<String> {
+pub fn first_non_finite<M: Module>(module: &M) -> Option<String> {
     struct Finder(Option<String>);
     impl PathVisitor for Finder {
         fn float<const D: usize>(&mut self, path: &str, param: &Param<Tensor<D>>) {
@@ -432,11 +432,25 @@ pub enum Teacher {
     Required,
 }
 
+/// Whether a network of a model folder is loaded.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum Need {
+    /// It must be there.
+    #[default]
+    Required,
+    /// Load it if its files are there.
+    IfPresent,
+    /// Leave it out.
+    Skip,
+}
+
 /// How to load a model folder.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
 pub struct LoadOptions {
     /// Whether to load the teacher.
     pub teacher: Teacher,
+    /// Whether to load the pose network (mono mode needs none).
+    pub pose: Need,
     /// Override the depth-bin spacing (official `.pth` files do not record it; linear
     /// otherwise).
     pub binning: Option<DepthBinning>,
@@ -456,9 +470,14 @@ pub fn load_model(dir: &Path, options: LoadOptions, device: &Device) -> Result<M
     let fresh = ManyDepth::new(config, false, device);
     let encoder = load_network(fresh.encoder, &require(ENCODER)?, ENCODER)?;
     let depth = load_network(fresh.depth, &require(DEPTH)?, DEPTH)?;
-    let pose = PoseNet {
-        encoder: load_network(fresh.pose.encoder, &require(POSE_ENCODER)?, POSE_ENCODER)?,
-        decoder: load_network(fresh.pose.decoder, &require(POSE)?, POSE)?,
+    let has_pose = network_path(dir, POSE_ENCODER).is_some() && network_path(dir, POSE).is_some();
+    let pose = match (options.pose, fresh.pose) {
+        (Need::Skip, _) | (_, None) => None,
+        (Need::IfPresent, _) if !has_pose => None,
+        (_, Some(fresh)) => Some(PoseNet {
+            encoder: load_network(fresh.encoder, &require(POSE_ENCODER)?, POSE_ENCODER)?,
+            decoder: load_network(fresh.decoder, &require(POSE)?, POSE)?,
+        }),
     };
     let present =
         network_path(dir, MONO_ENCODER).is_some() && network_path(dir, MONO_DEPTH).is_some();
@@ -498,8 +517,10 @@ pub fn save_model(model: &ManyDepth, dir: &Path) -> Result<()> {
     ];
     save_network(&model.encoder, dir, ENCODER, &meta)?;
     save_network(&model.depth, dir, DEPTH, &[])?;
-    save_network(&model.pose.encoder, dir, POSE_ENCODER, &[])?;
-    save_network(&model.pose.decoder, dir, POSE, &[])?;
+    if let Some(pose) = &model.pose {
+        save_network(&pose.encoder, dir, POSE_ENCODER, &[])?;
+        save_network(&pose.decoder, dir, POSE, &[])?;
+    }
     if let Some(m) = &model.mono {
         save_network(&m.encoder, dir, MONO_ENCODER, &[])?;
         save_network(&m.decoder, dir, MONO_DEPTH, &[])?;

@@ -141,6 +141,27 @@ pub enum IntrinsicsProblem {
     /// The matrix is singular.
     #[error("the intrinsics matrix is not invertible")]
     Singular,
+    /// The matrix is not a pinhole camera's `[[fx, s, cx], [0, fy, cy], [0, 0, 1]]`.
+    #[error(
+        "not a camera matrix: expected [[fx, s, cx], [0, fy, cy], [0, 0, 1]] with the last row \
+         [0, 0, 1] and zeros below the diagonal, got {0:?}"
+    )]
+    NotACamera([[f64; 3]; 3]),
+    /// The values are in pixels, or otherwise outside what normalised intrinsics can be.
+    #[error(
+        "{problem}: the intrinsics must be normalised by the image size, row 0 divided by the \
+         width and row 1 by the height (KITTI: [[0.58, 0, 0.5], [0, 1.92, 0.5], [0, 0, 1]]), \
+         so that 0 < fx, fy <= {max_focal} and the principal point lies in the image \
+         (0 <= cx, cy <= 1){hint}"
+    )]
+    NotNormalised {
+        /// What is out of range.
+        problem: String,
+        /// The largest normalised focal length accepted.
+        max_focal: f64,
+        /// What dividing by the image size would give, where it is known.
+        hint: String,
+    },
 }
 
 /// Why a device cannot be used.

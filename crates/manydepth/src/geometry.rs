@@ -300,12 +300,71 @@ impl Intrinsics {
         k: [[0.58, 0.0, 0.5], [0.0, 1.92, 0.5], [0.0, 0.0, 1.0]],
     };
 
-    /// Checks that the matrix is finite and invertible.
+    /// The largest normalised focal length accepted: a field of view of about 3 degrees (a
+    /// focal length of 20 image widths); anything larger is taken for pixels.
+    pub const MAX_FOCAL: f64 = 20.0;
+
+    /// Checks that the matrix describes a camera: finite, a pinhole camera's shape, normalised
+    /// by the image size (the published JSON's convention) and invertible.
     pub fn new(k: [[f64; 3]; 3]) -> Result<Self, IntrinsicsProblem> {
-        let intrinsics = Intrinsics { k };
+        Self::checked(k, None)
+    }
+
+    /// [`Self::new`] for the frames of `image_size` (width, height), whose errors then say what
+    /// the matrix would be if its values were pixels of that image.
+    pub fn for_image(k: [[f64; 3]; 3], image_size: (u32, u32)) -> Result<Self, IntrinsicsProblem> {
+        Self::checked(k, Some(image_size))
+    }
+
+    fn checked(
+        k: [[f64; 3]; 3],
+        image_size: Option<(u32, u32)>,
+    ) -> Result<Self, IntrinsicsProblem> {
         if k.iter().flatten().any(|v| !v.is_finite()) {
             return Err(IntrinsicsProblem::NonFinite);
         }
+        if k[1][0] != 0.0 || k[2] != [0.0, 0.0, 1.0] {
+            return Err(IntrinsicsProblem::NotACamera(k));
+        }
+        let (fx, fy, cx, cy) = (k[0][0], k[1][1], k[0][2], k[1][2]);
+        let problem = if !(fx > 0.0 && fy > 0.0) {
+            Some(format!(
+                "the focal lengths fx = {fx}, fy = {fy} must be positive"
+            ))
+        } else if fx > Self::MAX_FOCAL || fy > Self::MAX_FOCAL {
+            Some(format!("fx = {fx}, fy = {fy} look like pixels"))
+        } else if !((0.0..=1.0).contains(&cx) && (0.0..=1.0).contains(&cy)) {
+            Some(format!(
+                "the principal point ({cx}, {cy}) lies outside the image"
+            ))
+        } else if k[0][1].abs() > fx {
+            Some(format!("the skew {} is larger than fx = {fx}", k[0][1]))
+        } else {
+            None
+        };
+        if let Some(problem) = problem {
+            let hint = match image_size {
+                Some((w, h)) if fx > 1.0 && fy > 1.0 => {
+                    let (w, h) = (w as f64, h as f64);
+                    format!(
+                        "; for this {w}x{h} image, dividing by its size gives [[{:.4}, {:.4}, \
+                         {:.4}], [0, {:.4}, {:.4}], [0, 0, 1]]",
+                        fx / w,
+                        k[0][1] / w,
+                        cx / w,
+                        fy / h,
+                        cy / h
+                    )
+                }
+                _ => String::new(),
+            };
+            return Err(IntrinsicsProblem::NotNormalised {
+                problem,
+                max_focal: Self::MAX_FOCAL,
+                hint,
+            });
+        }
+        let intrinsics = Intrinsics { k };
         if invert4(intrinsics.scaled(1.0, 1.0)).is_none() {
             return Err(IntrinsicsProblem::Singular);
         }
@@ -325,18 +384,31 @@ impl Intrinsics {
 
     /// Parses the published demo's format: a 3x3 JSON array of arrays of numbers.
     pub fn from_json(text: &str) -> Result<Self, IntrinsicsProblem> {
-        let k: [[f64; 3]; 3] =
-            serde_json::from_str(text).map_err(|e| IntrinsicsProblem::Parse(e.to_string()))?;
-        Self::new(k)
+        Self::new(Self::parse_json(text)?)
+    }
+
+    fn parse_json(text: &str) -> Result<[[f64; 3]; 3], IntrinsicsProblem> {
+        serde_json::from_str(text).map_err(|e| IntrinsicsProblem::Parse(e.to_string()))
     }
 
     /// Reads [`Intrinsics::from_json`]'s format from a file.
     pub fn from_json_file(path: &Path) -> crate::Result<Self> {
+        Self::read_file(path, None)
+    }
+
+    /// Reads the file for frames of `image_size` (width, height): see [`Self::for_image`].
+    pub fn from_json_file_for_image(path: &Path, image_size: (u32, u32)) -> crate::Result<Self> {
+        Self::read_file(path, Some(image_size))
+    }
+
+    fn read_file(path: &Path, image_size: Option<(u32, u32)>) -> crate::Result<Self> {
         let text = std::fs::read_to_string(path).map_err(|e| crate::Error::io(path, e))?;
-        Self::from_json(&text).map_err(|problem| crate::Error::Intrinsics {
-            path: Some(path.to_path_buf()),
-            problem,
-        })
+        Self::parse_json(&text)
+            .and_then(|k| Self::checked(k, image_size))
+            .map_err(|problem| crate::Error::Intrinsics {
+                path: Some(path.to_path_buf()),
+                problem,
+            })
     }
 
     /// The 4x4 K for an image of `width` x `height` pixels (rows 0 and 1 scaled).

@@ -134,7 +134,14 @@ impl ManyDepth {
         }
         let mut g = Builder::new(export);
         match export.network {
-            OnnxNetwork::Multi => self.multi_graph(&mut g),
+            OnnxNetwork::Multi => {
+                let pose = self.pose.as_ref().ok_or_else(|| Error::Invalid {
+                    what: "network",
+                    problem: "the multi-frame graph needs the pose network (pose_encoder, pose)"
+                        .into(),
+                })?;
+                self.multi_graph(&mut g, pose)
+            }
             OnnxNetwork::Mono => self.mono_graph(&mut g),
             OnnxNetwork::Teacher => {
                 let teacher = self.mono.as_ref().ok_or_else(|| Error::Invalid {
@@ -156,12 +163,12 @@ impl ManyDepth {
             })?)
     }
 
-    fn multi_graph(&self, g: &mut Builder) {
+    fn multi_graph(&self, g: &mut Builder, pose_net: &PoseNet) {
         let (h, w) = (self.config.height, self.config.width);
         let target = g.image_input("target", h, w);
         let source = g.image_input("source", h, w);
         let k = g.input("K", vec![g.batch.clone(), Dim::Fixed(4), Dim::Fixed(4)]);
-        let pose = g.pose(&source, &target, &self.pose);
+        let pose = g.pose(&source, &target, pose_net);
         g.output(
             "pose",
             &pose,

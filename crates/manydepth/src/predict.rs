@@ -129,17 +129,23 @@ impl ManyDepth {
     }
 
     /// The pose network on (source, target): cam_T_cam maps target points into the source.
+    /// An error for a model loaded without its pose network.
     ///
     /// # Shapes
     /// - `source`, `target`: `[batch, 3, height, width]` in [0, 1]
-    pub fn pose_trace(&self, source: Tensor<4>, target: Tensor<4>) -> PoseTrace {
-        let out = self.pose.forward(source, target);
+    pub fn pose_trace(&self, source: Tensor<4>, target: Tensor<4>) -> Result<PoseTrace> {
+        let pose = self.pose.as_ref().ok_or(Error::Invalid {
+            what: "pose network",
+            problem: "the model was loaded without it (pose_encoder, pose): only mono mode works"
+                .into(),
+        })?;
+        let out = pose.forward(source, target);
         let cam_t_cam = pose_matrix(&out, true);
-        PoseTrace {
+        Ok(PoseTrace {
             axisangle: out.axisangle,
             translation: out.translation,
             cam_t_cam,
-        }
+        })
     }
 
     /// Depth for `target` (any size; resized as the published demo does), from `source`, the
@@ -267,6 +273,7 @@ impl ManyDepth {
                 (current, lookup)
             },
         );
+        let pose = pose.transpose()?;
         let lookup = pose.as_ref().map(|p| match mode {
             // In static mode the lookup frame is the target itself, whose features are at hand.
             Mode::Static => Lookup::new(vec![f1.clone()], vec![p.cam_t_cam.clone()]),

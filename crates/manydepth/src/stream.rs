@@ -122,8 +122,8 @@ impl<M: Borrow<ManyDepth>> DepthStream<M> {
             mode,
         )?;
         // A frame predicted in mono mode still links the chain of poses for the frames after it.
-        if let (None, Some(previous)) = (&prediction.pose, past.first()) {
-            prediction.pose = Some(model.pose_trace(previous.image.clone(), image.clone()));
+        if let (None, Some(previous), Some(_)) = (&prediction.pose, past.first(), model.pose()) {
+            prediction.pose = Some(model.pose_trace(previous.image.clone(), image.clone())?);
         }
         self.history.push_back(PastFrame {
             image,

@@ -28,10 +28,13 @@ use manydepth_train::trainer::options::{
 };
 use manydepth_train::{run_train, TrainOptions};
 
+use crate::memory;
 use crate::progress::Bar;
 use crate::synth::{run_synth, SynthManifest, SynthOptions};
 use crate::train::WeightsInit;
+use crate::values::{count, number, number32};
 use crate::DeviceArgs;
+use manydepth::model::resnet::ResnetDepth;
 use published::PublishedRun;
 use reference::ReferenceLines;
 use report::{findings, markdown, summarise, Finding, Summary};
@@ -91,49 +94,49 @@ pub struct ExperimentOptions {
     #[arg(long, default_value = "synth_experiment")]
     pub out: PathBuf,
     /// Sequences rendered.
-    #[arg(long, default_value_t = 12)]
+    #[arg(long, default_value_t = 12, value_parser = count(4, 10_000))]
     pub sequences: usize,
     /// Frames per sequence.
-    #[arg(long, default_value_t = 150)]
+    #[arg(long, default_value_t = 150, value_parser = count(3, 100_000))]
     pub frames: usize,
     /// Rendered frame width (the ground truth's).
-    #[arg(long, default_value_t = 384)]
+    #[arg(long, default_value_t = 384, value_parser = count(8, 4096))]
     pub render_width: usize,
     /// Rendered frame height.
-    #[arg(long, default_value_t = 128)]
+    #[arg(long, default_value_t = 128, value_parser = count(8, 4096))]
     pub render_height: usize,
     /// Network input width.
-    #[arg(long, default_value_t = 192)]
+    #[arg(long, default_value_t = 192, value_parser = count(64, 4096))]
     pub width: usize,
     /// Network input height.
-    #[arg(long, default_value_t = 64)]
+    #[arg(long, default_value_t = 64, value_parser = count(64, 4096))]
     pub height: usize,
     /// Samples per step.
-    #[arg(long, default_value_t = 4)]
+    #[arg(long, default_value_t = 4, value_parser = count(1, 1024))]
     pub batch_size: usize,
     /// Training steps per model.
-    #[arg(long, default_value_t = 600)]
+    #[arg(long, default_value_t = 600, value_parser = count(1, 1_000_000))]
     pub steps: usize,
     /// Evaluate every this many steps (0: only at the end).
-    #[arg(long, default_value_t = 100)]
+    #[arg(long, default_value_t = 100, value_parser = count(0, 1_000_000))]
     pub eval_every: usize,
     /// Adam's learning rate.
-    #[arg(long, default_value_t = 1e-4)]
+    #[arg(long, default_value_t = 1e-4, value_parser = number(0.0, 1.0, false))]
     pub learning_rate: f64,
     /// Step at which the teacher and pose network freeze (default: 3/4 of --steps, as the
     /// published 15 of 20 epochs).
-    #[arg(long)]
+    #[arg(long, value_parser = count(0, 1_000_000_000))]
     pub freeze_teacher_step: Option<usize>,
     /// Seed of the synthetic data.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
     /// The camera's speed in the rendered data, relative to 0.5-1.5 m per frame
     /// (`synth --speed-scale`).
-    #[arg(long, default_value_t = 1.0)]
+    #[arg(long, default_value_t = 1.0, value_parser = number32(0.0, 10.0, true))]
     pub speed_scale: f32,
     /// The supervising frames and the lookup frame are this many frames apart (-N, 0, +N), in
     /// training and in the evaluation's lookup frame.
-    #[arg(long, default_value_t = 1)]
+    #[arg(long, default_value_t = 1, value_parser = count(1, 100))]
     pub frame_stride: usize,
     /// Training seeds (initial weights, sampling order, augmentation): every figure is a mean
     /// over them.
@@ -413,6 +416,13 @@ impl ExperimentOptions {
         self.synth_options().validate()?;
         self.train_options(Variant::Manydepth, self.seeds[0], self.steps)
             .validate()?;
+        // The ImageNet file is read now, not after the data set has been rendered.
+        if let Some(file) = &self.imagenet_weights {
+            let cpu = manydepth::DeviceSpec::Cpu.open()?;
+            manydepth::checkpoint::load_imagenet(file, ResnetDepth::R18, &cpu)?;
+        }
+        let need = memory::training(self.width, self.height, 96, self.batch_size);
+        memory::check_fits("a training step of this experiment", need)?;
         Ok(())
     }
 }
@@ -764,6 +774,22 @@ pub fn run_experiment(opts: &ExperimentOptions, device: &Device) -> Result<Exper
         None => vec![],
     };
     let prepared = prepare(opts, device)?;
+    // A checkpoint holds the networks twice (for inference and for resuming) and Adam's two
+    // moments; each run keeps its newest and a copy of its best networks.
+    let networks: u64 = std::fs::read_dir(untrained_dir(opts, opts.seeds[0]))
+        .map(|entries| {
+            entries
+                .filter_map(|e| e.ok()?.metadata().ok())
+                .map(|m| m.len())
+                .sum()
+        })
+        .unwrap_or(0);
+    let trained = opts.variants.len() * opts.seeds.len();
+    eprintln!(
+        "disk: about {:.1} GB for the {trained} runs' checkpoints ({:.2} GB each)",
+        (5 * networks * trained as u64) as f64 / 1e9,
+        (5 * networks) as f64 / 1e9
+    );
     let mut runs = vec![];
     for variant in [Variant::Manydepth, Variant::NoMotionMasking] {
         for &seed in &opts.seeds {

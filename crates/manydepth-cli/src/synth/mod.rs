@@ -29,6 +29,7 @@ use manydepth::Intrinsics;
 use manydepth_train::data::kitti::read_split;
 
 use crate::progress::Bar;
+use crate::values::{count, number32};
 pub use render::{Camera, Frame};
 pub use world::{World, WorldOptions};
 
@@ -38,42 +39,46 @@ pub struct SynthOptions {
     /// Output folder.
     #[arg(long)]
     pub out: PathBuf,
-    #[arg(long, default_value_t = 12)]
+    /// Sequences rendered (1 to 10 000).
+    #[arg(long, default_value_t = 12, value_parser = count(1, 10_000))]
     pub sequences: usize,
-    /// Frames per sequence.
-    #[arg(long, default_value_t = 200)]
+    /// Frames per sequence (3 to 100 000).
+    #[arg(long, default_value_t = 200, value_parser = count(3, 100_000))]
     pub frames: usize,
-    #[arg(long, default_value_t = 640)]
+    /// Frame width in pixels (8 to 4096).
+    #[arg(long, default_value_t = 640, value_parser = count(8, 4096))]
     pub width: usize,
-    #[arg(long, default_value_t = 192)]
+    /// Frame height in pixels (8 to 4096).
+    #[arg(long, default_value_t = 192, value_parser = count(8, 4096))]
     pub height: usize,
+    /// Seed of the worlds: the same seed gives the same bytes.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
-    /// Moving cars per 100 m of street.
-    #[arg(long, default_value_t = 4.0)]
+    /// Moving cars per 100 m of street (0 to 100).
+    #[arg(long, default_value_t = 4.0, value_parser = number32(0.0, 100.0, false))]
     pub moving_cars: f32,
-    /// Stops (camera still, traffic moving) per 100 frames.
-    #[arg(long, default_value_t = 1.0)]
+    /// Stops (camera still, traffic moving) per 100 frames (0 to 50).
+    #[arg(long, default_value_t = 1.0, value_parser = number32(0.0, 50.0, false))]
     pub stops: f32,
     /// The camera's speed relative to the default 0.5-1.5 m per frame (KITTI's at 10 fps);
     /// larger gives more parallax between neighbouring frames (at most 10).
-    #[arg(long, default_value_t = 1.0)]
+    #[arg(long, default_value_t = 1.0, value_parser = number32(0.0, 10.0, true))]
     #[serde(default = "one")]
     pub speed_scale: f32,
     /// Sequences held out for validation (after the training ones).
-    #[arg(long, default_value_t = 1)]
+    #[arg(long, default_value_t = 1, value_parser = count(0, 10_000))]
     pub val_sequences: usize,
     /// Sequences held out for testing (the last ones).
-    #[arg(long, default_value_t = 2)]
+    #[arg(long, default_value_t = 2, value_parser = count(0, 10_000))]
     pub test_sequences: usize,
     /// Every how many frames a test sequence contributes a test frame.
-    #[arg(long, default_value_t = 5)]
+    #[arg(long, default_value_t = 5, value_parser = count(1, 1000))]
     pub test_stride: usize,
-    /// Colour rays per pixel along each axis (anti-aliasing).
-    #[arg(long, default_value_t = 2)]
+    /// Colour rays per pixel along each axis (anti-aliasing; 1 to 8).
+    #[arg(long, default_value_t = 2, value_parser = count(1, 8))]
     pub supersample: usize,
     /// Ground truth stops here (0 beyond), like KITTI's LiDAR-based maps and the evaluation cap.
-    #[arg(long, default_value_t = 80.0)]
+    #[arg(long, default_value_t = 80.0, value_parser = number32(0.0, 1000.0, true))]
     pub max_gt_depth: f32,
     /// Replace an existing data set in --out.
     #[arg(long)]
@@ -257,7 +262,8 @@ pub fn run(opts: &SynthOptions) -> Result<()> {
 impl SynthOptions {
     /// Every number in range, before anything is rendered.
     pub fn validate(&self) -> Result<()> {
-        if self.sequences < self.test_sequences + self.val_sequences + 1 {
+        let held_out = self.test_sequences.checked_add(self.val_sequences);
+        if held_out.is_none_or(|h| h >= self.sequences) {
             bail!(
                 "--sequences {} leaves no training sequence after {} validation and {} test ones",
                 self.sequences,
@@ -284,6 +290,9 @@ impl SynthOptions {
         if !(self.max_gt_depth.is_finite() && self.max_gt_depth > 0.0) {
             bail!("--max-gt-depth must be finite and positive");
         }
+        // A frame's colour rays (three floats each), its depth, mask and image.
+        let per_frame = self.width * self.height * (self.supersample.pow(2) * 12 + 16);
+        crate::memory::check_fits("rendering a frame", per_frame as u64)?;
         manydepth::io::check_writable(&self.out.join("synth.json"))?;
         Ok(())
     }

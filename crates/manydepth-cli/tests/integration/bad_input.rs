@@ -127,6 +127,7 @@ fn non_finite_weights_are_refused_naming_the_tensor() {
     let options = LoadOptions {
         teacher: Teacher::Skip,
         binning: None,
+        ..LoadOptions::default()
     };
     let mut parts = load_model(&sm.demo.weights, options, &device)
         .unwrap()

@@ -40,6 +40,7 @@ fn streaming_equals_pairwise_inference_and_resets_to_mono() {
         LoadOptions {
             teacher: Teacher::Skip,
             binning: None,
+            ..LoadOptions::default()
         },
         &device,
     )

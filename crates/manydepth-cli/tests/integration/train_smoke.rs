@@ -45,6 +45,7 @@ fn trains_checkpoints_and_resumes() {
         LoadOptions {
             teacher: Teacher::Required,
             binning: None,
+            ..LoadOptions::default()
         },
         &test_device(),
     )
@@ -352,6 +353,7 @@ fn imagenet_weights_initialise_every_encoder() {
         LoadOptions {
             teacher: Teacher::Required,
             binning: None,
+            ..LoadOptions::default()
         },
         &device,
     )
@@ -371,7 +373,7 @@ fn imagenet_weights_initialise_every_encoder() {
     );
     assert!(
         same(
-            m.pose().encoder.encoder.conv1.weight.val(),
+            m.pose().unwrap().encoder.encoder.conv1.weight.val(),
             Tensor::cat(vec![w.clone(), w], 1).div_scalar(2.0)
         ),
         "pose conv1: RGB kernels repeated and halved"
@@ -481,6 +483,7 @@ fn a_diverging_run_stops_and_keeps_its_last_checkpoint() {
         LoadOptions {
             teacher: Teacher::Required,
             binning: None,
+            ..LoadOptions::default()
         },
         &test_device(),
     )

@@ -47,6 +47,12 @@ pub trait FrameSource: Send + Sync {
     /// The sequence sample `i` belongs to (test-time refinement starts afresh at each).
     fn sequence(&self, i: usize) -> String;
 
+    /// The line of the split file that names sample `i`, from 1, where it came from one.
+    fn line(&self, i: usize) -> Option<usize> {
+        let _ = i;
+        None
+    }
+
     /// The moving-object mask of sample `i`, where the data set has one (`synth` data).
     fn moving_mask(&self, i: usize) -> Option<PathBuf> {
         let _ = i;
@@ -104,6 +110,10 @@ impl FrameSource for KittiRawSource {
         self.lines[i].folder.clone()
     }
 
+    fn line(&self, i: usize) -> Option<usize> {
+        Some(self.lines[i].line)
+    }
+
     fn moving_mask(&self, i: usize) -> Option<PathBuf> {
         let line = &self.lines[i];
         Some(
@@ -159,6 +169,10 @@ impl FrameSource for KittiOdomSource {
 
     fn sequence(&self, i: usize) -> String {
         self.lines[i].folder.clone()
+    }
+
+    fn line(&self, i: usize) -> Option<usize> {
+        Some(self.lines[i].line)
     }
 }
 

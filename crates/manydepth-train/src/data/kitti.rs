@@ -13,6 +13,8 @@ pub struct SplitLine {
     pub frame: i64,
     /// 'l' (camera 2) or 'r' (camera 3).
     pub side: char,
+    /// Its line in the split file, from 1 (for messages).
+    pub line: usize,
 }
 
 impl SplitLine {
@@ -70,6 +72,7 @@ pub fn parse_split(text: &str) -> Result<Vec<SplitLine>, String> {
                 folder: folder.to_string(),
                 frame,
                 side,
+                line: i + 1,
             })
         })
         .collect::<Result<_, _>>()?;

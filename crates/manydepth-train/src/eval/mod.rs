@@ -378,6 +378,7 @@ fn run_depth_eval(
     let options = LoadOptions {
         teacher,
         binning: None,
+        ..LoadOptions::default()
     };
     let model = load_model(&req.model, options, device)?;
     let mut pred_writer = match &req.save_pred_disps {
@@ -581,7 +582,13 @@ fn run_pose_eval(
     progress.start("pairs", lines.len() as u64);
     let mut pred = Vec::with_capacity(lines.len());
     for line in &lines {
-        let out = model.pose().forward(load(line)?, load(&line.offset(1))?);
+        let pose = model.pose().ok_or_else(|| {
+            Error::file(
+                &req.model,
+                "the odometry splits score the pose network, which is not there",
+            )
+        })?;
+        let out = pose.forward(load(line)?, load(&line.offset(1))?);
         let m = to_vec(manydepth::model::pose_matrix(&out, false));
         pred.push(std::array::from_fn(|r| {
             std::array::from_fn(|c| m[r * 4 + c] as f64)

@@ -42,6 +42,7 @@ impl Refiner {
         let options = LoadOptions {
             teacher: Teacher::Required,
             binning: None,
+            ..LoadOptions::default()
         };
         let m = load_model(model_dir, options, &device)?;
         let config = *m.config();
@@ -91,7 +92,7 @@ impl Refiner {
                 config,
                 encoder,
                 depth: c.depth.valid(),
-                pose: c.pose.valid(),
+                pose: Some(c.pose.valid()),
                 mono: None,
                 device,
             })

@@ -114,6 +114,22 @@ pub fn last_checkpoint(models_dir: &Path) -> Option<(usize, PathBuf)> {
     checkpoints(models_dir).pop()
 }
 
+/// The half-written checkpoint folders a killed save left (`.weights_N.partial<pid>`).
+pub fn partial_checkpoints(models_dir: &Path) -> Vec<PathBuf> {
+    let Ok(entries) = std::fs::read_dir(models_dir) else {
+        return vec![];
+    };
+    entries
+        .filter_map(|e| e.ok())
+        .map(|e| e.path())
+        .filter(|p| {
+            p.file_name()
+                .and_then(|n| n.to_str())
+                .is_some_and(|n| n.starts_with(".weights_") && n.contains(".partial"))
+        })
+        .collect()
+}
+
 /// Removes all but the newest `keep` checkpoints of a run.
 pub fn prune_checkpoints(models_dir: &Path, keep: usize) -> Result<()> {
     let all = checkpoints(models_dir);

@@ -17,15 +17,20 @@ pub mod tensorboard;
 use std::fs::File;
 use std::io::Write;
 use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
 use std::time::Instant;
 
-use burn::module::Module;
+use burn::module::{Module, Param};
 use burn::optim::ModuleOptimizer;
 use burn::tensor::{Device, Tensor};
-use manydepth::checkpoint::{load_imagenet, load_model, LoadOptions, Teacher};
+use manydepth::checkpoint::{
+    load_imagenet, load_network, network_path, read_config, NetworkFile, DEPTH, ENCODER,
+    MONO_DEPTH, MONO_ENCODER, POSE, POSE_ENCODER,
+};
 use manydepth::geometry::DepthRange;
 use manydepth::model::resnet::ResnetDepth;
+use manydepth::paths::PathVisitor;
 use manydepth::Intrinsics;
 use rand::rngs::StdRng;
 use rand::seq::SliceRandom;
@@ -65,17 +70,38 @@ pub fn validation_source(opts: &TrainOptions) -> Result<Option<Arc<dyn FrameSour
 }
 
 /// The frames of a split file, and how many of its lines were left out because a frame
-/// `--frame-stride` away is outside their sequence.
+/// `frame_stride` away is outside their sequence. Every frame the loss needs of every sample
+/// is checked to exist first: a missing one is an error naming the split file and its line,
+/// not a failure hours into training.
 fn source_from(opts: &TrainOptions, file: &str) -> Result<(Arc<dyn FrameSource>, usize)> {
-    let data = opts.data.data_path.clone();
-    if !data.exists() {
-        return Err(Error::file(&data, "data path not found"));
-    }
     let split_file = opts
         .data
         .splits_dir
         .join(opts.data.split.folder())
         .join(file);
+    let (source, left_out) = open_source(opts, &split_file)?;
+    let loss_ids: Vec<i32> = std::iter::once(0)
+        .chain(opts.step.source_ids.iter().copied())
+        .collect();
+    for i in 0..source.len() {
+        if let Some(&f) = loss_ids.iter().find(|&&f| !source.has_frame(i, f)) {
+            let at = source
+                .line(i)
+                .map_or(format!("sample {}", i + 1), |l| format!("line {l}"));
+            return Err(Error::file(
+                &split_file,
+                format!("{at}: frame {f:+} not found ({})", source.describe(i, f)),
+            ));
+        }
+    }
+    Ok((source, left_out))
+}
+
+fn open_source(opts: &TrainOptions, split_file: &Path) -> Result<(Arc<dyn FrameSource>, usize)> {
+    let data = opts.data.data_path.clone();
+    if !data.exists() {
+        return Err(Error::file(&data, "data path not found"));
+    }
     let stride = opts.data.frame_stride;
     // The published splits promise the adjacent frames; with a longer stride the lines near a
     // sequence's ends have no neighbour that far, and are left out.
@@ -99,8 +125,7 @@ fn source_from(opts: &TrainOptions, file: &str) -> Result<(Arc<dyn FrameSource>,
     Ok(match opts.data.dataset {
         Dataset::Kitti => {
             let raw = KittiRaw { root: data };
-            let (lines, left_out) =
-                reachable(read_split(&split_file)?, &|l| raw.image(l).is_file());
+            let (lines, left_out) = reachable(read_split(split_file)?, &|l| raw.image(l).is_file());
             (
                 Arc::new(KittiRawSource { raw, lines, stride }) as Arc<dyn FrameSource>,
                 left_out,
@@ -108,7 +133,7 @@ fn source_from(opts: &TrainOptions, file: &str) -> Result<(Arc<dyn FrameSource>,
         }
         Dataset::KittiOdom => {
             let odom = KittiOdometry { root: data };
-            let (lines, left_out) = reachable(read_split(&split_file)?, &|l| {
+            let (lines, left_out) = reachable(read_split(split_file)?, &|l| {
                 odom.image(l).is_ok_and(|p| p.is_file())
             });
             (
@@ -130,7 +155,7 @@ fn source_from(opts: &TrainOptions, file: &str) -> Result<(Arc<dyn FrameSource>,
             (
                 Arc::new(CityscapesTriplets {
                     root: data,
-                    lines: crate::data::cityscapes::read_split(&split_file)?,
+                    lines: crate::data::cityscapes::read_split(split_file)?,
                 }),
                 0,
             )
@@ -177,42 +202,52 @@ pub fn initial_models(opts: &TrainOptions, device: &Device) -> Result<(TrainMode
         init_from_imagenet(&mut models, file, config.resnet, device)?;
     }
     let mut bins = DepthRange::INITIAL_BINS;
-    let load = |dir: &Path, teacher| {
-        let options = LoadOptions {
-            teacher,
-            binning: Some(opts.step.binning),
-        };
-        load_model(dir, options, device)
+    // Only the networks asked for are read: a folder may hold just those.
+    let file = |dir: &Path, net: NetworkFile| {
+        network_path(dir, net).ok_or_else(|| {
+            Error::file(
+                dir,
+                format!(
+                    "no {0}.safetensors or {0}.pth, which is to be loaded",
+                    net.stem
+                ),
+            )
+        })
     };
     if let Some(LoadWeights { folder, networks }) = &opts.model.load_weights {
-        let m = load(folder, Teacher::IfPresent)?.into_parts();
-        let wanted = |n: Network| networks.contains(&n);
-        bins = m.config.bins;
-        if wanted(Network::Encoder) {
-            models.encoder = m.encoder;
-        }
-        if wanted(Network::Depth) {
-            models.depth = m.depth;
-        }
-        if wanted(Network::PoseEncoder) {
-            models.pose.encoder = m.pose.encoder;
-        }
-        if wanted(Network::Pose) {
-            models.pose.decoder = m.pose.decoder;
-        }
-        if let Some(mono) = m.mono {
-            if wanted(Network::MonoEncoder) {
-                models.mono.encoder = mono.encoder;
-            }
-            if wanted(Network::MonoDepth) {
-                models.mono.decoder = mono.decoder;
+        let m = &mut models;
+        for &network in networks {
+            match network {
+                Network::Encoder => {
+                    bins = read_config(folder, Some(opts.step.binning))?.bins;
+                    m.encoder = load_network(m.encoder.clone(), &file(folder, ENCODER)?, ENCODER)?;
+                }
+                Network::Depth => {
+                    m.depth = load_network(m.depth.clone(), &file(folder, DEPTH)?, DEPTH)?;
+                }
+                Network::PoseEncoder => {
+                    let f = file(folder, POSE_ENCODER)?;
+                    m.pose.encoder = load_network(m.pose.encoder.clone(), &f, POSE_ENCODER)?;
+                }
+                Network::Pose => {
+                    let f = file(folder, POSE)?;
+                    m.pose.decoder = load_network(m.pose.decoder.clone(), &f, POSE)?;
+                }
+                Network::MonoEncoder => {
+                    let f = file(folder, MONO_ENCODER)?;
+                    m.mono.encoder = load_network(m.mono.encoder.clone(), &f, MONO_ENCODER)?;
+                }
+                Network::MonoDepth => {
+                    let f = file(folder, MONO_DEPTH)?;
+                    m.mono.decoder = load_network(m.mono.decoder.clone(), &f, MONO_DEPTH)?;
+                }
             }
         }
     }
     if let Some(dir) = &opts.model.mono_weights_folder {
-        if let Some(mono) = load(dir, Teacher::Required)?.into_parts().mono {
-            models.mono = mono;
-        }
+        let m = &mut models.mono;
+        m.encoder = load_network(m.encoder.clone(), &file(dir, MONO_ENCODER)?, MONO_ENCODER)?;
+        m.decoder = load_network(m.decoder.clone(), &file(dir, MONO_DEPTH)?, MONO_DEPTH)?;
     }
     Ok((models, bins))
 }
@@ -343,6 +378,34 @@ pub struct Trainer {
     last_checkpoint: Option<PathBuf>,
     /// Lines of the split left out for want of frames `frame_stride` away.
     left_out: usize,
+    /// Set from outside to stop after the step under way.
+    stop: Option<Arc<AtomicBool>>,
+}
+
+/// Takes the run folder for this process: an advisory lock on `.lock` (released when the
+/// process ends, however it ends), holding its process id for the message another run gets.
+fn lock_run(run_dir: &Path) -> Result<File> {
+    std::fs::create_dir_all(run_dir).at(run_dir)?;
+    let path = run_dir.join(".lock");
+    let mut file = std::fs::OpenOptions::new()
+        .create(true)
+        .truncate(false)
+        .read(true)
+        .write(true)
+        .open(&path)
+        .at(&path)?;
+    match file.try_lock() {
+        Ok(()) => {
+            file.set_len(0).at(&path)?;
+            write!(file, "{}", std::process::id()).at(&path)?;
+            Ok(file)
+        }
+        Err(std::fs::TryLockError::WouldBlock) => Err(Error::RunInUse {
+            path: run_dir.to_path_buf(),
+            pid: std::fs::read_to_string(&path).unwrap_or_else(|_| "unknown".into()),
+        }),
+        Err(std::fs::TryLockError::Error(e)) => Err(Error::Io { path, source: e }),
+    }
 }
 
 /// Batches of `source` for the frames `options`' step reads: the loss's frames, which must
@@ -415,6 +478,18 @@ impl Trainer {
         let devices: Vec<Device> = devices.iter().map(|d| d.clone().autodiff()).collect();
         let run_dir = options.run.log_dir.join(&options.run.model_name);
         let resume = resume_point(&options, &run_dir.join("models"))?;
+        let earlier = last_checkpoint(&run_dir.join("models")).is_some()
+            || run_dir.join("log.jsonl").is_file();
+        if resume.is_none() && earlier && !options.run.overwrite {
+            return Err(Error::option(
+                "run.overwrite",
+                format!(
+                    "{} holds an earlier run (checkpoints or a log): resume it, or replace it \
+                     with the overwrite option, or choose another model name",
+                    run_dir.display()
+                ),
+            ));
+        }
 
         let (source, left_out) = source_from(&options, "train_files.txt")?;
         if source.len() < batch {
@@ -455,11 +530,63 @@ impl Trainer {
             run_dir,
             last_checkpoint,
             left_out,
+            stop: None,
         })
     }
 
-    /// Runs the remaining epochs (or steps), reporting each epoch's progress.
+    /// Stops the run after the step under way when `flag` is set (by a Ctrl-C handler, say):
+    /// it saves a checkpoint there and returns [`Error::Interrupted`].
+    pub fn stop_when(mut self, flag: Arc<AtomicBool>) -> Self {
+        self.stop = Some(flag);
+        self
+    }
+
+    /// Runs the remaining epochs (or steps), reporting each epoch's progress. A run that fails
+    /// before its first checkpoint leaves no run folder behind it, where it made the folder.
     pub fn run(mut self, progress: &mut dyn Progress) -> Result<TrainSummary> {
+        let created = !self.run_dir.exists();
+        let lock = match lock_run(&self.run_dir) {
+            Ok(lock) => lock,
+            Err(e) => {
+                if created {
+                    let _ = std::fs::remove_dir_all(&self.run_dir);
+                }
+                return Err(e);
+            }
+        };
+        let result = self
+            .prepare_folder(progress)
+            .and_then(|()| self.run_epochs(progress));
+        drop(lock);
+        if result.is_err() && created && self.last_checkpoint.is_none() {
+            let _ = std::fs::remove_dir_all(&self.run_dir);
+        }
+        result
+    }
+
+    /// The run folder made ready: an earlier run's files removed where asked to, a checkpoint
+    /// that a killed save left half written removed (and said so).
+    fn prepare_folder(&self, progress: &mut dyn Progress) -> Result<()> {
+        if self.options.run.overwrite && !self.options.run.resume {
+            for name in ["models", "train", "val"] {
+                let dir = self.run_dir.join(name);
+                if dir.exists() {
+                    std::fs::remove_dir_all(&dir).at(&dir)?;
+                }
+            }
+            let log = self.run_dir.join("log.jsonl");
+            if log.exists() {
+                std::fs::remove_file(&log).at(&log)?;
+            }
+        }
+        std::fs::create_dir_all(self.models_dir()).at(&self.models_dir())?;
+        for partial in checkpoint::partial_checkpoints(&self.models_dir()) {
+            std::fs::remove_dir_all(&partial).at(&partial)?;
+            progress.note(&format!(
+                "removed {}, a checkpoint whose saving was killed",
+                partial.display()
+            ));
+        }
         if self.left_out > 0 {
             progress.note(&format!(
                 "{} training samples; {} lines of the split left out: a frame {} away lies \
@@ -469,7 +596,10 @@ impl Trainer {
                 self.options.data.frame_stride
             ));
         }
-        std::fs::create_dir_all(self.models_dir()).at(&self.models_dir())?;
+        Ok(())
+    }
+
+    fn run_epochs(&mut self, progress: &mut dyn Progress) -> Result<TrainSummary> {
         let mut logs = Logs::open(&self.run_dir)?;
         let mut final_loss = None;
         for epoch in self.state.epoch..self.options.schedule.num_epochs {
@@ -486,9 +616,17 @@ impl Trainer {
                 final_loss = Some(loss);
             }
             let done = self.steps_done();
-            // A run stopped by --max-steps may end mid-epoch: its checkpoint resumes there.
+            // A run stopped by max_steps or interrupted may end mid-epoch: its checkpoint
+            // resumes there.
             self.state.epoch_done = self.state.step - self.state.epoch_start_step
                 == self.loader.source.len() / self.options.schedule.batch_size;
+            if self.stopped() {
+                let checkpoint = self.save_checkpoint()?;
+                return Err(Error::Interrupted {
+                    step: self.state.step,
+                    checkpoint,
+                });
+            }
             let last = epoch + 1 == self.options.schedule.num_epochs || done;
             if (epoch + 1) % self.options.run.save_frequency == 0 || last {
                 self.last_checkpoint = Some(self.save_checkpoint()?);
@@ -502,9 +640,13 @@ impl Trainer {
         }
         Ok(TrainSummary {
             steps: self.state.step,
-            last_checkpoint: self.last_checkpoint,
+            last_checkpoint: self.last_checkpoint.clone(),
             final_loss,
         })
+    }
+
+    fn stopped(&self) -> bool {
+        self.stop.as_ref().is_some_and(|f| f.load(Ordering::SeqCst))
     }
 
     fn models(&self) -> &TrainModels {
@@ -588,7 +730,7 @@ impl Trainer {
                 &format!("loss {:.4}", result.loss),
             );
             last = Some(result.loss);
-            if self.steps_done() {
+            if self.steps_done() || self.stopped() {
                 break;
             }
         }
@@ -620,16 +762,14 @@ impl Trainer {
         let out = data_parallel_step(&copies, shards, &contexts, log_now);
         let (loss, scalars) = (out.loss, out.scalars);
         if !loss.is_finite() {
-            return Err(Error::Diverged {
-                loss,
-                step: self.state.step,
-                epoch: self.state.epoch,
-                last_checkpoint: self.last_checkpoint.clone(),
-            });
+            return Err(self.diverged("the loss".into(), loss));
         }
         let lr = self.learning_rate();
         let models = self.models.take().expect(IN_PLACE);
         self.models = Some(self.optim.step(lr, models, out.grads));
+        if let Some(path) = non_finite_parameter(in_place(&self.models)) {
+            return Err(self.diverged(format!("the parameter {path}"), f64::NAN));
+        }
         if let Some(targets) = out.bin_targets {
             self.state.trackers = update_trackers(self.state.trackers, targets);
         }
@@ -643,6 +783,16 @@ impl Trainer {
             self.freeze_teacher();
         }
         Ok(StepResult { loss, scalars })
+    }
+
+    fn diverged(&self, what: String, loss: f64) -> Error {
+        Error::Diverged {
+            what,
+            loss,
+            step: self.state.step,
+            epoch: self.state.epoch,
+            last_checkpoint: self.last_checkpoint.clone(),
+        }
     }
 
     /// One log line: the losses, trackers, learning rate and speed to `log.jsonl` and
@@ -713,6 +863,24 @@ impl Trainer {
             &self.state,
             &self.models_dir(),
         )
+    }
+}
+
+/// The first parameter (by module path) that is NaN or infinite after an update: one
+/// reduction per tensor and one read, `p - p` being NaN exactly where `p` is not finite.
+fn non_finite_parameter(models: &TrainModels) -> Option<String> {
+    struct Sums(Vec<Tensor<1>>);
+    impl PathVisitor for Sums {
+        fn float<const D: usize>(&mut self, _: &str, param: &Param<Tensor<D>>) {
+            let p = param.val().detach();
+            self.0.push((p.clone() - p).sum());
+        }
+    }
+    let sums = manydepth::paths::visit(models, Sums(vec![])).0;
+    let total: f32 = Tensor::cat(sums, 0).sum().into_scalar();
+    match total.is_finite() {
+        true => None,
+        false => manydepth::checkpoint::first_non_finite(models).or(Some("?".into())),
     }
 }
 

@@ -251,6 +251,8 @@ pub struct RunOptions {
     pub keep_checkpoints: Option<usize>,
     /// Continue from the last checkpoint in the run's folder (which must exist).
     pub resume: bool,
+    /// Replace an earlier run in the run's folder (without it, a new run there is refused).
+    pub overwrite: bool,
 }
 
 impl Default for RunOptions {
@@ -263,6 +265,7 @@ impl Default for RunOptions {
             save_frequency: 1,
             keep_checkpoints: None,
             resume: false,
+            overwrite: false,
         }
     }
 }
@@ -356,6 +359,12 @@ impl TrainOptions {
             return fail(
                 "run.model_name",
                 format!("must be a plain folder name (got {name:?})"),
+            );
+        }
+        if self.run.resume && self.run.overwrite {
+            return fail(
+                "run.overwrite",
+                "with resume: a run is either continued or replaced".into(),
             );
         }
         if self.data.dataset == Dataset::VideoFolder && self.data.intrinsics.is_none() {

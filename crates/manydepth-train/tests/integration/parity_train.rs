@@ -17,6 +17,7 @@ fn models(shared: &Path, device: &Device) -> TrainModels {
     let options = LoadOptions {
         teacher: Teacher::Required,
         binning: None,
+        ..LoadOptions::default()
     };
     let m = load_model(&reference(shared, "weights"), options, device).unwrap();
     TrainModels::from_model(m).unwrap()

@@ -212,7 +212,7 @@ pub struct ManyDepth {
     pub(crate) config: ModelConfig,
     pub(crate) encoder: ResnetEncoderMatching,
     pub(crate) depth: DepthDecoder,
-    pub(crate) pose: PoseNet,
+    pub(crate) pose: Option<PoseNet>,
     pub(crate) mono: Option<MonoDepth>,
     pub(crate) device: Device,
 }
@@ -226,8 +226,8 @@ pub struct ModelParts {
     pub encoder: ResnetEncoderMatching,
     /// The multi-frame depth decoder.
     pub depth: DepthDecoder,
-    /// The pose network.
-    pub pose: PoseNet,
+    /// The pose network, where there is one (mono mode needs none).
+    pub pose: Option<PoseNet>,
     /// The single-frame teacher, where there is one.
     pub mono: Option<MonoDepth>,
     /// Where the networks live.
@@ -241,7 +241,7 @@ impl ManyDepth {
             config,
             encoder: config.matching().init(device),
             depth: depth_decoder(config.resnet, device),
-            pose: PoseNet::new(config.resnet, device),
+            pose: Some(PoseNet::new(config.resnet, device)),
             mono: with_mono.then(|| MonoDepth::new(config.resnet, device)),
             device: device.clone(),
         }
@@ -294,9 +294,9 @@ impl ManyDepth {
         &self.depth
     }
 
-    /// The pose network.
-    pub fn pose(&self) -> &PoseNet {
-        &self.pose
+    /// The pose network, where the model folder has it.
+    pub fn pose(&self) -> Option<&PoseNet> {
+        self.pose.as_ref()
     }
 
     /// The single-frame teacher, where the model folder has it.

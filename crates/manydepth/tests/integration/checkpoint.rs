@@ -51,6 +51,7 @@ fn saved_folder_uses_official_names_and_predicts_the_same() {
         LoadOptions {
             teacher: Teacher::Required,
             binning: None,
+            ..LoadOptions::default()
         },
         &device,
     )
@@ -74,6 +75,7 @@ fn saved_folder_uses_official_names_and_predicts_the_same() {
         LoadOptions {
             teacher: Teacher::Required,
             binning: None,
+            ..LoadOptions::default()
         },
         &device,
     )
@@ -117,6 +119,7 @@ fn resnet50_models_round_trip() {
         LoadOptions {
             teacher: Teacher::Required,
             binning: None,
+            ..LoadOptions::default()
         },
         &device,
     )
@@ -149,6 +152,7 @@ fn broken_files_name_the_file() {
         LoadOptions {
             teacher: Teacher::Required,
             binning: None,
+            ..LoadOptions::default()
         },
         &device,
     )
@@ -162,6 +166,7 @@ fn broken_files_name_the_file() {
         LoadOptions {
             teacher: Teacher::Skip,
             binning: None,
+            ..LoadOptions::default()
         },
         &device,
     )
@@ -180,6 +185,7 @@ fn broken_files_name_the_file() {
         LoadOptions {
             teacher: Teacher::Skip,
             binning: None,
+            ..LoadOptions::default()
         },
         &device,
     )

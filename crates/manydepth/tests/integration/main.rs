@@ -3,5 +3,7 @@
 
 mod checkpoint;
 mod devices;
+#[cfg(feature = "onnx")]
+mod onnx;
 mod parity_infer;
 mod parsers;

@@ -25,6 +25,7 @@ fn setup() -> Option<Setup> {
         LoadOptions {
             teacher: Teacher::Required,
             binning: None,
+            ..LoadOptions::default()
         },
         &device,
     )
@@ -71,6 +72,7 @@ fn pose_network_matches() {
     let feats = s
         .model
         .pose()
+        .unwrap()
         .encoder
         .forward(Tensor::cat(vec![s.source.clone(), s.target.clone()], 1));
     assert_rel_max(
@@ -79,7 +81,10 @@ fn pose_network_matches() {
         &r("pose_encoder_features4"),
         1e-4,
     );
-    let trace = s.model.pose_trace(s.source.clone(), s.target.clone());
+    let trace = s
+        .model
+        .pose_trace(s.source.clone(), s.target.clone())
+        .unwrap();
     assert_abs("axisangle", trace.axisangle, &r("axisangle"), 1e-6);
     assert_abs("translation", trace.translation, &r("translation"), 1e-6);
     assert_abs("cam_T_cam", trace.cam_t_cam, &r("cam_T_cam"), 1e-5);
