@@ -391,6 +391,19 @@ fn cell(stat: Option<Stat>) -> String {
 /// `results.md`: the recipe, the final table, the curves (beside the published code's) with
 /// their paired differences, the pictures, the findings.
 pub fn markdown(results: &ExperimentResults, plots: &[(String, String)]) -> String {
+    let mut s = recipe_section(results);
+    s.push_str(&runs_section(results));
+    s.push_str(&final_table(results));
+    s.push_str(&curve_table(results));
+    for (description, file) in plots {
+        s.push_str(&format!("\n![{description}]({file})\n"));
+    }
+    s.push_str(&findings_section(results));
+    s
+}
+
+/// The data, the recipe and the reference lines.
+fn recipe_section(results: &ExperimentResults) -> String {
     let d = &results.data.options;
     let r = &results.recipe;
     let seeds: Vec<String> = results.seeds.iter().map(u64::to_string).collect();
@@ -427,6 +440,12 @@ pub fn markdown(results: &ExperimentResults, plots: &[(String, String)]) -> Stri
          volume can see depth errors here: {}.\n\n",
         reference.constant.abs_rel, reference.row_median.abs_rel, reference.parallax
     ));
+    s
+}
+
+/// One line per run: its steps, freeze and training time.
+fn runs_section(results: &ExperimentResults) -> String {
+    let mut s = String::new();
     for r in &results.runs {
         let frozen = r
             .teacher_frozen_at
@@ -439,6 +458,13 @@ pub fn markdown(results: &ExperimentResults, plots: &[(String, String)]) -> Stri
             r.seconds / 60.0
         ));
     }
+    s
+}
+
+/// The final step's table, with the untrained networks and the reference lines.
+fn final_table(results: &ExperimentResults) -> String {
+    let reference = &results.reference;
+    let mut s = String::new();
     let last = results.runs.iter().map(|r| r.steps).max().unwrap_or(0);
     s.push_str(&format!(
         "\n## At step {last}\n\n| model | score | abs_rel | sq_rel | rmse | a1 | moving abs_rel | static abs_rel |\n\
@@ -482,10 +508,12 @@ pub fn markdown(results: &ExperimentResults, plots: &[(String, String)]) -> Stri
          cost volume zeroed (its single-frame mode); static = the current frame as every input \
          (a camera standing still); teacher = the single-frame network trained alongside.\n",
     );
-    s.push_str(&curve_table(results));
-    for (description, file) in plots {
-        s.push_str(&format!("\n![{description}]({file})\n"));
-    }
+    s
+}
+
+/// The findings, each with its verdict and uncertainty.
+fn findings_section(results: &ExperimentResults) -> String {
+    let mut s = String::new();
     s.push_str(
         "\n## Findings\n\nEach compares paired per-seed results (the same test frames and \
          seeds); \"yes\" means the claimed side is lower by more than twice the standard error \

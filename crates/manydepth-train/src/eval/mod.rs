@@ -393,22 +393,16 @@ fn run_depth_eval(
     let mut scores = Scores::default();
     for (i, gt) in gts.iter().enumerate() {
         let rgb = required_frame(frames.as_ref(), i, 0)?;
-        if gt.dim() != (rgb.height() as usize, rgb.width() as usize) {
-            return Err(Error::file(
-                &req.gt,
-                format!(
-                    "ground truth {i} is {}x{}, but its frame {} is {}x{}",
-                    gt.dim().1,
-                    gt.dim().0,
-                    frames.describe(i, 0),
-                    rgb.width(),
-                    rgb.height()
-                ),
-            ));
-        }
+        check_frame_size(req, frames.as_ref(), i, gt, &rgb)?;
         let scaled = predict_disparity(req, &model, refiner.as_mut(), &frames, i, &rgb)?;
         let (gh, gw) = gt.dim();
         let pred_disp = to_vec(resize_bilinear(scaled.clone(), gh, gw));
+        if pred_disp.iter().any(|d| !d.is_finite()) {
+            return Err(Error::file(
+                &req.model,
+                format!("the prediction for frame {i} is not finite: the weights overflow"),
+            ));
+        }
         let pred_depth: Vec<f32> = pred_disp.iter().map(|d| 1.0 / d).collect();
         let gt_values: Vec<f32> = gt.iter().copied().collect();
         if let Some(wr) = pred_writer.as_mut() {
@@ -429,22 +423,12 @@ fn run_depth_eval(
         }
         if req.moving_masks {
             let mask = moving_mask(frames.as_ref(), i, gw, gh)?;
-            let fixed = Scaling {
-                median: false,
-                factor: scale,
+            let frame = FrameMaps {
+                gt: &gt_values,
+                depth: &pred_depth,
+                size: (gw, gh),
             };
-            for (moving, acc) in [true, false].into_iter().zip(scores.regions.iter_mut()) {
-                let region: Vec<f32> = (gt_values.iter().zip(&mask))
-                    .map(|(&g, &m)| if m == moving { g } else { 0.0 })
-                    .collect();
-                let valid = region.iter().filter(|&&g| g > 0.0).count();
-                if valid >= MIN_REGION_PIXELS {
-                    acc.extend(
-                        evaluate_frame(&region, &pred_depth, gw, gh, protocol, fixed)
-                            .map(|r| r.metrics),
-                    );
-                }
-            }
+            scores.add_regions(&frame, &mask, protocol, scale);
         }
         scores.ratios.extend(r.ratio);
         scores.frames.push(r.metrics);
@@ -455,6 +439,37 @@ fn run_depth_eval(
         wr.finish()?;
     }
     Ok(scores.report(req))
+}
+
+/// A test frame's ground truth and its frame must have one size.
+fn check_frame_size(
+    req: &EvalRequest,
+    frames: &dyn FrameSource,
+    i: usize,
+    gt: &Array2<f32>,
+    rgb: &image::RgbImage,
+) -> Result<()> {
+    if gt.dim() == (rgb.height() as usize, rgb.width() as usize) {
+        return Ok(());
+    }
+    Err(Error::file(
+        &req.gt,
+        format!(
+            "ground truth {i} is {}x{}, but its frame {} is {}x{}",
+            gt.dim().1,
+            gt.dim().0,
+            frames.describe(i, 0),
+            rgb.width(),
+            rgb.height()
+        ),
+    ))
+}
+
+/// One frame's ground truth and predicted depth at the ground truth's size (width, height).
+struct FrameMaps<'a> {
+    gt: &'a [f32],
+    depth: &'a [f32],
+    size: (usize, usize),
 }
 
 /// The split's frames exist and match the ground truth in number.
@@ -522,6 +537,27 @@ struct Scores {
 }
 
 impl Scores {
+    /// The frame's moving-object and static pixels scored apart, at the frame's own scale
+    /// (regions with fewer than [`MIN_REGION_PIXELS`] ground-truth pixels are left out).
+    fn add_regions(&mut self, frame: &FrameMaps, mask: &[bool], protocol: Protocol, scale: f64) {
+        let fixed = Scaling {
+            median: false,
+            factor: scale,
+        };
+        let (w, h) = frame.size;
+        for (moving, acc) in [true, false].into_iter().zip(self.regions.iter_mut()) {
+            let region: Vec<f32> = (frame.gt.iter().zip(mask))
+                .map(|(&g, &m)| if m == moving { g } else { 0.0 })
+                .collect();
+            let valid = region.iter().filter(|&&g| g > 0.0).count();
+            if valid >= MIN_REGION_PIXELS {
+                acc.extend(
+                    evaluate_frame(&region, frame.depth, w, h, protocol, fixed).map(|r| r.metrics),
+                );
+            }
+        }
+    }
+
     fn report(self, req: &EvalRequest) -> EvalReport {
         let summary = (!self.ratios.is_empty()).then(|| ratio_summary(&self.ratios));
         EvalReport {
