@@ -28,7 +28,7 @@ enum BenchWhat {
     /// Multi-frame inference at 640x192 and 1024x320, split into its parts.
     Infer {
         /// Timed repetitions per size (after one warm-up; 1 to 1000).
-        #[arg(long, default_value_t = 5, value_parser = count(1, 1000))]
+        #[arg(long, default_value_t = 5, allow_negative_numbers = true, value_parser = count(1, 1000))]
         runs: usize,
         /// Sizes as WIDTHxHEIGHT (multiples of 32, 64 to 4096 each).
         #[arg(long, value_delimiter = ',', default_value = "640x192,1024x320")]
@@ -37,7 +37,7 @@ enum BenchWhat {
     /// Seconds per training step (forward, backward, Adam), random weights.
     Train {
         /// Timed steps per configuration (after one warm-up; 1 to 1000).
-        #[arg(long, default_value_t = 2, value_parser = count(1, 1000))]
+        #[arg(long, default_value_t = 2, allow_negative_numbers = true, value_parser = count(1, 1000))]
         runs: usize,
         /// Configurations as BATCHxWIDTHxHEIGHT (batch 1 to 1024).
         #[arg(long, value_delimiter = ',', default_value = "4x320x96,12x640x192")]
@@ -46,7 +46,7 @@ enum BenchWhat {
     /// Frames per second of `DepthStream` against pairwise prediction.
     Stream {
         /// Frames timed per size (1 to 10 000).
-        #[arg(long, default_value_t = 8, value_parser = count(1, 10_000))]
+        #[arg(long, default_value_t = 8, allow_negative_numbers = true, value_parser = count(1, 10_000))]
         frames: usize,
         /// Sizes as WIDTHxHEIGHT (multiples of 32, 64 to 4096 each).
         #[arg(long, value_delimiter = ',', default_value = "640x192,1024x320")]

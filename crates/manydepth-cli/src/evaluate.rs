@@ -112,7 +112,7 @@ pub struct EvalArgs {
     #[arg(long)]
     disable_median_scaling: bool,
     /// Multiply predicted depths by this (finite, positive).
-    #[arg(long, default_value_t = 1.0, value_parser = number(0.0, 1e6, true))]
+    #[arg(long, default_value_t = 1.0, allow_negative_numbers = true, value_parser = number(0.0, 1e6, true))]
     pred_depth_scale_factor: f64,
     /// Write the predicted disparities (network resolution) to this .npz.
     #[arg(long)]
@@ -121,21 +121,21 @@ pub struct EvalArgs {
     #[arg(long)]
     save_error_maps: Option<PathBuf>,
     /// How many frames get an error map.
-    #[arg(long, default_value_t = 20, value_parser = count(0, 100_000))]
+    #[arg(long, default_value_t = 20, allow_negative_numbers = true, value_parser = count(0, 100_000))]
     error_maps: usize,
     /// Write the report as JSON here.
     #[arg(long)]
     json: Option<PathBuf>,
     /// Test-time refinement: self-supervised steps on each frame and its neighbours before
     /// predicting it (the paper's +TTR uses 50); weights are restored per sequence.
-    #[arg(long, default_value_t = 0, value_parser = count(0, 1000))]
+    #[arg(long, default_value_t = 0, allow_negative_numbers = true, value_parser = count(0, 1000))]
     ttr_steps: usize,
     /// Also report moving-object and static pixels apart (masks written by `synth`).
     #[arg(long)]
     moving_masks: bool,
     /// KITTI layouts: the lookup frame is this many frames before (as the model was trained
     /// with `train --frame-stride`); Cityscapes' is two frames back, as published.
-    #[arg(long, default_value_t = 1, value_parser = count(1, 100))]
+    #[arg(long, default_value_t = 1, allow_negative_numbers = true, value_parser = count(1, 100))]
     frame_stride: usize,
     #[command(flatten)]
     device: DeviceArgs,

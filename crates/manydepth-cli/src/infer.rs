@@ -40,10 +40,20 @@ pub struct InferArgs {
     pub device: DeviceArgs,
 }
 
-/// Warns about a frame much smaller than the network's input or of a very different shape:
-/// the depth will be of the stretched image.
-pub fn warn_on_size(image: &image::RgbImage, width: usize, height: usize) {
-    let (w, h) = (image.width() as f64, image.height() as f64);
+/// The smallest frame side depth is predicted from.
+pub const MIN_SIDE: u32 = 16;
+
+/// Refuses a frame too small to hold anything, and warns about one much smaller than the
+/// network's input or of a very different shape: the depth will be of the stretched image.
+pub fn check_size(path: &Path, (fw, fh): (u32, u32), width: usize, height: usize) -> Result<()> {
+    if fw.min(fh) < MIN_SIDE {
+        bail!(
+            "{}: the frame is {fw}x{fh}, too small to predict depth from (at least \
+             {MIN_SIDE}x{MIN_SIDE})",
+            path.display()
+        );
+    }
+    let (w, h) = (fw as f64, fh as f64);
     let aspect = (w / h) / (width as f64 / height as f64);
     if w < width as f64 / 2.0 || h < height as f64 / 2.0 {
         eprintln!(
@@ -57,6 +67,7 @@ pub fn warn_on_size(image: &image::RgbImage, width: usize, height: usize) {
              network's input ({width}x{height}): it is stretched to that shape"
         );
     }
+    Ok(())
 }
 
 /// Refuses a prediction with NaN or infinite values (a model whose weights overflow).
@@ -121,7 +132,7 @@ pub fn run(args: &InferArgs) -> Result<()> {
         "this prediction",
         memory::inference(w, h, model.config().num_depth_bins, 1),
     )?;
-    warn_on_size(&target_img, w, h);
+    check_size(&args.target, target_img.dimensions(), w, h)?;
     let pred = model
         .predict_mode(&target_img, source_img.as_ref(), &intrinsics, mode)
         .with_context(|| match &args.source {

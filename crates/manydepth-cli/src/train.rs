@@ -61,32 +61,32 @@ pub struct TrainFlags {
     #[arg(long, default_value_t = defaults().step.binning)]
     pub depth_binning: DepthBinning,
     /// Cost-volume planes (1 to 1024).
-    #[arg(long, default_value_t = defaults().step.num_depth_bins, value_parser = count(1, 1024))]
+    #[arg(long, default_value_t = defaults().step.num_depth_bins, allow_negative_numbers = true, value_parser = count(1, 1024))]
     pub num_depth_bins: usize,
     /// Input height (a multiple of 32, 64 to 4096).
-    #[arg(long, default_value_t = defaults().model.height, value_parser = count(64, 4096))]
+    #[arg(long, default_value_t = defaults().model.height, allow_negative_numbers = true, value_parser = count(64, 4096))]
     pub height: usize,
     /// Input width (a multiple of 32, 64 to 4096).
-    #[arg(long, default_value_t = defaults().model.width, value_parser = count(64, 4096))]
+    #[arg(long, default_value_t = defaults().model.width, allow_negative_numbers = true, value_parser = count(64, 4096))]
     pub width: usize,
     /// Weight of the edge-aware smoothness.
-    #[arg(long, default_value_t = defaults().step.disparity_smoothness, value_parser = number(0.0, 10.0, false))]
+    #[arg(long, default_value_t = defaults().step.disparity_smoothness, allow_negative_numbers = true, value_parser = number(0.0, 1e6, false))]
     pub disparity_smoothness: f64,
     /// Loss scales.
-    #[arg(long, num_args = 1.., value_delimiter = ',', default_values_t = defaults().step.scales, value_parser = count(0, 3))]
+    #[arg(long, num_args = 1.., value_delimiter = ',', default_values_t = defaults().step.scales, allow_negative_numbers = true, value_parser = count(0, 3))]
     pub scales: Vec<usize>,
     /// Nearest depth of the network's output.
-    #[arg(long, default_value_t = defaults().step.depth.min, value_parser = number(0.0, 1000.0, true))]
+    #[arg(long, default_value_t = defaults().step.depth.min, allow_negative_numbers = true, value_parser = number(0.0, 1000.0, true))]
     pub min_depth: f64,
     /// Farthest depth of the network's output.
-    #[arg(long, default_value_t = defaults().step.depth.max, value_parser = number(0.0, 10000.0, true))]
+    #[arg(long, default_value_t = defaults().step.depth.max, allow_negative_numbers = true, value_parser = number(0.0, 10000.0, true))]
     pub max_depth: f64,
     /// Frames the loss reconstructs the current frame from (0 first, each within -16..=16).
     #[arg(long, num_args = 1.., value_delimiter = ',', allow_negative_numbers = true,
         default_values_t = std::iter::once(0).chain(defaults().step.source_ids).collect::<Vec<i32>>(), value_parser = clap::value_parser!(i32).range(-16..=16))]
     pub frame_ids: Vec<i32>,
     /// Previous frames in the cost volume (1 to 8).
-    #[arg(long, default_value_t = 1, value_parser = count(1, 8))]
+    #[arg(long, default_value_t = 1, allow_negative_numbers = true, value_parser = count(1, 8))]
     pub num_matching_frames: usize,
     /// Also match against the next frame (not online).
     #[arg(long)]
@@ -98,25 +98,25 @@ pub struct TrainFlags {
     #[arg(long)]
     pub disable_motion_masking: bool,
     /// Samples per step (split evenly over --devices; 1 to 1024).
-    #[arg(long, default_value_t = defaults().schedule.batch_size, value_parser = count(1, 1024))]
+    #[arg(long, default_value_t = defaults().schedule.batch_size, allow_negative_numbers = true, value_parser = count(1, 1024))]
     pub batch_size: usize,
-    /// Adam's learning rate (0 to 1).
-    #[arg(long, default_value_t = defaults().schedule.learning_rate, value_parser = number(0.0, 1.0, false))]
+    /// Adam's learning rate (0 to 1e6).
+    #[arg(long, default_value_t = defaults().schedule.learning_rate, allow_negative_numbers = true, value_parser = number(0.0, 1e6, false))]
     pub learning_rate: f64,
     /// Epochs to train.
-    #[arg(long, default_value_t = defaults().schedule.num_epochs, value_parser = count(1, 100_000))]
+    #[arg(long, default_value_t = defaults().schedule.num_epochs, allow_negative_numbers = true, value_parser = count(1, 100_000))]
     pub num_epochs: usize,
     /// The learning rate drops tenfold every this many epochs.
-    #[arg(long, default_value_t = defaults().schedule.scheduler_step_size, value_parser = count(1, 100_000))]
+    #[arg(long, default_value_t = defaults().schedule.scheduler_step_size, allow_negative_numbers = true, value_parser = count(1, 100_000))]
     pub scheduler_step_size: usize,
     /// Freeze the teacher and pose networks from the start.
     #[arg(long)]
     pub freeze_teacher_and_pose: bool,
     /// Freeze the teacher and pose networks at this epoch.
-    #[arg(long, default_value_t = defaults().schedule.freeze_teacher_epoch, value_parser = count(0, 100_000))]
+    #[arg(long, default_value_t = defaults().schedule.freeze_teacher_epoch, allow_negative_numbers = true, value_parser = count(0, 100_000))]
     pub freeze_teacher_epoch: usize,
     /// Freeze at this step instead of by epoch.
-    #[arg(long, value_parser = count(0, 1_000_000_000))]
+    #[arg(long, allow_negative_numbers = true, value_parser = count(0, 1_000_000_000))]
     pub freeze_teacher_step: Option<usize>,
     /// Seed of the initial weights, the sampling order and the augmentations.
     #[arg(long, default_value_t = defaults().schedule.seed)]
@@ -149,13 +149,13 @@ pub struct TrainFlags {
     #[arg(long)]
     pub mono_weights_folder: Option<PathBuf>,
     /// Log every this many batches in the first 2000 steps (then every 2000 steps).
-    #[arg(long, default_value_t = defaults().run.log_frequency, value_parser = count(1, 1_000_000))]
+    #[arg(long, default_value_t = defaults().run.log_frequency, allow_negative_numbers = true, value_parser = count(1, 1_000_000))]
     pub log_frequency: usize,
     /// Save a checkpoint every this many epochs (and at the end).
-    #[arg(long, default_value_t = defaults().run.save_frequency, value_parser = count(1, 100_000))]
+    #[arg(long, default_value_t = defaults().run.save_frequency, allow_negative_numbers = true, value_parser = count(1, 100_000))]
     pub save_frequency: usize,
     /// Keep only the newest N checkpoints (about 0.6 GB each at ResNet-18); all without.
-    #[arg(long, value_parser = count(1, 10_000))]
+    #[arg(long, allow_negative_numbers = true, value_parser = count(1, 10_000))]
     pub keep_checkpoints: Option<usize>,
     /// Continue the run from the last checkpoint in its folder (which must exist).
     #[arg(long)]
@@ -172,10 +172,10 @@ pub struct TrainFlags {
     /// Neighbouring frames are this many frames apart: the supervising frames (-N, 0, +N) and
     /// the lookup frame (KITTI raw, KITTI odometry, video folders; samples without frames that
     /// far are left out).
-    #[arg(long, default_value_t = defaults().data.frame_stride, value_parser = count(1, 100))]
+    #[arg(long, default_value_t = defaults().data.frame_stride, allow_negative_numbers = true, value_parser = count(1, 100))]
     pub frame_stride: usize,
     /// Stop after this many steps (none: run every epoch).
-    #[arg(long, value_parser = count(1, 1_000_000_000))]
+    #[arg(long, allow_negative_numbers = true, value_parser = count(1, 1_000_000_000))]
     pub max_steps: Option<usize>,
 }
 
@@ -388,7 +388,7 @@ mod tests {
             .unwrap_err()
             .to_string();
         assert!(err.starts_with("--weights-init pretrained"), "{err}");
-        let err = parse(&["--frame-ids", "-1,0,1"]).unwrap_err().to_string();
+        let err = parse(&["--frame-ids=-1,0,1"]).unwrap_err().to_string();
         assert!(err.starts_with("--frame-ids"), "{err}");
     }
 }

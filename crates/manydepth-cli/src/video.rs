@@ -80,11 +80,11 @@ pub struct VideoArgs {
     #[arg(long)]
     pub mode: Option<Mode>,
     /// Previous frames matched in the cost volume (the published models use 1).
-    #[arg(long, default_value_t = 1, value_parser = count(1, 8))]
+    #[arg(long, default_value_t = 1, allow_negative_numbers = true, value_parser = count(1, 8))]
     pub matching_frames: usize,
     /// The lookup frame of frame t is t - stride (skip frames of fast video to reach the
     /// ~10 fps motion KITTI-trained models expect).
-    #[arg(long, default_value_t = 1, value_parser = count(1, 1000))]
+    #[arg(long, default_value_t = 1, allow_negative_numbers = true, value_parser = count(1, 1000))]
     pub stride: usize,
     /// Show each input frame above its depth.
     #[arg(long)]
@@ -96,25 +96,25 @@ pub struct VideoArgs {
     #[arg(long)]
     pub gif: Option<PathBuf>,
     /// Frame rate of the video and GIF.
-    #[arg(long, default_value_t = 10.0, value_parser = number(0.0, 240.0, true))]
+    #[arg(long, default_value_t = 10.0, allow_negative_numbers = true, value_parser = number(0.0, 240.0, true))]
     pub fps: f64,
     /// Write a coloured point cloud (.ply) per frame.
     #[arg(long)]
     pub save_ply: bool,
     /// Points farther than this (after scaling) are left out of the point clouds.
-    #[arg(long, default_value_t = 80.0, value_parser = number(0.0, 100_000.0, true))]
+    #[arg(long, default_value_t = 80.0, allow_negative_numbers = true, value_parser = number(0.0, 100_000.0, true))]
     pub max_depth: f64,
     /// Multiply network depth by this to get metres.
-    #[arg(long, value_parser = number(0.0, 1e6, true))]
+    #[arg(long, allow_negative_numbers = true, value_parser = number(0.0, 1e6, true))]
     pub metric_scale: Option<f64>,
     /// Estimate the metric scale per frame from the ground plane, the camera being this many
     /// metres above it (KITTI: 1.65).
-    #[arg(long, conflicts_with = "metric_scale", value_parser = number(0.0, 100.0, true))]
+    #[arg(long, conflicts_with = "metric_scale", allow_negative_numbers = true, value_parser = number(0.0, 100.0, true))]
     pub camera_height: Option<f64>,
     /// Test-time refinement (the paper's +TTR, 50 steps): before each frame is predicted, the
     /// depth and pose encoders take this many self-supervised steps on it and its neighbours
     /// (the frames `stride` before and after); needs the model's teacher. 0: none.
-    #[arg(long, default_value_t = 0, value_parser = count(0, 1000))]
+    #[arg(long, default_value_t = 0, allow_negative_numbers = true, value_parser = count(0, 1000))]
     pub ttr_steps: usize,
     #[command(flatten)]
     pub device: DeviceArgs,
@@ -347,6 +347,8 @@ fn run_video(req: &VideoArgs, device: &Device) -> Result<VideoSummary> {
     let size = scan_frames(req, &frames)?;
     let intrinsics = Intrinsics::from_json_file_for_image(&req.intrinsics, size)?;
     let model = ManyDepth::load(&req.model, device)?;
+    let (w, h) = (model.config().width, model.config().height);
+    crate::infer::check_size(&frames[0], size, w, h)?;
     std::fs::create_dir_all(&req.out).with_context(|| format!("creating {}", req.out.display()))?;
     let mut predictor: Box<dyn FramePredictor + '_> = match req.ttr_steps {
         0 => Box::new(Streamed {
@@ -364,7 +366,6 @@ fn run_video(req: &VideoArgs, device: &Device) -> Result<VideoSummary> {
             req, &frames, intrinsics, steps, device,
         )?),
     };
-    let (w, h) = (model.config().width, model.config().height);
     let mut out = FrameOutputs {
         req,
         camera: intrinsics.pinhole(w, h),

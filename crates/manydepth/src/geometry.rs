@@ -558,14 +558,38 @@ mod tests {
             Intrinsics::from_json("[[1, 0], [0, 1]]"),
             Err(IntrinsicsProblem::Parse(_))
         ));
-        assert_eq!(
+        // A zero focal length (a singular matrix) is no camera.
+        assert!(matches!(
             Intrinsics::from_json("[[0, 0, 0.5], [0, 1, 0.5], [0, 0, 1]]"),
-            Err(IntrinsicsProblem::Singular)
-        );
+            Err(IntrinsicsProblem::NotNormalised { .. })
+        ));
         assert_eq!(
             Intrinsics::new([[f64::NAN, 0., 0.5], [0., 1., 0.5], [0., 0., 1.]]),
             Err(IntrinsicsProblem::NonFinite)
         );
+    }
+
+    #[test]
+    fn intrinsics_must_describe_a_normalised_camera() {
+        let pixels = [[721.5, 0., 609.5], [0., 721.5, 172.8], [0., 0., 1.]];
+        let err = Intrinsics::for_image(pixels, (1242, 375))
+            .unwrap_err()
+            .to_string();
+        assert!(
+            err.contains("look like pixels") && err.contains("[[0.5809"),
+            "{err}"
+        );
+        let off = [[0.58, 0., 50.], [0., 1.92, -40.], [0., 0., 1.]];
+        let err = Intrinsics::new(off).unwrap_err().to_string();
+        assert!(err.contains("principal point"), "{err}");
+        let huge = [[1e30, 0., 0.5], [0., 1e30, 0.5], [0., 0., 1.]];
+        assert!(Intrinsics::new(huge).is_err());
+        let projective = [[0.58, 0., 0.5], [0., 1.92, 0.5], [0.1, 0., 1.]];
+        assert!(matches!(
+            Intrinsics::new(projective),
+            Err(IntrinsicsProblem::NotACamera(_))
+        ));
+        assert!(Intrinsics::new(Intrinsics::KITTI.k).is_ok());
     }
 
     #[test]

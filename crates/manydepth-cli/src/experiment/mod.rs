@@ -94,49 +94,49 @@ pub struct ExperimentOptions {
     #[arg(long, default_value = "synth_experiment")]
     pub out: PathBuf,
     /// Sequences rendered.
-    #[arg(long, default_value_t = 12, value_parser = count(4, 10_000))]
+    #[arg(long, default_value_t = 12, allow_negative_numbers = true, value_parser = count(4, 10_000))]
     pub sequences: usize,
     /// Frames per sequence.
-    #[arg(long, default_value_t = 150, value_parser = count(3, 100_000))]
+    #[arg(long, default_value_t = 150, allow_negative_numbers = true, value_parser = count(3, 100_000))]
     pub frames: usize,
     /// Rendered frame width (the ground truth's).
-    #[arg(long, default_value_t = 384, value_parser = count(8, 4096))]
+    #[arg(long, default_value_t = 384, allow_negative_numbers = true, value_parser = count(8, 4096))]
     pub render_width: usize,
     /// Rendered frame height.
-    #[arg(long, default_value_t = 128, value_parser = count(8, 4096))]
+    #[arg(long, default_value_t = 128, allow_negative_numbers = true, value_parser = count(8, 4096))]
     pub render_height: usize,
     /// Network input width.
-    #[arg(long, default_value_t = 192, value_parser = count(64, 4096))]
+    #[arg(long, default_value_t = 192, allow_negative_numbers = true, value_parser = count(64, 4096))]
     pub width: usize,
     /// Network input height.
-    #[arg(long, default_value_t = 64, value_parser = count(64, 4096))]
+    #[arg(long, default_value_t = 64, allow_negative_numbers = true, value_parser = count(64, 4096))]
     pub height: usize,
     /// Samples per step.
-    #[arg(long, default_value_t = 4, value_parser = count(1, 1024))]
+    #[arg(long, default_value_t = 4, allow_negative_numbers = true, value_parser = count(1, 1024))]
     pub batch_size: usize,
     /// Training steps per model.
-    #[arg(long, default_value_t = 600, value_parser = count(1, 1_000_000))]
+    #[arg(long, default_value_t = 600, allow_negative_numbers = true, value_parser = count(1, 1_000_000))]
     pub steps: usize,
     /// Evaluate every this many steps (0: only at the end).
-    #[arg(long, default_value_t = 100, value_parser = count(0, 1_000_000))]
+    #[arg(long, default_value_t = 100, allow_negative_numbers = true, value_parser = count(0, 1_000_000))]
     pub eval_every: usize,
     /// Adam's learning rate.
-    #[arg(long, default_value_t = 1e-4, value_parser = number(0.0, 1.0, false))]
+    #[arg(long, default_value_t = 1e-4, allow_negative_numbers = true, value_parser = number(0.0, 1.0, false))]
     pub learning_rate: f64,
     /// Step at which the teacher and pose network freeze (default: 3/4 of --steps, as the
     /// published 15 of 20 epochs).
-    #[arg(long, value_parser = count(0, 1_000_000_000))]
+    #[arg(long, allow_negative_numbers = true, value_parser = count(0, 1_000_000_000))]
     pub freeze_teacher_step: Option<usize>,
     /// Seed of the synthetic data.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
     /// The camera's speed in the rendered data, relative to 0.5-1.5 m per frame
     /// (`synth --speed-scale`).
-    #[arg(long, default_value_t = 1.0, value_parser = number32(0.0, 10.0, true))]
+    #[arg(long, default_value_t = 1.0, allow_negative_numbers = true, value_parser = number32(0.0, 10.0, true))]
     pub speed_scale: f32,
     /// The supervising frames and the lookup frame are this many frames apart (-N, 0, +N), in
     /// training and in the evaluation's lookup frame.
-    #[arg(long, default_value_t = 1, value_parser = count(1, 100))]
+    #[arg(long, default_value_t = 1, allow_negative_numbers = true, value_parser = count(1, 100))]
     pub frame_stride: usize,
     /// Training seeds (initial weights, sampling order, augmentation): every figure is a mean
     /// over them.

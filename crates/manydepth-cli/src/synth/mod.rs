@@ -40,45 +40,45 @@ pub struct SynthOptions {
     #[arg(long)]
     pub out: PathBuf,
     /// Sequences rendered (1 to 10 000).
-    #[arg(long, default_value_t = 12, value_parser = count(1, 10_000))]
+    #[arg(long, default_value_t = 12, allow_negative_numbers = true, value_parser = count(1, 10_000))]
     pub sequences: usize,
     /// Frames per sequence (3 to 100 000).
-    #[arg(long, default_value_t = 200, value_parser = count(3, 100_000))]
+    #[arg(long, default_value_t = 200, allow_negative_numbers = true, value_parser = count(3, 100_000))]
     pub frames: usize,
     /// Frame width in pixels (8 to 4096).
-    #[arg(long, default_value_t = 640, value_parser = count(8, 4096))]
+    #[arg(long, default_value_t = 640, allow_negative_numbers = true, value_parser = count(8, 4096))]
     pub width: usize,
     /// Frame height in pixels (8 to 4096).
-    #[arg(long, default_value_t = 192, value_parser = count(8, 4096))]
+    #[arg(long, default_value_t = 192, allow_negative_numbers = true, value_parser = count(8, 4096))]
     pub height: usize,
     /// Seed of the worlds: the same seed gives the same bytes.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
     /// Moving cars per 100 m of street (0 to 100).
-    #[arg(long, default_value_t = 4.0, value_parser = number32(0.0, 100.0, false))]
+    #[arg(long, default_value_t = 4.0, allow_negative_numbers = true, value_parser = number32(0.0, 100.0, false))]
     pub moving_cars: f32,
     /// Stops (camera still, traffic moving) per 100 frames (0 to 50).
-    #[arg(long, default_value_t = 1.0, value_parser = number32(0.0, 50.0, false))]
+    #[arg(long, default_value_t = 1.0, allow_negative_numbers = true, value_parser = number32(0.0, 50.0, false))]
     pub stops: f32,
     /// The camera's speed relative to the default 0.5-1.5 m per frame (KITTI's at 10 fps);
     /// larger gives more parallax between neighbouring frames (at most 10).
-    #[arg(long, default_value_t = 1.0, value_parser = number32(0.0, 10.0, true))]
+    #[arg(long, default_value_t = 1.0, allow_negative_numbers = true, value_parser = number32(0.0, 10.0, true))]
     #[serde(default = "one")]
     pub speed_scale: f32,
     /// Sequences held out for validation (after the training ones).
-    #[arg(long, default_value_t = 1, value_parser = count(0, 10_000))]
+    #[arg(long, default_value_t = 1, allow_negative_numbers = true, value_parser = count(0, 10_000))]
     pub val_sequences: usize,
     /// Sequences held out for testing (the last ones).
-    #[arg(long, default_value_t = 2, value_parser = count(0, 10_000))]
+    #[arg(long, default_value_t = 2, allow_negative_numbers = true, value_parser = count(0, 10_000))]
     pub test_sequences: usize,
     /// Every how many frames a test sequence contributes a test frame.
-    #[arg(long, default_value_t = 5, value_parser = count(1, 1000))]
+    #[arg(long, default_value_t = 5, allow_negative_numbers = true, value_parser = count(1, 1000))]
     pub test_stride: usize,
     /// Colour rays per pixel along each axis (anti-aliasing; 1 to 8).
-    #[arg(long, default_value_t = 2, value_parser = count(1, 8))]
+    #[arg(long, default_value_t = 2, allow_negative_numbers = true, value_parser = count(1, 8))]
     pub supersample: usize,
     /// Ground truth stops here (0 beyond), like KITTI's LiDAR-based maps and the evaluation cap.
-    #[arg(long, default_value_t = 80.0, value_parser = number32(0.0, 1000.0, true))]
+    #[arg(long, default_value_t = 80.0, allow_negative_numbers = true, value_parser = number32(0.0, 1000.0, true))]
     pub max_gt_depth: f32,
     /// Replace an existing data set in --out.
     #[arg(long)]

@@ -329,3 +329,475 @@ fn bad_synth_options_are_refused() {
         assert!(!out.exists());
     }
 }
+
+/// The bytes of every file under `dir`, to show that inputs are untouched.
+fn snapshot(dir: &Path) -> Vec<(PathBuf, Vec<u8>)> {
+    let mut all: Vec<_> = files(dir)
+        .into_iter()
+        .map(|f| {
+            let bytes = std::fs::read(&f).unwrap();
+            (f, bytes)
+        })
+        .collect();
+    all.sort();
+    all
+}
+
+#[test]
+fn an_output_that_is_an_input_is_refused() {
+    let Some(shared) = shared() else { return };
+    let sm = samples(&shared);
+    let tmp = tempfile::tempdir().unwrap();
+    // export-gt --out naming the split file.
+    let split = tmp.path().join("self.txt");
+    std::fs::write(&split, "2011_09_26/2011_09_26_drive_0002_sync 69 l\n").unwrap();
+    let run = manydepth(&[
+        "export-gt",
+        "--data-path",
+        s(tmp.path()),
+        "--split",
+        "eigen-benchmark",
+        "--split-file",
+        s(&split),
+        "--out",
+        s(&split),
+    ]);
+    assert_refused(&run, "--split-file");
+    // video --out the input folder: its outputs would be frames of the next run.
+    let frames = tmp.path().join("frames");
+    std::fs::create_dir(&frames).unwrap();
+    for f in std::fs::read_dir(&sm.frames).unwrap().flatten() {
+        std::fs::copy(f.path(), frames.join(f.file_name())).unwrap();
+    }
+    let before = snapshot(tmp.path());
+    let run = manydepth(&[
+        "video",
+        "--model",
+        s(&sm.demo.weights),
+        "--input",
+        s(&frames),
+        "--intrinsics",
+        s(&sm.demo.intrinsics),
+        "--out",
+        s(&frames),
+    ]);
+    assert_refused(&run, "--out");
+    // infer whose output would replace its source.
+    let source = frames.join("x_disp_multi.png");
+    std::fs::copy(&sm.demo.source, &source).unwrap();
+    let target = frames.join("x.jpg");
+    std::fs::copy(&sm.demo.target, &target).unwrap();
+    let before_infer = snapshot(tmp.path());
+    let run = manydepth(&[
+        "infer",
+        "--model",
+        s(&sm.demo.weights),
+        "--target",
+        s(&target),
+        "--source",
+        s(&source),
+        "--intrinsics",
+        s(&sm.demo.intrinsics),
+        "--out",
+        s(&frames),
+    ]);
+    assert_refused(&run, "--source");
+    assert_eq!(snapshot(tmp.path()), before_infer, "inputs byte-identical");
+    assert_eq!(before.len() + 2, before_infer.len());
+}
+
+#[test]
+fn numbers_beyond_any_real_use_are_refused_naming_the_option() {
+    let Some(shared) = shared() else { return };
+    let sm = samples(&shared);
+    let tmp = tempfile::tempdir().unwrap();
+    let out = tmp.path().join("synth");
+    let synth_cases: [(&[&str], &str); 6] = [
+        (&["--moving-cars", "1e9"], "--moving-cars"),
+        (&["--width", "100000", "--height", "100000"], "--width"),
+        (&["--supersample", "1000"], "--supersample"),
+        (&["--frames", "18446744073709551615"], "--frames"),
+        (
+            &[
+                "--val-sequences",
+                "18446744073709551615",
+                "--test-sequences",
+                "2",
+            ],
+            "--val-sequences",
+        ),
+        (&["--speed-scale", "0"], "--speed-scale"),
+    ];
+    for (extra, needle) in synth_cases {
+        let mut args = vec!["synth", "--out", s(&out)];
+        args.extend_from_slice(extra);
+        assert_refused(&manydepth(&args), needle);
+    }
+    assert_refused(
+        &manydepth(&["bench", "infer", "--sizes", "65536x65536"]),
+        "65536x65536",
+    );
+    let runs = tmp.path().join("runs");
+    let train_cases: [(&[&str], &str); 4] = [
+        (
+            &["--num-depth-bins", "18446744073709551615"],
+            "--num-depth-bins",
+        ),
+        (&["--learning-rate", "1e30"], "--learning-rate"),
+        (
+            &["--num-matching-frames", "18446744073709551615"],
+            "--num-matching-frames",
+        ),
+        (&["--frame-stride", "-1"], "--frame-stride"),
+    ];
+    for (extra, needle) in train_cases {
+        assert_refused(&train(&sm, &runs, extra), needle);
+    }
+    assert_refused(
+        &manydepth(&[
+            "video",
+            "--model",
+            s(&sm.demo.weights),
+            "--input",
+            s(&sm.frames),
+            "--intrinsics",
+            s(&sm.demo.intrinsics),
+            "--out",
+            s(&tmp.path().join("v")),
+            "--stride",
+            "10",
+        ]),
+        "--stride 10",
+    );
+    assert_eq!(files(tmp.path()), Vec::<PathBuf>::new(), "nothing written");
+}
+
+/// Intrinsics that do not describe a normalised camera are refused, with what dividing pixels
+/// by the image size would give.
+#[test]
+fn intrinsics_must_describe_a_camera() {
+    let Some(shared) = shared() else { return };
+    let sm = samples(&shared);
+    let tmp = tempfile::tempdir().unwrap();
+    let cases = [
+        (
+            "[[721.5,0,609.5],[0,721.5,172.8],[0,0,1]]",
+            "dividing by its size",
+        ),
+        ("[[0.58,0,50],[0,1.92,-40],[0,0,1]]", "principal point"),
+        ("[[1e30,0,0.5],[0,1e30,0.5],[0,0,1]]", "look like pixels"),
+        (
+            "[[0.58,0,0.5],[0,1.92,0.5],[0.1,0,1]]",
+            "not a camera matrix",
+        ),
+    ];
+    for (k, needle) in cases {
+        let file = tmp.path().join("k.json");
+        std::fs::write(&file, k).unwrap();
+        let out = tmp.path().join("out");
+        let run = manydepth(&[
+            "infer",
+            "--model",
+            s(&sm.demo.weights),
+            "--target",
+            s(&sm.demo.target),
+            "--intrinsics",
+            s(&file),
+            "--out",
+            s(&out),
+        ]);
+        assert_refused(&run, needle);
+        assert_refused(&run, "k.json");
+        assert!(!out.exists());
+    }
+}
+
+#[test]
+fn runs_cannot_collide_or_silently_change() {
+    let Some(shared) = shared() else { return };
+    let sm = samples(&shared);
+    let tmp = tempfile::tempdir().unwrap();
+    let runs = tmp.path().join("runs");
+    assert_success(&train(&sm, &runs, &["--model-name", "a"]));
+    // A new run into that folder needs --overwrite.
+    assert_refused(&train(&sm, &runs, &["--model-name", "a"]), "--overwrite");
+    assert_success(&train(&sm, &runs, &["--model-name", "a", "--overwrite"]));
+    // A resume that changes the networks names the option.
+    let run = train(
+        &sm,
+        &runs,
+        &[
+            "--model-name",
+            "a",
+            "--resume",
+            "--num-layers",
+            "34",
+            "--num-epochs",
+            "2",
+        ],
+    );
+    assert_refused(&run, "--num-layers");
+    assert!(
+        String::from_utf8_lossy(&run.stderr).len() < 1000,
+        "one line, not the tensor list"
+    );
+    // A half-written checkpoint of a killed save is removed on the next start, which says so.
+    let partial = runs.join("a/models/.weights_1.partial4242");
+    std::fs::create_dir_all(&partial).unwrap();
+    let run = train(
+        &sm,
+        &runs,
+        &["--model-name", "a", "--resume", "--num-epochs", "2"],
+    );
+    assert_success(&run);
+    assert!(!partial.exists());
+    assert!(String::from_utf8_lossy(&run.stderr).contains("whose saving was killed"));
+}
+
+#[test]
+fn a_second_run_into_a_busy_folder_is_refused() {
+    let Some(shared) = shared() else { return };
+    let sm = samples(&shared);
+    let tmp = tempfile::tempdir().unwrap();
+    let runs = tmp.path().join("runs");
+    let mut first = Command::new(env!("CARGO_BIN_EXE_manydepth"))
+        .args([
+            "train",
+            "--dataset",
+            "video-folder",
+            "--data-path",
+            s(&sm.frames),
+            "--intrinsics",
+            s(&sm.demo.intrinsics),
+            "--width",
+            "96",
+            "--height",
+            "64",
+            "--batch-size",
+            "1",
+            "--num-epochs",
+            "100000",
+            "--log-dir",
+            s(&runs),
+        ])
+        .stderr(std::process::Stdio::null())
+        .spawn()
+        .unwrap();
+    let lock = runs.join("mdp/.lock");
+    let started = std::time::Instant::now();
+    while !lock.is_file() && started.elapsed().as_secs() < 120 {
+        std::thread::sleep(std::time::Duration::from_millis(50));
+    }
+    let run = train(&sm, &runs, &["--overwrite"]);
+    first.kill().unwrap();
+    first.wait().unwrap();
+    assert_refused(&run, "another training run");
+}
+
+/// Ctrl-C saves a checkpoint after the step under way and exits non-zero; the run resumes.
+#[cfg(all(target_os = "linux", target_env = "gnu"))]
+#[test]
+fn an_interrupted_run_saves_a_checkpoint_and_resumes() {
+    let Some(shared) = shared() else { return };
+    let sm = samples(&shared);
+    let tmp = tempfile::tempdir().unwrap();
+    let runs = tmp.path().join("runs");
+    let child = Command::new(env!("CARGO_BIN_EXE_manydepth"))
+        .args([
+            "train",
+            "--dataset",
+            "video-folder",
+            "--data-path",
+            s(&sm.frames),
+            "--intrinsics",
+            s(&sm.demo.intrinsics),
+            "--width",
+            "96",
+            "--height",
+            "64",
+            "--batch-size",
+            "1",
+            "--num-epochs",
+            "100000",
+            "--log-dir",
+            s(&runs),
+        ])
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    // Wait for the first step's log line, then interrupt.
+    let log = runs.join("mdp/log.jsonl");
+    let started = std::time::Instant::now();
+    while std::fs::read_to_string(&log).map_or(true, |t| t.is_empty())
+        && started.elapsed().as_secs() < 300
+    {
+        std::thread::sleep(std::time::Duration::from_millis(50));
+    }
+    // SAFETY: kill only sends a signal to the child's process id.
+    unsafe { libc::kill(child.id() as i32, libc::SIGINT) };
+    let out = child.wait_with_output().unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success(), "{err}");
+    assert!(err.contains("interrupted after step"), "{err}");
+    let state = runs.join("mdp/models");
+    let (_, checkpoint) = std::fs::read_dir(&state)
+        .unwrap()
+        .flatten()
+        .map(|e| (e.file_name(), e.path()))
+        .find(|(n, _)| n.to_string_lossy().starts_with("weights_"))
+        .expect("a checkpoint after the interrupted step");
+    assert!(checkpoint.join("train_state.json").is_file());
+    let resumed = train(
+        &sm,
+        &runs,
+        &["--resume", "--max-steps", "3", "--num-epochs", "100000"],
+    );
+    assert_success(&resumed);
+}
+
+#[test]
+fn late_failures_come_first_and_messages_name_the_cause() {
+    let Some(shared) = shared() else { return };
+    let sm = samples(&shared);
+    let tmp = tempfile::tempdir().unwrap();
+    // A split naming a missing frame: refused before training, naming the file and its line.
+    let kitti = tmp.path().join("kitti");
+    let drive = kitti.join("2011_09_26/2011_09_26_drive_0001_sync/image_02/data");
+    std::fs::create_dir_all(&drive).unwrap();
+    for (i, f) in ["12", "13", "14"].iter().enumerate() {
+        std::fs::copy(
+            sm.frames.join(format!("kitti06-{f}-color.png")),
+            drive.join(format!("{:010}.png", i + 1)),
+        )
+        .unwrap();
+    }
+    let splits = tmp.path().join("splits/eigen_zhou");
+    std::fs::create_dir_all(&splits).unwrap();
+    std::fs::write(
+        splits.join("train_files.txt"),
+        "2011_09_26/2011_09_26_drive_0001_sync 2 l\n\n2011_09_26/2011_09_26_drive_0001_sync 3 l\n",
+    )
+    .unwrap();
+    let runs = tmp.path().join("runs");
+    let run = manydepth(&[
+        "train",
+        "--data-path",
+        s(&kitti),
+        "--splits-dir",
+        s(&tmp.path().join("splits")),
+        "--width",
+        "96",
+        "--height",
+        "64",
+        "--batch-size",
+        "1",
+        "--log-dir",
+        s(&runs),
+    ]);
+    assert_refused(&run, "train_files.txt: line 3: frame +1 not found");
+    assert!(!runs.exists(), "no run folder");
+    // The device variable is named; an empty one is unset.
+    let device_run = |value: &str| {
+        Command::new(env!("CARGO_BIN_EXE_manydepth"))
+            .env("MANYDEPTH_DEVICE", value)
+            .args([
+                "infer",
+                "--model",
+                s(&sm.demo.weights),
+                "--target",
+                s(&sm.demo.target),
+                "--intrinsics",
+                s(&sm.demo.intrinsics),
+                "--mode",
+                "mono",
+                "--out",
+                s(&tmp.path().join("out")),
+            ])
+            .output()
+            .unwrap()
+    };
+    assert_refused(&device_run("garbage"), "MANYDEPTH_DEVICE=garbage");
+    assert_success(&device_run(""));
+    // A folder given as an image.
+    let run = manydepth(&[
+        "infer",
+        "--model",
+        s(&sm.demo.weights),
+        "--target",
+        s(tmp.path()),
+        "--intrinsics",
+        s(&sm.demo.intrinsics),
+    ]);
+    assert_refused(&run, "is a folder");
+    // A frame of one pixel.
+    let tiny = tmp.path().join("tiny.png");
+    image::RgbImage::new(1, 1).save(&tiny).unwrap();
+    let run = manydepth(&[
+        "infer",
+        "--model",
+        s(&sm.demo.weights),
+        "--target",
+        s(&tiny),
+        "--intrinsics",
+        s(&sm.demo.intrinsics),
+        "--out",
+        s(&tmp.path().join("tiny_out")),
+    ]);
+    assert_refused(&run, "too small");
+    // --models-to-load without --load-weights-folder, --imagenet-weights under scratch.
+    assert_refused(
+        &train(&sm, &runs, &["--models-to-load", "encoder"]),
+        "--models-to-load",
+    );
+    assert_refused(
+        &train(&sm, &runs, &["--imagenet-weights", "x.pth"]),
+        "--imagenet-weights",
+    );
+    assert!(!runs.exists());
+}
+
+#[test]
+fn valid_requests_on_partial_model_folders_work() {
+    let Some(shared) = shared() else { return };
+    let sm = samples(&shared);
+    let tmp = tempfile::tempdir().unwrap();
+    // A folder without the pose network predicts in mono mode.
+    let partial = tmp.path().join("no_pose");
+    std::fs::create_dir(&partial).unwrap();
+    for f in ["encoder.pth", "depth.pth"] {
+        std::fs::copy(sm.demo.weights.join(f), partial.join(f)).unwrap();
+    }
+    let run = manydepth(&[
+        "infer",
+        "--model",
+        s(&partial),
+        "--target",
+        s(&sm.demo.target),
+        "--intrinsics",
+        s(&sm.demo.intrinsics),
+        "--mode",
+        "mono",
+        "--out",
+        s(&tmp.path().join("out")),
+    ]);
+    assert_success(&run);
+    // A teacher taken alone from a folder that has nothing else.
+    let teacher = tmp.path().join("teacher");
+    std::fs::create_dir(&teacher).unwrap();
+    for f in ["mono_encoder.pth", "mono_depth.pth"] {
+        std::fs::copy(sm.demo.weights.join(f), teacher.join(f)).unwrap();
+    }
+    let run = train(
+        &sm,
+        &tmp.path().join("runs"),
+        &[
+            "--load-weights-folder",
+            s(&teacher),
+            "--models-to-load",
+            "mono-encoder,mono-depth",
+            "--max-steps",
+            "1",
+        ],
+    );
+    assert_success(&run);
+}

@@ -132,7 +132,7 @@ fn bad_inputs_are_clear_errors_without_output() {
             intrinsics: singular,
             ..demo_pair(&shared)
         },
-        "not invertible",
+        "not a camera matrix",
     );
 
     let small = tmp.path().join("small.png");

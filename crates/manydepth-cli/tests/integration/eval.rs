@@ -470,4 +470,29 @@ fn cityscapes_export_and_eval_end_to_end() {
     ]);
     assert_success(&run);
     assert!(String::from_utf8_lossy(&run.stdout).contains("abs_rel"));
+    // Test-time refinement reads Cityscapes through the same frames: the frame two back and
+    // the target (no frame two ahead here), one step.
+    let refined = tmp.path().join("refined.json");
+    let run = manydepth(&[
+        "eval",
+        "--model",
+        &s(&reference(&shared, "weights")),
+        "--data-path",
+        &s(&root),
+        "--split",
+        "cityscapes",
+        "--split-file",
+        &s(&split),
+        "--gt",
+        &s(&gt),
+        "--ttr-steps",
+        "1",
+        "--json",
+        &s(&refined),
+    ]);
+    assert_success(&run);
+    let report: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&refined).unwrap()).unwrap();
+    assert_eq!(report["ttr_steps"], 1);
+    assert!(report["metrics"]["abs_rel"].as_f64().unwrap().is_finite());
 }

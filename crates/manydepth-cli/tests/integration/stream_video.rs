@@ -113,6 +113,30 @@ fn video(shared: &Path, input: &str, out: &Path, extra: &[&str]) -> std::process
 }
 
 #[test]
+fn video_with_test_time_refinement_over_a_folder_of_frames() {
+    let Some(shared) = shared() else { return };
+    let input = shared.join("data/samples/kitti_odometry_06");
+    let out = tempfile::tempdir().unwrap();
+    let run = video(
+        &shared,
+        input.to_str().unwrap(),
+        out.path(),
+        &["--ttr-steps", "1"],
+    );
+    assert_success(&run);
+    let plain = tempfile::tempdir().unwrap();
+    assert_success(&video(&shared, input.to_str().unwrap(), plain.path(), &[]));
+    // The first frame has no previous one: predicted as it is. The others by refined networks.
+    let disp = |dir: &Path, i: usize| npy(&dir.join(format!("kitti06-{i}-color_disp.npy"))).1;
+    assert_eq!(disp(out.path(), 12), disp(plain.path(), 12));
+    for i in 13..=14 {
+        let (a, b) = (disp(out.path(), i), disp(plain.path(), i));
+        assert!(a.iter().all(|v| v.is_finite()));
+        assert_ne!(a, b, "frame {i} refined");
+    }
+}
+
+#[test]
 fn video_over_a_folder_of_frames() {
     let Some(shared) = shared() else { return };
     let input = shared.join("data/samples/kitti_odometry_06");
@@ -153,7 +177,7 @@ fn bad_frames_stop_the_run_but_keep_what_came_before() {
     let frames = odometry_frames(&shared);
     let tmp = tempfile::tempdir().unwrap();
 
-    // An unreadable frame in the middle.
+    // A frame that is no image is found by the scan before any frame is predicted.
     let broken = tmp.path().join("broken");
     std::fs::create_dir(&broken).unwrap();
     std::fs::copy(&frames[0], broken.join("001.png")).unwrap();
@@ -164,10 +188,22 @@ fn bad_frames_stop_the_run_but_keep_what_came_before() {
     let err = String::from_utf8_lossy(&run.stderr);
     assert!(!run.status.success());
     assert!(err.contains("002.png"), "{err}");
+    assert!(
+        !out.join("001_disp.npy").exists(),
+        "refused before any work"
+    );
+
+    // A frame whose header reads but whose pixels are cut off stops the run there.
+    let bytes = std::fs::read(&frames[1]).unwrap();
+    std::fs::write(broken.join("002.png"), &bytes[..bytes.len() / 2]).unwrap();
+    let run = video(&shared, broken.to_str().unwrap(), &out, &[]);
+    let err = String::from_utf8_lossy(&run.stderr);
+    assert!(!run.status.success());
+    assert!(err.contains("002.png"), "{err}");
     assert!(out.join("001_disp.npy").is_file() && out.join("001_disp.png").is_file());
     assert!(!out.join("003_disp.npy").exists());
 
-    // Mixed sizes.
+    // Mixed sizes: found by the scan, before any frame is predicted.
     let mixed = tmp.path().join("mixed");
     std::fs::create_dir(&mixed).unwrap();
     std::fs::copy(&frames[0], mixed.join("a1.png")).unwrap();
@@ -178,7 +214,7 @@ fn bad_frames_stop_the_run_but_keep_what_came_before() {
     let err = String::from_utf8_lossy(&run.stderr);
     assert!(!run.status.success());
     assert!(err.contains("a2.png") && err.contains("320x96"), "{err}");
-    assert!(out.join("a1_disp.npy").is_file());
+    assert!(!out.join("a1_disp.npy").exists());
 }
 
 #[test]

@@ -463,17 +463,17 @@ fn a_diverging_run_stops_and_keeps_its_last_checkpoint() {
     let tmp = tempfile::tempdir().unwrap();
     let k = demo_pair(&shared).intrinsics;
     let runs = tmp.path().join("runs");
-    // An absurd learning rate blows the weights up after the first step.
+    // The largest learning rate accepted blows the weights up within a few steps.
     let run = train(
         &shared,
         &runs,
         &k,
-        &["--num-epochs", "3", "--learning-rate", "1e30"],
+        &["--num-epochs", "3", "--learning-rate", "1e6"],
     );
     let err = String::from_utf8_lossy(&run.stderr);
     assert!(!run.status.success(), "the run should stop");
     assert!(
-        err.contains("the loss became") && err.contains("at step"),
+        err.contains("became") && err.contains("at step") && err.contains("nothing was saved"),
         "{err}"
     );
     let last = runs.join("smoke/models/weights_0");
