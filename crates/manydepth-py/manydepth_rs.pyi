@@ -82,9 +82,10 @@ class Model:
     has them, the single-frame teacher."""
 
     @staticmethod
-    def load(path: Union[str, "os.PathLike[str]"], device: str = "cpu") -> "Model":
-        """Loads a model folder: the official `.pth` files or this project's safetensors.
-        `device`: "cpu", "cuda[:N]", "wgpu[:N]" or "vulkan"."""
+    def load(path: Union[str, "os.PathLike[str]"], device: str = "cpu", teacher: bool = False) -> "Model":
+        """Loads a model folder: the official `.pth` files or this project's safetensors; a folder
+        without the pose network predicts in mono mode only. `teacher`: also load the
+        single-frame teacher. `device`: "cpu", "cuda[:N]", "wgpu[:N]" or "vulkan"."""
     @property
     def height(self) -> int:
         """Input height in pixels."""
@@ -105,7 +106,7 @@ class Model:
         """The learned depth of its farthest plane."""
     @property
     def has_teacher(self) -> bool:
-        """Whether the folder had the single-frame teacher."""
+        """Whether the single-frame teacher was loaded."""
     @property
     def device(self) -> str:
         """The device the networks run on."""

@@ -8,6 +8,7 @@ use std::path::PathBuf;
 use std::sync::{Arc, Mutex};
 
 use image::RgbImage;
+use manydepth::checkpoint::{load_model, LoadOptions, Need, Teacher};
 use manydepth::geometry::point_cloud as cloud;
 use manydepth::image::{load_rgb, resize_bilinear};
 use manydepth::predict::check_pair_sizes;
@@ -16,7 +17,9 @@ use manydepth::{
     DepthRange, DepthStream, DeviceSpec, Intrinsics, ManyDepth, Mode, StreamOptions, Tensor,
 };
 use numpy::ndarray::{Array2, Array3};
-use numpy::{IntoPyArray, PyArray2, PyArray3, PyReadonlyArray2, PyUntypedArrayMethods};
+use numpy::{
+    IntoPyArray, PyArray2, PyArray3, PyArrayDescrMethods, PyReadonlyArray2, PyUntypedArrayMethods,
+};
 use pyo3::exceptions::{PyException, PyTypeError, PyValueError};
 use pyo3::prelude::*;
 use pyo3::types::{PyList, PyString};
@@ -152,17 +155,18 @@ impl Frame {
             )));
         };
         let shape = array.shape().to_vec();
-        let Ok(pixels) = obj.extract::<numpy::PyReadonlyArray3<'_, u8>>() else {
+        if !array.dtype().is_equiv_to(&numpy::dtype::<u8>(obj.py())) {
             return Err(PyTypeError::new_err(format!(
                 "{what}: expected a uint8 array of shape (H, W, 3), got {} of shape {shape:?}",
                 array.dtype()
             )));
-        };
+        }
         let [h, w, c] = shape[..] else {
             return Err(PyValueError::new_err(format!(
                 "{what}: expected shape (H, W, 3), got {shape:?}"
             )));
         };
+        let pixels = obj.extract::<numpy::PyReadonlyArray3<'_, u8>>()?;
         if c != 3 || h == 0 || w == 0 {
             return Err(PyValueError::new_err(format!(
                 "{what}: expected shape (H, W, 3) with H, W >= 1, got {shape:?}"
@@ -342,17 +346,27 @@ pub struct Model {
 #[pymethods]
 impl Model {
     /// Loads a model folder: the official `.pth` files (encoder.pth, depth.pth, pose_encoder.pth,
-    /// pose.pth) or this project's safetensors. `device`: "cpu", "cuda[:N]", "wgpu[:N]" or
-    /// "vulkan" (GPU backends need their cargo feature when the module is built).
+    /// pose.pth) or this project's safetensors; a folder without the pose network predicts in
+    /// mono mode only. `teacher`: also load the single-frame teacher (mono_encoder.pth,
+    /// mono_depth.pth). `device`: "cpu", "cuda[:N]", "wgpu[:N]" or "vulkan" (GPU backends need
+    /// their cargo feature when the module is built).
     #[staticmethod]
-    #[pyo3(signature = (path, device = "cpu"))]
-    fn load(py: Python<'_>, path: PathBuf, device: &str) -> PyResult<Model> {
+    #[pyo3(signature = (path, device = "cpu", teacher = false))]
+    fn load(py: Python<'_>, path: PathBuf, device: &str, teacher: bool) -> PyResult<Model> {
         let spec: DeviceSpec = device
             .parse()
             .map_err(|e: manydepth::error::DeviceError| py_error(py, e.into()))?;
+        let options = LoadOptions {
+            teacher: match teacher {
+                true => Teacher::Required,
+                false => Teacher::Skip,
+            },
+            pose: Need::IfPresent,
+            ..LoadOptions::default()
+        };
         let model = without_gil(py, || {
             let device = spec.open()?;
-            ManyDepth::load(&path, &device)
+            load_model(&path, options, &device)
         })?;
         Ok(Model {
             inner: Arc::new(model),
@@ -396,7 +410,7 @@ impl Model {
         self.inner.config().bins.max
     }
 
-    /// Whether the folder had the single-frame teacher.
+    /// Whether the single-frame teacher was loaded (`Model.load(..., teacher=True)`).
     #[getter]
     fn has_teacher(&self) -> bool {
         self.inner.teacher().is_some()
@@ -497,7 +511,7 @@ impl Model {
         let stream =
             DepthStream::new(self.inner.clone(), &k, options).map_err(|e| py_error(py, e))?;
         Ok(Stream {
-            inner: Mutex::new(stream),
+            inner: Box::new(Mutex::new(stream)),
         })
     }
 
@@ -554,7 +568,9 @@ fn predict_batch(
 /// Online depth for a video (see `Model.stream`).
 #[pyclass(frozen, module = "manydepth_rs")]
 pub struct Stream {
-    inner: Mutex<DepthStream<Arc<ManyDepth>>>,
+    // Boxed: the stream holds over-aligned tensor data, which the Python object's own memory
+    // (aligned for C types only) cannot hold in place.
+    inner: Box<Mutex<DepthStream<Arc<ManyDepth>>>>,
 }
 
 #[pymethods]

@@ -146,7 +146,8 @@ def test_colours_and_point_clouds(model, K):
 def test_properties(model):
     assert (model.height, model.width, model.num_layers, model.num_depth_bins) == (192, 640, 18, 96)
     assert abs(model.min_depth_bin - 0.75) < 1e-6 and abs(model.max_depth_bin - 23.5) < 1e-6
-    assert model.has_teacher and model.device == "cpu"
+    assert not model.has_teacher and model.device == "cpu"
+    assert manydepth_rs.Model.load(WEIGHTS, teacher=True).has_teacher
     with pytest.raises(AttributeError):
         model.height = 10
 
