@@ -7,7 +7,8 @@ onnxruntime) installed in it:
   PYTHONPATH=$VENV/manydepth-src $VENV/bin/python crates/manydepth-py/bench/compare.py \
       WEIGHTS MODEL.onnx [ROUNDS] [WIDTHxHEIGHT]
 MODEL.onnx: `manydepth export-onnx --model WEIGHTS --out MODEL.onnx`. THREADS (default 2) sets
-every runtime's threads. Prints each round's per-round minimum, the medians, the ratios, and the
+every runtime's threads; MANYDEPTH_BIN (a release `manydepth`) adds `bench infer` to each round,
+to measure what the Python call costs over the Rust prediction. Prints each round's per-round minimum, the medians, the ratios, and the
 peak resident memory."""
 
 import json
@@ -108,11 +109,23 @@ def peak_child(name, weights, model_onnx, h, w):
     return int(out.stdout.strip().splitlines()[-1]) / 1e6
 
 
+def bench_infer(binary, w, h):
+    """`manydepth bench infer`'s minimum for the whole multi-frame step, ms."""
+    out = subprocess.run([binary, "bench", "infer", "--sizes", f"{w}x{h}", "--runs", str(REPEATS)],
+                         capture_output=True, text=True, check=True).stdout
+    line = next(l for l in out.splitlines() if "whole multi-frame" in l)
+    return float(line.split()[3])
+
+
 def main():
     weights, model_onnx = sys.argv[1], sys.argv[2]
     rounds = int(sys.argv[3]) if len(sys.argv) > 3 else 5
     w, h = (int(v) for v in (sys.argv[4] if len(sys.argv) > 4 else "640x192").split("x"))
-    runners = {name: make(name, weights, model_onnx, h, w) for name in ("published", "manydepth_rs", "onnxruntime")}
+    names = ("published", "manydepth_rs", "onnxruntime")
+    # Peak memory first, while this process is still small (a child inherits nothing of it).
+    peaks = {n: peak_child(n, weights, model_onnx, h, w) for n in names}
+    runners = {name: make(name, weights, model_onnx, h, w) for name in names}
+    binary = os.environ.get("MANYDEPTH_BIN")
     target, source = frames(h, w)
     for run in runners.values():
         run(target, source)  # warm-up
@@ -125,12 +138,15 @@ def main():
                 run(target, source)
                 times.append(time.perf_counter() - t0)
             minima[name].append(min(times) * 1000)
+        if binary:
+            minima.setdefault("bench_infer", []).append(bench_infer(binary, w, h))
         print(f"round {r + 1}: " + ", ".join(f"{n} {m[-1]:.0f} ms" for n, m in minima.items()), flush=True)
     medians = {n: float(np.median(m)) for n, m in minima.items()}
-    peaks = {n: peak_child(n, weights, model_onnx, h, w) for n in runners}
     print(json.dumps({"size": f"{w}x{h}", "threads": THREADS, "median_of_round_minima_ms": medians,
                       "ratio_manydepth_rs_to_published": medians["manydepth_rs"] / medians["published"],
                       "ratio_onnxruntime_to_published": medians["onnxruntime"] / medians["published"],
+                      "python_overhead_over_bench_infer": (medians["manydepth_rs"] / medians["bench_infer"] - 1)
+                      if binary else None,
                       "peak_rss_gb": peaks}, indent=1))
 
 
