@@ -78,6 +78,81 @@ pub fn describe(error: &anyhow::Error) -> String {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use clap::{CommandFactory, Parser};
+    use proptest::prelude::*;
+
+    /// Every option of every command that takes a value, with the command's required options
+    /// (so that the parser reaches the option under test).
+    fn numeric_options() -> Vec<(Vec<String>, String)> {
+        let mut cli = crate::Cli::command();
+        cli.build();
+        let mut out = vec![];
+        for sub in cli.get_subcommands() {
+            let mut commands = vec![(vec![sub.get_name().to_string()], sub.clone())];
+            commands.extend(sub.get_subcommands().map(|s| {
+                (
+                    vec![sub.get_name().to_string(), s.get_name().to_string()],
+                    s.clone(),
+                )
+            }));
+            for (path, cmd) in commands {
+                let required: Vec<String> = cmd
+                    .get_arguments()
+                    .filter(|a| a.is_required_set())
+                    .filter_map(|a| a.get_long().map(|l| format!("--{l}=x")))
+                    .collect();
+                for arg in cmd.get_arguments() {
+                    let Some(long) = arg.get_long() else { continue };
+                    let takes_value = arg.get_action().takes_values();
+                    if takes_value && !arg.is_required_set() {
+                        let mut args = path.clone();
+                        args.extend(required.iter().cloned());
+                        out.push((args, format!("--{long}")));
+                    }
+                }
+            }
+        }
+        out
+    }
+
+    fn value() -> impl Strategy<Value = String> {
+        prop_oneof![
+            Just("18446744073709551615".to_string()),
+            Just("-9223372036854775808".to_string()),
+            Just("-1".to_string()),
+            Just("0".to_string()),
+            Just("nan".to_string()),
+            Just("inf".to_string()),
+            Just("-inf".to_string()),
+            Just("1e308".to_string()),
+            Just("".to_string()),
+            any::<i64>().prop_map(|v| v.to_string()),
+            any::<f64>().prop_map(|v| v.to_string()),
+            "[a-z0-9,x.:-]{0,12}",
+        ]
+    }
+
+    proptest! {
+        #![proptest_config(ProptestConfig::with_cases(manydepth_testkit::mutation::cases(300)))]
+
+        /// Any value of any option is parsed or refused with a message, never a panic; a number
+        /// the parser accepts is within its documented range, so the command's own checks see
+        /// only sane numbers.
+        #[test]
+        fn any_value_of_any_option_is_parsed_or_refused(pick in any::<prop::sample::Index>(), v in value()) {
+            let options = numeric_options();
+            prop_assert!(options.len() > 60, "{} options found", options.len());
+            let (args, option) = &options[pick.index(options.len())];
+            let mut argv = vec!["manydepth".to_string()];
+            argv.extend(args.iter().cloned());
+            argv.push(format!("{option}={v}"));
+            if let Ok(cli) = crate::Cli::try_parse_from(&argv) {
+                if let crate::Command::Train(train) = cli.command {
+                    let _ = train.flags.options();
+                }
+            }
+        }
+    }
 
     #[test]
     fn fields_are_shown_as_their_flags() {

@@ -90,6 +90,23 @@ proptest! {
         let _ = safetensors_metadata(&apply(safetensors_seed(), &e));
     }
 
+    /// Any matrix, extremes of f64 included, is a camera or refused; an accepted one is a
+    /// normalised pinhole camera.
+    #[test]
+    fn intrinsics_matrices(values in prop::array::uniform9(prop_oneof![
+        Just(f64::NAN), Just(f64::INFINITY), Just(f64::MIN), Just(f64::MAX), Just(0.0), Just(1.0),
+        Just(-1.0), -2.0..2.0f64, any::<f64>(),
+    ])) {
+        let k = [[values[0], values[1], values[2]], [values[3], values[4], values[5]],
+                 [values[6], values[7], values[8]]];
+        if let Ok(i) = Intrinsics::new(k) {
+            prop_assert!(i.k[0][0] > 0.0 && i.k[0][0] <= Intrinsics::MAX_FOCAL);
+            prop_assert!(i.k[1][1] > 0.0 && (0.0..=1.0).contains(&i.k[0][2]));
+            prop_assert_eq!(i.k[2], [0.0, 0.0, 1.0]);
+        }
+        let _ = Intrinsics::for_image(k, (1242, 375));
+    }
+
     #[test]
     fn colour_images(e in edits(6)) {
         let _ = decode_rgb(&apply(jpeg_seed(), &e));
