@@ -6,58 +6,13 @@ use std::collections::BTreeMap;
 
 use burn::module::{Module, ModuleVisitor, Param};
 use burn::optim::GradientsParams;
-use burn::tensor::{Device, Tensor, TensorData};
-use manydepth::geometry::DepthRange;
-use manydepth::model::matching_encoder::DepthBinning;
-use manydepth::model::resnet::ResnetDepth;
-use manydepth::{Intrinsics, ModelConfig};
+use burn::tensor::{Device, Tensor};
 use manydepth_testkit::test_device;
-use manydepth_train::data::batch::{camera_pyramid, Batch, FrameImages, SCALES};
+use manydepth_train::data::batch::{Batch, FrameImages};
 use manydepth_train::step::{MatchingAugmentation, StepConfig, StepContext, TrainModels};
 use manydepth_train::trainer::parallel::{data_parallel_step, Replicas};
 
-const BATCH: usize = 4;
-const SIZE: usize = 64;
-
-fn config() -> ModelConfig {
-    ModelConfig {
-        resnet: ResnetDepth::R18,
-        height: SIZE,
-        width: SIZE,
-        num_depth_bins: 8,
-        binning: DepthBinning::Linear,
-        bins: DepthRange {
-            min: 1.0,
-            max: 20.0,
-        },
-    }
-}
-
-/// Smooth random images (a deterministic hash of the position), frames -1, 0, +1.
-fn batch(device: &Device) -> Batch {
-    let image = |frame: i32, s: usize| {
-        let (h, w) = (SIZE >> s, SIZE >> s);
-        let data: Vec<f32> = (0..BATCH * 3 * h * w)
-            .map(|i| {
-                let (x, y) = ((i % w) as f32, ((i / w) % h) as f32);
-                let b = (i / (3 * h * w)) as f32;
-                let c = ((i / (h * w)) % 3) as f32;
-                0.5 + 0.4 * ((x + frame as f32 * 1.5) * 0.3 + y * 0.17 + b + c).sin()
-            })
-            .collect();
-        Tensor::<4>::from_data(TensorData::new(data, [BATCH, 3, h, w]), device)
-    };
-    let frames = [-1, 0, 1]
-        .into_iter()
-        .map(|f| {
-            let color: Vec<Tensor<4>> = (0..SCALES).map(|s| image(f, s)).collect();
-            let color_aug = color[0].clone();
-            (f, FrameImages { color, color_aug })
-        })
-        .collect();
-    let (k, inv_k) = camera_pyramid(&[Intrinsics::KITTI; BATCH], SIZE, SIZE, device).unwrap();
-    Batch { frames, k, inv_k }
-}
+use crate::synthetic::{batch, config, BATCH};
 
 /// Samples `start..start + len` of a batch.
 fn part(b: &Batch, start: usize, len: usize) -> Batch {
@@ -127,22 +82,22 @@ fn compare(
 /// The gradients of the whole batch on one copy, and split in halves over two copies.
 fn whole_and_split(
     models: &TrainModels,
-    config: &StepConfig,
+    step: &StepConfig,
     device: &Device,
 ) -> [GradientsParams; 2] {
     let data = batch(device);
     let augmentation = [MatchingAugmentation::None; BATCH];
     let seeds: Vec<u64> = (0..BATCH as u64).collect();
     let ctx = |range: std::ops::Range<usize>| StepContext {
-        config,
-        trackers: config_bins(),
+        config: step,
+        trackers: config().bins,
         train_teacher_and_pose: true,
         augmentation: &augmentation[range.clone()],
         noise_seeds: &seeds[range],
     };
     let whole = data_parallel_step(&[models], vec![data.clone()], &[ctx(0..BATCH)], false);
     let mut replicas = Replicas::new(
-        |d| TrainModels::new(self::config(), d),
+        |d| TrainModels::new(config(), d),
         std::slice::from_ref(device),
     );
     let copies: Vec<&TrainModels> = std::iter::once(models)
@@ -156,10 +111,6 @@ fn whole_and_split(
         false,
     );
     [whole.grads, split.grads]
-}
-
-fn config_bins() -> DepthRange {
-    config().bins
 }
 
 #[test]
@@ -204,7 +155,7 @@ fn split_gradients_are_the_mean_of_the_parts_gradients() {
     for start in [0, half] {
         let ctx = StepContext {
             config: &step,
-            trackers: config_bins(),
+            trackers: config().bins,
             train_teacher_and_pose: true,
             augmentation: &augmentation[start..start + half],
             noise_seeds: &seeds[start..start + half],

@@ -2,5 +2,7 @@
 //! the whole stack (burn, and wgpu where compiled in) is linked once, not once per file.
 
 mod data_parallel;
+mod devices;
 mod parity_train;
 mod parsers;
+mod synthetic;
