@@ -83,7 +83,7 @@ mod tests {
 
     /// Every option of every command that takes a value, with the command's required options
     /// (so that the parser reaches the option under test).
-    fn numeric_options() -> Vec<(Vec<String>, String)> {
+    fn value_options() -> Vec<(Vec<String>, String)> {
         let mut cli = crate::Cli::command();
         cli.build();
         let mut out = vec![];
@@ -135,12 +135,11 @@ mod tests {
     proptest! {
         #![proptest_config(ProptestConfig::with_cases(manydepth_testkit::mutation::cases(300)))]
 
-        /// Any value of any option is parsed or refused with a message, never a panic; a number
-        /// the parser accepts is within its documented range, so the command's own checks see
-        /// only sane numbers.
+        /// Any value of any option is parsed or refused with a message, never a panic; training
+        /// options built from an accepted one are validated without a panic either.
         #[test]
         fn any_value_of_any_option_is_parsed_or_refused(pick in any::<prop::sample::Index>(), v in value()) {
-            let options = numeric_options();
+            let options = value_options();
             prop_assert!(options.len() > 60, "{} options found", options.len());
             let (args, option) = &options[pick.index(options.len())];
             let mut argv = vec!["manydepth".to_string()];

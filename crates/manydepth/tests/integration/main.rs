@@ -3,7 +3,5 @@
 
 mod checkpoint;
 mod devices;
-#[cfg(feature = "onnx")]
-mod onnx;
 mod parity_infer;
 mod parsers;
