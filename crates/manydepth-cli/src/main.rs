@@ -61,8 +61,8 @@ impl DeviceArgs {
     /// The device asked for: the option, else the variable, else the CPU.
     pub fn spec(&self) -> Result<DeviceSpec> {
         Ok(match (&self.device, devices_from_env()?) {
-            (Some(spec), _) => spec.clone(),
-            (None, Some(specs)) => specs[0].clone(),
+            (Some(spec), _) => *spec,
+            (None, Some(specs)) => specs[0],
             (None, None) => DeviceSpec::Cpu,
         })
     }

@@ -155,12 +155,12 @@ impl ManyDepth {
                 g.disparity_outputs(&disp, self.config.height, self.config.width);
             }
         }
-        Ok(g.finish(export.network)
+        g.finish(export.network)
             .write_to_bytes()
             .map_err(|e| Error::Invalid {
                 what: "onnx",
                 problem: format!("cannot serialise the model: {e}"),
-            })?)
+            })
     }
 
     fn multi_graph(&self, g: &mut Builder, pose_net: &PoseNet) {
