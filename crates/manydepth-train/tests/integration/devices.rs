@@ -9,6 +9,7 @@ use manydepth_train::step::{
     grad_norms, MatchingAugmentation, StepConfig, StepContext, StepOutputs, TrainModels,
 };
 
+use crate::parity_train::relative_errors;
 use crate::synthetic::{batch, config, BATCH};
 
 fn total(out: &StepOutputs) -> f64 {
@@ -54,11 +55,7 @@ fn a_training_step_on_the_device_matches_the_cpu() {
         "the same parameters have gradients"
     );
     assert!(norms.len() > 100, "{} gradients", norms.len());
-    let mut errs: Vec<(f64, &String)> = cpu_norms
-        .iter()
-        .map(|(k, want)| ((norms[k] - want).abs() / want.abs().max(1e-6), k))
-        .collect();
-    errs.sort_by(|a, b| b.0.total_cmp(&a.0));
+    let errs = relative_errors(&norms, cpu_norms.iter().map(|(k, want)| (k, *want)));
     let median = errs[errs.len() / 2].0;
     eprintln!(
         "gradient norms: median relative difference {median:.1e}, largest {:?}",

@@ -133,15 +133,16 @@ fn check_losses(out: &StepOutputs, expected: &serde_json::Value, mask_flipped: f
     assert!(bad.is_empty(), "losses off: {bad:?}");
 }
 
-fn check_grads(norms: &BTreeMap<String, f64>, expected: &serde_json::Value) {
-    let expected = expected.as_object().unwrap();
-    let mut errs: Vec<(f64, String, f64, f64)> = expected
-        .iter()
-        .map(|(k, v)| {
-            let want = v.as_f64().unwrap();
-            let got = *norms
-                .get(k)
-                .unwrap_or_else(|| panic!("no gradient for {k}"));
+/// Each parameter's gradient norm in `got` against `want`: `(relative difference, name, got,
+/// want)`, the largest difference first (relative to at least 1e-6).
+pub(crate) fn relative_errors<'a>(
+    got: &BTreeMap<String, f64>,
+    want: impl IntoIterator<Item = (&'a String, f64)>,
+) -> Vec<(f64, String, f64, f64)> {
+    let mut errs: Vec<(f64, String, f64, f64)> = want
+        .into_iter()
+        .map(|(k, want)| {
+            let got = *got.get(k).unwrap_or_else(|| panic!("no gradient for {k}"));
             (
                 (got - want).abs() / want.abs().max(1e-6),
                 k.clone(),
@@ -151,6 +152,15 @@ fn check_grads(norms: &BTreeMap<String, f64>, expected: &serde_json::Value) {
         })
         .collect();
     errs.sort_by(|a, b| b.0.total_cmp(&a.0));
+    errs
+}
+
+fn check_grads(norms: &BTreeMap<String, f64>, expected: &serde_json::Value) {
+    let expected = expected.as_object().unwrap();
+    let errs = relative_errors(
+        norms,
+        expected.iter().map(|(k, v)| (k, v.as_f64().unwrap())),
+    );
     for (e, k, g, w) in errs.iter().take(12) {
         eprintln!("grad {k}: {g:.6e} vs {w:.6e} (rel {e:.1e})");
     }
