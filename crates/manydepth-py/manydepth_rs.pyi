@@ -2,7 +2,7 @@
 without PyTorch. Loads the authors' checkpoints and gives their depth."""
 
 import os
-from typing import Optional, Sequence, Tuple, Union, overload
+from typing import Literal, Optional, Sequence, Tuple, Union, overload
 
 import numpy as np
 import numpy.typing as npt
@@ -15,6 +15,9 @@ Frame = Union[str, "os.PathLike[str]", npt.NDArray[np.uint8]]
 Intrinsics = Union[npt.ArrayLike, Sequence[Sequence[float]]]
 """The published 3x3 intrinsics, normalised by the image width (row 0) and height (row 1)."""
 
+Mode = Literal["multi", "mono", "static"]
+"""How the cost volume is built: from the previous frame, not at all, or from the frame itself."""
+
 class ManyDepthError(Exception):
     """Base class of every manydepth_rs error."""
 
@@ -23,25 +26,26 @@ class ManyDepthError(Exception):
     problem: str
     """What is wrong."""
 
-class CheckpointError(ManyDepthError):
-    """A model folder or one of its network files is missing, unreadable or of the wrong shape."""
+class CheckpointError(ManyDepthError, OSError):
+    """A model folder or one of its network files is missing, unreadable or of the wrong shape,
+    or a named model cannot be fetched."""
 
-class ImageError(ManyDepthError):
+class ImageError(ManyDepthError, OSError):
     """An image file cannot be read or decoded."""
 
-class IntrinsicsError(ManyDepthError):
+class IntrinsicsError(ManyDepthError, ValueError):
     """The intrinsics do not describe a camera (not finite, singular, or not normalised)."""
 
-class InputShapeError(ManyDepthError):
+class InputShapeError(ManyDepthError, ValueError):
     """An input has a shape the model cannot take, or two frames of a pair differ in size."""
 
 class DeviceError(ManyDepthError):
     """A device name is not understood, its backend is not compiled in, or it cannot be opened."""
 
-class InvalidValueError(ManyDepthError):
+class InvalidValueError(ManyDepthError, ValueError):
     """A value is outside the range the model accepts."""
 
-class FileError(ManyDepthError):
+class FileError(ManyDepthError, OSError):
     """A file or folder cannot be read or written."""
 
 class Prediction:
@@ -57,10 +61,10 @@ class Prediction:
     def pose(self) -> Optional[npt.NDArray[np.float32]]:
         """The estimated 4x4 transform from the current camera into the previous one (None in mono mode)."""
     @property
-    def cost_argmin(self) -> npt.NDArray[np.float32]:
+    def lowest_cost(self) -> npt.NDArray[np.float32]:
         """The disparity of each pixel's lowest-cost depth plane (H/4, W/4)."""
     @property
-    def mode(self) -> str:
+    def mode(self) -> Mode:
         """The mode the cost volume was built in: "multi", "mono" or "static"."""
 
 class Stream:
@@ -69,7 +73,7 @@ class Stream:
     def push(
         self,
         frame: Frame,
-        mode: Optional[str] = None,
+        mode: Optional[Mode] = None,
         resize_to: Optional[Tuple[int, int]] = None,
     ) -> Prediction:
         """Predicts the next frame; `mode` overrides multi-frame matching for this frame. The first
@@ -83,8 +87,10 @@ class Model:
 
     @staticmethod
     def load(path: Union[str, "os.PathLike[str]"], device: str = "cpu", teacher: bool = False) -> "Model":
-        """Loads a model folder: the official `.pth` files or this project's safetensors; a folder
-        without the pose network predicts in mono mode only. `teacher`: also load the
+        """Loads a model folder (the official `.pth` files or this project's safetensors; a folder
+        without the pose network predicts in mono mode only) or one of the authors' models by
+        name ("KITTI_MR_640_192", "KITTI_HR_1024_320", "CityScapes_512_192"), fetched into the
+        cache on first use. `teacher`: also load the
         single-frame teacher. `device`: "cpu", "cuda[:N]", "wgpu[:N]" or "vulkan"."""
     @property
     def height(self) -> int:
@@ -117,7 +123,7 @@ class Model:
         source: Optional[Frame] = None,
         *,
         intrinsics: Intrinsics,
-        mode: Optional[str] = None,
+        mode: Optional[Mode] = None,
         resize_to: Optional[Tuple[int, int]] = None,
     ) -> Prediction: ...
     @overload
@@ -127,7 +133,7 @@ class Model:
         source: Optional[Sequence[Frame]] = None,
         *,
         intrinsics: Intrinsics,
-        mode: Optional[str] = None,
+        mode: Optional[Mode] = None,
         resize_to: Optional[Tuple[int, int]] = None,
     ) -> list[Prediction]: ...
     def stream(self, intrinsics: Intrinsics, stride: int = 1, matching_frames: int = 1) -> Stream:

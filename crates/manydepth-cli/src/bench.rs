@@ -8,7 +8,7 @@ use burn::tensor::{Device, Distribution, Tensor};
 use manydepth::model::matching_encoder::{DepthBinning, Lookup};
 use manydepth::model::resnet::ResnetDepth;
 use manydepth::{DepthRange, DepthStream, Intrinsics, ManyDepth, Mode, ModelConfig};
-use manydepth_train::data::batch::{camera_pyramid, Batch, FrameImages, SCALES};
+use manydepth_train::data::batch::{camera_pyramid, Batch, BatchTruth, FrameImages, SCALES};
 use manydepth_train::step::{MatchingAugmentation, StepConfig, StepContext, TrainModels};
 
 use crate::values::count;
@@ -414,7 +414,12 @@ pub fn bench_train(
         .collect();
     let cameras = vec![Intrinsics::KITTI; batch];
     let (k, inv_k) = camera_pyramid(&cameras, width, height, &device)?;
-    let data = Batch { frames, k, inv_k };
+    let data = Batch {
+        frames,
+        k,
+        inv_k,
+        truth: BatchTruth::default(),
+    };
     let augmentation = vec![MatchingAugmentation::None; batch];
     let noise: Vec<u64> = (0..batch as u64).collect();
     let ctx = StepContext {

@@ -1,14 +1,13 @@
 //! `manydepth export-gt` and `manydepth eval`.
 
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 
 use anyhow::{bail, Result};
-use manydepth::io::check_writable;
 use manydepth::Mode;
+use manydepth_io::output::{self, Output};
 use manydepth_train::eval::metrics::Scaling;
 use manydepth_train::eval::{export_gt, run_eval, split_file, EvalRequest, EvalSplit};
 
-use crate::guard;
 use crate::progress::Bar;
 use crate::values::{count, number, one_of};
 use crate::DeviceArgs;
@@ -65,14 +64,13 @@ pub fn export(args: &ExportGtArgs) -> Result<()> {
         .out
         .clone()
         .unwrap_or_else(|| lines.with_file_name("gt_depths.npz"));
-    guard::outputs_apart(
+    output::check(
         &[
             ("--split-file", &lines),
             ("--data-path", &args.data.data_path),
         ],
-        &[("--out", &out)],
+        &[Output::file("--out", &out)],
     )?;
-    check_writable(&out)?;
     let n = export_gt(
         &args.data.data_path,
         args.data.split,
@@ -87,7 +85,8 @@ pub fn export(args: &ExportGtArgs) -> Result<()> {
 /// What `manydepth eval` is asked to do.
 #[derive(Debug, Clone, clap::Args)]
 pub struct EvalArgs {
-    /// Model folder.
+    /// Model folder, or the name of one of the authors' models (`manydepth weights list`),
+    /// fetched on first use.
     #[arg(long)]
     model: PathBuf,
     #[command(flatten)]
@@ -96,7 +95,7 @@ pub struct EvalArgs {
     #[arg(long)]
     gt: Option<PathBuf>,
     /// multi, mono or static.
-    #[arg(long, default_value_t = Mode::Multi)]
+    #[arg(long, default_value_t = Mode::Multi, value_parser = one_of::<Mode>())]
     mode: Mode,
     /// Predict frames that start a sequence in mono mode (the published code matches them
     /// against a black image).
@@ -156,9 +155,6 @@ impl EvalArgs {
                 gt.display()
             );
         }
-        if !self.model.is_dir() {
-            bail!("{}: model folder not found", self.model.display());
-        }
         let scaling = Scaling {
             median: !(self.eval_stereo || self.disable_median_scaling),
             factor: if self.eval_stereo {
@@ -168,25 +164,35 @@ impl EvalArgs {
             },
         };
         scaling.validate()?;
-        let outputs: Vec<&Path> = [self.json.as_deref(), self.save_pred_disps.as_deref()]
-            .into_iter()
-            .flatten()
-            .collect();
+        let model = crate::weights::model_folder(&self.model)?;
         let inputs = [
             ("--split-file", lines_file.as_path()),
             ("--gt", gt.as_path()),
-            ("--model", self.model.as_path()),
+            ("--data-path", self.data.data_path.as_path()),
+            ("--model", model.as_path()),
         ];
-        let named: Vec<(&str, &Path)> = outputs.iter().map(|p| ("an output", *p)).collect();
-        guard::outputs_apart(&inputs, &named)?;
-        for path in outputs {
-            check_writable(path)?;
-        }
-        if let Some(dir) = &self.save_error_maps {
-            check_writable(&dir.join("0000.png"))?;
-        }
+        let maps: Vec<PathBuf> = match &self.save_error_maps {
+            Some(dir) => {
+                let frames = std::fs::read_to_string(&lines_file)
+                    .map(|t| t.lines().filter(|l| !l.trim().is_empty()).count())
+                    .unwrap_or(0);
+                (0..self.error_maps.min(frames))
+                    .map(|i| dir.join(format!("{i:04}.png")))
+                    .collect()
+            }
+            None => vec![],
+        };
+        let mut outputs: Vec<Output> = vec![];
+        outputs.extend(self.json.as_deref().map(|p| Output::file("--json", p)));
+        outputs.extend(
+            self.save_pred_disps
+                .as_deref()
+                .map(|p| Output::file("--save-pred-disps", p)),
+        );
+        outputs.extend(maps.iter().map(|p| Output::file("--save-error-maps", p)));
+        output::check(&inputs, &outputs)?;
         Ok(EvalRequest {
-            model: self.model.clone(),
+            model,
             data_path: self.data.data_path.clone(),
             split: self.data.split,
             lines_file,
@@ -202,6 +208,7 @@ impl EvalArgs {
             ttr_steps: self.ttr_steps,
             moving_masks: self.moving_masks,
             frame_stride: self.frame_stride,
+            true_poses: None,
         })
     }
 }

@@ -3,15 +3,16 @@
 use std::path::PathBuf;
 
 use anyhow::{bail, Result};
-use manydepth::checkpoint::{load_model, LoadOptions, Teacher};
-use manydepth::io::{atomic_write, check_writable};
+use manydepth::checkpoint::{load_model, LoadOptions, Need};
 use manydepth::onnx::{OnnxExport, OnnxNetwork, OPSETS};
 use manydepth::DeviceSpec;
+use manydepth_io::output::{self, atomic_write, Output};
 
 /// What `manydepth export-onnx` is asked to do.
 #[derive(Debug, Clone, clap::Args)]
 pub struct ExportOnnxArgs {
-    /// Model folder (the official .pth files, or one written by `manydepth train`).
+    /// Model folder (the official .pth files, or one written by `manydepth train`), or the
+    /// name of one of the authors' models (`manydepth weights list`), fetched on first use.
     #[arg(long)]
     pub model: PathBuf,
     /// Where to write the graph.
@@ -20,7 +21,7 @@ pub struct ExportOnnxArgs {
     /// multi (target, source and K in; disparity, depth, pose and lowest_cost out), mono (the
     /// same network with its cost volume zeroed, target in) or teacher (the single-frame
     /// network).
-    #[arg(long, default_value_t = OnnxNetwork::Multi)]
+    #[arg(long, default_value_t = OnnxNetwork::Multi, value_parser = crate::values::one_of::<OnnxNetwork>())]
     pub network: OnnxNetwork,
     /// ONNX operator set, 16 to 20 (GridSample needs 16; TensorRT 8.5+ runs 16-19).
     #[arg(long, default_value_t = OnnxExport::default().opset)]
@@ -40,20 +41,26 @@ pub fn run(args: &ExportOnnxArgs) -> Result<()> {
             args.opset
         );
     }
-    if !args.model.is_dir() {
-        bail!("{}: model folder not found", args.model.display());
-    }
-    check_writable(&args.out)?;
+    let model_dir = crate::weights::model_folder(&args.model)?;
+    output::check(
+        &[("--model", model_dir.as_path())],
+        &[Output::file("--out", &args.out)],
+    )?;
     let teacher = match args.network {
-        OnnxNetwork::Teacher => Teacher::Required,
-        _ => Teacher::Skip,
+        OnnxNetwork::Teacher => Need::Required,
+        _ => Need::Skip,
+    };
+    // Only the multi-frame graph has the pose network in it.
+    let pose = match args.network {
+        OnnxNetwork::Multi => Need::Required,
+        _ => Need::Skip,
     };
     let options = LoadOptions {
         teacher,
+        pose,
         binning: None,
-        ..LoadOptions::default()
     };
-    let model = load_model(&args.model, options, &DeviceSpec::Cpu.open()?)?;
+    let model = load_model(&model_dir, options, &DeviceSpec::Cpu.open()?)?;
     let export = OnnxExport {
         network: args.network,
         opset: args.opset,

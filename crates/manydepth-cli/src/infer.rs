@@ -6,18 +6,20 @@ use anyhow::{bail, Context, Result};
 use manydepth::checkpoint::{load_model, LoadOptions, Need};
 use manydepth::image::load_rgb;
 use manydepth::image::resize_bilinear;
-use manydepth::io::check_writable;
-use manydepth::viz::{colorize, colorize_disparity, save_image, to_vec};
+use manydepth::to_vec;
 use manydepth::{Intrinsics, Mode};
+use manydepth_io::colour::{colorize, colorize_disparity, stage_image, ColourMap};
+use manydepth_io::output::{self, Output, Transaction};
 
-use crate::npy::write_npy;
+use crate::memory;
+use crate::npy::stage_npy;
 use crate::DeviceArgs;
-use crate::{guard, memory};
 
 /// What `manydepth infer` is asked to do.
 #[derive(Debug, Clone, clap::Args)]
 pub struct InferArgs {
-    /// Model folder (the official .pth files, or one written by `manydepth train`).
+    /// Model folder (the official .pth files, or one written by `manydepth train`), or the
+    /// name of one of the authors' models (`manydepth weights list`), fetched on first use.
     #[arg(long)]
     pub model: PathBuf,
     /// The frame to predict depth for.
@@ -31,7 +33,7 @@ pub struct InferArgs {
     pub intrinsics: PathBuf,
     /// multi (needs --source), mono, or static (the target matched against itself); default
     /// multi with --source, mono without.
-    #[arg(long)]
+    #[arg(long, value_parser = crate::values::one_of::<Mode>())]
     pub mode: Option<Mode>,
     /// Output folder.
     #[arg(long, default_value = ".")]
@@ -40,19 +42,11 @@ pub struct InferArgs {
     pub device: DeviceArgs,
 }
 
-/// The smallest frame side depth is predicted from.
-pub const MIN_SIDE: u32 = 16;
-
-/// Refuses a frame too small to hold anything, and warns about one much smaller than the
-/// network's input or of a very different shape: the depth will be of the stretched image.
+/// Refuses a frame too small to hold anything (the library's rule), and warns about one much
+/// smaller than the network's input or of a very different shape: the depth will be of the
+/// stretched image.
 pub fn check_size(path: &Path, (fw, fh): (u32, u32), width: usize, height: usize) -> Result<()> {
-    if fw.min(fh) < MIN_SIDE {
-        bail!(
-            "{}: the frame is {fw}x{fh}, too small to predict depth from (at least \
-             {MIN_SIDE}x{MIN_SIDE})",
-            path.display()
-        );
-    }
+    manydepth::predict::check_frame_size((fw, fh)).with_context(|| path.display().to_string())?;
     let (w, h) = (fw as f64, fh as f64);
     let aspect = (w / h) / (width as f64 / height as f64);
     if w < width as f64 / 2.0 || h < height as f64 / 2.0 {
@@ -68,6 +62,18 @@ pub fn check_size(path: &Path, (fw, fh): (u32, u32), width: usize, height: usize
         );
     }
     Ok(())
+}
+
+/// Warns where the model predicts the same disparity everywhere (a collapsed or broken
+/// network: its depth says nothing).
+pub fn warn_if_constant(prediction: &manydepth::Prediction, model: &Path) {
+    if prediction.is_constant() {
+        eprintln!(
+            "warning: {}: the model predicts one disparity over the whole frame: a collapsed or \
+             broken network, whose depth says nothing about the scene",
+            model.display()
+        );
+    }
 }
 
 /// Refuses a prediction with NaN or infinite values (a model whose weights overflow).
@@ -102,16 +108,15 @@ pub fn run(args: &InferArgs) -> Result<()> {
         out("disp", "npy"),
         out("depth", "npy"),
         out("disp", "png"),
-        out("cost_argmin", "png"),
+        out("lowest_cost", "png"),
     ];
+    let model_dir = crate::weights::model_folder(&args.model)?;
     let mut inputs = vec![("--target", args.target.as_path())];
     inputs.extend(args.source.as_deref().map(|s| ("--source", s)));
     inputs.push(("--intrinsics", args.intrinsics.as_path()));
-    let outputs: Vec<(&str, &Path)> = files.iter().map(|f| ("--out", f.as_path())).collect();
-    guard::outputs_apart(&inputs, &outputs)?;
-    for f in &files {
-        check_writable(f)?;
-    }
+    inputs.push(("--model", model_dir.as_path()));
+    let outputs: Vec<Output> = files.iter().map(|f| Output::file("--out", f)).collect();
+    output::check(&inputs, &outputs)?;
     let target_img = load_rgb(&args.target)?;
     let source_img = args.source.as_deref().map(load_rgb).transpose()?;
     let intrinsics =
@@ -126,7 +131,7 @@ pub fn run(args: &InferArgs) -> Result<()> {
         pose,
         ..LoadOptions::default()
     };
-    let model = load_model(&args.model, options, &device)?;
+    let model = load_model(&model_dir, options, &device)?;
     let (w, h) = (model.config().width, model.config().height);
     memory::check_fits(
         "this prediction",
@@ -139,7 +144,8 @@ pub fn run(args: &InferArgs) -> Result<()> {
             Some(s) => format!("{} and {}", s.display(), args.target.display()),
             None => args.target.display().to_string(),
         })?;
-    finite(&pred.disp[0], &args.model)?;
+    finite(&pred.disp[0], &model_dir)?;
+    warn_if_constant(&pred, &model_dir);
 
     let (ow, oh) = target_img.dimensions();
     let disp_full = to_vec(resize_bilinear(
@@ -151,13 +157,21 @@ pub fn run(args: &InferArgs) -> Result<()> {
     let argmin_full = to_vec(resize_bilinear(lowest, oh as usize, ow as usize));
     let bins = model.config().depth_bins();
     let (lo, hi) = (1.0 / bins[bins.len() - 1], 1.0 / bins[0]);
-    write_npy(&files[0], pred.disp[0].clone())?;
-    write_npy(&files[1], pred.depth)?;
-    save_image(&colorize_disparity(&disp_full, ow, oh), &files[2])?;
-    save_image(
-        &colorize(&argmin_full, ow, oh, lo, hi, colorous::MAGMA),
+    // All four land together, or none does.
+    let mut outputs = Transaction::new();
+    stage_npy(&mut outputs, &files[0], pred.disp[0].clone())?;
+    stage_npy(&mut outputs, &files[1], pred.depth)?;
+    stage_image(
+        &mut outputs,
+        &colorize_disparity(&disp_full, ow, oh),
+        &files[2],
+    )?;
+    stage_image(
+        &mut outputs,
+        &colorize(&argmin_full, ow, oh, lo, hi, ColourMap::Magma),
         &files[3],
     )?;
+    outputs.commit()?;
     for f in &files {
         println!("wrote {}", f.display());
     }

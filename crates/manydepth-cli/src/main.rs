@@ -1,24 +1,20 @@
-//! `manydepth`: depth from video frames, training, evaluation, synthetic data and benchmarks.
+//! `manydepth`: depth from images and video, training, evaluation, export and benchmarks.
 
 mod bench;
 mod evaluate;
-mod experiment;
 mod export;
-mod guard;
 mod infer;
-mod memory;
 mod npy;
 mod pointcloud;
-mod progress;
 mod refine;
-mod synth;
 mod train;
-mod values;
 mod video;
+mod weights;
+
+use manydepth_cli::{guard, memory, progress, values, DeviceArgs};
 
 use anyhow::Result;
 use clap::{Parser, Subcommand};
-use manydepth::{Device, DeviceSpec};
 
 /// ManyDepth: self-supervised multi-frame monocular depth estimation.
 #[derive(Parser)]
@@ -26,51 +22,6 @@ use manydepth::{Device, DeviceSpec};
 struct Cli {
     #[command(subcommand)]
     command: Command,
-}
-
-/// Where the networks run.
-#[derive(Debug, Clone, clap::Args)]
-pub struct DeviceArgs {
-    /// cpu, cuda, cuda:N, wgpu, wgpu:N or vulkan (GPU backends need their cargo feature);
-    /// without it, MANYDEPTH_DEVICE, else cpu.
-    #[arg(long)]
-    pub device: Option<DeviceSpec>,
-}
-
-/// The variable that names the device where no option does.
-pub const DEVICE_VARIABLE: &str = "MANYDEPTH_DEVICE";
-
-/// The devices `MANYDEPTH_DEVICE` names (comma-separated), or none where it is unset or empty;
-/// a bad value is an error naming the variable.
-pub fn devices_from_env() -> Result<Option<Vec<DeviceSpec>>> {
-    let Ok(value) = std::env::var(DEVICE_VARIABLE) else {
-        return Ok(None);
-    };
-    if value.trim().is_empty() {
-        return Ok(None);
-    }
-    let specs = value
-        .split(',')
-        .map(|s| s.trim().parse::<DeviceSpec>())
-        .collect::<Result<Vec<_>, _>>()
-        .map_err(|e| anyhow::anyhow!("{DEVICE_VARIABLE}={value}: {e}"))?;
-    Ok(Some(specs))
-}
-
-impl DeviceArgs {
-    /// The device asked for: the option, else the variable, else the CPU.
-    pub fn spec(&self) -> Result<DeviceSpec> {
-        Ok(match (&self.device, devices_from_env()?) {
-            (Some(spec), _) => *spec,
-            (None, Some(specs)) => specs[0],
-            (None, None) => DeviceSpec::Cpu,
-        })
-    }
-
-    /// Opens the device, naming it when it cannot be opened.
-    pub fn open(&self) -> Result<Device> {
-        Ok(self.spec()?.open()?)
-    }
 }
 
 #[derive(Subcommand)]
@@ -88,55 +39,14 @@ enum Command {
     ExportOnnx(export::ExportOnnxArgs),
     /// Train ManyDepth from monocular video (every option of the published trainer).
     Train(train::TrainArgs),
-    /// Render synthetic driving sequences with ground truth, in the KITTI raw layout.
-    Synth(synth::SynthOptions),
-    /// The proof on synthetic data: generate, train, evaluate trained vs untrained, every
-    /// mode, with and without motion masking; writes results.md and results.json.
-    Experiment(experiment::ExperimentOptions),
     /// Print timings.
     Bench(bench::BenchArgs),
+    /// The authors' pretrained models by name: list them, fetch them, show where they are.
+    Weights(weights::WeightsArgs),
 }
 
 fn main() -> std::process::ExitCode {
-    #[cfg(all(target_os = "linux", target_env = "gnu"))]
-    keep_freed_memory();
-    // A bad option is refused like any other bad input: exit 1 (help and --version exit 0).
-    let cli = match Cli::try_parse() {
-        Ok(cli) => cli,
-        Err(e) => {
-            let _ = e.print();
-            return match e.use_stderr() {
-                true => std::process::ExitCode::FAILURE,
-                false => std::process::ExitCode::SUCCESS,
-            };
-        }
-    };
-    match run(cli) {
-        Ok(()) => std::process::ExitCode::SUCCESS,
-        Err(e) => {
-            eprintln!("error: {}", values::describe(&e));
-            std::process::ExitCode::FAILURE
-        }
-    }
-}
-
-/// Tells glibc to keep freed memory for reuse instead of returning it to the kernel.
-///
-/// A training step frees and allocates hundreds of megabytes of tensors. By default glibc maps
-/// large blocks fresh and unmaps them when freed, and every thread allocates from its own arena
-/// whose emptied heaps go back too; the kernel then zeroes each page again on its next use,
-/// which on a busy virtual machine took a quarter of the step. One arena, no separate mapping
-/// below 32 MiB (glibc's upper limit; larger tensors, such as the first features of a 640x192
-/// batch of 12, are still mapped fresh) and trimming only beyond 2 GiB keep those pages in the
-/// process. Must run before any thread starts.
-#[cfg(all(target_os = "linux", target_env = "gnu"))]
-fn keep_freed_memory() {
-    // SAFETY: mallopt only sets allocator parameters; called before any other thread exists.
-    unsafe {
-        libc::mallopt(libc::M_ARENA_MAX, 1);
-        libc::mallopt(libc::M_MMAP_THRESHOLD, 32 << 20);
-        libc::mallopt(libc::M_TRIM_THRESHOLD, i32::MAX);
-    }
+    manydepth_cli::main_of(Cli::try_parse, run)
 }
 
 fn run(cli: Cli) -> Result<()> {
@@ -147,8 +57,36 @@ fn run(cli: Cli) -> Result<()> {
         Command::Eval(args) => evaluate::run(&args),
         Command::ExportOnnx(args) => export::run(&args),
         Command::Train(args) => train::run(&args),
-        Command::Synth(opts) => synth::run(&opts),
-        Command::Experiment(opts) => experiment::run(&opts),
         Command::Bench(args) => bench::run(&args),
+        Command::Weights(args) => weights::run(&args),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use clap::CommandFactory;
+    use manydepth_testkit::cli::{value, value_options};
+    use proptest::prelude::*;
+
+    proptest! {
+        #![proptest_config(ProptestConfig::with_cases(manydepth_testkit::mutation::cases(300)))]
+
+        /// Any value of any option is parsed or refused with a message, never a panic; training
+        /// options built from an accepted one are validated without a panic either.
+        #[test]
+        fn any_value_of_any_option_is_parsed_or_refused(pick in any::<prop::sample::Index>(), v in value()) {
+            let options = value_options(Cli::command());
+            prop_assert!(options.len() > 50, "{} options found", options.len());
+            let (args, option) = &options[pick.index(options.len())];
+            let mut argv = vec!["manydepth".to_string()];
+            argv.extend(args.iter().cloned());
+            argv.push(format!("{option}={v}"));
+            if let Ok(cli) = Cli::try_parse_from(&argv) {
+                if let Command::Train(train) = cli.command {
+                    let _ = train.flags.options();
+                }
+            }
+        }
     }
 }

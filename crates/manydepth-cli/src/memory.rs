@@ -1,38 +1,18 @@
 //! What a command will need, estimated before it allocates: refused with a message when the
-//! machine cannot hold it, rather than killed by the kernel half way.
+//! process cannot hold it (its memory limits, its cgroup's, the system's available memory:
+//! [`manydepth_io::resources`]), rather than killed by the kernel half way.
 
-use anyhow::{bail, Result};
+use anyhow::Result;
 
-/// Bytes the system can still give (Linux's MemAvailable); none where unknown.
-pub fn available() -> Option<u64> {
-    let text = std::fs::read_to_string("/proc/meminfo").ok()?;
-    let line = text.lines().find(|l| l.starts_with("MemAvailable:"))?;
-    let kib: u64 = line.split_whitespace().nth(1)?.parse().ok()?;
-    Some(kib * 1024)
-}
-
-/// Refuses `what` when its estimated `bytes` exceed the memory available.
+/// Refuses `what` when its estimated `bytes` exceed the memory the process may still use.
 pub fn check_fits(what: &str, bytes: u64) -> Result<()> {
-    if let Some(free) = available() {
-        if bytes > free {
-            bail!(
-                "{what} needs about {:.1} GB, more than the {:.1} GB this machine has available \
-                 (use smaller sizes or batches)",
-                bytes as f64 / 1e9,
-                free as f64 / 1e9
-            );
-        }
-    }
-    Ok(())
+    Ok(manydepth_io::resources::check_memory(what, bytes)?)
 }
 
 /// Peak memory of a multi-frame prediction at `width` x `height` with `bins` planes and a batch
-/// of `batch`: the activations (about 1.7 kB per input pixel, measured at 640x192) and the cost
-/// volume with its masks, plus the networks (~0.2 GB).
+/// of `batch` ([`manydepth::predict::inference_memory`]).
 pub fn inference(width: usize, height: usize, bins: usize, batch: usize) -> u64 {
-    let pixels = (width * height * batch) as u64;
-    let volume = (width / 4 * (height / 4) * bins * batch) as u64 * 4 * 4;
-    pixels * 1_700 + volume + 200_000_000
+    manydepth::predict::inference_memory(width, height, bins, batch)
 }
 
 /// Peak memory of a training step: about 10 kB per input pixel and sample (1.2 GB measured at
@@ -52,7 +32,7 @@ mod tests {
     fn estimates_grow_with_the_work_and_huge_requests_are_refused() {
         assert!(inference(640, 192, 96, 1) < 1_000_000_000);
         assert!(training(640, 192, 96, 12) > training(320, 96, 96, 4));
-        if available().is_some() {
+        if manydepth_io::resources::available_memory().is_some() {
             let err = check_fits("a test", u64::MAX / 2).unwrap_err().to_string();
             assert!(err.contains("a test needs"), "{err}");
         }

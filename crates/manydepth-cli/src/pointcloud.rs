@@ -1,24 +1,18 @@
 //! Coloured point clouds from depth maps, and metric scale from the camera's height.
 
-use std::io::Write;
-use std::path::Path;
-
-use anyhow::Result;
 use image::RgbImage;
 
 use manydepth::geometry::{point_cloud, Pinhole};
-use manydepth::io::atomic_write_with;
 
-/// Writes the pixels with depth in (0, max_depth] as a binary PLY (x, y, z, red, green, blue)
-/// that MeshLab and CloudCompare open. `colors` has the depth map's size. Returns the count.
-pub fn write_ply(
-    path: &Path,
+/// The pixels with depth in (0, max_depth] as a binary PLY (x, y, z, red, green, blue) that
+/// MeshLab and CloudCompare open, and their count. `colors` has the depth map's size.
+pub fn ply_bytes(
     depth: &[f32],
     width: usize,
     camera: &Pinhole,
     colors: &RgbImage,
     max_depth: f64,
-) -> Result<usize> {
+) -> (Vec<u8>, usize) {
     let points = point_cloud(depth, width, camera, max_depth);
     let count = points.len();
     let mut body = Vec::with_capacity(count * 15);
@@ -28,19 +22,14 @@ pub fn write_ply(
         }
         body.extend_from_slice(&colors.get_pixel(x as u32, y as u32).0);
     }
-    atomic_write_with(path, |tmp| -> Result<()> {
-        let mut f = std::io::BufWriter::new(std::fs::File::create(tmp)?);
-        write!(
-            f,
-            "ply\nformat binary_little_endian 1.0\ncomment manydepth-rs\nelement vertex {count}\n\
-             property float x\nproperty float y\nproperty float z\n\
-             property uchar red\nproperty uchar green\nproperty uchar blue\nend_header\n"
-        )?;
-        f.write_all(&body)?;
-        f.flush()?;
-        Ok(())
-    })?;
-    Ok(count)
+    let mut out = format!(
+        "ply\nformat binary_little_endian 1.0\ncomment manydepth-rs\nelement vertex {count}\n\
+         property float x\nproperty float y\nproperty float z\n\
+         property uchar red\nproperty uchar green\nproperty uchar blue\nend_header\n"
+    )
+    .into_bytes();
+    out.extend_from_slice(&body);
+    (out, count)
 }
 
 /// The factor that makes the ground below the camera lie `camera_height` under it.
@@ -210,8 +199,6 @@ mod tests {
 
     #[test]
     fn ply_has_a_header_and_one_record_per_point() {
-        let dir = tempfile::tempdir().unwrap();
-        let path = dir.path().join("cloud.ply");
         let camera = Pinhole {
             fx: 2.0,
             fy: 2.0,
@@ -219,9 +206,8 @@ mod tests {
             cy: 1.0,
         };
         let colors = RgbImage::new(2, 2);
-        let n = write_ply(&path, &[1.0, 2.0, 0.0, 200.0], 2, &camera, &colors, 80.0).unwrap();
+        let (bytes, n) = ply_bytes(&[1.0, 2.0, 0.0, 200.0], 2, &camera, &colors, 80.0);
         assert_eq!(n, 2);
-        let bytes = std::fs::read(&path).unwrap();
         let header_end = bytes
             .windows(11)
             .position(|w| w == b"end_header\n")

@@ -2,8 +2,6 @@
 //! options (every default comes from them).
 
 use std::path::PathBuf;
-use std::sync::atomic::{AtomicBool, Ordering};
-use std::sync::Arc;
 
 use anyhow::{bail, Result};
 use manydepth::model::matching_encoder::DepthBinning;
@@ -18,19 +16,7 @@ use manydepth_train::{TrainOptions, Trainer};
 
 use crate::memory;
 use crate::progress::Bar;
-use crate::values::{count, number, one_of};
-
-/// How the encoders start, as the published `--weights-init` names it.
-#[derive(
-    Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum, serde::Serialize, serde::Deserialize,
-)]
-#[serde(rename_all = "snake_case")]
-pub enum WeightsInit {
-    /// ImageNet ResNet weights (`--imagenet-weights`, torchvision's file).
-    Pretrained,
-    /// Random.
-    Scratch,
-}
+use crate::values::{count, number, one_of, WeightsInit};
 
 fn defaults() -> TrainOptions {
     TrainOptions::default()
@@ -58,7 +44,7 @@ pub struct TrainFlags {
     #[arg(long, default_value_t = defaults().model.resnet.layers(), value_parser = parse_layers)]
     pub num_layers: usize,
     /// How the cost volume's planes are spaced: linear or inverse.
-    #[arg(long, default_value_t = defaults().step.binning)]
+    #[arg(long, default_value_t = defaults().step.binning, value_parser = one_of::<DepthBinning>())]
     pub depth_binning: DepthBinning,
     /// Cost-volume planes (1 to 1024).
     #[arg(long, default_value_t = defaults().step.num_depth_bins, allow_negative_numbers = true, value_parser = count(1, 1024))]
@@ -86,7 +72,7 @@ pub struct TrainFlags {
         default_values_t = std::iter::once(0).chain(defaults().step.source_ids).collect::<Vec<i32>>(), value_parser = clap::value_parser!(i32).range(-16..=16))]
     pub frame_ids: Vec<i32>,
     /// Previous frames in the cost volume (1 to 8).
-    #[arg(long, default_value_t = 1, allow_negative_numbers = true, value_parser = count(1, 8))]
+    #[arg(long, default_value_t = 1, allow_negative_numbers = true, value_parser = count(1, manydepth::StreamOptions::MAX_MATCHING_FRAMES as u64))]
     pub num_matching_frames: usize,
     /// Also match against the next frame (not online).
     #[arg(long)]
@@ -177,6 +163,14 @@ pub struct TrainFlags {
     /// Stop after this many steps (none: run every epoch).
     #[arg(long, allow_negative_numbers = true, value_parser = count(1, 1_000_000_000))]
     pub max_steps: Option<usize>,
+    /// Warm-up: the learning rate grows linearly from a tenth at step 1 to the full rate at
+    /// step N (not published: off by default).
+    #[arg(long, allow_negative_numbers = true, value_parser = count(1, 1_000_000_000))]
+    pub lr_warmup_steps: Option<usize>,
+    /// Scale the gradients of all trained parameters together down to this L2 norm before
+    /// each step where they exceed it (not published: off by default).
+    #[arg(long, allow_negative_numbers = true, value_parser = number(0.0, 1e12, true))]
+    pub clip_grad_norm: Option<f64>,
 }
 
 /// The networks `--load-weights-folder` gives by default, as published.
@@ -251,6 +245,7 @@ impl TrainFlags {
             ssim: !self.no_ssim,
             motion_masking: !self.disable_motion_masking,
             matching_augmentation: !self.no_matching_augmentation,
+            ..StepConfig::default()
         };
         let options = TrainOptions {
             model: ModelOptions {
@@ -280,6 +275,8 @@ impl TrainFlags {
                 freeze_teacher_step: self.freeze_teacher_step,
                 max_steps: self.max_steps,
                 seed: self.seed,
+                lr_warmup_steps: self.lr_warmup_steps,
+                clip_grad_norm: self.clip_grad_norm,
             },
             run: RunOptions {
                 log_dir: self.log_dir.clone(),
@@ -318,7 +315,7 @@ pub fn run(args: &TrainArgs) -> Result<()> {
         options.schedule.batch_size,
     );
     memory::check_fits("a training step at these sizes", need)?;
-    let specs = match (&args.devices, crate::devices_from_env()?) {
+    let specs = match (&args.devices, manydepth_cli::devices_from_env()?) {
         (Some(specs), _) => specs.clone(),
         (None, Some(specs)) => specs,
         (None, None) => vec![DeviceSpec::Cpu],
@@ -327,18 +324,10 @@ pub fn run(args: &TrainArgs) -> Result<()> {
         .iter()
         .map(|d| d.open())
         .collect::<Result<Vec<_>, _>>()?;
-    // Ctrl-C ends the run after the step under way, with a checkpoint there; a second one ends
-    // it at once.
-    let stop = Arc::new(AtomicBool::new(false));
-    let flag = stop.clone();
-    ctrlc::set_handler(move || {
-        if flag.swap(true, Ordering::SeqCst) {
-            std::process::exit(130);
-        }
-        eprintln!("\ninterrupted: stopping after this step and saving a checkpoint (Ctrl-C again to quit now)");
-    })?;
+    // Ctrl-C or SIGTERM ends the run after the step under way, with a checkpoint there; a
+    // second one ends it at once.
     let summary = Trainer::new(options, &devices)?
-        .stop_when(stop)
+        .stop_when(manydepth_cli::interrupt::stop_flag())
         .run(&mut Bar::default())?;
     println!(
         "{} steps, last loss {}; checkpoint: {}",

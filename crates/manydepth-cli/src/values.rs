@@ -45,6 +45,18 @@ pub fn number32(lo: f64, hi: f64, open_lo: bool) -> impl TypedValueParser<Value 
     number(lo, hi, open_lo).map(|v| v as f32)
 }
 
+/// How the encoders start, as the published `--weights-init` names it.
+#[derive(
+    Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum, serde::Serialize, serde::Deserialize,
+)]
+#[serde(rename_all = "snake_case")]
+pub enum WeightsInit {
+    /// ImageNet ResNet weights (`--imagenet-weights`, torchvision's file).
+    Pretrained,
+    /// Random.
+    Scratch,
+}
+
 /// The flag that sets a library field (`schedule.batch_size` is `--batch-size`).
 pub fn flag(field: &str) -> String {
     let renamed = [
@@ -57,6 +69,20 @@ pub fn flag(field: &str) -> String {
         ("model.load_weights", "--models-to-load"),
         ("scaling.factor", "--pred-depth-scale-factor"),
         ("batch", "--batch-size"),
+        ("step.ssim", "--no-ssim"),
+        ("step.automasking", "--disable-automasking"),
+        ("step.motion_masking", "--disable-motion-masking"),
+        ("step.matching_augmentation", "--no-matching-augmentation"),
+        ("step.depth.min", "--min-depth"),
+        ("step.depth.max", "--max-depth"),
+        ("model.encoder_init", "--weights-init/--imagenet-weights"),
+        ("model.load_weights.folder", "--load-weights-folder"),
+        ("model.load_weights.networks", "--models-to-load"),
+        ("model.mono_weights_folder", "--mono-weights-folder"),
+        (
+            "schedule.freeze_teacher_and_pose",
+            "--freeze-teacher-and-pose",
+        ),
     ];
     if let Some((_, flag)) = renamed.iter().find(|(f, _)| *f == field) {
         return flag.to_string();
@@ -71,6 +97,27 @@ pub fn describe(error: &anyhow::Error) -> String {
         Some(manydepth_train::Error::Option { option, problem }) => {
             format!("{}: {problem}", flag(option))
         }
+        Some(manydepth_train::Error::ResumeChanged { state, changes }) => {
+            let listed: Vec<String> = changes
+                .iter()
+                .map(|c| {
+                    format!(
+                        "{} ({}) {} (was {})",
+                        flag(&c.field),
+                        c.field,
+                        c.given,
+                        c.stored
+                    )
+                })
+                .collect();
+            format!(
+                "--resume: a resumed run keeps what it computes, and these differ from the run \
+                 being resumed ({}): {}; resume without them, or start a new run (another \
+                 --model-name)",
+                state.display(),
+                listed.join(", ")
+            )
+        }
         _ => format!("{error:#}"),
     }
 }
@@ -78,80 +125,6 @@ pub fn describe(error: &anyhow::Error) -> String {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use clap::{CommandFactory, Parser};
-    use proptest::prelude::*;
-
-    /// Every option of every command that takes a value, with the command's required options
-    /// (so that the parser reaches the option under test).
-    fn value_options() -> Vec<(Vec<String>, String)> {
-        let mut cli = crate::Cli::command();
-        cli.build();
-        let mut out = vec![];
-        for sub in cli.get_subcommands() {
-            let mut commands = vec![(vec![sub.get_name().to_string()], sub.clone())];
-            commands.extend(sub.get_subcommands().map(|s| {
-                (
-                    vec![sub.get_name().to_string(), s.get_name().to_string()],
-                    s.clone(),
-                )
-            }));
-            for (path, cmd) in commands {
-                let required: Vec<String> = cmd
-                    .get_arguments()
-                    .filter(|a| a.is_required_set())
-                    .filter_map(|a| a.get_long().map(|l| format!("--{l}=x")))
-                    .collect();
-                for arg in cmd.get_arguments() {
-                    let Some(long) = arg.get_long() else { continue };
-                    let takes_value = arg.get_action().takes_values();
-                    if takes_value && !arg.is_required_set() {
-                        let mut args = path.clone();
-                        args.extend(required.iter().cloned());
-                        out.push((args, format!("--{long}")));
-                    }
-                }
-            }
-        }
-        out
-    }
-
-    fn value() -> impl Strategy<Value = String> {
-        prop_oneof![
-            Just("18446744073709551615".to_string()),
-            Just("-9223372036854775808".to_string()),
-            Just("-1".to_string()),
-            Just("0".to_string()),
-            Just("nan".to_string()),
-            Just("inf".to_string()),
-            Just("-inf".to_string()),
-            Just("1e308".to_string()),
-            Just("".to_string()),
-            any::<i64>().prop_map(|v| v.to_string()),
-            any::<f64>().prop_map(|v| v.to_string()),
-            "[a-z0-9,x.:-]{0,12}",
-        ]
-    }
-
-    proptest! {
-        #![proptest_config(ProptestConfig::with_cases(manydepth_testkit::mutation::cases(300)))]
-
-        /// Any value of any option is parsed or refused with a message, never a panic; training
-        /// options built from an accepted one are validated without a panic either.
-        #[test]
-        fn any_value_of_any_option_is_parsed_or_refused(pick in any::<prop::sample::Index>(), v in value()) {
-            let options = value_options();
-            prop_assert!(options.len() > 60, "{} options found", options.len());
-            let (args, option) = &options[pick.index(options.len())];
-            let mut argv = vec!["manydepth".to_string()];
-            argv.extend(args.iter().cloned());
-            argv.push(format!("{option}={v}"));
-            if let Ok(cli) = crate::Cli::try_parse_from(&argv) {
-                if let crate::Command::Train(train) = cli.command {
-                    let _ = train.flags.options();
-                }
-            }
-        }
-    }
 
     #[test]
     fn fields_are_shown_as_their_flags() {

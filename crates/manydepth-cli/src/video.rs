@@ -6,17 +6,18 @@ use std::time::Instant;
 
 use anyhow::{bail, Context, Result};
 use image::RgbImage;
-use manydepth::frames::{has_extension, list_frames};
 use manydepth::image::load_rgb;
 use manydepth::image::{resize_bilinear, resize_lanczos, to_tensor};
-use manydepth::io::{atomic_write_with, check_writable};
-use manydepth::viz::{colorize, percentile, save_image, to_vec};
+use manydepth::to_vec;
 use manydepth::{
     DepthStream, Device, Intrinsics, ManyDepth, Mode, Prediction, StreamOptions, Tensor,
 };
+use manydepth_io::colour::{colorize, percentile, stage_image, ColourMap};
+use manydepth_io::frames::{has_extension, list_frames};
+use manydepth_io::output::{self, Output, Transaction};
 
-use crate::npy::{read_npy, write_npy};
-use crate::pointcloud::{ground_plane_scale, write_ply};
+use crate::npy::{read_npy, stage_npy};
+use crate::pointcloud::{ground_plane_scale, ply_bytes};
 use crate::progress::Bar;
 use crate::values::{count, number};
 use crate::{guard, DeviceArgs};
@@ -36,15 +37,40 @@ fn ffmpeg() -> Result<String> {
     }
 }
 
+/// A private temporary folder of this process (never a name in the user's folders), removed
+/// when dropped and by the interrupt handler.
+struct Scratch(tempfile::TempDir);
+
+impl Scratch {
+    fn new() -> Result<Self> {
+        let dir = tempfile::Builder::new()
+            .prefix("manydepth-video-")
+            .tempdir()
+            .context("making a temporary folder")?;
+        manydepth_io::output::register_scratch(dir.path());
+        Ok(Scratch(dir))
+    }
+
+    fn path(&self) -> &Path {
+        self.0.path()
+    }
+}
+
+impl Drop for Scratch {
+    fn drop(&mut self) {
+        manydepth_io::output::forget_scratch(self.0.path());
+    }
+}
+
 /// The frames of `input`: a folder (sorted naturally), a glob pattern, one image, or a video
 /// file, which ffmpeg decodes into `scratch`.
-fn frames_of(input: &str, scratch: &Path) -> Result<Vec<PathBuf>> {
+fn frames_of(input: &str, scratch: &Scratch) -> Result<Vec<PathBuf>> {
     let path = Path::new(input);
     if !(path.is_file() && has_extension(path, VIDEO_EXTENSIONS)) {
         return Ok(list_frames(input)?);
     }
     let exe = ffmpeg()?;
-    std::fs::create_dir_all(scratch).with_context(|| format!("creating {}", scratch.display()))?;
+    let scratch = scratch.path();
     let out = Command::new(exe)
         .args(["-loglevel", "error", "-y", "-i"])
         .arg(path)
@@ -63,7 +89,8 @@ fn frames_of(input: &str, scratch: &Path) -> Result<Vec<PathBuf>> {
 /// What `manydepth video` is asked to do.
 #[derive(Debug, Clone, clap::Args)]
 pub struct VideoArgs {
-    /// Model folder.
+    /// Model folder, or the name of one of the authors' models (`manydepth weights list`),
+    /// fetched on first use.
     #[arg(long)]
     pub model: PathBuf,
     /// A folder of frames (sorted naturally), a glob such as 'frames/*.jpg', or a video file
@@ -77,14 +104,14 @@ pub struct VideoArgs {
     #[arg(long, default_value = "video_out")]
     pub out: PathBuf,
     /// Force a mode for every frame (default: multi, mono for the first frame).
-    #[arg(long)]
+    #[arg(long, value_parser = crate::values::one_of::<Mode>())]
     pub mode: Option<Mode>,
     /// Previous frames matched in the cost volume (the published models use 1).
-    #[arg(long, default_value_t = 1, allow_negative_numbers = true, value_parser = count(1, 8))]
+    #[arg(long, default_value_t = 1, allow_negative_numbers = true, value_parser = count(1, StreamOptions::MAX_MATCHING_FRAMES as u64))]
     pub matching_frames: usize,
     /// The lookup frame of frame t is t - stride (skip frames of fast video to reach the
     /// ~10 fps motion KITTI-trained models expect).
-    #[arg(long, default_value_t = 1, allow_negative_numbers = true, value_parser = count(1, 1000))]
+    #[arg(long, default_value_t = 1, allow_negative_numbers = true, value_parser = count(1, StreamOptions::MAX_STRIDE as u64))]
     pub stride: usize,
     /// Show each input frame above its depth.
     #[arg(long)]
@@ -137,21 +164,23 @@ impl VideoArgs {
         if let Some(h) = self.camera_height {
             positive("camera-height", h)?;
         }
-        if self.matching_frames == 0 || self.stride == 0 {
-            bail!("--matching-frames and --stride must be at least 1");
-        }
-        check_writable(&self.out.join("probe"))?;
-        for path in self.video.iter().chain(&self.gif) {
-            check_writable(path)?;
-        }
         let input = Path::new(&self.input);
-        let mut outputs = vec![("--out", self.out.as_path())];
-        outputs.extend(self.video.as_deref().map(|v| ("--video", v)));
-        outputs.extend(self.gif.as_deref().map(|g| ("--gif", g)));
-        guard::outputs_apart(
-            &[("--input", input), ("--intrinsics", &self.intrinsics)],
-            &outputs,
-        )?;
+        let mut outputs = vec![Output::folder("--out", &self.out)];
+        outputs.extend(self.video.as_deref().map(|v| Output::file("--video", v)));
+        outputs.extend(self.gif.as_deref().map(|g| Output::file("--gif", g)));
+        let mut inputs = vec![
+            ("--input", input),
+            ("--intrinsics", self.intrinsics.as_path()),
+        ];
+        // A model given by name is in the cache, which no output may be in either.
+        let model = manydepth::weights::ModelRef::of(&self.model)
+            .map(|m| match m {
+                manydepth::weights::ModelRef::Folder(dir) => dir.to_path_buf(),
+                manydepth::weights::ModelRef::Published(p) => p.folder(),
+            })
+            .unwrap_or_else(|_| self.model.clone());
+        inputs.push(("--model", &model));
+        output::check(&inputs, &outputs)?;
         if !(input.is_file() && has_extension(input, VIDEO_EXTENSIONS)) {
             guard::folder_apart("--out", &self.out, &list_frames(&self.input)?)?;
         }
@@ -182,6 +211,10 @@ struct Done {
 pub fn run(args: &VideoArgs) -> Result<()> {
     args.validate()?;
     let device = args.device.open()?;
+    let args = &VideoArgs {
+        model: crate::weights::model_folder(&args.model)?,
+        ..args.clone()
+    };
     let summary = run_video(args, &device)?;
     println!(
         "{} frames in {:.1} s ({:.2} frames/s); {} files in {}",
@@ -214,11 +247,13 @@ impl FramePredictor for Streamed<'_> {
     }
 }
 
-/// What is written for each frame, and what the rest of the run needs of it.
+/// What is written for each frame, and what the rest of the run needs of it. Every output is
+/// staged in one transaction, committed when the whole sequence is done.
 struct FrameOutputs<'a> {
     req: &'a VideoArgs,
     camera: Pinhole,
     size: (usize, usize),
+    outputs: Transaction,
     files: Vec<PathBuf>,
     done: Vec<Done>,
     /// The last metric scale the ground plane gave (for frames whose ground is hidden).
@@ -243,15 +278,15 @@ impl FrameOutputs<'_> {
         let disp_path = req.out.join(format!("{stem}_disp.npy"));
         let depth_path = req.out.join(format!("{stem}_depth.npy"));
         let disp = to_vec(pred.disp[0].clone());
-        write_npy(&disp_path, pred.disp[0].clone())?;
-        write_npy(&depth_path, pred.depth.clone())?;
-        self.files.extend([disp_path.clone(), depth_path]);
+        let staged = stage_npy(&mut self.outputs, &disp_path, pred.disp[0].clone())?;
+        stage_npy(&mut self.outputs, &depth_path, pred.depth.clone())?;
+        self.files.extend([disp_path, depth_path]);
         if req.save_ply {
             self.write_point_cloud(&stem, &to_vec(pred.depth), small)?;
         }
         self.done.push(Done {
             stem,
-            disp: disp_path,
+            disp: staged,
             source: path.to_path_buf(),
             size: img.dimensions(),
             min: disp.iter().copied().fold(f32::INFINITY, f32::min),
@@ -277,7 +312,8 @@ impl FrameOutputs<'_> {
             Some(scale) => {
                 let scaled: Vec<f32> = depth.iter().map(|d| d * scale as f32).collect();
                 let ply = req.out.join(format!("{stem}.ply"));
-                write_ply(&ply, &scaled, w, &self.camera, small, req.max_depth)?;
+                let (bytes, _) = ply_bytes(&scaled, w, &self.camera, small, req.max_depth);
+                self.outputs.write(&ply, &bytes)?;
                 self.files.push(ply);
             }
             None => self.without_ground.push(stem.to_string()),
@@ -342,14 +378,13 @@ fn read_frame(path: &Path, first: Option<&Done>) -> Result<RgbImage> {
 /// the run with its name; the outputs of the frames before it are kept and the colour images,
 /// video and GIF are still made from them.
 fn run_video(req: &VideoArgs, device: &Device) -> Result<VideoSummary> {
-    let scratch = req.out.join(".frames");
+    let scratch = Scratch::new()?;
     let frames = frames_of(&req.input, &scratch)?;
     let size = scan_frames(req, &frames)?;
     let intrinsics = Intrinsics::from_json_file_for_image(&req.intrinsics, size)?;
     let model = ManyDepth::load(&req.model, device)?;
     let (w, h) = (model.config().width, model.config().height);
     crate::infer::check_size(&frames[0], size, w, h)?;
-    std::fs::create_dir_all(&req.out).with_context(|| format!("creating {}", req.out.display()))?;
     let mut predictor: Box<dyn FramePredictor + '_> = match req.ttr_steps {
         0 => Box::new(Streamed {
             stream: DepthStream::new(
@@ -370,6 +405,7 @@ fn run_video(req: &VideoArgs, device: &Device) -> Result<VideoSummary> {
         req,
         camera: intrinsics.pinhole(w, h),
         size: (w, h),
+        outputs: Transaction::new(),
         files: vec![],
         done: vec![],
         last_scale: None,
@@ -385,6 +421,9 @@ fn run_video(req: &VideoArgs, device: &Device) -> Result<VideoSummary> {
             let small = resize_lanczos(&img, w as u32, h as u32);
             let pred = predictor.next(index, to_tensor(&small, device))?;
             crate::infer::finite(&pred.disp[0], &req.model)?;
+            if index == 0 {
+                crate::infer::warn_if_constant(&pred, &req.model);
+            }
             out.write(path, &img, &small, pred)
         })();
         if let Err(e) = step {
@@ -402,15 +441,15 @@ fn run_video(req: &VideoArgs, device: &Device) -> Result<VideoSummary> {
         );
     }
     let seconds = start.elapsed().as_secs_f64();
-    let mut files = out.files;
-    files.extend(render(req, &out.done, device)?);
-    let _ = std::fs::remove_dir_all(&scratch);
     if let Some(e) = failure {
         return Err(e.context(format!(
-            "stopped after {} frames (their outputs are kept)",
+            "stopped after {} frames; nothing was written",
             out.done.len()
         )));
     }
+    let mut files = out.files;
+    files.extend(render(req, &out.done, &mut out.outputs, &scratch, device)?);
+    out.outputs.commit()?;
     Ok(VideoSummary {
         frames: out.done.len(),
         seconds,
@@ -419,7 +458,13 @@ fn run_video(req: &VideoArgs, device: &Device) -> Result<VideoSummary> {
 }
 
 /// Colour images with one colour scale for the whole sequence, then the video and GIF.
-fn render(req: &VideoArgs, done: &[Done], device: &Device) -> Result<Vec<PathBuf>> {
+fn render(
+    req: &VideoArgs,
+    done: &[Done],
+    outputs: &mut Transaction,
+    scratch: &Scratch,
+    device: &Device,
+) -> Result<Vec<PathBuf>> {
     if done.is_empty() {
         return Ok(vec![]);
     }
@@ -436,21 +481,22 @@ fn render(req: &VideoArgs, done: &[Done], device: &Device) -> Result<Vec<PathBuf
         );
         let (ow, oh) = d.size;
         let full = to_vec(resize_bilinear(t, oh as usize, ow as usize));
-        let mut img = colorize(&full, ow, oh, vmin, vmax, colorous::MAGMA);
+        let mut img = colorize(&full, ow, oh, vmin, vmax, ColourMap::Magma);
         if req.side_by_side {
             img = stack_vertically(&load_rgb(&d.source)?, &img);
         }
         let path = req.out.join(format!("{}_disp.png", d.stem));
-        save_image(&img, &path)?;
-        files.push(path.clone());
-        sequence.push(path);
+        let staged = stage_image(outputs, &img, &path)?;
+        files.push(path);
+        sequence.push(staged);
     }
     if let Some(video) = &req.video {
-        encode_video(&sequence, video, req.fps, &req.out.join(".encode"))?;
+        let staged = outputs.stage(video)?;
+        encode_video(&sequence, &staged, video, req.fps, scratch)?;
         files.push(video.clone());
     }
     if let Some(gif) = &req.gif {
-        write_gif(&sequence, gif, req.fps)?;
+        write_gif(&sequence, &outputs.stage(gif)?, req.fps)?;
         files.push(gif.clone());
     }
     Ok(files)
@@ -464,17 +510,26 @@ fn stack_vertically(top: &RgbImage, bottom: &RgbImage) -> RgbImage {
     out
 }
 
-/// Encodes images (all one size) to a video with ffmpeg (H.264, yuv420p when it has it).
-fn encode_video(frames: &[PathBuf], video: &Path, fps: f64, scratch: &Path) -> Result<()> {
+/// Encodes images (all one size) to a video with ffmpeg (H.264, yuv420p when it has it),
+/// written to `staged`, the output `video`'s temporary name.
+fn encode_video(
+    frames: &[PathBuf],
+    staged: &Path,
+    video: &Path,
+    fps: f64,
+    scratch: &Scratch,
+) -> Result<()> {
     let exe = ffmpeg()?;
-    std::fs::create_dir_all(scratch)?;
+    let scratch = scratch.path().join("encode");
+    std::fs::create_dir_all(&scratch)?;
     for (i, f) in frames.iter().enumerate() {
         let link = scratch.join(format!("{i:06}.png"));
         let _ = std::fs::remove_file(&link);
         std::fs::copy(f, &link).with_context(|| format!("staging {}", f.display()))?;
     }
-    let result = atomic_write_with(video, |tmp| -> Result<()> {
+    let result = (|| -> Result<()> {
         let ext = video.extension().and_then(|e| e.to_str()).unwrap_or("mp4");
+        let tmp = staged;
         let out = Command::new(&exe)
             .args([
                 "-loglevel",
@@ -510,16 +565,16 @@ fn encode_video(frames: &[PathBuf], video: &Path, fps: f64, scratch: &Path) -> R
             );
         }
         Ok(())
-    });
-    let _ = std::fs::remove_dir_all(scratch);
+    })();
+    let _ = std::fs::remove_dir_all(&scratch);
     result
 }
 
 /// An animated GIF of the images, at most 640 pixels wide.
 fn write_gif(frames: &[PathBuf], path: &Path, fps: f64) -> Result<()> {
-    atomic_write_with(path, |tmp| -> Result<()> {
-        let file = std::io::BufWriter::new(std::fs::File::create(tmp)?);
-        let mut encoder = image::codecs::gif::GifEncoder::new_with_speed(file, 10);
+    let mut file = std::io::BufWriter::new(std::fs::File::create(path)?);
+    {
+        let mut encoder = image::codecs::gif::GifEncoder::new_with_speed(&mut file, 10);
         encoder.set_repeat(image::codecs::gif::Repeat::Infinite)?;
         let delay = image::Delay::from_numer_denom_ms((1000.0 / fps.max(0.1)) as u32, 1);
         for f in frames {
@@ -531,6 +586,6 @@ fn write_gif(frames: &[PathBuf], path: &Path, fps: f64) -> Result<()> {
             let rgba = image::DynamicImage::ImageRgb8(img).to_rgba8();
             encoder.encode_frame(image::Frame::from_parts(rgba, 0, 0, delay))?;
         }
-        Ok(())
-    })
+    }
+    std::io::Write::flush(&mut file).with_context(|| format!("writing {}", path.display()))
 }

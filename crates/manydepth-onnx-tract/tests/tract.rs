@@ -1,7 +1,7 @@
 //! The exported ONNX graphs run in tract (pure Rust) on the published demo inputs and give what
 //! the model gives: disparity within 1e-4 of its maximum in every network, the pose within 1e-5.
 
-use manydepth::checkpoint::{load_model, LoadOptions, Teacher};
+use manydepth::checkpoint::{load_model, LoadOptions, Need};
 use manydepth::onnx::{OnnxExport, OnnxNetwork};
 use manydepth::{Intrinsics, Mode};
 use manydepth_testkit::*;
@@ -41,11 +41,15 @@ fn max_abs(a: &[f32], b: &[f32]) -> f32 {
 }
 
 #[test]
+#[cfg_attr(
+    without_shared_data,
+    ignore = "needs the reference data: ../shared or MANYDEPTH_SHARED"
+)]
 fn exported_graphs_give_the_models_depth_and_pose() {
-    let Some(shared) = shared() else { return };
+    let shared = shared();
     let device = test_device();
     let options = LoadOptions {
-        teacher: Teacher::Required,
+        teacher: Need::Required,
         binning: None,
         ..LoadOptions::default()
     };
@@ -117,11 +121,15 @@ fn exported_graphs_give_the_models_depth_and_pose() {
 }
 
 #[test]
+#[cfg_attr(
+    without_shared_data,
+    ignore = "needs the reference data: ../shared or MANYDEPTH_SHARED"
+)]
 fn bad_export_options_are_refused() {
-    let Some(shared) = shared() else { return };
+    let shared = shared();
     let device = test_device();
     let options = LoadOptions {
-        teacher: Teacher::Skip,
+        teacher: Need::Skip,
         binning: None,
         ..LoadOptions::default()
     };

@@ -1,4 +1,4 @@
-"""Depth for the published demo pair (or your own): python examples/predict.py [--model DIR] ...
+"""Depth for the published demo pair (or your own): python examples/predict.py [--model DIR|NAME] ...
 
 Writes OUT/disp.npy (the sigmoid disparity at network resolution, as the published demo saves
 it), OUT/depth.npy and OUT/disp.png (magma colours at the input's size)."""
@@ -6,24 +6,24 @@ it), OUT/depth.npy and OUT/disp.png (magma colours at the input's size)."""
 import argparse
 import json
 import os
-import zlib
 import struct
+import zlib
 
 import numpy as np
+import numpy.typing as npt
 
 import manydepth_rs
 
 HERE = os.path.dirname(os.path.abspath(__file__))
-SHARED = os.path.join(HERE, "..", "..", "..", "..", "shared")
-DEMO = os.path.join(SHARED, "data", "samples", "test_sequence")
+DEMO = os.path.join(HERE, "..", "..", "..", "assets")
 
 
-def write_png(path, rgb):
+def write_png(path: str, rgb: npt.NDArray[np.uint8]) -> None:
     """A minimal RGB PNG writer, so that the example needs nothing but numpy."""
     h, w, _ = rgb.shape
     raw = b"".join(b"\x00" + rgb[y].tobytes() for y in range(h))
 
-    def chunk(kind, data):
+    def chunk(kind: bytes, data: bytes) -> bytes:
         return struct.pack(">I", len(data)) + kind + data + struct.pack(">I", zlib.crc32(kind + data))
 
     header = struct.pack(">IIBBBBB", w, h, 8, 2, 0, 0, 0)
@@ -31,9 +31,9 @@ def write_png(path, rgb):
         f.write(b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", header) + chunk(b"IDAT", zlib.compress(raw)) + chunk(b"IEND", b""))
 
 
-def main():
+def main() -> None:
     p = argparse.ArgumentParser(description=__doc__)
-    p.add_argument("--model", default=os.path.join(SHARED, "reference", "weights"))
+    p.add_argument("--model", default="KITTI_MR_640_192", help="a model folder or an authors' model")
     p.add_argument("--target", default=os.path.join(DEMO, "test_sequence_target.jpg"))
     p.add_argument("--source", default=os.path.join(DEMO, "test_sequence_source.jpg"))
     p.add_argument("--intrinsics", default=os.path.join(DEMO, "test_sequence_intrinsics.json"))

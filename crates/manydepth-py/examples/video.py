@@ -8,11 +8,15 @@ import argparse
 import json
 import os
 import sys
+from typing import Iterator, Tuple, Union
+
+import numpy as np
+import numpy.typing as npt
 
 import manydepth_rs
 
 
-def frames_of(source):
+def frames_of(source: str) -> Iterator[Tuple[str, Union[str, npt.NDArray[np.uint8]]]]:
     """Frames as HxWx3 uint8 RGB arrays or paths, in order."""
     if os.path.isdir(source):
         names = sorted(n for n in os.listdir(source) if n.lower().endswith((".png", ".jpg", ".jpeg")))
@@ -20,7 +24,7 @@ def frames_of(source):
             yield name, os.path.join(source, name)
         return
     try:
-        import cv2
+        import cv2  # type: ignore[import-not-found]
     except ImportError:
         sys.exit(f"{source}: not a folder; reading video needs OpenCV (pip install opencv-python)")
     capture = cv2.VideoCapture(int(source) if source.isdigit() else source)
@@ -33,7 +37,7 @@ def frames_of(source):
         index += 1
 
 
-def main():
+def main() -> None:
     p = argparse.ArgumentParser(description=__doc__)
     p.add_argument("model")
     p.add_argument("input")
@@ -52,13 +56,13 @@ def main():
         pred = stream.push(frame)
         colours = manydepth_rs.colorize(pred.disparity)
         if args.show:
-            import cv2
+            import cv2  # type: ignore[import-not-found]
 
             cv2.imshow("manydepth_rs", cv2.cvtColor(colours, cv2.COLOR_RGB2BGR))
             if cv2.waitKey(1) == 27:
                 break
         else:
-            from predict import write_png
+            from predict import write_png  # the sibling example
 
             stem = os.path.splitext(os.path.basename(name))[0]
             write_png(os.path.join(args.out, f"{stem}_disp.png"), colours)

@@ -8,110 +8,51 @@ use std::path::PathBuf;
 use std::sync::{Arc, Mutex};
 
 use image::RgbImage;
-use manydepth::checkpoint::{load_model, LoadOptions, Need, Teacher};
+use manydepth::checkpoint::{load_model, LoadOptions, Need};
 use manydepth::geometry::point_cloud as cloud;
 use manydepth::image::{load_rgb, resize_bilinear};
-use manydepth::predict::check_pair_sizes;
-use manydepth::viz::{colorize_disparity, to_vec};
+use manydepth::predict::{check_frame_size, check_pair_sizes};
+use manydepth::to_vec;
 use manydepth::{
     DepthRange, DepthStream, DeviceSpec, Intrinsics, ManyDepth, Mode, StreamOptions, Tensor,
 };
+use manydepth_io::colour::colorize_disparity;
 use numpy::ndarray::{Array2, Array3};
 use numpy::{
     IntoPyArray, PyArray2, PyArray3, PyArrayDescrMethods, PyReadonlyArray2, PyUntypedArrayMethods,
 };
-use pyo3::exceptions::{PyException, PyTypeError, PyValueError};
+use pyo3::exceptions::{PyTypeError, PyValueError};
 use pyo3::prelude::*;
 use pyo3::types::{PyList, PyString};
-use pyo3::{create_exception, IntoPyObjectExt};
+use pyo3::IntoPyObjectExt;
 
-create_exception!(
-    manydepth_rs,
-    ManyDepthError,
-    PyException,
-    "Base class of every manydepth_rs error. `path` is the file concerned (or None), `problem` what is wrong."
-);
-create_exception!(
-    manydepth_rs,
-    CheckpointError,
-    ManyDepthError,
-    "A model folder or one of its network files is missing, unreadable or of the wrong shape."
-);
-create_exception!(
-    manydepth_rs,
-    ImageError,
-    ManyDepthError,
-    "An image file cannot be read or decoded."
-);
-create_exception!(
-    manydepth_rs,
-    IntrinsicsError,
-    ManyDepthError,
-    "The intrinsics do not describe a camera (not finite, singular, or not normalised)."
-);
-create_exception!(
-    manydepth_rs,
-    InputShapeError,
-    ManyDepthError,
-    "An input has a shape the model cannot take, or two frames of a pair differ in size."
-);
-create_exception!(
-    manydepth_rs,
-    DeviceError,
-    ManyDepthError,
-    "A device name is not understood, its backend is not compiled in, or it cannot be opened."
-);
-create_exception!(
-    manydepth_rs,
-    InvalidValueError,
-    ManyDepthError,
-    "A value is outside the range the model accepts."
-);
-create_exception!(
-    manydepth_rs,
-    FileError,
-    ManyDepthError,
-    "A file or folder cannot be read or written."
-);
+mod errors;
+use errors::Kind;
 
 /// The Python exception of a library error, with its `path` and `problem`.
 fn py_error(py: Python<'_>, error: manydepth::Error) -> PyErr {
     use manydepth::Error as E;
     let message = error.to_string();
-    let (err, path, problem) = match &error {
-        E::Checkpoint { path, problem } => (
-            CheckpointError::new_err(message),
-            Some(path.clone()),
-            problem.to_string(),
-        ),
-        E::Image { path, problem } => (
-            ImageError::new_err(message),
-            Some(path.clone()),
-            problem.clone(),
-        ),
-        E::Intrinsics { path, problem } => (
-            IntrinsicsError::new_err(message),
-            path.clone(),
-            problem.to_string(),
-        ),
-        E::InputShape { .. } | E::FrameSizes { .. } | E::NeedsSource(_) => {
-            (InputShapeError::new_err(message.clone()), None, message)
+    let (kind, path, problem) = match &error {
+        E::Checkpoint { path, problem } => {
+            (Kind::Checkpoint, Some(path.clone()), problem.to_string())
         }
-        E::Device(_) => (DeviceError::new_err(message.clone()), None, message),
-        E::Invalid { problem, .. } => (InvalidValueError::new_err(message), None, problem.clone()),
-        E::Io { path, source } => (
-            FileError::new_err(message),
-            Some(path.clone()),
-            source.to_string(),
-        ),
-        _ => (ManyDepthError::new_err(message.clone()), None, message),
+        E::CachedModel { source, .. } => (Kind::Checkpoint, None, source.to_string()),
+        E::Fetch {
+            folder, problem, ..
+        } => (Kind::Checkpoint, Some(folder.clone()), problem.clone()),
+        E::UnknownModel { .. } => (Kind::InvalidValue, None, message.clone()),
+        E::Image { path, problem } => (Kind::Image, Some(path.clone()), problem.clone()),
+        E::Intrinsics { path, problem } => (Kind::Intrinsics, path.clone(), problem.to_string()),
+        E::InputShape { .. } | E::FrameSizes { .. } | E::NeedsSource(_) => {
+            (Kind::InputShape, None, message.clone())
+        }
+        E::Device(_) => (Kind::Device, None, message.clone()),
+        E::Invalid { problem, .. } => (Kind::InvalidValue, None, problem.clone()),
+        E::Io { path, source } => (Kind::File, Some(path.clone()), source.to_string()),
+        _ => (Kind::ManyDepth, None, message.clone()),
     };
-    let value = err.value(py);
-    let path = path.map(|p| p.display().to_string());
-    // Setting attributes on a fresh exception instance cannot fail.
-    let _ = value.setattr("path", path);
-    let _ = value.setattr("problem", problem);
-    err
+    errors::raise(py, kind, message, path, problem)
 }
 
 /// Runs `work` without the interpreter's lock; a library error becomes its exception and a
@@ -129,9 +70,14 @@ fn without_gil<T: Send>(
                 .cloned()
                 .or_else(|| panic.downcast_ref::<&str>().map(|s| s.to_string()))
                 .unwrap_or_else(|| "unknown".into());
-            Err(ManyDepthError::new_err(format!(
-                "internal error (please report it): {what}"
-            )))
+            let message = format!("internal error (please report it): {what}");
+            Err(errors::raise(
+                py,
+                Kind::ManyDepth,
+                message.clone(),
+                None,
+                message,
+            ))
         }
     }
 }
@@ -177,10 +123,14 @@ impl Frame {
                 "{what}: too large, {shape:?}"
             )));
         };
-        // The one copy in: from numpy's buffer (any strides) into the image.
-        let values: Vec<u8> = match pixels.as_slice() {
-            Ok(contiguous) => contiguous.to_vec(),
-            Err(_) => pixels.as_array().iter().copied().collect(),
+        check_frame_size((w32, h32)).map_err(|e| py_error(obj.py(), e))?;
+        // The copy and the prediction's work, refused before either is allocated.
+        memory_for(&format!("{what} of {w}x{h}"), frame_memory(w, h))?;
+        // The one copy in: from numpy's buffer into the image, in the array's logical order
+        // whatever its strides (a Fortran-ordered or transposed view is read as it indexes).
+        let values: Vec<u8> = match (pixels.is_c_contiguous(), pixels.as_slice()) {
+            (true, Ok(contiguous)) => contiguous.to_vec(),
+            _ => pixels.as_array().iter().copied().collect(),
         };
         let image = RgbImage::from_raw(w32, h32, values).expect("H x W x 3 values");
         Ok(Frame::Pixels(image))
@@ -195,6 +145,52 @@ impl Frame {
     }
 }
 
+/// Bytes a frame of `width` x `height` costs beyond the model: its pixels, decoded and as a
+/// tensor, and the resize to the network's input.
+fn frame_memory(width: usize, height: usize) -> u64 {
+    (width as u64) * (height as u64) * (3 + 3 * 4 + 3 * 4)
+}
+
+/// Raises MemoryError, before allocating, where `bytes` exceed what the process may use.
+fn memory_for(what: &str, bytes: u64) -> PyResult<()> {
+    manydepth_io::resources::check_memory(what, bytes)
+        .map_err(|e| pyo3::exceptions::PyMemoryError::new_err(e.to_string()))
+}
+
+/// Refuses what is not a real number: booleans (which Python counts as integers), complex
+/// numbers, strings, numpy arrays of another kind than float or integer.
+fn real_numbers(obj: &Bound<'_, PyAny>) -> PyResult<()> {
+    let refuse = |what: String| {
+        Err(PyTypeError::new_err(format!(
+            "intrinsics: expected real numbers, got {what}"
+        )))
+    };
+    if let Ok(array) = obj.cast::<numpy::PyUntypedArray>() {
+        let kind = array.dtype().kind();
+        return match kind {
+            b'f' | b'i' | b'u' => Ok(()),
+            _ => refuse(format!("an array of dtype {}", array.dtype())),
+        };
+    }
+    if obj.is_instance_of::<pyo3::types::PyBool>() || obj.is_instance_of::<PyString>() {
+        return refuse(obj.get_type().name()?.to_string());
+    }
+    if obj.is_instance_of::<pyo3::types::PyFloat>() || obj.is_instance_of::<pyo3::types::PyInt>() {
+        return Ok(());
+    }
+    if let Ok(items) = obj.try_iter() {
+        for item in items {
+            real_numbers(&item?)?;
+        }
+        return Ok(());
+    }
+    // numpy scalars: float64, int32, ... (their dtype says what they are).
+    match obj.getattr("dtype").and_then(|d| d.getattr("kind")) {
+        Ok(kind) if matches!(kind.extract::<String>()?.as_str(), "f" | "i" | "u") => Ok(()),
+        _ => refuse(obj.get_type().name()?.to_string()),
+    }
+}
+
 /// The published 3x3 intrinsics normalised by the image size, as a numpy array or nested lists.
 fn intrinsics_arg(py: Python<'_>, obj: &Bound<'_, PyAny>) -> PyResult<Intrinsics> {
     if obj.is_instance_of::<PyString>() {
@@ -202,6 +198,7 @@ fn intrinsics_arg(py: Python<'_>, obj: &Bound<'_, PyAny>) -> PyResult<Intrinsics
             "intrinsics: expected a 3x3 matrix (numpy array or nested lists), got a string",
         ));
     }
+    real_numbers(obj)?;
     let k: [[f64; 3]; 3] = obj.extract().map_err(|_| {
         PyTypeError::new_err(
             "intrinsics: expected a 3x3 matrix of numbers (numpy array or nested lists), \
@@ -220,7 +217,9 @@ fn intrinsics_arg(py: Python<'_>, obj: &Bound<'_, PyAny>) -> PyResult<Intrinsics
 }
 
 fn mode_arg(mode: &str) -> PyResult<Mode> {
-    mode.parse::<Mode>().map_err(PyValueError::new_err)
+    mode.parse::<Mode>().map_err(|_| {
+        PyValueError::new_err(format!("mode: '{mode}' is not one of multi, mono, static"))
+    })
 }
 
 fn resize_arg(resize_to: Option<(usize, usize)>) -> PyResult<Option<(usize, usize)>> {
@@ -239,7 +238,7 @@ struct Maps {
     depth: Vec<f32>,
     size: (usize, usize),
     pose: Option<Vec<f32>>,
-    cost_argmin: Vec<f32>,
+    lowest_cost: Vec<f32>,
     cost_size: (usize, usize),
 }
 
@@ -264,7 +263,7 @@ impl Maps {
                 .pose
                 .as_ref()
                 .map(|p| to_vec(p.cam_t_cam.clone().narrow(0, b, 1))),
-            cost_argmin: to_vec(lowest),
+            lowest_cost: to_vec(lowest),
             cost_size: (ch, cw),
         }
     }
@@ -281,7 +280,7 @@ impl Maps {
             disparity: array(self.disparity, self.size),
             depth: array(self.depth, self.size),
             pose: self.pose.map(|p| array(p, (4, 4))),
-            cost_argmin: array(self.cost_argmin, self.cost_size),
+            lowest_cost: array(self.lowest_cost, self.cost_size),
         }
     }
 }
@@ -293,7 +292,7 @@ pub struct Prediction {
     disparity: Py<PyArray2<f32>>,
     depth: Py<PyArray2<f32>>,
     pose: Option<Py<PyArray2<f32>>>,
-    cost_argmin: Py<PyArray2<f32>>,
+    lowest_cost: Py<PyArray2<f32>>,
 }
 
 #[pymethods]
@@ -319,8 +318,8 @@ impl Prediction {
 
     /// The disparity of each pixel's lowest-cost depth plane (H/4, W/4).
     #[getter]
-    fn cost_argmin(&self, py: Python<'_>) -> Py<PyArray2<f32>> {
-        self.cost_argmin.clone_ref(py)
+    fn lowest_cost(&self, py: Python<'_>) -> Py<PyArray2<f32>> {
+        self.lowest_cost.clone_ref(py)
     }
 
     /// The mode the cost volume was built in: "multi", "mono" or "static".
@@ -358,8 +357,8 @@ impl Model {
             .map_err(|e: manydepth::error::DeviceError| py_error(py, e.into()))?;
         let options = LoadOptions {
             teacher: match teacher {
-                true => Teacher::Required,
-                false => Teacher::Skip,
+                true => Need::Required,
+                false => Need::Skip,
             },
             pose: Need::IfPresent,
             ..LoadOptions::default()
@@ -452,6 +451,14 @@ impl Model {
                 false => Ok(vec![Frame::extract(obj, what)?]),
             }
         };
+        if batched {
+            // A batch's networks hold every frame's activations at once.
+            let n = target.len()?;
+            let c = self.inner.config();
+            let per_frame =
+                manydepth::predict::inference_memory(c.width, c.height, c.num_depth_bins, 1);
+            memory_for(&format!("a batch of {n} frames"), per_frame * n as u64)?;
+        }
         let targets = frames(target, "target")?;
         if targets.is_empty() {
             return Err(PyValueError::new_err("target: an empty list"));
@@ -497,17 +504,11 @@ impl Model {
         matching_frames: usize,
     ) -> PyResult<Stream> {
         let k = intrinsics_arg(py, intrinsics)?;
-        for (name, value) in [("stride", stride), ("matching_frames", matching_frames)] {
-            if !(1..=64).contains(&value) {
-                return Err(PyValueError::new_err(format!(
-                    "{name}: from 1 to 64, got {value}"
-                )));
-            }
-        }
         let options = StreamOptions {
             matching_frames,
             stride,
         };
+        options.validate().map_err(|e| py_error(py, e))?;
         let stream =
             DepthStream::new(self.inner.clone(), &k, options).map_err(|e| py_error(py, e))?;
         Ok(Stream {
@@ -664,14 +665,7 @@ fn manydepth_rs(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_class::<Stream>()?;
     m.add_function(wrap_pyfunction!(colorize, m)?)?;
     m.add_function(wrap_pyfunction!(point_cloud, m)?)?;
-    m.add("ManyDepthError", py.get_type::<ManyDepthError>())?;
-    m.add("CheckpointError", py.get_type::<CheckpointError>())?;
-    m.add("ImageError", py.get_type::<ImageError>())?;
-    m.add("IntrinsicsError", py.get_type::<IntrinsicsError>())?;
-    m.add("InputShapeError", py.get_type::<InputShapeError>())?;
-    m.add("DeviceError", py.get_type::<DeviceError>())?;
-    m.add("InvalidValueError", py.get_type::<InvalidValueError>())?;
-    m.add("FileError", py.get_type::<FileError>())?;
+    errors::register(m)?;
     m.add("__version__", env!("CARGO_PKG_VERSION"))?;
     Ok(())
 }

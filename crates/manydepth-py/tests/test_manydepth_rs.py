@@ -15,7 +15,7 @@ import manydepth_rs
 
 ROOT = os.path.abspath(os.path.join(os.path.dirname(__file__), "..", "..", ".."))
 SHARED = os.path.join(ROOT, "..", "shared")
-DEMO = os.path.join(SHARED, "data", "samples", "test_sequence")
+DEMO = os.path.join(ROOT, "assets")
 WEIGHTS = os.path.join(SHARED, "reference", "weights")
 INFER = os.path.join(SHARED, "reference", "infer")
 ODOMETRY = os.path.join(SHARED, "data", "samples", "kitti_odometry_06")
@@ -59,7 +59,7 @@ def test_the_demo_pair_gives_the_published_disparity(model, K, mode):
     assert pred.mode == mode
     assert pred.disparity.shape == (192, 640) and pred.disparity.dtype == np.float32
     assert np.abs(pred.disparity - reference(mode)).max() < TOLERANCE
-    assert pred.cost_argmin.shape == (48, 160)
+    assert pred.lowest_cost.shape == (48, 160)
     assert (pred.pose is None) == (mode == "mono")
 
 

@@ -6,18 +6,50 @@ use std::path::{Path, PathBuf};
 use burn::tensor::{Device, Tensor, TensorData};
 use ndarray::ArrayD;
 
-/// `../shared` beside the workspace root; `None` (with a note) where it is absent, which fails
-/// under CI=true because CI always has it.
-pub fn shared() -> Option<PathBuf> {
-    let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../../shared");
+/// The reference data: `MANYDEPTH_SHARED`, else `../shared` beside the workspace root.
+///
+/// Tests that read it carry `#[cfg_attr(without_shared_data, ignore = "needs the reference
+/// data ...")]`: the crate's build script sets that cfg where the data is missing, so that the
+/// test runner reports them as ignored, with the reason. Called without the data (under `CI=true`,
+/// or with `--include-ignored`), this panics naming the folder.
+pub fn shared() -> PathBuf {
+    let dir = shared_dir();
+    assert!(
+        dir.join("reference").is_dir(),
+        "{} is missing: this test needs the reference data (set MANYDEPTH_SHARED, or make one \
+         with scripts/make_reference.sh)",
+        dir.display()
+    );
+    dir
+}
+
+/// The reference data where it is present, for the property tests that start from its files
+/// where they can and from small stand-ins elsewhere (under `CI=true`, where it must be there,
+/// its absence panics).
+pub fn shared_if_present() -> Option<PathBuf> {
+    let dir = shared_dir();
     if dir.join("reference").is_dir() {
         return Some(dir);
     }
     if std::env::var("CI").is_ok_and(|v| v == "true") {
-        panic!("{} is missing: CI must provide ../shared", dir.display());
+        panic!(
+            "{} is missing: CI must provide the reference data",
+            dir.display()
+        );
     }
-    eprintln!("skipping: {} not found", dir.display());
     None
+}
+
+fn shared_dir() -> PathBuf {
+    match std::env::var_os("MANYDEPTH_SHARED") {
+        Some(d) if !d.is_empty() => PathBuf::from(d),
+        _ => Path::new(env!("CARGO_MANIFEST_DIR")).join("../../../shared"),
+    }
+}
+
+/// The demo pair shipped with the repository (`assets/`).
+pub fn assets() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("../../assets")
 }
 
 /// A file or folder of `shared/reference`.
@@ -25,7 +57,7 @@ pub fn reference(shared: &Path, name: &str) -> PathBuf {
     shared.join("reference").join(name)
 }
 
-/// The published demo pair in `shared/data/samples/test_sequence`, with the reference weights.
+/// The published demo pair (`assets/`), with the reference weights of `shared`.
 pub struct DemoPair {
     /// The reference model folder.
     pub weights: PathBuf,
@@ -37,9 +69,9 @@ pub struct DemoPair {
     pub intrinsics: PathBuf,
 }
 
-/// The demo pair's files under `shared`.
+/// The demo pair's files, with the reference weights under `shared`.
 pub fn demo_pair(shared: &Path) -> DemoPair {
-    let seq = shared.join("data/samples/test_sequence");
+    let seq = assets();
     DemoPair {
         weights: reference(shared, "weights"),
         target: seq.join("test_sequence_target.jpg"),
@@ -132,6 +164,18 @@ pub fn assert_success(run: &std::process::Output) {
     );
 }
 
+/// Fails unless the run failed cleanly (exit 1, not a panic's 101) saying `needle`.
+#[track_caller]
+pub fn assert_refused(run: &std::process::Output, needle: &str) {
+    let err = String::from_utf8_lossy(&run.stderr);
+    assert_eq!(run.status.code(), Some(1), "not a clean failure: {err}");
+    assert!(!err.contains("panicked"), "{err}");
+    assert!(
+        err.contains(needle),
+        "the message should name {needle:?}: {err}"
+    );
+}
+
 /// Random edits of a seed file, for property tests of parsers: each edit replaces, inserts or
 /// removes one byte at a position, and the result may be cut short.
 pub mod mutation {
@@ -177,5 +221,62 @@ pub mod mutation {
             .ok()
             .and_then(|v| v.parse().ok())
             .unwrap_or(default)
+    }
+}
+
+/// Property tests of a program's command line: every option that takes a value, and values
+/// no real use gives.
+pub mod cli {
+    use proptest::prelude::*;
+
+    /// Every option of every command (and sub-command) of `cli` that takes a value, with the
+    /// command's required options, so that the parser reaches the option under test: the
+    /// arguments before it, and the option.
+    pub fn value_options(mut cli: clap::Command) -> Vec<(Vec<String>, String)> {
+        cli.build();
+        let mut out = vec![];
+        for sub in cli.get_subcommands() {
+            let mut commands = vec![(vec![sub.get_name().to_string()], sub.clone())];
+            commands.extend(sub.get_subcommands().map(|s| {
+                (
+                    vec![sub.get_name().to_string(), s.get_name().to_string()],
+                    s.clone(),
+                )
+            }));
+            for (path, cmd) in commands {
+                let required: Vec<String> = cmd
+                    .get_arguments()
+                    .filter(|a| a.is_required_set())
+                    .filter_map(|a| a.get_long().map(|l| format!("--{l}=x")))
+                    .collect();
+                for arg in cmd.get_arguments() {
+                    let Some(long) = arg.get_long() else { continue };
+                    if arg.get_action().takes_values() && !arg.is_required_set() {
+                        let mut args = path.clone();
+                        args.extend(required.iter().cloned());
+                        out.push((args, format!("--{long}")));
+                    }
+                }
+            }
+        }
+        out
+    }
+
+    /// Extremes of every numeric type, NaN, infinities, nothing, and short random strings.
+    pub fn value() -> impl Strategy<Value = String> {
+        prop_oneof![
+            Just("18446744073709551615".to_string()),
+            Just("-9223372036854775808".to_string()),
+            Just("-1".to_string()),
+            Just("0".to_string()),
+            Just("nan".to_string()),
+            Just("inf".to_string()),
+            Just("-inf".to_string()),
+            Just("1e308".to_string()),
+            Just("".to_string()),
+            any::<i64>().prop_map(|v| v.to_string()),
+            any::<f64>().prop_map(|v| v.to_string()),
+            "[a-z0-9,x.:-]{0,12}",
+        ]
     }
 }

@@ -9,6 +9,10 @@ pub enum Error {
     /// A model folder, camera or input the model crate refused.
     #[error(transparent)]
     Model(#[from] manydepth::Error),
+    /// An output that breaks the output rule, or one that could not be written whole; frames
+    /// that cannot be listed; memory or disk that is not there.
+    #[error(transparent)]
+    Output(#[from] manydepth_io::Error),
     /// A file or folder could not be read or written.
     #[error("{}: {source}", path.display())]
     Io {
@@ -42,6 +46,17 @@ pub enum Error {
         /// The checkpoint written at that step.
         checkpoint: PathBuf,
     },
+    /// A resumed run was given options that change what it computes.
+    #[error("a resumed run keeps what it computes, and these differ from the run being resumed ({}): {}; \
+             resume without them, or start a new run (another model name)",
+            state.display(),
+            changes.iter().map(|c| format!("{} {} (was {})", c.field, c.given, c.stored)).collect::<Vec<_>>().join(", "))]
+    ResumeChanged {
+        /// The stored run's state file.
+        state: PathBuf,
+        /// Each field that differs.
+        changes: Vec<Change>,
+    },
     /// Another process is training into the same run folder.
     #[error("{}: another training run (process {pid}) is writing this run folder; wait for it, or choose another model name", path.display())]
     RunInUse {
@@ -65,6 +80,17 @@ pub enum Error {
         /// The newest checkpoint written before it.
         last_checkpoint: Option<PathBuf>,
     },
+}
+
+/// A field whose value differs between a stored run and the options given.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Change {
+    /// The field, `schedule.learning_rate`.
+    pub field: String,
+    /// Its value in the stored run.
+    pub stored: String,
+    /// The value given.
+    pub given: String,
 }
 
 /// The crate's result type.

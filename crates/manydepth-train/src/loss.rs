@@ -8,7 +8,7 @@ use burn::tensor::{Int, Tensor};
 pub fn reprojection_loss(pred: Tensor<4>, target: Tensor<4>, ssim: bool) -> Tensor<4> {
     let l1 = (target.clone() - pred.clone()).abs().mean_dim(1);
     if ssim {
-        manydepth::ops::dssim(pred, target)
+        manydepth::train_ops::dssim(pred, target)
             .mean_dim(1)
             .mul_scalar(0.85)
             + l1.mul_scalar(0.15)

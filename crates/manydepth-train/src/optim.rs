@@ -1,14 +1,18 @@
 //! Adam as the published code builds it: `torch.optim.Adam` with PyTorch's defaults (betas 0.9
 //! and 0.999, epsilon 1e-8; burn's own default epsilon is 1e-5, which damps every parameter whose
 //! gradients are that small). On flex each parameter is updated in one pass
-//! ([`manydepth::ops::adam_step`]); elsewhere burn's Adam does it with the same constants. Both
+//! ([`manydepth::train_ops::adam_step`]); elsewhere burn's Adam does it with the same constants. Both
 //! keep burn's `AdamState`, so checkpoints are the same either way.
 
+use burn::module::{Module, ModuleVisitor, Param};
+use burn::optim::GradientsParams;
 use burn::optim::{
     AdamConfig, AdamState, AdaptiveMomentumState, LearningRate, ModuleOptimizer, Optimizer,
 };
 use burn::tensor::{Device, Tensor};
-use manydepth::ops::{adam_step, has_adam_step, AdamStep};
+
+use crate::step::TrainModels;
+use manydepth::train_ops::{adam_step, has_adam_step, AdamStep};
 
 /// PyTorch's Adam decay of the first moment.
 const BETA_1: f32 = 0.9;
@@ -128,4 +132,55 @@ mod tests {
         assert_eq!(values(a.moment_2), values(b.moment_2));
         assert_eq!(values(ours.0), values(theirs.0));
     }
+}
+
+/// The gradients scaled by `max_norm / norm` where their joint L2 norm over every trained
+/// parameter exceeds `max_norm` (as `torch.nn.utils.clip_grad_norm_`).
+pub fn clip_grad_norm(
+    models: &TrainModels,
+    grads: GradientsParams,
+    max_norm: f64,
+) -> GradientsParams {
+    /// The squared norms, then the scaling, of each parameter's gradient.
+    struct Clip {
+        grads: GradientsParams,
+        squares: Vec<Tensor<1>>,
+        factor: Option<f64>,
+    }
+    impl ModuleVisitor for Clip {
+        fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
+            match self.factor {
+                None => {
+                    if let Some(g) = self.grads.get::<D>(param.id) {
+                        self.squares.push(g.powi_scalar(2).sum());
+                    }
+                }
+                Some(factor) => {
+                    if let Some(g) = self.grads.remove::<D>(param.id) {
+                        self.grads.register(param.id, g.mul_scalar(factor));
+                    }
+                }
+            }
+        }
+    }
+    let mut clip = Clip {
+        grads,
+        squares: vec![],
+        factor: None,
+    };
+    models.visit(&mut clip);
+    if clip.squares.is_empty() {
+        return clip.grads;
+    }
+    let total: f32 = Tensor::cat(std::mem::take(&mut clip.squares), 0)
+        .sum()
+        .sqrt()
+        .into_scalar();
+    let norm = total as f64;
+    if norm <= max_norm || !norm.is_finite() {
+        return clip.grads;
+    }
+    clip.factor = Some(max_norm / (norm + 1e-6));
+    models.visit(&mut clip);
+    clip.grads
 }

@@ -1,6 +1,7 @@
 //! Model folders: the official PyTorch layout (`encoder.pth`, `depth.pth`, ...) on load, and
 //! the same names as safetensors on save, so that either loads wherever the other does.
 
+use crate::error::ParseError;
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 
@@ -14,12 +15,12 @@ use burn::tensor::{Device, Tensor};
 use crate::error::{CheckpointProblem, Error, Result};
 #[cfg(feature = "pytorch")]
 use crate::geometry::DepthRange;
-use crate::io::atomic_write;
 use crate::model::depth_decoder::DEPTH_KEYS;
 use crate::model::matching_encoder::{DepthBinning, MATCHING_KEYS};
 use crate::model::resnet::{ResnetDepth, ResnetEncoder, RESNET_KEYS};
 use crate::model::{mono_encoder, ManyDepth, ModelConfig, MonoDepth, PoseNet};
 use crate::paths::{self, PathVisitor};
+use manydepth_io::output::atomic_write;
 
 /// How one network's official key names map onto this crate's module paths. Each rule is a
 /// literal fragment pair (official, ours); a leading `^` anchors it at the start of the key.
@@ -270,13 +271,13 @@ const MAX_SAFETENSORS_HEADER: u64 = 100 << 20;
 
 /// Reads the `__metadata__` map of a safetensors header (`bytes` starts with the file's
 /// first bytes; the header must lie within them).
-pub fn safetensors_metadata(bytes: &[u8]) -> Result<HashMap<String, String>, String> {
+pub fn safetensors_metadata(bytes: &[u8]) -> Result<HashMap<String, String>, ParseError> {
     let len = bytes
         .get(..8)
         .ok_or("not a safetensors file (shorter than its length field)")?;
     let len = u64::from_le_bytes(len.try_into().expect("eight bytes"));
     if len > MAX_SAFETENSORS_HEADER {
-        return Err(format!("not a safetensors file (header of {len} bytes)"));
+        return Err(format!("not a safetensors file (header of {len} bytes)").into());
     }
     let header = bytes
         .get(8..8 + len as usize)
@@ -319,7 +320,7 @@ pub fn read_config(dir: &Path, binning: Option<DepthBinning>) -> Result<ModelCon
                 &path,
                 CheckpointProblem::Unreadable {
                     format: "safetensors",
-                    detail: e,
+                    detail: e.to_string(),
                 },
             )
         })?;
@@ -420,23 +421,10 @@ fn pth_config(path: &Path, _: Option<DepthBinning>) -> Result<ModelConfig> {
     Err(Error::checkpoint(path, CheckpointProblem::PytorchDisabled))
 }
 
-/// Whether to load the single-frame teacher (`mono_encoder`, `mono_depth`) of a folder.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
-pub enum Teacher {
-    /// Leave it out (inference does not need it).
-    #[default]
-    Skip,
-    /// Load it if both files are there.
-    IfPresent,
-    /// Load it, failing if it is not there.
-    Required,
-}
-
 /// Whether a network of a model folder is loaded.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Need {
     /// It must be there.
-    #[default]
     Required,
     /// Load it if its files are there.
     IfPresent,
@@ -445,10 +433,10 @@ pub enum Need {
 }
 
 /// How to load a model folder.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct LoadOptions {
-    /// Whether to load the teacher.
-    pub teacher: Teacher,
+    /// Whether to load the single-frame teacher (`mono_encoder`, `mono_depth`).
+    pub teacher: Need,
     /// Whether to load the pose network (mono mode needs none).
     pub pose: Need,
     /// Override the depth-bin spacing (official `.pth` files do not record it; linear
@@ -456,8 +444,32 @@ pub struct LoadOptions {
     pub binning: Option<DepthBinning>,
 }
 
+impl Default for LoadOptions {
+    /// What inference needs: the multi-frame and pose networks, no teacher.
+    fn default() -> Self {
+        LoadOptions {
+            teacher: Need::Skip,
+            pose: Need::Required,
+            binning: None,
+        }
+    }
+}
+
 /// Loads a model folder (official `.pth` files or our `.safetensors`).
 pub fn load_model(dir: &Path, options: LoadOptions, device: &Device) -> Result<ManyDepth> {
+    match crate::weights::ModelRef::of(dir)? {
+        crate::weights::ModelRef::Folder(dir) => load_folder(dir, options, device),
+        crate::weights::ModelRef::Published(model) => {
+            let folder = crate::weights::resolve(dir)?;
+            load_folder(&folder, options, device).map_err(|e| Error::CachedModel {
+                name: model.name,
+                source: Box::new(e),
+            })
+        }
+    }
+}
+
+fn load_folder(dir: &Path, options: LoadOptions, device: &Device) -> Result<ManyDepth> {
     if !dir.is_dir() {
         return Err(Error::checkpoint(dir, CheckpointProblem::FolderNotFound));
     }
@@ -482,8 +494,8 @@ pub fn load_model(dir: &Path, options: LoadOptions, device: &Device) -> Result<M
     let present =
         network_path(dir, MONO_ENCODER).is_some() && network_path(dir, MONO_DEPTH).is_some();
     let mono = match options.teacher {
-        Teacher::Skip => None,
-        Teacher::IfPresent if !present => None,
+        Need::Skip => None,
+        Need::IfPresent if !present => None,
         _ => {
             let m = MonoDepth::new(config.resnet, device);
             Some(MonoDepth {

@@ -65,6 +65,41 @@ pub enum Error {
     /// A device name could not be understood or opened.
     #[error(transparent)]
     Device(#[from] DeviceError),
+    /// A model name that is not one of the authors' models (and no folder of that name).
+    #[error("'{name}' is neither a model folder nor a known model name (known: {known})")]
+    UnknownModel {
+        /// The name given.
+        name: String,
+        /// The known names.
+        known: String,
+    },
+    /// A published model could not be fetched.
+    #[error(
+        "cannot fetch {url}: {problem}; offline or refused, download it by hand and unzip its \
+         networks (encoder.pth, depth.pth, ...) into {}", folder.display()
+    )]
+    Fetch {
+        /// The archive's address.
+        url: String,
+        /// The folder it unpacks into.
+        folder: PathBuf,
+        /// What went wrong.
+        problem: String,
+    },
+    /// A published model's folder in the cache does not load.
+    #[error(
+        "the cached model {name} is unusable ({source}); fetch it again with `manydepth weights \
+         fetch {name} --force`"
+    )]
+    CachedModel {
+        /// The model's name.
+        name: &'static str,
+        /// Why it does not load.
+        source: Box<Error>,
+    },
+    /// A file could not be written whole.
+    #[error(transparent)]
+    Output(#[from] manydepth_io::Error),
     /// A value is outside the range the model accepts.
     #[error("{what}: {problem}")]
     Invalid {
@@ -187,6 +222,30 @@ pub enum DeviceError {
         /// What the backend said.
         reason: String,
     },
+}
+
+/// What is wrong with the contents of a value or file being parsed (the caller names the
+/// file: [`Error::Image`], `Error::file` of the training crate, ...).
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+#[error("{0}")]
+pub struct ParseError(pub String);
+
+impl From<String> for ParseError {
+    fn from(problem: String) -> Self {
+        ParseError(problem)
+    }
+}
+
+impl From<&str> for ParseError {
+    fn from(problem: &str) -> Self {
+        ParseError(problem.to_string())
+    }
+}
+
+impl From<ParseError> for String {
+    fn from(e: ParseError) -> Self {
+        e.0
+    }
 }
 
 /// The library's result type.

@@ -3,6 +3,7 @@
 //! Poses are 4x4 matrices that map points of the current camera into another camera. Intrinsics
 //! are 4x4 too (K padded with an identity row and column), as the published code keeps them.
 
+use crate::error::ParseError;
 use std::path::Path;
 
 use burn::tensor::{Device, Int, Tensor, TensorData};
@@ -34,14 +35,12 @@ impl DepthRange {
     };
 
     /// Checks that the range is positive, finite and increasing, saying why not.
-    pub fn check(&self) -> Result<(), String> {
+    pub fn check(&self) -> Result<(), ParseError> {
         let DepthRange { min, max } = *self;
         if min.is_finite() && max.is_finite() && min > 0.0 && min < max {
             Ok(())
         } else {
-            Err(format!(
-                "must be finite with 0 < min < max (got {min}..{max})"
-            ))
+            Err(format!("must be finite with 0 < min < max (got {min}..{max})").into())
         }
     }
 
@@ -388,6 +387,8 @@ impl Intrinsics {
     }
 
     fn parse_json(text: &str) -> Result<[[f64; 3]; 3], IntrinsicsProblem> {
+        // Editors on Windows start UTF-8 files with a byte-order mark.
+        let text = text.strip_prefix('\u{feff}').unwrap_or(text);
         serde_json::from_str(text).map_err(|e| IntrinsicsProblem::Parse(e.to_string()))
     }
 

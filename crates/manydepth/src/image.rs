@@ -1,6 +1,7 @@
 //! Images in and out of the networks: strict decoding of image files, Pillow-compatible
 //! Lanczos resizing, conversion to tensors, and bilinear resizing of predicted maps.
 
+use crate::error::ParseError;
 use burn::tensor::module::interpolate;
 use burn::tensor::ops::{InterpolateMode, InterpolateOptions};
 use burn::tensor::{Device, Tensor, TensorData};
@@ -23,33 +24,62 @@ pub fn load_rgb(path: &Path) -> crate::Result<RgbImage> {
         return Err(fail("image not found".into()));
     }
     let bytes = std::fs::read(path).map_err(|e| fail(format!("cannot read: {e}")))?;
-    decode_rgb(&bytes).map_err(fail)
+    decode_rgb(&bytes).map_err(|e| fail(e.0))
 }
 
-/// Decodes an image held in memory (any format the `image` crate reads here: PNG, JPEG).
-pub fn decode_rgb(bytes: &[u8]) -> Result<RgbImage, String> {
+/// Decodes an image held in memory: PNG, JPEG (strictly: a stream error is an error), BMP,
+/// TIFF, WebP or PNM.
+pub fn decode_rgb(bytes: &[u8]) -> Result<RgbImage, ParseError> {
     let reader = image::ImageReader::new(std::io::Cursor::new(bytes))
         .with_guessed_format()
         .map_err(|e| format!("cannot read: {e}"))?;
     let format = reader
         .format()
         .ok_or("not an image (unrecognised format)")?;
-    if format == image::ImageFormat::Jpeg {
+    let img = if format == image::ImageFormat::Jpeg {
         check_jpeg_complete(bytes)?;
-    }
-    let img = reader
-        .decode()
-        .map_err(|e| format!("not a readable image: {e}"))?;
+        decode_jpeg_strictly(bytes)?
+    } else {
+        reader
+            .decode()
+            .map_err(|e| format!("not a readable image: {e}"))?
+            .to_rgb8()
+    };
     if img.width() == 0 || img.height() == 0 {
         return Err("the image is empty (0 pixels)".into());
     }
-    Ok(img.to_rgb8())
+    Ok(img)
+}
+
+/// A JPEG decoded in zune-jpeg's strict mode, which refuses corrupt entropy-coded data (as
+/// Pillow does) where its default fills the rest with grey.
+fn decode_jpeg_strictly(bytes: &[u8]) -> Result<RgbImage, ParseError> {
+    use zune_jpeg::zune_core::colorspace::ColorSpace;
+    use zune_jpeg::zune_core::options::DecoderOptions;
+    let options = DecoderOptions::default()
+        .set_strict_mode(true)
+        .jpeg_set_out_colorspace(ColorSpace::RGB);
+    let mut decoder =
+        zune_jpeg::JpegDecoder::new_with_options(std::io::Cursor::new(bytes), options);
+    let pixels = decoder
+        .decode()
+        .map_err(|e| format!("corrupt JPEG: {e:?}"))?;
+    let info = decoder.info().ok_or("corrupt JPEG: no frame header")?;
+    let (w, h) = (info.width as u32, info.height as u32);
+    // A grey JPEG may come out with one channel: spread it over three.
+    let pixels = if pixels.len() == (w * h) as usize {
+        pixels.iter().flat_map(|&v| [v, v, v]).collect()
+    } else {
+        pixels
+    };
+    RgbImage::from_raw(w, h, pixels)
+        .ok_or_else(|| "corrupt JPEG: the pixels do not fill the frame".into())
 }
 
 /// JPEG decoders fill a cut-off scan with grey and report success, so a truncated file is
 /// recognised by its missing end-of-image marker after the last start-of-scan (both markers
 /// cannot occur inside entropy-coded data, where 0xFF is always escaped).
-fn check_jpeg_complete(bytes: &[u8]) -> Result<(), String> {
+fn check_jpeg_complete(bytes: &[u8]) -> Result<(), ParseError> {
     let last_scan = bytes.windows(2).rposition(|w| w == [0xff, 0xda]);
     let ends = last_scan.is_some_and(|p| bytes[p..].windows(2).any(|w| w == [0xff, 0xd9]));
     if ends {

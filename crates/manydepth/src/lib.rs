@@ -22,32 +22,38 @@
 //! For a video, [`DepthStream`] keeps what the next frame needs, so that each frame costs one
 //! feature extraction, one pose pass and one cost volume.
 //!
-//! The networks live in [`model`], the cost volume in [`ops`], camera maths in [`geometry`],
-//! model folders in [`checkpoint`]. Backends are cargo features (`flex`, the default CPU
+//! The networks live in [`model`] (their kernels, the cost volume's among them, are the crate's
+//! own), camera maths in [`geometry`], model folders in [`checkpoint`], the authors' models by
+//! name in [`weights`]. Backends are cargo features (`flex`, the default CPU
 //! backend; `cuda`, `wgpu`, `vulkan`) and [`DeviceSpec`] picks one at run time.
 #![warn(missing_docs)]
 
 pub mod checkpoint;
 pub mod device;
 pub mod error;
-pub mod frames;
 pub mod geometry;
 pub mod image;
-pub mod io;
 pub mod model;
 #[cfg(feature = "onnx")]
 pub mod onnx;
-pub mod ops;
+mod ops;
 pub mod paths;
 pub mod predict;
 pub mod stream;
-pub mod viz;
+pub mod weights;
 
 pub use burn::tensor::{Device, Tensor};
-pub use checkpoint::{LoadOptions, Teacher};
+pub use checkpoint::{LoadOptions, Need};
 pub use device::DeviceSpec;
 pub use error::{Error, Result};
 pub use geometry::{DepthRange, Intrinsics};
 pub use model::{ManyDepth, ModelConfig, ModelParts};
-pub use predict::{Mode, PastFrame, PoseTrace, Prediction};
+pub use predict::{to_vec, Mode, PastFrame, PoseTrace, Prediction};
+
+/// The kernels training needs beside the networks' (the Adam update, the photometric loss's
+/// SSIM): for the training crate, behind the `train` feature.
+#[cfg(feature = "train")]
+pub mod train_ops {
+    pub use crate::ops::{adam_step, dssim, has_adam_step, AdamStep};
+}
 pub use stream::{DepthStream, StreamOptions};

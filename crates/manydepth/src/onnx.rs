@@ -50,10 +50,21 @@ use crate::model::matching_encoder::ResnetEncoderMatching;
 use crate::model::resnet::{Block, ResNet, Stage};
 use crate::model::{ManyDepth, PoseNet};
 use crate::ops::cost_volume::BORDER;
-use crate::viz::to_vec;
+use crate::predict::to_vec;
 
 /// Which network a graph holds.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[derive(
+    Debug,
+    Clone,
+    Copy,
+    PartialEq,
+    Eq,
+    strum::EnumString,
+    strum::Display,
+    strum::IntoStaticStr,
+    strum::VariantNames,
+)]
+#[strum(serialize_all = "lowercase")]
 pub enum OnnxNetwork {
     /// The multi-frame network with the pose network and the cost volume.
     Multi,
@@ -69,28 +80,7 @@ impl OnnxNetwork {
 
     /// Its name on the command line.
     pub fn name(self) -> &'static str {
-        match self {
-            OnnxNetwork::Multi => "multi",
-            OnnxNetwork::Mono => "mono",
-            OnnxNetwork::Teacher => "teacher",
-        }
-    }
-}
-
-impl std::fmt::Display for OnnxNetwork {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.write_str(self.name())
-    }
-}
-
-impl std::str::FromStr for OnnxNetwork {
-    type Err = String;
-
-    fn from_str(s: &str) -> Result<Self, String> {
-        OnnxNetwork::ALL
-            .into_iter()
-            .find(|n| n.name() == s)
-            .ok_or_else(|| format!("'{s}' is not a network (multi, mono or teacher)"))
+        self.into()
     }
 }
 

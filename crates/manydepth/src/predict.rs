@@ -10,8 +10,22 @@ use crate::model::matching_encoder::{Lookup, MatchingIntrinsics, MatchingOutput}
 use crate::model::{pose_matrix, ManyDepth};
 
 /// What the cost volume is built from.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, serde::Serialize, serde::Deserialize)]
+#[derive(
+    Debug,
+    Clone,
+    Copy,
+    PartialEq,
+    Eq,
+    Hash,
+    serde::Serialize,
+    serde::Deserialize,
+    strum::EnumString,
+    strum::Display,
+    strum::IntoStaticStr,
+    strum::VariantNames,
+)]
 #[serde(rename_all = "lowercase")]
+#[strum(serialize_all = "lowercase")]
 pub enum Mode {
     /// The previous frame, with the estimated pose.
     Multi,
@@ -27,28 +41,7 @@ impl Mode {
 
     /// The lower-case name used on the command line and in file names.
     pub fn name(self) -> &'static str {
-        match self {
-            Mode::Multi => "multi",
-            Mode::Mono => "mono",
-            Mode::Static => "static",
-        }
-    }
-}
-
-impl std::fmt::Display for Mode {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.write_str(self.name())
-    }
-}
-
-impl std::str::FromStr for Mode {
-    type Err = String;
-
-    fn from_str(s: &str) -> Result<Self, String> {
-        Mode::ALL
-            .into_iter()
-            .find(|m| m.name() == s)
-            .ok_or_else(|| format!("'{s}' is not a mode (multi, mono or static)"))
+        self.into()
     }
 }
 
@@ -63,6 +56,10 @@ pub struct PastFrame {
     /// Maps its points into the frame before it (its own prediction's pose), where known: the
     /// link that chains the poses of several matching frames, `[batch, 4, 4]`.
     pub to_previous: Option<Tensor<3>>,
+    /// Where the camera's motion is known (odometry, ground truth): the transform of the
+    /// current frame's points into this frame's camera, used instead of the pose network's
+    /// estimate, `[batch, 4, 4]`.
+    pub pose: Option<Tensor<3>>,
 }
 
 impl PastFrame {
@@ -72,6 +69,7 @@ impl PastFrame {
             image,
             features: None,
             to_previous: None,
+            pose: None,
         }
     }
 }
@@ -102,6 +100,20 @@ pub struct Prediction {
     pub matching: MatchingOutput,
     /// The pose network's outputs, where it ran.
     pub pose: Option<PoseTrace>,
+}
+
+impl Prediction {
+    /// Whether some sample's disparity is the same everywhere (within a millionth of its
+    /// value): what a collapsed or broken network predicts, which no real scene gives.
+    pub fn is_constant(&self) -> bool {
+        let d = self.disp[0].clone();
+        let [b, _, _, _] = d.dims();
+        let flat = d.reshape([b as i32, -1]);
+        let spread = flat.clone().max_dim(1) - flat.clone().min_dim(1);
+        let scale = flat.abs().max_dim(1).add_scalar(1e-12);
+        let relative = to_vec(spread / scale);
+        relative.iter().any(|&r| r < 1e-6)
+    }
 }
 
 impl ManyDepth {
@@ -173,7 +185,9 @@ impl ManyDepth {
         intrinsics: &Intrinsics,
         mode: Mode,
     ) -> Result<Prediction> {
+        check_frame_size(target.dimensions())?;
         if let Some(src) = source {
+            check_frame_size(src.dimensions())?;
             check_pair_sizes(src.dimensions(), target.dimensions())?;
         }
         let prep = |img: &RgbImage| self.prepare(img);
@@ -252,8 +266,12 @@ impl ManyDepth {
             (m, _) => m,
         };
         let matched = &past[..past.len().min(matching_frames.max(1))];
-        let pose_source = match mode {
-            Mode::Mono => None,
+        let known = past
+            .first()
+            .and_then(|f| f.pose.clone())
+            .filter(|_| mode == Mode::Multi);
+        let pose_source = match (mode, &known) {
+            (Mode::Mono, _) | (_, Some(_)) => None,
             _ => Some(past.first().map_or(&target, |f| &f.image)),
         };
         let features = |frame: &PastFrame| {
@@ -274,14 +292,15 @@ impl ManyDepth {
             },
         );
         let pose = pose.transpose()?;
-        let lookup = pose.as_ref().map(|p| match mode {
+        let cam_t_cam = known.or_else(|| pose.as_ref().map(|p| p.cam_t_cam.clone()));
+        let lookup = cam_t_cam.map(|p| match mode {
             // In static mode the lookup frame is the target itself, whose features are at hand.
-            Mode::Static => Lookup::new(vec![f1.clone()], vec![p.cam_t_cam.clone()]),
+            Mode::Static => Lookup::new(vec![f1.clone()], vec![p]),
             _ => {
                 let steps = matched[..matched.len() - 1]
                     .iter()
                     .map_while(|f| f.to_previous.clone());
-                Lookup::new(lookup_features, chain_poses(p.cam_t_cam.clone(), steps))
+                Lookup::new(lookup_features, chain_poses(p, steps))
             }
         });
         let bins = self.config.depth_bins();
@@ -321,6 +340,33 @@ fn check_shape(what: &'static str, found: Vec<usize>, expected: &[usize]) -> Res
     Ok(())
 }
 
+/// Peak memory of a multi-frame prediction at `width` x `height` with `bins` planes and a batch
+/// of `batch`: the activations (about 1.7 kB per input pixel, measured at 640x192) and the cost
+/// volume with its masks, plus the networks (~0.2 GB).
+pub fn inference_memory(width: usize, height: usize, bins: usize, batch: usize) -> u64 {
+    let pixels = (width * height * batch) as u64;
+    let volume = (width / 4 * (height / 4) * bins * batch) as u64 * 4 * 4;
+    pixels * 1_700 + volume + 200_000_000
+}
+
+/// The smallest frame side depth is predicted from: below it a frame holds too little to
+/// resize from (every front end applies this rule).
+pub const MIN_FRAME_SIDE: u32 = 16;
+
+/// Refuses a frame with a side under [`MIN_FRAME_SIDE`] pixels.
+pub fn check_frame_size((width, height): (u32, u32)) -> Result<()> {
+    if width.min(height) < MIN_FRAME_SIDE {
+        return Err(Error::Invalid {
+            what: "the frame",
+            problem: format!(
+                "{width}x{height} pixels, too small to predict depth from (at least \
+                 {MIN_FRAME_SIDE}x{MIN_FRAME_SIDE})"
+            ),
+        });
+    }
+    Ok(())
+}
+
 /// Frames of one sequence share a camera, so their sizes should agree. Both are resized to the
 /// network's size independently (as the published demo does), so a few pixels of difference
 /// from cropping are accepted; anything more means the frames do not belong together.
@@ -333,4 +379,13 @@ pub fn check_pair_sizes(source: (u32, u32), target: (u32, u32)) -> Result<()> {
         });
     }
     Ok(())
+}
+
+/// A tensor's values as a flat f32 vector (read back from its device).
+pub fn to_vec<const D: usize>(tensor: Tensor<D>) -> Vec<f32> {
+    tensor
+        .into_data()
+        .convert::<f32>()
+        .try_into_vec::<f32>()
+        .expect("converted to f32")
 }

@@ -11,7 +11,7 @@ use crate::error::{Error, Result};
 use crate::geometry::Intrinsics;
 use crate::model::matching_encoder::MatchingIntrinsics;
 use crate::model::ManyDepth;
-use crate::predict::{Mode, PastFrame, Prediction};
+use crate::predict::{check_frame_size, check_pair_sizes, Mode, PastFrame, Prediction};
 
 /// How a stream matches frames.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -21,6 +21,34 @@ pub struct StreamOptions {
     /// The lookup frame of frame t is t - stride (skip frames of fast video to reach the
     /// ~10 fps motion KITTI-trained models expect).
     pub stride: usize,
+}
+
+impl StreamOptions {
+    /// The most previous frames a cost volume matches: each one more costs a pass of the
+    /// matching encoder's first layers and a cost volume.
+    pub const MAX_MATCHING_FRAMES: usize = 8;
+    /// The longest stride: at 10 fps KITTI's motion, a thousand frames is a different street.
+    pub const MAX_STRIDE: usize = 1000;
+
+    /// Checks both against their bounds, naming the one out of them.
+    pub fn validate(&self) -> Result<()> {
+        for (what, value, max) in [
+            (
+                "matching frames",
+                self.matching_frames,
+                Self::MAX_MATCHING_FRAMES,
+            ),
+            ("stride", self.stride, Self::MAX_STRIDE),
+        ] {
+            if !(1..=max).contains(&value) {
+                return Err(Error::Invalid {
+                    what,
+                    problem: format!("from 1 to {max}, got {value}"),
+                });
+            }
+        }
+        Ok(())
+    }
 }
 
 impl Default for StreamOptions {
@@ -41,31 +69,27 @@ pub struct DepthStream<M: Borrow<ManyDepth>> {
     /// The last `stride * matching_frames` frames, newest last, each with its layer-1 features
     /// and the pose into its stride-predecessor (from its own prediction).
     history: VecDeque<PastFrame>,
+    /// The size of the last image pushed with [`DepthStream::push_image`]: the next must match.
+    last_size: Option<(u32, u32)>,
 }
 
 impl<M: Borrow<ManyDepth>> DepthStream<M> {
     /// A stream over frames of one camera with these intrinsics.
     pub fn new(model: M, intrinsics: &Intrinsics, options: StreamOptions) -> Result<Self> {
-        let at_least_one = |what, v: usize| match v {
-            0 => Err(Error::Invalid {
-                what,
-                problem: "must be at least 1".into(),
-            }),
-            _ => Ok(()),
-        };
-        at_least_one("matching frames", options.matching_frames)?;
-        at_least_one("stride", options.stride)?;
+        options.validate()?;
         Ok(Self {
             intrinsics: model.borrow().matching_intrinsics(intrinsics, 1)?,
             model,
             options,
             history: VecDeque::new(),
+            last_size: None,
         })
     }
 
     /// Forgets the past (a cut in the video): the next frame is predicted in mono mode.
     pub fn reset(&mut self) {
         self.history.clear();
+        self.last_size = None;
     }
 
     /// The frames 1, 2, ... strides back that the stream has seen, newest first.
@@ -81,14 +105,20 @@ impl<M: Borrow<ManyDepth>> DepthStream<M> {
     }
 
     /// Predicts depth for the next frame, an image of any size (resized as the published demo
-    /// does); see [`Self::push`].
+    /// does) and of the size of the frames before it; see [`Self::push`].
     pub fn push_image(
         &mut self,
         image: &image::RgbImage,
         mode: Option<Mode>,
     ) -> Result<Prediction> {
+        check_frame_size(image.dimensions())?;
+        if let (Some(previous), false) = (self.last_size, self.history.is_empty()) {
+            check_pair_sizes(previous, image.dimensions())?;
+        }
         let tensor = self.model.borrow().prepare(image);
-        self.push(tensor, mode)
+        let prediction = self.push(tensor, mode)?;
+        self.last_size = Some(image.dimensions());
+        Ok(prediction)
     }
 
     /// Predicts depth for the next frame; `mode` overrides multi-frame matching for this frame
@@ -129,6 +159,7 @@ impl<M: Borrow<ManyDepth>> DepthStream<M> {
             image,
             features: Some(prediction.matching.features[1].clone()),
             to_previous: prediction.pose.as_ref().map(|p| p.cam_t_cam.clone()),
+            pose: None,
         });
         while self.history.len() > self.options.stride * self.options.matching_frames {
             self.history.pop_front();

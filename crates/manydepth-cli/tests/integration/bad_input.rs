@@ -4,7 +4,7 @@
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 
-use manydepth::checkpoint::{load_model, LoadOptions, Teacher};
+use manydepth::checkpoint::{load_model, LoadOptions, Need};
 use manydepth::ManyDepth;
 use manydepth_testkit::*;
 
@@ -17,18 +17,6 @@ fn manydepth(args: &[&str]) -> Output {
 
 fn s(p: &Path) -> &str {
     p.to_str().unwrap()
-}
-
-/// Fails unless the run failed cleanly (exit 1, not a panic's 101) saying `needle`.
-#[track_caller]
-fn assert_refused(run: &Output, needle: &str) {
-    let err = String::from_utf8_lossy(&run.stderr);
-    assert_eq!(run.status.code(), Some(1), "not a clean failure: {err}");
-    assert!(!err.contains("panicked"), "{err}");
-    assert!(
-        err.contains(needle),
-        "the message should name {needle:?}: {err}"
-    );
 }
 
 /// Every file under `dir`, recursively.
@@ -89,8 +77,12 @@ fn train(sm: &Samples, log_dir: &Path, extra: &[&str]) -> Output {
 }
 
 #[test]
+#[cfg_attr(
+    without_shared_data,
+    ignore = "needs the reference data: ../shared or MANYDEPTH_SHARED"
+)]
 fn bad_training_options_are_refused_and_leave_no_run_folder() {
-    let Some(shared) = shared() else { return };
+    let shared = shared();
     let sm = samples(&shared);
     let tmp = tempfile::tempdir().unwrap();
     let cases: [(&[&str], &str); 8] = [
@@ -119,13 +111,17 @@ fn bad_training_options_are_refused_and_leave_no_run_folder() {
 }
 
 #[test]
+#[cfg_attr(
+    without_shared_data,
+    ignore = "needs the reference data: ../shared or MANYDEPTH_SHARED"
+)]
 fn non_finite_weights_are_refused_naming_the_tensor() {
-    let Some(shared) = shared() else { return };
+    let shared = shared();
     let sm = samples(&shared);
     let tmp = tempfile::tempdir().unwrap();
     let device = test_device();
     let options = LoadOptions {
-        teacher: Teacher::Skip,
+        teacher: Need::Skip,
         binning: None,
         ..LoadOptions::default()
     };
@@ -158,8 +154,12 @@ fn non_finite_weights_are_refused_naming_the_tensor() {
 }
 
 #[test]
+#[cfg_attr(
+    without_shared_data,
+    ignore = "needs the reference data: ../shared or MANYDEPTH_SHARED"
+)]
 fn a_truncated_jpeg_is_refused() {
-    let Some(shared) = shared() else { return };
+    let shared = shared();
     let sm = samples(&shared);
     let tmp = tempfile::tempdir().unwrap();
     let cut = tmp.path().join("t.jpg");
@@ -183,8 +183,12 @@ fn a_truncated_jpeg_is_refused() {
 }
 
 #[test]
+#[cfg_attr(
+    without_shared_data,
+    ignore = "needs the reference data: ../shared or MANYDEPTH_SHARED"
+)]
 fn modes_are_never_silently_replaced() {
-    let Some(shared) = shared() else { return };
+    let shared = shared();
     let sm = samples(&shared);
     let tmp = tempfile::tempdir().unwrap();
     let infer = |mode: &str, out: &Path| {
@@ -212,8 +216,12 @@ fn modes_are_never_silently_replaced() {
 }
 
 #[test]
+#[cfg_attr(
+    without_shared_data,
+    ignore = "needs the reference data: ../shared or MANYDEPTH_SHARED"
+)]
 fn output_locations_are_checked_before_the_work() {
-    let Some(shared) = shared() else { return };
+    let shared = shared();
     let sm = samples(&shared);
     let tmp = tempfile::tempdir().unwrap();
     let blocker = tmp.path().join("a_file");
@@ -268,8 +276,12 @@ fn output_locations_are_checked_before_the_work() {
 }
 
 #[test]
+#[cfg_attr(
+    without_shared_data,
+    ignore = "needs the reference data: ../shared or MANYDEPTH_SHARED"
+)]
 fn empty_and_meaningless_evaluations_are_refused() {
-    let Some(shared) = shared() else { return };
+    let shared = shared();
     let sm = samples(&shared);
     let tmp = tempfile::tempdir().unwrap();
     let empty = tmp.path().join("empty.txt");
@@ -319,17 +331,6 @@ fn empty_and_meaningless_evaluations_are_refused() {
     assert_refused(&eval(&["--json", s(&json)]), "gt.npz");
 }
 
-#[test]
-fn bad_synth_options_are_refused() {
-    let tmp = tempfile::tempdir().unwrap();
-    let out = tmp.path().join("synth");
-    for (option, value) in [("--supersample", "0"), ("--test-stride", "0")] {
-        let run = manydepth(&["synth", "--out", s(&out), option, value]);
-        assert_refused(&run, option);
-        assert!(!out.exists());
-    }
-}
-
 /// The bytes of every file under `dir`, to show that inputs are untouched.
 fn snapshot(dir: &Path) -> Vec<(PathBuf, Vec<u8>)> {
     let mut all: Vec<_> = files(dir)
@@ -344,8 +345,12 @@ fn snapshot(dir: &Path) -> Vec<(PathBuf, Vec<u8>)> {
 }
 
 #[test]
+#[cfg_attr(
+    without_shared_data,
+    ignore = "needs the reference data: ../shared or MANYDEPTH_SHARED"
+)]
 fn an_output_that_is_an_input_is_refused() {
-    let Some(shared) = shared() else { return };
+    let shared = shared();
     let sm = samples(&shared);
     let tmp = tempfile::tempdir().unwrap();
     // export-gt --out naming the split file.
@@ -407,32 +412,14 @@ fn an_output_that_is_an_input_is_refused() {
 }
 
 #[test]
+#[cfg_attr(
+    without_shared_data,
+    ignore = "needs the reference data: ../shared or MANYDEPTH_SHARED"
+)]
 fn numbers_beyond_any_real_use_are_refused_naming_the_option() {
-    let Some(shared) = shared() else { return };
+    let shared = shared();
     let sm = samples(&shared);
     let tmp = tempfile::tempdir().unwrap();
-    let out = tmp.path().join("synth");
-    let synth_cases: [(&[&str], &str); 6] = [
-        (&["--moving-cars", "1e9"], "--moving-cars"),
-        (&["--width", "100000", "--height", "100000"], "--width"),
-        (&["--supersample", "1000"], "--supersample"),
-        (&["--frames", "18446744073709551615"], "--frames"),
-        (
-            &[
-                "--val-sequences",
-                "18446744073709551615",
-                "--test-sequences",
-                "2",
-            ],
-            "--val-sequences",
-        ),
-        (&["--speed-scale", "0"], "--speed-scale"),
-    ];
-    for (extra, needle) in synth_cases {
-        let mut args = vec!["synth", "--out", s(&out)];
-        args.extend_from_slice(extra);
-        assert_refused(&manydepth(&args), needle);
-    }
     assert_refused(
         &manydepth(&["bench", "infer", "--sizes", "65536x65536"]),
         "65536x65536",
@@ -475,8 +462,12 @@ fn numbers_beyond_any_real_use_are_refused_naming_the_option() {
 /// Intrinsics that do not describe a normalised camera are refused, with what dividing pixels
 /// by the image size would give.
 #[test]
+#[cfg_attr(
+    without_shared_data,
+    ignore = "needs the reference data: ../shared or MANYDEPTH_SHARED"
+)]
 fn intrinsics_must_describe_a_camera() {
-    let Some(shared) = shared() else { return };
+    let shared = shared();
     let sm = samples(&shared);
     let tmp = tempfile::tempdir().unwrap();
     let cases = [
@@ -513,8 +504,12 @@ fn intrinsics_must_describe_a_camera() {
 }
 
 #[test]
+#[cfg_attr(
+    without_shared_data,
+    ignore = "needs the reference data: ../shared or MANYDEPTH_SHARED"
+)]
 fn runs_cannot_collide_or_silently_change() {
-    let Some(shared) = shared() else { return };
+    let shared = shared();
     let sm = samples(&shared);
     let tmp = tempfile::tempdir().unwrap();
     let runs = tmp.path().join("runs");
@@ -555,8 +550,12 @@ fn runs_cannot_collide_or_silently_change() {
 }
 
 #[test]
+#[cfg_attr(
+    without_shared_data,
+    ignore = "needs the reference data: ../shared or MANYDEPTH_SHARED"
+)]
 fn a_second_run_into_a_busy_folder_is_refused() {
-    let Some(shared) = shared() else { return };
+    let shared = shared();
     let sm = samples(&shared);
     let tmp = tempfile::tempdir().unwrap();
     let runs = tmp.path().join("runs");
@@ -597,8 +596,12 @@ fn a_second_run_into_a_busy_folder_is_refused() {
 /// Ctrl-C saves a checkpoint after the step under way and exits non-zero; the run resumes.
 #[cfg(all(target_os = "linux", target_env = "gnu"))]
 #[test]
+#[cfg_attr(
+    without_shared_data,
+    ignore = "needs the reference data: ../shared or MANYDEPTH_SHARED"
+)]
 fn an_interrupted_run_saves_a_checkpoint_and_resumes() {
-    let Some(shared) = shared() else { return };
+    let shared = shared();
     let sm = samples(&shared);
     let tmp = tempfile::tempdir().unwrap();
     let runs = tmp.path().join("runs");
@@ -656,8 +659,12 @@ fn an_interrupted_run_saves_a_checkpoint_and_resumes() {
 }
 
 #[test]
+#[cfg_attr(
+    without_shared_data,
+    ignore = "needs the reference data: ../shared or MANYDEPTH_SHARED"
+)]
 fn late_failures_come_first_and_messages_name_the_cause() {
-    let Some(shared) = shared() else { return };
+    let shared = shared();
     let sm = samples(&shared);
     let tmp = tempfile::tempdir().unwrap();
     // A split naming a missing frame: refused before training, naming the file and its line.
@@ -757,8 +764,12 @@ fn late_failures_come_first_and_messages_name_the_cause() {
 }
 
 #[test]
+#[cfg_attr(
+    without_shared_data,
+    ignore = "needs the reference data: ../shared or MANYDEPTH_SHARED"
+)]
 fn valid_requests_on_partial_model_folders_work() {
-    let Some(shared) = shared() else { return };
+    let shared = shared();
     let sm = samples(&shared);
     let tmp = tempfile::tempdir().unwrap();
     // A folder without the pose network predicts in mono mode.

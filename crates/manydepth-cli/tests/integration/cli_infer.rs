@@ -24,8 +24,12 @@ fn infer(d: &DemoPair, out: &Path, extra: &[&str]) -> std::process::Output {
 }
 
 #[test]
+#[cfg_attr(
+    without_shared_data,
+    ignore = "needs the reference data: ../shared or MANYDEPTH_SHARED"
+)]
 fn demo_pair_matches_the_published_disparity() {
-    let Some(shared) = shared() else { return };
+    let shared = shared();
     let d = demo_pair(&shared);
     let out = tempfile::tempdir().unwrap();
     let run = infer(&d, out.path(), &[]);
@@ -42,7 +46,7 @@ fn demo_pair_matches_the_published_disparity() {
         .fold(0.0, f32::max);
     eprintln!("infer vs published disp0: max abs diff {diff:e}");
     assert!(diff < 2e-3, "max abs diff {diff}");
-    for name in ["depth_multi.npy", "disp_multi.png", "cost_argmin_multi.png"] {
+    for name in ["depth_multi.npy", "disp_multi.png", "lowest_cost_multi.png"] {
         assert!(
             out.path()
                 .join(format!("test_sequence_target_{name}"))
@@ -53,8 +57,12 @@ fn demo_pair_matches_the_published_disparity() {
 }
 
 #[test]
+#[cfg_attr(
+    without_shared_data,
+    ignore = "needs the reference data: ../shared or MANYDEPTH_SHARED"
+)]
 fn without_source_it_runs_mono() {
-    let Some(shared) = shared() else { return };
+    let shared = shared();
     let d = demo_pair(&shared);
     let out = tempfile::tempdir().unwrap();
     let run = Command::new(env!("CARGO_BIN_EXE_manydepth"))
@@ -93,8 +101,12 @@ fn assert_fails(d: DemoPair, expect: &str) {
 }
 
 #[test]
+#[cfg_attr(
+    without_shared_data,
+    ignore = "needs the reference data: ../shared or MANYDEPTH_SHARED"
+)]
 fn bad_inputs_are_clear_errors_without_output() {
-    let Some(shared) = shared() else { return };
+    let shared = shared();
     let tmp = tempfile::tempdir().unwrap();
     let junk = tmp.path().join("junk.jpg");
     std::fs::write(&junk, b"not an image").unwrap();

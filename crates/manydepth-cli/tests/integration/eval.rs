@@ -4,7 +4,8 @@ use std::path::{Path, PathBuf};
 use std::process::Command;
 
 use manydepth_testkit::*;
-use manydepth_train::eval::gt::{read_calib, read_depth_png, read_gt, VeloToImage};
+use manydepth_train::data::kitti::read_depth_png;
+use manydepth_train::eval::gt::{read_calib, read_gt, VeloToImage};
 use manydepth_train::eval::metrics::{evaluate_frame, garg_crop, Protocol, Scaling};
 
 const DRIVE: &str = "2011_09_26/2011_09_26_drive_0001_sync";
@@ -89,8 +90,12 @@ fn kitti_tree(shared: &Path, root: &Path) -> PathBuf {
 }
 
 #[test]
+#[cfg_attr(
+    without_shared_data,
+    ignore = "needs the reference data: ../shared or MANYDEPTH_SHARED"
+)]
 fn velodyne_points_land_where_the_calibration_projects_them() {
-    let Some(shared) = shared() else { return };
+    let shared = shared();
     let dir = shared.join("data/samples/kitti_raw_calib");
     let proj = VeloToImage::from_calib_dir(&dir, 2).unwrap();
     assert_eq!(proj.size, (375, 1242));
@@ -131,8 +136,12 @@ fn velodyne_points_land_where_the_calibration_projects_them() {
 }
 
 #[test]
+#[cfg_attr(
+    without_shared_data,
+    ignore = "needs the reference data: ../shared or MANYDEPTH_SHARED"
+)]
 fn metrics_on_the_sample_ground_truth() {
-    let Some(shared) = shared() else { return };
+    let shared = shared();
     for f in FRAMES {
         let (h, w, gt) =
             read_depth_png(&shared.join(format!("data/samples/kitti_depth_gt/depth/{f:010}.png")))
@@ -184,8 +193,12 @@ fn manydepth(args: &[&str]) -> std::process::Output {
 }
 
 #[test]
+#[cfg_attr(
+    without_shared_data,
+    ignore = "needs the reference data: ../shared or MANYDEPTH_SHARED"
+)]
 fn export_gt_then_eval_on_a_tiny_split() {
-    let Some(shared) = shared() else { return };
+    let shared = shared();
     let tmp = tempfile::tempdir().unwrap();
     let root = tmp.path().join("kitti");
     let split = kitti_tree(&shared, &root);
@@ -356,8 +369,12 @@ fn export_gt_then_eval_on_a_tiny_split() {
 }
 
 #[test]
+#[cfg_attr(
+    without_shared_data,
+    ignore = "needs the reference data: ../shared or MANYDEPTH_SHARED"
+)]
 fn odometry_trajectory_error_end_to_end() {
-    let Some(shared) = shared() else { return };
+    let shared = shared();
     let tmp = tempfile::tempdir().unwrap();
     let root = tmp.path().join("odom");
     let images = root.join("sequences/09/image_2");
@@ -401,8 +418,12 @@ fn odometry_trajectory_error_end_to_end() {
 }
 
 #[test]
+#[cfg_attr(
+    without_shared_data,
+    ignore = "needs the reference data: ../shared or MANYDEPTH_SHARED"
+)]
 fn cityscapes_export_and_eval_end_to_end() {
-    let Some(shared) = shared() else { return };
+    let shared = shared();
     let tmp = tempfile::tempdir().unwrap();
     let root = tmp.path().join("cityscapes");
     let dirs = [

@@ -4,6 +4,7 @@
 mod bad_input;
 mod cli_infer;
 mod eval;
-mod experiment;
+mod nothing_destroyed;
 mod stream_video;
 mod train_smoke;
+mod weights;

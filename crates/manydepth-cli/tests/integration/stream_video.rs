@@ -4,7 +4,7 @@ use std::path::{Path, PathBuf};
 use std::process::Command;
 
 use burn::tensor::Tensor;
-use manydepth::checkpoint::{load_model, LoadOptions, Teacher};
+use manydepth::checkpoint::{load_model, LoadOptions, Need};
 use manydepth::geometry::Intrinsics;
 use manydepth::image::load_rgb;
 use manydepth::image::{resize_lanczos, to_tensor};
@@ -32,13 +32,17 @@ fn max_diff(a: Tensor<4>, b: Tensor<4>) -> f32 {
 }
 
 #[test]
+#[cfg_attr(
+    without_shared_data,
+    ignore = "needs the reference data: ../shared or MANYDEPTH_SHARED"
+)]
 fn streaming_equals_pairwise_inference_and_resets_to_mono() {
-    let Some(shared) = shared() else { return };
+    let shared = shared();
     let device = test_device();
     let model = load_model(
         &reference(&shared, "weights"),
         LoadOptions {
-            teacher: Teacher::Skip,
+            teacher: Need::Skip,
             binning: None,
             ..LoadOptions::default()
         },
@@ -113,8 +117,12 @@ fn video(shared: &Path, input: &str, out: &Path, extra: &[&str]) -> std::process
 }
 
 #[test]
+#[cfg_attr(
+    without_shared_data,
+    ignore = "needs the reference data: ../shared or MANYDEPTH_SHARED"
+)]
 fn video_with_test_time_refinement_over_a_folder_of_frames() {
-    let Some(shared) = shared() else { return };
+    let shared = shared();
     let input = shared.join("data/samples/kitti_odometry_06");
     let out = tempfile::tempdir().unwrap();
     let run = video(
@@ -137,8 +145,12 @@ fn video_with_test_time_refinement_over_a_folder_of_frames() {
 }
 
 #[test]
+#[cfg_attr(
+    without_shared_data,
+    ignore = "needs the reference data: ../shared or MANYDEPTH_SHARED"
+)]
 fn video_over_a_folder_of_frames() {
-    let Some(shared) = shared() else { return };
+    let shared = shared();
     let input = shared.join("data/samples/kitti_odometry_06");
     let out = tempfile::tempdir().unwrap();
     let gif = out.path().join("depth.gif");
@@ -172,8 +184,12 @@ fn video_over_a_folder_of_frames() {
 }
 
 #[test]
+#[cfg_attr(
+    without_shared_data,
+    ignore = "needs the reference data: ../shared or MANYDEPTH_SHARED"
+)]
 fn bad_frames_stop_the_run_but_keep_what_came_before() {
-    let Some(shared) = shared() else { return };
+    let shared = shared();
     let frames = odometry_frames(&shared);
     let tmp = tempfile::tempdir().unwrap();
 
@@ -218,8 +234,12 @@ fn bad_frames_stop_the_run_but_keep_what_came_before() {
 }
 
 #[test]
+#[cfg_attr(
+    without_shared_data,
+    ignore = "needs the reference data: ../shared or MANYDEPTH_SHARED"
+)]
 fn a_video_file_without_ffmpeg_is_a_clear_error() {
-    let Some(shared) = shared() else { return };
+    let shared = shared();
     let tmp = tempfile::tempdir().unwrap();
     let clip = tmp.path().join("clip.mp4");
     std::fs::write(&clip, b"not really a video").unwrap();
@@ -246,8 +266,12 @@ fn a_video_file_without_ffmpeg_is_a_clear_error() {
 }
 
 #[test]
+#[cfg_attr(
+    without_shared_data,
+    ignore = "needs the reference data: ../shared or MANYDEPTH_SHARED"
+)]
 fn a_bad_intrinsics_file_is_a_clear_error() {
-    let Some(shared) = shared() else { return };
+    let shared = shared();
     let tmp = tempfile::tempdir().unwrap();
     let bad = tmp.path().join("k.json");
     std::fs::write(&bad, "{\"fx\": 1}").unwrap();
@@ -270,8 +294,12 @@ fn a_bad_intrinsics_file_is_a_clear_error() {
 }
 
 #[test]
+#[cfg_attr(
+    without_shared_data,
+    ignore = "needs the reference data: ../shared or MANYDEPTH_SHARED"
+)]
 fn video_files_round_trip_through_ffmpeg_when_it_is_installed() {
-    let Some(shared) = shared() else { return };
+    let shared = shared();
     if Command::new("ffmpeg").arg("-version").output().is_err() {
         eprintln!("skipping: no ffmpeg on this machine");
         return;

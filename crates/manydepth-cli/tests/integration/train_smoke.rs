@@ -3,7 +3,7 @@
 use std::path::Path;
 use std::process::Command;
 
-use manydepth::checkpoint::{load_model, LoadOptions, Teacher};
+use manydepth::checkpoint::{load_model, LoadOptions, Need};
 use manydepth_testkit::*;
 
 fn train(shared: &Path, runs: &Path, k: &Path, extra: &[&str]) -> std::process::Output {
@@ -32,8 +32,12 @@ fn train(shared: &Path, runs: &Path, k: &Path, extra: &[&str]) -> std::process::
 }
 
 #[test]
+#[cfg_attr(
+    without_shared_data,
+    ignore = "needs the reference data: ../shared or MANYDEPTH_SHARED"
+)]
 fn trains_checkpoints_and_resumes() {
-    let Some(shared) = shared() else { return };
+    let shared = shared();
     let tmp = tempfile::tempdir().unwrap();
     let k = demo_pair(&shared).intrinsics;
     let runs = tmp.path().join("runs");
@@ -43,7 +47,7 @@ fn trains_checkpoints_and_resumes() {
     let model = load_model(
         &models.join("weights_0"),
         LoadOptions {
-            teacher: Teacher::Required,
+            teacher: Need::Required,
             binning: None,
             ..LoadOptions::default()
         },
@@ -66,8 +70,12 @@ fn trains_checkpoints_and_resumes() {
 }
 
 #[test]
+#[cfg_attr(
+    without_shared_data,
+    ignore = "needs the reference data: ../shared or MANYDEPTH_SHARED"
+)]
 fn bad_training_setups_are_clear_errors() {
-    let Some(shared) = shared() else { return };
+    let shared = shared();
     let tmp = tempfile::tempdir().unwrap();
     let k = demo_pair(&shared).intrinsics;
     let run = train(&shared, tmp.path(), &k, &["--weights-init", "pretrained"]);
@@ -105,8 +113,12 @@ fn tensors(path: &Path) -> std::collections::BTreeMap<String, Vec<u8>> {
 }
 
 #[test]
+#[cfg_attr(
+    without_shared_data,
+    ignore = "needs the reference data: ../shared or MANYDEPTH_SHARED"
+)]
 fn a_resumed_run_continues_exactly() {
-    let Some(shared) = shared() else { return };
+    let shared = shared();
     let tmp = tempfile::tempdir().unwrap();
     let k = demo_pair(&shared).intrinsics;
     let (straight, stopped) = (tmp.path().join("straight"), tmp.path().join("stopped"));
@@ -213,8 +225,12 @@ fn assert_same_weights(a: &Path, b: &Path, what: &str) {
 /// A run stopped mid-epoch by --max-steps resumes where it stopped, and a batch split over two
 /// devices trains as resumably; the uninterrupted runs are the references.
 #[test]
+#[cfg_attr(
+    without_shared_data,
+    ignore = "needs the reference data: ../shared or MANYDEPTH_SHARED"
+)]
 fn resumes_exactly_mid_epoch_and_on_two_devices() {
-    let Some(shared) = shared() else { return };
+    let shared = shared();
     let tmp = tempfile::tempdir().unwrap();
     // Four training samples: two steps of two per epoch.
     kitti_tree(
@@ -264,8 +280,12 @@ fn resumes_exactly_mid_epoch_and_on_two_devices() {
 }
 
 #[test]
+#[cfg_attr(
+    without_shared_data,
+    ignore = "needs the reference data: ../shared or MANYDEPTH_SHARED"
+)]
 fn kitti_training_logs_validation_and_tensorboard() {
-    let Some(shared) = shared() else { return };
+    let shared = shared();
     let tmp = tempfile::tempdir().unwrap();
     kitti_tree(&shared, tmp.path(), &[12, 13, 14, 13], &[1, 2], Some(&[2]));
     let runs = tmp.path().join("runs");
@@ -312,10 +332,14 @@ fn kitti_training_logs_validation_and_tensorboard() {
 }
 
 #[test]
+#[cfg_attr(
+    without_shared_data,
+    ignore = "needs the reference data: ../shared or MANYDEPTH_SHARED"
+)]
 fn imagenet_weights_initialise_every_encoder() {
     use burn::tensor::Tensor;
-    use manydepth::checkpoint::{save_network, IMAGENET};
-    let Some(shared) = shared() else { return };
+    use manydepth::checkpoint::{save_network, Need, IMAGENET};
+    let shared = shared();
     let tmp = tempfile::tempdir().unwrap();
     let device = test_device();
     // A file in torchvision's layout: conv1.weight, bn1.weight, layer1.0.downsample.0.weight...
@@ -351,7 +375,7 @@ fn imagenet_weights_initialise_every_encoder() {
     let m = load_model(
         &runs.join("smoke/models/weights_0"),
         LoadOptions {
-            teacher: Teacher::Required,
+            teacher: Need::Required,
             binning: None,
             ..LoadOptions::default()
         },
@@ -388,8 +412,12 @@ fn imagenet_weights_initialise_every_encoder() {
 }
 
 #[test]
+#[cfg_attr(
+    without_shared_data,
+    ignore = "needs the reference data: ../shared or MANYDEPTH_SHARED"
+)]
 fn a_missing_training_frame_is_named() {
-    let Some(shared) = shared() else { return };
+    let shared = shared();
     let tmp = tempfile::tempdir().unwrap();
     kitti_tree(&shared, tmp.path(), &[12, 12], &[1], None);
     let run = Command::new(env!("CARGO_BIN_EXE_manydepth"))
@@ -416,8 +444,12 @@ fn a_missing_training_frame_is_named() {
 }
 
 #[test]
+#[cfg_attr(
+    without_shared_data,
+    ignore = "needs the reference data: ../shared or MANYDEPTH_SHARED"
+)]
 fn the_teacher_and_pose_network_freeze_on_schedule() {
-    let Some(shared) = shared() else { return };
+    let shared = shared();
     let tmp = tempfile::tempdir().unwrap();
     let k = demo_pair(&shared).intrinsics;
     let runs = tmp.path().join("runs");
@@ -458,8 +490,12 @@ fn the_teacher_and_pose_network_freeze_on_schedule() {
 }
 
 #[test]
+#[cfg_attr(
+    without_shared_data,
+    ignore = "needs the reference data: ../shared or MANYDEPTH_SHARED"
+)]
 fn a_diverging_run_stops_and_keeps_its_last_checkpoint() {
-    let Some(shared) = shared() else { return };
+    let shared = shared();
     let tmp = tempfile::tempdir().unwrap();
     let k = demo_pair(&shared).intrinsics;
     let runs = tmp.path().join("runs");
@@ -481,7 +517,7 @@ fn a_diverging_run_stops_and_keeps_its_last_checkpoint() {
     load_model(
         &last,
         LoadOptions {
-            teacher: Teacher::Required,
+            teacher: Need::Required,
             binning: None,
             ..LoadOptions::default()
         },

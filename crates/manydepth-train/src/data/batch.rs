@@ -30,6 +30,29 @@ pub struct Batch {
     pub k: Vec<Tensor<3>>,
     /// Their inverses.
     pub inv_k: Vec<Tensor<3>>,
+    /// Ground truth, for the controls that train with it (empty otherwise).
+    pub truth: BatchTruth,
+}
+
+/// What a batch carries of the ground truth.
+#[derive(Debug, Clone, Default)]
+pub struct BatchTruth {
+    /// The true relative poses by frame offset (the current camera's points in that frame's
+    /// camera, as the pose network's `cam_T_cam`), in metres, mirrored with flipped samples,
+    /// `[batch, 4, 4]`.
+    pub poses: BTreeMap<i32, Tensor<3>>,
+    /// The current frame's true depth at the network's size, mirrored with flipped samples,
+    /// `[batch, 1, height, width]`, 0 where there is none.
+    pub depth: Option<Tensor<4>>,
+}
+
+/// Which ground truth a loader reads into its batches.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct TruthNeeds {
+    /// The relative poses of every frame of a sample.
+    pub poses: bool,
+    /// The current frame's depth.
+    pub depth: bool,
 }
 
 /// Each sample's K and K⁻¹ at every scale of a `width` x `height` network input, stacked over

@@ -1,6 +1,7 @@
 //! Cityscapes: the raw test layout the published evaluation reads (`leftImg8bit`,
 //! `leftImg8bit_sequence`, `camera`, `disparity`), with the ego car (bottom quarter) cropped.
 
+use manydepth::error::ParseError;
 use std::path::{Path, PathBuf};
 
 use image::RgbImage;
@@ -38,7 +39,7 @@ pub fn read_split(path: &Path) -> Result<Vec<CityscapesLine>> {
 }
 
 /// Parses `city frame_name` lines, numbering errors from line 1.
-pub fn parse_split(text: &str) -> Result<Vec<CityscapesLine>, String> {
+pub fn parse_split(text: &str) -> Result<Vec<CityscapesLine>, ParseError> {
     let lines: Vec<CityscapesLine> = text
         .lines()
         .enumerate()
@@ -69,7 +70,7 @@ impl CityscapesLine {
     }
 
     /// The frame `offset` frames away in its sequence (the published evaluation uses -2).
-    pub fn offset(&self, offset: i64) -> Result<String, String> {
+    pub fn offset(&self, offset: i64) -> Result<String, ParseError> {
         let no_number = || format!("frame name {:?} has no frame number", self.frame);
         let (prefix, num) = self.frame.rsplit_once('_').ok_or_else(no_number)?;
         let n: i64 = num.parse().map_err(|_| no_number())?;
@@ -124,7 +125,7 @@ impl Cityscapes {
 
 /// Parses a Cityscapes camera JSON (`intrinsic.fx/fy/u0/v0`, `extrinsic.baseline`): the
 /// normalised intrinsics of the frame without its bottom quarter, fx and the baseline.
-pub fn parse_camera(text: &str) -> Result<(Intrinsics, f64, f64), String> {
+pub fn parse_camera(text: &str) -> Result<(Intrinsics, f64, f64), ParseError> {
     let v: serde_json::Value = serde_json::from_str(text).map_err(|e| format!("bad JSON: {e}"))?;
     let get = |a: &str, b: &str| {
         v[a][b]
@@ -140,7 +141,7 @@ pub fn parse_camera(text: &str) -> Result<(Intrinsics, f64, f64), String> {
     );
     let baseline = get("extrinsic", "baseline")?;
     if !(fx > 0.0 && baseline > 0.0) {
-        return Err(format!("fx {fx} and baseline {baseline} must be positive"));
+        return Err(format!("fx {fx} and baseline {baseline} must be positive").into());
     }
     let h = RAW_HEIGHT as f64 * 0.75;
     let k = Intrinsics::new([

@@ -1,12 +1,14 @@
 //! Training samples: the frames of a sample from any layout, pyramids, augmentation, and
 //! batches assembled in parallel.
 
-use std::collections::BTreeMap;
+use manydepth::error::ParseError;
+use std::collections::{BTreeMap, HashMap};
 use std::path::{Path, PathBuf};
-use std::sync::Arc;
+use std::sync::{Arc, Mutex};
 
-use burn::tensor::{Device, Tensor};
+use burn::tensor::{Device, Tensor, TensorData};
 use image::RgbImage;
+use manydepth::geometry::{invert4, mat4_mul, matrix_tensor, Mat4};
 use manydepth::image::to_tensor;
 use manydepth::Intrinsics;
 use rand::rngs::StdRng;
@@ -14,9 +16,9 @@ use rand::{RngExt, SeedableRng};
 use rayon::prelude::*;
 
 use super::augment::ColorJitter;
-use super::batch::{camera_pyramid, Batch, FrameImages, SCALES};
+use super::batch::{camera_pyramid, Batch, BatchTruth, FrameImages, TruthNeeds, SCALES};
 use super::cityscapes::{crop_ego_car, Cityscapes, CityscapesLine};
-use super::kitti::{KittiOdometry, KittiRaw, SplitLine};
+use super::kitti::{read_depth_png, read_poses, KittiOdometry, KittiRaw, SplitLine};
 use super::{load_rgb, pyramid};
 use crate::error::{Error, IoContext, Result};
 
@@ -58,6 +60,109 @@ pub trait FrameSource: Send + Sync {
         let _ = i;
         None
     }
+
+    /// The camera's pose at frame `offset` of sample `i` (camera to the sequence's first
+    /// camera, in metres), where the data set records one: `poses.txt` in a KITTI-layout
+    /// sequence folder (`synth` data), `poses/NN.txt` of KITTI odometry.
+    fn pose(&self, i: usize, offset: i32) -> Result<Option<Mat4>> {
+        let _ = (i, offset);
+        Ok(None)
+    }
+
+    /// The ground-truth depth of sample `i`'s current frame (metres, 0 where none), where the
+    /// data set has it (the KITTI depth benchmark's maps in the raw tree, `synth` data).
+    fn depth(&self, i: usize) -> Result<Option<DepthMap>> {
+        let _ = i;
+        Ok(None)
+    }
+}
+
+const IDENTITY: Mat4 = [
+    [1.0, 0.0, 0.0, 0.0],
+    [0.0, 1.0, 0.0, 0.0],
+    [0.0, 0.0, 1.0, 0.0],
+    [0.0, 0.0, 0.0, 1.0],
+];
+
+/// A relative pose as seen in the mirrored images: x negated in both cameras.
+fn mirrored(pose: &Mat4) -> Mat4 {
+    let sign = [-1.0, 1.0, 1.0, 1.0];
+    let mut out = *pose;
+    for (r, row) in out.iter_mut().enumerate() {
+        for (c, v) in row.iter_mut().enumerate() {
+            *v *= sign[r] * sign[c];
+        }
+    }
+    out
+}
+
+/// A depth map: metres, 0 where there is no ground truth.
+#[derive(Debug, Clone, PartialEq)]
+pub struct DepthMap {
+    /// Width in pixels.
+    pub width: usize,
+    /// Height in pixels.
+    pub height: usize,
+    /// Row-major, `width * height` values.
+    pub metres: Vec<f32>,
+}
+
+impl DepthMap {
+    /// The map at `width` x `height`, each pixel taking the value nearest to its centre
+    /// (ground truth is not interpolated across depth edges).
+    pub fn resized(&self, width: usize, height: usize) -> DepthMap {
+        let pick = |i: usize, from: usize, to: usize| ((i * 2 + 1) * from / (2 * to)).min(from - 1);
+        let mut metres = Vec::with_capacity(width * height);
+        for y in 0..height {
+            let row = pick(y, self.height, height) * self.width;
+            metres.extend((0..width).map(|x| self.metres[row + pick(x, self.width, width)]));
+        }
+        DepthMap {
+            width,
+            height,
+            metres,
+        }
+    }
+
+    /// The map mirrored left to right.
+    pub fn flipped(&self) -> DepthMap {
+        let metres = self
+            .metres
+            .chunks_exact(self.width)
+            .flat_map(|row| row.iter().rev().copied())
+            .collect();
+        DepthMap {
+            metres,
+            ..self.clone()
+        }
+    }
+}
+
+/// The poses of each sequence file, read once.
+#[derive(Debug, Default)]
+struct PoseFiles {
+    read: Mutex<HashMap<PathBuf, Arc<Vec<Mat4>>>>,
+}
+
+impl PoseFiles {
+    /// Entry `frame` of `file` (none beyond its end or for a missing file).
+    fn pose(&self, file: PathBuf, frame: i64) -> Result<Option<Mat4>> {
+        let poses = {
+            let mut read = self.read.lock().unwrap_or_else(|e| e.into_inner());
+            match read.get(&file) {
+                Some(poses) => poses.clone(),
+                None if !file.is_file() => return Ok(None),
+                None => {
+                    let poses = Arc::new(read_poses(&file)?);
+                    read.insert(file, poses.clone());
+                    poses
+                }
+            }
+        };
+        Ok(usize::try_from(frame)
+            .ok()
+            .and_then(|f| poses.get(f).copied()))
+    }
 }
 
 fn load_if_present(path: &Path) -> Result<Option<RgbImage>> {
@@ -70,15 +175,24 @@ fn load_if_present(path: &Path) -> Result<Option<RgbImage>> {
 
 /// KITTI raw, `folder frame side` lines (eigen_zhou, eigen_full, benchmark).
 pub struct KittiRawSource {
-    /// The tree.
-    pub raw: KittiRaw,
-    /// The samples.
-    pub lines: Vec<SplitLine>,
-    /// Neighbouring frames are this many frames apart (1 as published).
-    pub stride: usize,
+    raw: KittiRaw,
+    lines: Vec<SplitLine>,
+    stride: usize,
+    poses: PoseFiles,
 }
 
 impl KittiRawSource {
+    /// The samples `lines` of the tree `raw`, neighbouring frames `stride` frames apart (1 as
+    /// published).
+    pub fn new(raw: KittiRaw, lines: Vec<SplitLine>, stride: usize) -> Self {
+        KittiRawSource {
+            raw,
+            lines,
+            stride,
+            poses: PoseFiles::default(),
+        }
+    }
+
     fn path(&self, i: usize, offset: i32) -> PathBuf {
         self.raw
             .image(&self.lines[i].offset(offset as i64 * self.stride as i64))
@@ -124,19 +238,48 @@ impl FrameSource for KittiRawSource {
                 .join(format!("{:010}.png", line.frame)),
         )
     }
+
+    fn pose(&self, i: usize, offset: i32) -> Result<Option<Mat4>> {
+        let line = &self.lines[i];
+        let file = self.raw.root.join(&line.folder).join("poses.txt");
+        let frame = line.frame + offset as i64 * self.stride as i64;
+        self.poses.pose(file, frame)
+    }
+
+    fn depth(&self, i: usize) -> Result<Option<DepthMap>> {
+        let path = self.raw.improved_gt(&self.lines[i]);
+        if !path.is_file() {
+            return Ok(None);
+        }
+        let (height, width, metres) = read_depth_png(&path)?;
+        Ok(Some(DepthMap {
+            width,
+            height,
+            metres,
+        }))
+    }
 }
 
 /// KITTI odometry, `sequence frame side` lines (splits/odom).
 pub struct KittiOdomSource {
-    /// The tree.
-    pub odom: KittiOdometry,
-    /// The samples.
-    pub lines: Vec<SplitLine>,
-    /// Neighbouring frames are this many frames apart (1 as published).
-    pub stride: usize,
+    odom: KittiOdometry,
+    lines: Vec<SplitLine>,
+    stride: usize,
+    poses: PoseFiles,
 }
 
 impl KittiOdomSource {
+    /// The samples `lines` of the tree `odom`, neighbouring frames `stride` frames apart (1 as
+    /// published).
+    pub fn new(odom: KittiOdometry, lines: Vec<SplitLine>, stride: usize) -> Self {
+        KittiOdomSource {
+            odom,
+            lines,
+            stride,
+            poses: PoseFiles::default(),
+        }
+    }
+
     fn path(&self, i: usize, offset: i32) -> Result<PathBuf> {
         self.odom
             .image(&self.lines[i].offset(offset as i64 * self.stride as i64))
@@ -173,6 +316,16 @@ impl FrameSource for KittiOdomSource {
 
     fn line(&self, i: usize) -> Option<usize> {
         Some(self.lines[i].line)
+    }
+
+    fn pose(&self, i: usize, offset: i32) -> Result<Option<Mat4>> {
+        let line = &self.lines[i];
+        let Ok(seq) = line.folder.parse::<u32>() else {
+            return Ok(None);
+        };
+        let file = self.odom.root.join(format!("poses/{seq:02}.txt"));
+        let frame = line.frame + offset as i64 * self.stride as i64;
+        self.poses.pose(file, frame)
     }
 }
 
@@ -363,12 +516,18 @@ pub struct Loader {
     pub matching_only_ids: Vec<i32>,
     /// Colour jitter and flips (p = 0.5 each).
     pub augment: bool,
+    /// The ground truth the batches carry.
+    pub truth: TruthNeeds,
 }
 
 /// One sample's frames: (plain pyramid, augmented full-resolution image) by offset.
 struct Sample {
     frames: BTreeMap<i32, (Vec<RgbImage>, RgbImage)>,
     k: Intrinsics,
+    /// By offset (not 0), where asked for: the current camera's points in that frame's camera.
+    poses: BTreeMap<i32, Mat4>,
+    /// Where asked for, at the network's size.
+    depth: Option<DepthMap>,
 }
 
 impl Loader {
@@ -403,10 +562,60 @@ impl Loader {
             let aug = jitter.map_or_else(|| levels[0].clone(), |j| j.apply(&levels[0]));
             frames.insert(f, (levels, aug));
         }
+        let poses = match self.truth.poses {
+            true => self.true_poses(i, flip)?,
+            false => BTreeMap::new(),
+        };
+        let depth = match self.truth.depth {
+            true => Some(self.true_depth(i, flip)?),
+            false => None,
+        };
         Ok(Sample {
             frames,
             k: self.source.intrinsics(i)?,
+            poses,
+            depth,
         })
+    }
+
+    /// The current camera's points in each other frame's camera: inverse(P_f) P_0 of the
+    /// camera-to-world poses, mirrored (F T F, F = diag(-1, 1, 1, 1)) for a flipped sample.
+    /// A frame only matched against may be missing (its image is black, its pose unused).
+    fn true_poses(&self, i: usize, flip: bool) -> Result<BTreeMap<i32, Mat4>> {
+        let missing = |f: i32| {
+            Error::file(
+                self.source.describe(i, f),
+                format!("no ground-truth pose for frame {f:+} of sample {i} (poses.txt)"),
+            )
+        };
+        let current = self.source.pose(i, 0)?.ok_or_else(|| missing(0))?;
+        let mut poses = BTreeMap::new();
+        for &f in self.loss_ids.iter().chain(&self.matching_only_ids) {
+            if f == 0 {
+                continue;
+            }
+            let pose = match self.source.pose(i, f)? {
+                Some(other) => {
+                    let inverse = invert4(other).ok_or_else(|| missing(f))?;
+                    mat4_mul(&inverse, &current)
+                }
+                None if self.matching_only_ids.contains(&f) => IDENTITY,
+                None => return Err(missing(f)),
+            };
+            poses.insert(f, if flip { mirrored(&pose) } else { pose });
+        }
+        Ok(poses)
+    }
+
+    fn true_depth(&self, i: usize, flip: bool) -> Result<DepthMap> {
+        let depth = self.source.depth(i)?.ok_or_else(|| {
+            Error::file(
+                self.source.describe(i, 0),
+                format!("no ground-truth depth for sample {i}"),
+            )
+        })?;
+        let depth = depth.resized(self.width, self.height);
+        Ok(if flip { depth.flipped() } else { depth })
     }
 
     /// The batch of samples `indices`, decoded in parallel; `seed` fixes the augmentation.
@@ -468,13 +677,40 @@ impl Loader {
         }
         let cameras: Vec<Intrinsics> = samples.iter().map(|x| x.k).collect();
         let (k, inv_k) = camera_pyramid(&cameras, self.width, self.height, device)?;
-        Ok(Batch { frames, k, inv_k })
+        let poses = first
+            .poses
+            .keys()
+            .map(|&f| {
+                let each = samples
+                    .iter()
+                    .map(|x| matrix_tensor(&x.poses[&f], 1, device))
+                    .collect();
+                (f, Tensor::cat(each, 0))
+            })
+            .collect();
+        let depth = first.depth.is_some().then(|| {
+            let each = samples
+                .iter()
+                .filter_map(|x| x.depth.as_ref())
+                .map(|d| {
+                    let data = TensorData::new(d.metres.clone(), [1, 1, d.height, d.width]);
+                    Tensor::<4>::from_data(data, device)
+                })
+                .collect();
+            Tensor::cat(each, 0)
+        });
+        Ok(Batch {
+            frames,
+            k,
+            inv_k,
+            truth: BatchTruth { poses, depth },
+        })
     }
 }
 
 /// The camera of a preprocessed Cityscapes triplet (`fx, 0, u0, 0, fy, v0, ...` of a 1024x384
 /// frame), normalised.
-pub fn parse_triplet_camera(text: &str) -> Result<Intrinsics, String> {
+pub fn parse_triplet_camera(text: &str) -> Result<Intrinsics, ParseError> {
     let v: Vec<f64> = text
         .split(|c: char| c == ',' || c.is_whitespace())
         .filter(|s| !s.is_empty())
@@ -490,5 +726,5 @@ pub fn parse_triplet_camera(text: &str) -> Result<Intrinsics, String> {
         [0.0, v[4] / h, v[5] / h],
         [0.0, 0.0, 1.0],
     ])
-    .map_err(|e| e.to_string())
+    .map_err(|e| e.to_string().into())
 }

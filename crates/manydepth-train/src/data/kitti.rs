@@ -1,6 +1,10 @@
-//! KITTI raw and odometry layouts and their split files (`folder frame side`).
+//! KITTI raw and odometry layouts, their split files (`folder frame side`), and the KITTI file
+//! formats of ground truth: poses (odometry rows) and 16-bit depth PNGs.
 
+use manydepth::error::ParseError;
 use std::path::{Path, PathBuf};
+
+use manydepth::geometry::Mat4;
 
 use crate::error::{Error, IoContext, Result};
 
@@ -49,7 +53,7 @@ pub fn read_split(path: &Path) -> Result<Vec<SplitLine>> {
 }
 
 /// Parses split lines (`folder frame [side]`), numbering errors from line 1.
-pub fn parse_split(text: &str) -> Result<Vec<SplitLine>, String> {
+pub fn parse_split(text: &str) -> Result<Vec<SplitLine>, ParseError> {
     let lines: Vec<SplitLine> = text
         .lines()
         .enumerate()
@@ -156,6 +160,61 @@ impl KittiOdometry {
             stem.with_extension("png")
         })
     }
+}
+
+/// KITTI odometry poses: one 3x4 row-major matrix per line.
+pub fn read_poses(path: &Path) -> Result<Vec<Mat4>> {
+    let text = std::fs::read_to_string(path).at(path)?;
+    parse_poses(&text).map_err(|e| Error::file(path, e))
+}
+
+/// Parses pose lines (12 finite numbers each), numbering errors from line 1.
+pub fn parse_poses(text: &str) -> Result<Vec<Mat4>, ParseError> {
+    text.lines()
+        .enumerate()
+        .filter(|(_, l)| !l.trim().is_empty())
+        .map(|(i, l)| {
+            let v: Vec<f64> = l
+                .split_whitespace()
+                .map(str::parse)
+                .collect::<Result<_, _>>()
+                .map_err(|_| format!("line {}: not numbers", i + 1))?;
+            if v.len() != 12 || v.iter().any(|x| !x.is_finite()) {
+                return Err(ParseError(format!(
+                    "line {}: expected 12 finite numbers, got {}",
+                    i + 1,
+                    v.len()
+                )));
+            }
+            let mut m = [[0.0; 4]; 4];
+            for r in 0..3 {
+                m[r].copy_from_slice(&v[r * 4..r * 4 + 4]);
+            }
+            m[3][3] = 1.0;
+            Ok(m)
+        })
+        .collect()
+}
+
+/// A 16-bit depth PNG (metres x 256, 0 = none) as (height, width, metres).
+pub fn read_depth_png(path: &Path) -> Result<(usize, usize, Vec<f32>)> {
+    let bytes = std::fs::read(path).at(path)?;
+    parse_depth_png(&bytes).map_err(|e| Error::file(path, e))
+}
+
+/// Decodes a 16-bit depth PNG held in memory.
+pub fn parse_depth_png(bytes: &[u8]) -> Result<(usize, usize, Vec<f32>), ParseError> {
+    let img = image::load_from_memory_with_format(bytes, image::ImageFormat::Png)
+        .map_err(|e| format!("cannot read depth PNG: {e}"))?;
+    let image::DynamicImage::ImageLuma16(img) = img else {
+        return Err("not a 16-bit grayscale depth PNG".into());
+    };
+    let (w, h) = img.dimensions();
+    Ok((
+        h as usize,
+        w as usize,
+        img.pixels().map(|p| p[0] as f32 / 256.0).collect(),
+    ))
 }
 
 #[cfg(test)]

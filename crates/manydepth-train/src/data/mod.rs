@@ -1,16 +1,17 @@
 //! Data sets: split files, the folder layouts of KITTI raw, KITTI odometry and Cityscapes,
-//! frame folders, decoding, pyramids, augmentation, and training batches.
+//! frame folders, decoding, pyramids, augmentation, training batches, and where a run's frames
+//! come from.
 
 pub mod augment;
 pub mod batch;
 pub mod cityscapes;
 pub mod dataset;
 pub mod kitti;
+pub mod source;
 
-use burn::tensor::{Device, Tensor};
 use image::RgbImage;
 pub use manydepth::image::load_rgb;
-use manydepth::image::{resize_lanczos, to_tensor};
+use manydepth::image::resize_lanczos;
 
 /// The 4-scale pyramid of a frame at the network's `width` x `height`: each scale resized from
 /// the one above with Lanczos, as the published loaders do.
@@ -25,12 +26,4 @@ pub fn pyramid(img: &RgbImage, width: u32, height: u32) -> Vec<RgbImage> {
         ));
     }
     levels
-}
-
-/// A pyramid as tensors.
-///
-/// # Shapes
-/// - output `[s]`: `[1, 3, height / 2^s, width / 2^s]`
-pub fn pyramid_tensors(levels: &[RgbImage], device: &Device) -> Vec<Tensor<4>> {
-    levels.iter().map(|l| to_tensor(l, device)).collect()
 }

@@ -1,12 +1,13 @@
 //! Ground truth: Velodyne scans projected into the camera, the improved KITTI ground truth,
 //! and the compressed file of maps that `eval` reads.
 
+use manydepth::error::ParseError;
 use std::collections::HashMap;
 use std::fs::File;
 use std::path::Path;
 
 use manydepth::geometry::mat4_mul;
-use manydepth::io::atomic_write_with;
+use manydepth_io::output::atomic_write_with;
 use ndarray::Array2;
 use ndarray_npy::{NpzReader, NpzWriter};
 
@@ -133,12 +134,13 @@ pub fn read_velodyne(path: &Path) -> Result<Vec<[f32; 3]>> {
 }
 
 /// Parses Velodyne records; non-finite points are dropped.
-pub fn parse_velodyne(bytes: &[u8]) -> Result<Vec<[f32; 3]>, String> {
+pub fn parse_velodyne(bytes: &[u8]) -> Result<Vec<[f32; 3]>, ParseError> {
     if !bytes.len().is_multiple_of(16) {
         return Err(format!(
             "not a Velodyne scan ({} bytes is not a multiple of 16)",
             bytes.len()
-        ));
+        )
+        .into());
     }
     let float = |b: &[u8]| f32::from_le_bytes([b[0], b[1], b[2], b[3]]);
     Ok(bytes
@@ -146,27 +148,6 @@ pub fn parse_velodyne(bytes: &[u8]) -> Result<Vec<[f32; 3]>, String> {
         .map(|c| [float(&c[0..4]), float(&c[4..8]), float(&c[8..12])])
         .filter(|p| p.iter().all(|v| v.is_finite()))
         .collect())
-}
-
-/// A 16-bit depth PNG (metres x 256, 0 = none) as (height, width, metres).
-pub fn read_depth_png(path: &Path) -> Result<(usize, usize, Vec<f32>)> {
-    let bytes = std::fs::read(path).at(path)?;
-    parse_depth_png(&bytes).map_err(|e| Error::file(path, e))
-}
-
-/// Decodes a 16-bit depth PNG held in memory.
-pub fn parse_depth_png(bytes: &[u8]) -> Result<(usize, usize, Vec<f32>), String> {
-    let img = image::load_from_memory_with_format(bytes, image::ImageFormat::Png)
-        .map_err(|e| format!("cannot read depth PNG: {e}"))?;
-    let image::DynamicImage::ImageLuma16(img) = img else {
-        return Err("not a 16-bit grayscale depth PNG".into());
-    };
-    let (w, h) = img.dimensions();
-    Ok((
-        h as usize,
-        w as usize,
-        img.pixels().map(|p| p[0] as f32 / 256.0).collect(),
-    ))
 }
 
 /// Writes ground-truth maps as one compressed `.npz`, arrays `0000`, `0001`, ... in order.
@@ -196,7 +177,9 @@ pub fn read_gt(path: &Path) -> Result<Vec<Array2<f32>>> {
 
 /// Reads ground-truth maps from an `.npz`: float32 2-D arrays in name order, finite, not
 /// negative (0 = no ground truth), at least one.
-pub fn parse_gt<R: std::io::Read + std::io::Seek>(reader: R) -> Result<Vec<Array2<f32>>, String> {
+pub fn parse_gt<R: std::io::Read + std::io::Seek>(
+    reader: R,
+) -> Result<Vec<Array2<f32>>, ParseError> {
     let mut npz = NpzReader::new(reader).map_err(|e| format!("not an .npz file: {e}"))?;
     let mut names = npz.names().map_err(|e| format!("unreadable: {e}"))?;
     names.sort();
@@ -215,7 +198,7 @@ pub fn parse_gt<R: std::io::Read + std::io::Seek>(reader: R) -> Result<Vec<Array
         .enumerate()
         .find(|(_, m)| m.iter().any(|v| !v.is_finite() || *v < 0.0))
     {
-        return Err(format!("map {i} has negative or non-finite depths"));
+        return Err(format!("map {i} has negative or non-finite depths").into());
     }
     Ok(maps)
 }

@@ -9,19 +9,23 @@ use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
 use burn::tensor::{Device, Tensor};
-use manydepth::checkpoint::{load_model, LoadOptions, Teacher};
+use manydepth::checkpoint::{load_model, LoadOptions, Need};
+use manydepth::geometry::{invert4, mat4_mul};
 use manydepth::image::{resize_bilinear, resize_lanczos};
-use manydepth::{DepthRange, ManyDepth, Mode};
+use manydepth::{DepthRange, ManyDepth, Mode, PastFrame};
 use ndarray::Array2;
 
 use crate::data::cityscapes::{self, Cityscapes};
 use crate::data::dataset::{CityscapesTestSource, FrameSource, KittiRawSource};
+use crate::data::kitti::read_depth_png;
 use crate::data::kitti::{read_split, KittiOdometry, KittiRaw, SplitLine};
 use crate::data::load_rgb;
 use crate::error::{Error, IoContext, Result};
 use crate::progress::Progress;
-use gt::{read_depth_png, read_gt, read_velodyne, write_gt, VeloToImage};
-use manydepth::viz::{colorize, colorize_disparity, save_image, to_vec};
+use gt::{read_gt, read_velodyne, write_gt, VeloToImage};
+use manydepth::to_vec;
+use manydepth_io::colour::{colorize, colorize_disparity, stage_image, ColourMap};
+use manydepth_io::output::Transaction;
 use metrics::{evaluate_frame, format_table, ratio_summary, DepthMetrics, Protocol, Scaling};
 
 /// The benchmark splits.
@@ -199,6 +203,9 @@ pub struct EvalRequest {
     pub moving_masks: bool,
     /// KITTI layouts: the lookup frame is this many frames before the current one.
     pub frame_stride: usize,
+    /// The gt-pose control's evaluation: the cost volume matches with the data set's true
+    /// poses, translations multiplied by this, instead of the pose network's (multi mode).
+    pub true_poses: Option<f64>,
 }
 
 /// Metrics over one kind of pixel (on moving objects, or off them), averaged over the frames
@@ -243,6 +250,28 @@ pub struct EvalReport {
     pub static_pixels: Option<RegionMetrics>,
     /// The odometry splits' trajectory error.
     pub trajectory_error: Option<TrajectoryError>,
+    /// What the predictions look like beside their scores (depth splits).
+    #[serde(default)]
+    pub diagnostics: Option<Diagnostics>,
+}
+
+/// What a model's predictions look like beside their scores: where a run that goes astray
+/// shows it first.
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct Diagnostics {
+    /// The mean predicted disparity (network units) of the images' top third, over frames.
+    /// A street's top (sky, facades) is far: a top nearer than the bottom is a collapse.
+    pub disparity_top_third: f64,
+    /// The same of the bottom third (the road just ahead: near).
+    pub disparity_bottom_third: f64,
+    /// Pearson's correlation of the pose network's translation length with the true one, over
+    /// the test frames whose lookup frame has a true pose (multi mode, data with poses).
+    pub translation_correlation: Option<f64>,
+    /// The mean of predicted over true translation length over those frames (the scale the
+    /// pose network works in).
+    pub translation_ratio: Option<f64>,
+    /// How many frames those two are over.
+    pub pose_pairs: usize,
 }
 
 impl std::fmt::Display for EvalReport {
@@ -298,13 +327,14 @@ fn test_frames(req: &EvalRequest) -> Result<Arc<dyn FrameSource>> {
             lines: cityscapes::read_split(&req.lines_file)?,
         })
     } else {
-        Arc::new(KittiRawSource {
-            raw: KittiRaw {
-                root: req.data_path.clone(),
-            },
-            lines: read_split(&req.lines_file)?,
-            stride: req.frame_stride,
-        })
+        let raw = KittiRaw {
+            root: req.data_path.clone(),
+        };
+        Arc::new(KittiRawSource::new(
+            raw,
+            read_split(&req.lines_file)?,
+            req.frame_stride,
+        ))
     })
 }
 
@@ -350,30 +380,34 @@ pub fn run_eval(
     progress: &mut dyn Progress,
 ) -> Result<EvalReport> {
     req.scaling.validate()?;
+    // Every output of the evaluation lands together when it ends, or none does.
+    let mut outputs = Transaction::new();
     let report = match req.split {
         EvalSplit::Odom9 => run_pose_eval(req, 9, device, progress),
         EvalSplit::Odom10 => run_pose_eval(req, 10, device, progress),
-        _ => run_depth_eval(req, device, progress),
+        _ => run_depth_eval(req, device, &mut outputs, progress),
     }?;
     if let Some(path) = &req.json {
         let json = serde_json::to_string_pretty(&report).expect("a report serialises");
-        manydepth::io::atomic_write(path, json.as_bytes())?;
+        outputs.write(path, json.as_bytes())?;
     }
+    outputs.commit()?;
     Ok(report)
 }
 
 fn run_depth_eval(
     req: &EvalRequest,
     device: &Device,
+    outputs: &mut Transaction,
     progress: &mut dyn Progress,
 ) -> Result<EvalReport> {
     let frames = test_frames(req)?;
     let gts = read_gt(&req.gt)?;
     check_depth_inputs(req, frames.as_ref(), gts.len())?;
     let teacher = if req.eval_teacher {
-        Teacher::Required
+        Need::Required
     } else {
-        Teacher::Skip
+        Need::Skip
     };
     let options = LoadOptions {
         teacher,
@@ -382,7 +416,7 @@ fn run_depth_eval(
     };
     let model = load_model(&req.model, options, device)?;
     let mut pred_writer = match &req.save_pred_disps {
-        Some(p) => Some(PredWriter::new(p)?),
+        Some(p) => Some(PredWriter::new(&outputs.stage(p)?)?),
         None => None,
     };
     let mut refiner = match req.ttr_steps {
@@ -394,7 +428,9 @@ fn run_depth_eval(
     for (i, gt) in gts.iter().enumerate() {
         let rgb = required_frame(frames.as_ref(), i, 0)?;
         check_frame_size(req, frames.as_ref(), i, gt, &rgb)?;
-        let scaled = predict_disparity(req, &model, refiner.as_mut(), &frames, i, &rgb)?;
+        let (scaled, translation) =
+            predict_disparity(req, &model, refiner.as_mut(), &frames, i, &rgb)?;
+        scores.add_diagnostics(frames.as_ref(), i, &scaled, translation)?;
         let (gh, gw) = gt.dim();
         let pred_disp = to_vec(resize_bilinear(scaled.clone(), gh, gw));
         if pred_disp.iter().any(|d| !d.is_finite()) {
@@ -417,17 +453,17 @@ fn run_depth_eval(
         };
         // The image's own scale, so that each region is judged as part of the whole.
         let scale = r.ratio.unwrap_or(1.0) * req.scaling.factor;
+        let frame = FrameMaps {
+            gt: &gt_values,
+            depth: &pred_depth,
+            size: (gw, gh),
+        };
         if let (Some(dir), true) = (&req.save_error_maps, i < req.error_maps) {
             let path = dir.join(format!("{i:04}.png"));
-            save_error_map(&path, &rgb, &pred_disp, &gt_values, gw, gh, scale)?;
+            save_error_map(outputs, &path, &rgb, &frame, scale)?;
         }
         if req.moving_masks {
             let mask = moving_mask(frames.as_ref(), i, gw, gh)?;
-            let frame = FrameMaps {
-                gt: &gt_values,
-                depth: &pred_depth,
-                size: (gw, gh),
-            };
             scores.add_regions(&frame, &mask, protocol, scale);
         }
         scores.ratios.extend(r.ratio);
@@ -496,7 +532,8 @@ fn check_depth_inputs(req: &EvalRequest, frames: &dyn FrameSource, gts: usize) -
 }
 
 /// The scaled disparity of frame `i` at network resolution, `[1, 1, h, w]`: the teacher's, or
-/// the multi-frame network's in the request's mode (refined first with test-time refinement).
+/// the multi-frame network's in the request's mode (refined first with test-time refinement);
+/// with the translation of the pose the cost volume used, where one was estimated.
 fn predict_disparity(
     req: &EvalRequest,
     model: &ManyDepth,
@@ -504,8 +541,9 @@ fn predict_disparity(
     frames: &Arc<dyn FrameSource>,
     i: usize,
     rgb: &image::RgbImage,
-) -> Result<Tensor<4>> {
+) -> Result<(Tensor<4>, Option<[f64; 3]>)> {
     let target = model.prepare(rgb);
+    let mut translation = None;
     let disp = if let (true, Some(teacher)) = (req.eval_teacher, model.teacher()) {
         teacher.forward(target)[0].clone()
     } else {
@@ -522,9 +560,46 @@ fn predict_disparity(
             Some(r) => r.refine(frames, i)?,
             None => model,
         };
-        active.predict_tensors(target, source, &k, mode)?.disp[0].clone()
+        let prediction = match (req.true_poses, source, mode) {
+            (Some(scale), Some(source), Mode::Multi) => {
+                let pose = true_pose(frames.as_ref(), i, scale, &target.device())?;
+                let past = PastFrame {
+                    pose: Some(pose),
+                    ..PastFrame::image(source)
+                };
+                active.predict_frames(target, &[past], 1, &k, mode)?
+            }
+            (_, source, _) => active.predict_tensors(target, source, &k, mode)?,
+        };
+        if let (Some(pose), Mode::Multi) = (&prediction.pose, mode) {
+            let m = to_vec(pose.cam_t_cam.clone());
+            translation = Some([m[3] as f64, m[7] as f64, m[11] as f64]);
+        }
+        prediction.disp[0].clone()
     };
-    Ok(DepthRange::OUTPUT.disp_to_depth(disp).0)
+    Ok((DepthRange::OUTPUT.disp_to_depth(disp).0, translation))
+}
+
+/// The true transform of frame `i`'s points into its lookup frame's camera, translation scaled,
+/// `[1, 4, 4]`; all zeros (no cost volume, as for any missing lookup frame) where the lookup
+/// frame does not exist.
+fn true_pose(frames: &dyn FrameSource, i: usize, scale: f64, device: &Device) -> Result<Tensor<3>> {
+    if !frames.has_frame(i, -1) {
+        return Ok(Tensor::zeros([1, 4, 4], device));
+    }
+    let missing = || {
+        Error::file(
+            frames.describe(i, 0),
+            "no true pose for this test frame or its lookup frame (poses.txt)",
+        )
+    };
+    let current = frames.pose(i, 0)?.ok_or_else(missing)?;
+    let lookup = frames.pose(i, -1)?.ok_or_else(missing)?;
+    let mut m = mat4_mul(&invert4(lookup).ok_or_else(missing)?, &current);
+    for row in m.iter_mut().take(3) {
+        row[3] *= scale;
+    }
+    Ok(manydepth::geometry::matrix_tensor(&m, 1, device))
 }
 
 /// Per-frame results as they accumulate.
@@ -534,9 +609,66 @@ struct Scores {
     /// Moving-object and static pixels.
     regions: [Vec<DepthMetrics>; 2],
     ratios: Vec<f64>,
+    /// Each frame's mean disparity of its top and bottom thirds.
+    thirds: Vec<[f64; 2]>,
+    /// (predicted, true) translation lengths of the frames with a true pose.
+    translations: Vec<[f64; 2]>,
 }
 
 impl Scores {
+    /// The frame's disparity thirds and, where both the estimated and the true pose of its
+    /// lookup frame are known, their translation lengths.
+    fn add_diagnostics(
+        &mut self,
+        frames: &dyn FrameSource,
+        i: usize,
+        disp: &Tensor<4>,
+        translation: Option<[f64; 3]>,
+    ) -> Result<()> {
+        let [_, _, h, w] = disp.dims();
+        let values = to_vec(disp.clone());
+        let third = (h / 3).max(1);
+        let mean = |rows: std::ops::Range<usize>| {
+            let n = (rows.len() * w).max(1) as f64;
+            values[rows.start * w..rows.end * w]
+                .iter()
+                .map(|&v| v as f64)
+                .sum::<f64>()
+                / n
+        };
+        self.thirds.push([mean(0..third), mean(h - third..h)]);
+        let Some(predicted) = translation else {
+            return Ok(());
+        };
+        if let (Some(current), Some(lookup)) = (frames.pose(i, 0)?, frames.pose(i, -1)?) {
+            let relative = invert4(lookup).map(|inv| mat4_mul(&inv, &current));
+            if let Some(m) = relative {
+                let length = |t: [f64; 3]| t.iter().map(|v| v * v).sum::<f64>().sqrt();
+                let truth = length([m[0][3], m[1][3], m[2][3]]);
+                self.translations.push([length(predicted), truth]);
+            }
+        }
+        Ok(())
+    }
+
+    fn diagnostics(&self) -> Option<Diagnostics> {
+        let n = self.thirds.len();
+        if n == 0 {
+            return None;
+        }
+        let mean = |k: usize| self.thirds.iter().map(|t| t[k]).sum::<f64>() / n as f64;
+        let moved: Vec<&[f64; 2]> = self.translations.iter().filter(|t| t[1] > 1e-6).collect();
+        let translation_ratio = (!moved.is_empty())
+            .then(|| moved.iter().map(|t| t[0] / t[1]).sum::<f64>() / moved.len() as f64);
+        Some(Diagnostics {
+            disparity_top_third: mean(0),
+            disparity_bottom_third: mean(1),
+            translation_correlation: pearson(&self.translations),
+            translation_ratio,
+            pose_pairs: self.translations.len(),
+        })
+    }
+
     /// The frame's moving-object and static pixels scored apart, at the frame's own scale
     /// (regions with fewer than [`MIN_REGION_PIXELS`] ground-truth pixels are left out).
     fn add_regions(&mut self, frame: &FrameMaps, mask: &[bool], protocol: Protocol, scale: f64) {
@@ -574,8 +706,27 @@ impl Scores {
             moving: region_metrics(&self.regions[0], req.moving_masks),
             static_pixels: region_metrics(&self.regions[1], req.moving_masks),
             trajectory_error: None,
+            diagnostics: self.diagnostics(),
         }
     }
+}
+
+/// Pearson's correlation of pairs (none for fewer than 3, or without spread).
+fn pearson(pairs: &[[f64; 2]]) -> Option<f64> {
+    let n = pairs.len();
+    if n < 3 {
+        return None;
+    }
+    let mean = |k: usize| pairs.iter().map(|p| p[k]).sum::<f64>() / n as f64;
+    let (mx, my) = (mean(0), mean(1));
+    let (mut sxy, mut sxx, mut syy) = (0.0, 0.0, 0.0);
+    for p in pairs {
+        let (dx, dy) = (p[0] - mx, p[1] - my);
+        sxy += dx * dy;
+        sxx += dx * dx;
+        syy += dy * dy;
+    }
+    (sxx > 0.0 && syy > 0.0).then(|| sxy / (sxx * syy).sqrt())
 }
 
 fn region_metrics(frames: &[DepthMetrics], wanted: bool) -> Option<RegionMetrics> {
@@ -598,7 +749,7 @@ fn run_pose_eval(
         root: req.data_path.clone(),
     };
     let poses_path = req.data_path.join(format!("poses/{sequence:02}.txt"));
-    let gt = pose::read_poses(&poses_path)?;
+    let gt = crate::data::kitti::read_poses(&poses_path)?;
     let first = lines[0].frame.max(0) as usize;
     let last = first + lines.len();
     if gt.len() <= last {
@@ -647,6 +798,7 @@ fn run_pose_eval(
         moving: None,
         static_pixels: None,
         trajectory_error: Some(TrajectoryError { mean, std }),
+        diagnostics: None,
     };
     Ok(report)
 }
@@ -662,81 +814,74 @@ pub struct TrajectoryError {
 
 /// Streams predicted disparities (scaled, network resolution) into one compressed `.npz`,
 /// under a temporary name that is removed unless the writer finishes.
+/// The predicted disparities, written as they come into a file the evaluation's transaction
+/// staged (so that a failure leaves none of it).
 struct PredWriter {
     path: PathBuf,
-    tmp: PathBuf,
-    npz: Option<ndarray_npy::NpzWriter<std::fs::File>>,
+    npz: ndarray_npy::NpzWriter<std::fs::File>,
 }
 
 impl PredWriter {
-    fn new(path: &Path) -> Result<Self> {
-        let tmp = path.with_extension("npz.partial");
-        let file = std::fs::File::create(&tmp).at(&tmp)?;
+    fn new(staged: &Path) -> Result<Self> {
+        let file = std::fs::File::create(staged).at(staged)?;
         Ok(Self {
-            path: path.to_path_buf(),
-            tmp,
-            npz: Some(ndarray_npy::NpzWriter::new_compressed(file)),
+            path: staged.to_path_buf(),
+            npz: ndarray_npy::NpzWriter::new_compressed(file),
         })
     }
 
     fn add(&mut self, i: usize, disp: Tensor<4>) -> Result<()> {
         let [_, _, h, w] = disp.dims();
         let a = depth_map(h, w, to_vec(disp), &i)?;
-        let npz = self.npz.as_mut().expect("open until finished");
-        npz.add_array(format!("{i:04}"), &a)
-            .map_err(|e| Error::file(&self.tmp, e.to_string()))
+        self.npz
+            .add_array(format!("{i:04}"), &a)
+            .map_err(|e| Error::file(&self.path, e.to_string()))
     }
 
-    fn finish(mut self) -> Result<()> {
-        let npz = self.npz.take().expect("open until finished");
-        npz.finish()
-            .map_err(|e| Error::file(&self.tmp, e.to_string()))?;
-        std::fs::rename(&self.tmp, &self.path).at(&self.path)
-    }
-}
-
-impl Drop for PredWriter {
-    fn drop(&mut self) {
-        if self.npz.is_some() {
-            let _ = std::fs::remove_file(&self.tmp);
-        }
+    fn finish(self) -> Result<()> {
+        self.npz
+            .finish()
+            .map(|_| ())
+            .map_err(|e| Error::file(&self.path, e.to_string()))
     }
 }
 
 /// The paper's error map: abs-rel error at ground-truth pixels, blue (0) to red (0.2), under the
 /// input and the predicted disparity.
 fn save_error_map(
+    outputs: &mut Transaction,
     path: &Path,
     rgb: &image::RgbImage,
-    disp: &[f32],
-    gt: &[f32],
-    w: usize,
-    h: usize,
+    frame: &FrameMaps,
     scale: f64,
 ) -> Result<()> {
-    let errors: Vec<f32> = gt
+    let (w, h) = frame.size;
+    let errors: Vec<f32> = frame
+        .gt
         .iter()
-        .zip(disp)
+        .zip(frame.depth)
         .map(|(&g, &d)| {
             if g > 0.0 {
-                let pred = ((1.0 / d) as f64 * scale).clamp(1e-3, 80.0);
+                let pred = (d as f64 * scale).clamp(1e-3, 80.0);
                 ((pred - g as f64).abs() / g as f64) as f32
             } else {
                 f32::NAN
             }
         })
         .collect();
-    let mut err_img = colorize(&errors, w as u32, h as u32, 0.0, 0.2, colorous::TURBO);
+    let mut err_img = colorize(&errors, w as u32, h as u32, 0.0, 0.2, ColourMap::Turbo);
     for (px, e) in err_img.pixels_mut().zip(&errors) {
         if e.is_nan() {
             *px = image::Rgb([0, 0, 0]);
         }
     }
-    let disp_img = colorize_disparity(disp, w as u32, h as u32);
+    let disp: Vec<f32> = frame.depth.iter().map(|d| 1.0 / d).collect();
+    let disp_img = colorize_disparity(&disp, w as u32, h as u32);
     let rgb = resize_lanczos(rgb, w as u32, h as u32);
     let mut out = image::RgbImage::new(w as u32, 3 * h as u32);
     image::imageops::overlay(&mut out, &rgb, 0, 0);
     image::imageops::overlay(&mut out, &disp_img, 0, h as i64);
     image::imageops::overlay(&mut out, &err_img, 0, 2 * h as i64);
-    Ok(save_image(&out, path)?)
+    stage_image(outputs, &out, path)?;
+    Ok(())
 }

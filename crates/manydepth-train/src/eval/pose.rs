@@ -1,11 +1,7 @@
 //! Odometry evaluation: absolute trajectory error on 5-frame snippets, scale aligned, as the
 //! published pose evaluation computes it.
 
-use std::path::Path;
-
 use manydepth::geometry::{mat4_mul as mul, Mat4};
-
-use crate::error::{Error, IoContext, Result};
 
 /// The camera positions along chained relative transforms, starting at the origin.
 pub fn dump_xyz(steps: &[Mat4]) -> Vec<[f64; 3]> {
@@ -78,40 +74,6 @@ pub fn trajectory_error(pred: &[Mat4], gt_global: &[Mat4]) -> (f64, f64) {
     let mean = ates.iter().sum::<f64>() / n;
     let std = (ates.iter().map(|a| (a - mean).powi(2)).sum::<f64>() / n).sqrt();
     (mean, std)
-}
-
-/// KITTI odometry poses: one 3x4 row-major matrix per line.
-pub fn read_poses(path: &Path) -> Result<Vec<Mat4>> {
-    let text = std::fs::read_to_string(path).at(path)?;
-    parse_poses(&text).map_err(|e| Error::file(path, e))
-}
-
-/// Parses pose lines (12 finite numbers each), numbering errors from line 1.
-pub fn parse_poses(text: &str) -> Result<Vec<Mat4>, String> {
-    text.lines()
-        .enumerate()
-        .filter(|(_, l)| !l.trim().is_empty())
-        .map(|(i, l)| {
-            let v: Vec<f64> = l
-                .split_whitespace()
-                .map(str::parse)
-                .collect::<Result<_, _>>()
-                .map_err(|_| format!("line {}: not numbers", i + 1))?;
-            if v.len() != 12 || v.iter().any(|x| !x.is_finite()) {
-                return Err(format!(
-                    "line {}: expected 12 finite numbers, got {}",
-                    i + 1,
-                    v.len()
-                ));
-            }
-            let mut m = [[0.0; 4]; 4];
-            for r in 0..3 {
-                m[r].copy_from_slice(&v[r * 4..r * 4 + 4]);
-            }
-            m[3][3] = 1.0;
-            Ok(m)
-        })
-        .collect()
 }
 
 #[cfg(test)]

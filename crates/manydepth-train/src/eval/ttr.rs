@@ -8,9 +8,10 @@ use std::sync::Arc;
 use burn::module::Module;
 use burn::optim::GradientsParams;
 use burn::tensor::Device;
-use manydepth::checkpoint::{load_model, LoadOptions, Teacher};
+use manydepth::checkpoint::{load_model, LoadOptions, Need};
 use manydepth::{ManyDepth, ModelConfig, ModelParts};
 
+use crate::data::batch::TruthNeeds;
 use crate::data::dataset::{FrameSource, Loader};
 use crate::error::{Error, Result};
 use crate::optim::Adam;
@@ -40,7 +41,7 @@ impl Refiner {
     ) -> Result<Self> {
         let device = device.clone().autodiff();
         let options = LoadOptions {
-            teacher: Teacher::Required,
+            teacher: Need::Required,
             binning: None,
             ..LoadOptions::default()
         };
@@ -108,6 +109,7 @@ impl Refiner {
             loss_ids: ids.to_vec(),
             matching_only_ids: vec![],
             augment: false,
+            truth: TruthNeeds::default(),
         };
         let batch = loader.batch(&[i], 0, &self.device)?;
         let step_config = StepConfig {

@@ -8,8 +8,8 @@ use std::path::{Path, PathBuf};
 use burn::optim::ModuleOptimizer;
 use burn::store::{BurnpackStore, ModuleSnapshot};
 use manydepth::geometry::DepthRange;
-use manydepth::io::atomic_write;
-use manydepth::{ManyDepth, ModelConfig};
+use manydepth::ModelConfig;
+use manydepth_io::output::atomic_write;
 
 use super::options::TrainOptions;
 use crate::error::{Error, IoContext, Result};
@@ -198,11 +198,4 @@ pub fn restore(
         .load(&path)
         .map_err(|e| Error::file(&path, format!("unreadable optimiser state: {e:?}")))?;
     Ok((models, optim))
-}
-
-/// Saves the untrained networks of a configuration as a model folder (the baseline training is
-/// compared with).
-pub fn save_untrained(models: &TrainModels, config: ModelConfig, dir: &Path) -> Result<()> {
-    let model: ManyDepth = models.to_model(config);
-    save_folder_atomically(dir, |tmp| Ok(model.save(tmp)?))
 }

@@ -10,9 +10,13 @@
 //! accumulator, and one optimiser updates the one copy of the networks there.
 
 pub mod checkpoint;
+mod folder;
+mod init;
 pub mod options;
 pub mod parallel;
 pub mod tensorboard;
+
+pub use init::initial_models;
 
 use std::fs::File;
 use std::io::Write;
@@ -24,262 +28,23 @@ use std::time::Instant;
 use burn::module::{Module, Param};
 use burn::optim::ModuleOptimizer;
 use burn::tensor::{Device, Tensor};
-use manydepth::checkpoint::{
-    load_imagenet, load_network, network_path, read_config, NetworkFile, DEPTH, ENCODER,
-    MONO_DEPTH, MONO_ENCODER, POSE, POSE_ENCODER,
-};
-use manydepth::geometry::DepthRange;
-use manydepth::model::resnet::ResnetDepth;
 use manydepth::paths::PathVisitor;
-use manydepth::Intrinsics;
 use rand::rngs::StdRng;
 use rand::seq::SliceRandom;
 use rand::{RngExt, SeedableRng};
 
 use crate::data::batch::Batch;
-use crate::data::dataset::{
-    CityscapesTriplets, FrameSource, KittiOdomSource, KittiRawSource, Loader, VideoFolderSource,
-};
-use crate::data::kitti::{read_split, KittiOdometry, KittiRaw, SplitLine};
+use crate::data::dataset::{FrameSource, Loader};
+use crate::data::source::{split_source, validation_source};
 use crate::error::{Error, IoContext, Result};
 use crate::optim::Adam;
 use crate::progress::Progress;
 use crate::step::{update_trackers, MatchingAugmentation, StepContext, TrainModels};
 use checkpoint::{last_checkpoint, prune_checkpoints, restore, save_checkpoint, TrainState};
-use manydepth::frames::list_frames;
-use options::{Dataset, EncoderInit, LoadWeights, Network, TrainOptions};
+use folder::{check_run_folder, lock_run};
+use options::TrainOptions;
 use parallel::{data_parallel_step, Replicas};
 use tensorboard::EventWriter;
-
-/// The training frames of the options' data set.
-pub fn frame_source(opts: &TrainOptions) -> Result<Arc<dyn FrameSource>> {
-    source_from(opts, "train_files.txt").map(|(source, _)| source)
-}
-
-/// The validation frames (`val_files.txt` of the split), where the data set has them.
-pub fn validation_source(opts: &TrainOptions) -> Result<Option<Arc<dyn FrameSource>>> {
-    let file = opts
-        .data
-        .splits_dir
-        .join(opts.data.split.folder())
-        .join("val_files.txt");
-    if opts.data.dataset == Dataset::VideoFolder || !file.is_file() {
-        return Ok(None);
-    }
-    source_from(opts, "val_files.txt").map(|(source, _)| Some(source))
-}
-
-/// The frames of a split file, and how many of its lines were left out because a frame
-/// `frame_stride` away is outside their sequence. Every frame the loss needs of every sample
-/// is checked to exist first: a missing one is an error naming the split file and its line,
-/// not a failure hours into training.
-fn source_from(opts: &TrainOptions, file: &str) -> Result<(Arc<dyn FrameSource>, usize)> {
-    let split_file = opts
-        .data
-        .splits_dir
-        .join(opts.data.split.folder())
-        .join(file);
-    let (source, left_out) = open_source(opts, &split_file)?;
-    let loss_ids: Vec<i32> = std::iter::once(0)
-        .chain(opts.step.source_ids.iter().copied())
-        .collect();
-    for i in 0..source.len() {
-        if let Some(&f) = loss_ids.iter().find(|&&f| !source.has_frame(i, f)) {
-            let at = source
-                .line(i)
-                .map_or(format!("sample {}", i + 1), |l| format!("line {l}"));
-            return Err(Error::file(
-                &split_file,
-                format!("{at}: frame {f:+} not found ({})", source.describe(i, f)),
-            ));
-        }
-    }
-    Ok((source, left_out))
-}
-
-fn open_source(opts: &TrainOptions, split_file: &Path) -> Result<(Arc<dyn FrameSource>, usize)> {
-    let data = opts.data.data_path.clone();
-    if !data.exists() {
-        return Err(Error::file(&data, "data path not found"));
-    }
-    let stride = opts.data.frame_stride;
-    // The published splits promise the adjacent frames; with a longer stride the lines near a
-    // sequence's ends have no neighbour that far, and are left out.
-    let reachable = |lines: Vec<SplitLine>, exists: &dyn Fn(&SplitLine) -> bool| {
-        let total = lines.len();
-        let kept: Vec<SplitLine> = if stride == 1 {
-            lines
-        } else {
-            lines
-                .into_iter()
-                .filter(|line| {
-                    std::iter::once(&0)
-                        .chain(&opts.step.source_ids)
-                        .all(|&f| exists(&line.offset(f as i64 * stride as i64)))
-                })
-                .collect()
-        };
-        let left_out = total - kept.len();
-        (kept, left_out)
-    };
-    Ok(match opts.data.dataset {
-        Dataset::Kitti => {
-            let raw = KittiRaw { root: data };
-            let (lines, left_out) = reachable(read_split(split_file)?, &|l| raw.image(l).is_file());
-            (
-                Arc::new(KittiRawSource { raw, lines, stride }) as Arc<dyn FrameSource>,
-                left_out,
-            )
-        }
-        Dataset::KittiOdom => {
-            let odom = KittiOdometry { root: data };
-            let (lines, left_out) = reachable(read_split(split_file)?, &|l| {
-                odom.image(l).is_ok_and(|p| p.is_file())
-            });
-            (
-                Arc::new(KittiOdomSource {
-                    odom,
-                    lines,
-                    stride,
-                }),
-                left_out,
-            )
-        }
-        Dataset::CityscapesPreprocessed => {
-            if stride != 1 {
-                return Err(Error::option(
-                    "data.frame_stride",
-                    "preprocessed Cityscapes triplets hold adjacent frames only",
-                ));
-            }
-            (
-                Arc::new(CityscapesTriplets {
-                    root: data,
-                    lines: crate::data::cityscapes::read_split(split_file)?,
-                }),
-                0,
-            )
-        }
-        Dataset::VideoFolder => {
-            let k = opts.data.intrinsics.as_deref().ok_or_else(|| {
-                Error::option(
-                    "data.intrinsics",
-                    "a video folder needs the intrinsics JSON of its camera",
-                )
-            })?;
-            let input = data
-                .to_str()
-                .ok_or_else(|| Error::file(&data, "not a UTF-8 path"))?;
-            let reach = opts.reach();
-            let source = VideoFolderSource {
-                frames: list_frames(input)?,
-                stride,
-                intrinsics: Intrinsics::from_json_file(k)?,
-                reach,
-            };
-            if source.is_empty() {
-                return Err(Error::file(
-                    &data,
-                    format!(
-                        "too few frames for offsets up to {reach} at stride {}",
-                        source.stride
-                    ),
-                ));
-            }
-            (Arc::new(source), 0)
-        }
-    })
-}
-
-/// The networks a run starts from: fresh (following `--seed`), ImageNet-initialised, and with
-/// the networks `--models-to-load` names from `--load-weights-folder` and the teacher of
-/// `--mono-weights-folder`. Returns them with the cost volume's range to start from.
-pub fn initial_models(opts: &TrainOptions, device: &Device) -> Result<(TrainModels, DepthRange)> {
-    device.seed(opts.schedule.seed);
-    let config = opts.model_config(DepthRange::INITIAL_BINS);
-    let mut models = TrainModels::new(config, device);
-    if let EncoderInit::ImageNet(file) = &opts.model.encoder_init {
-        init_from_imagenet(&mut models, file, config.resnet, device)?;
-    }
-    let mut bins = DepthRange::INITIAL_BINS;
-    // Only the networks asked for are read: a folder may hold just those.
-    let file = |dir: &Path, net: NetworkFile| {
-        network_path(dir, net).ok_or_else(|| {
-            Error::file(
-                dir,
-                format!(
-                    "no {0}.safetensors or {0}.pth, which is to be loaded",
-                    net.stem
-                ),
-            )
-        })
-    };
-    if let Some(LoadWeights { folder, networks }) = &opts.model.load_weights {
-        let m = &mut models;
-        for &network in networks {
-            match network {
-                Network::Encoder => {
-                    bins = read_config(folder, Some(opts.step.binning))?.bins;
-                    m.encoder = load_network(m.encoder.clone(), &file(folder, ENCODER)?, ENCODER)?;
-                }
-                Network::Depth => {
-                    m.depth = load_network(m.depth.clone(), &file(folder, DEPTH)?, DEPTH)?;
-                }
-                Network::PoseEncoder => {
-                    let f = file(folder, POSE_ENCODER)?;
-                    m.pose.encoder = load_network(m.pose.encoder.clone(), &f, POSE_ENCODER)?;
-                }
-                Network::Pose => {
-                    let f = file(folder, POSE)?;
-                    m.pose.decoder = load_network(m.pose.decoder.clone(), &f, POSE)?;
-                }
-                Network::MonoEncoder => {
-                    let f = file(folder, MONO_ENCODER)?;
-                    m.mono.encoder = load_network(m.mono.encoder.clone(), &f, MONO_ENCODER)?;
-                }
-                Network::MonoDepth => {
-                    let f = file(folder, MONO_DEPTH)?;
-                    m.mono.decoder = load_network(m.mono.decoder.clone(), &f, MONO_DEPTH)?;
-                }
-            }
-        }
-    }
-    if let Some(dir) = &opts.model.mono_weights_folder {
-        let m = &mut models.mono;
-        m.encoder = load_network(m.encoder.clone(), &file(dir, MONO_ENCODER)?, MONO_ENCODER)?;
-        m.decoder = load_network(m.decoder.clone(), &file(dir, MONO_DEPTH)?, MONO_DEPTH)?;
-    }
-    Ok((models, bins))
-}
-
-/// ImageNet weights in every encoder, as the published code builds them: the teacher's as they
-/// are, the pose encoder's 6-channel conv1 from the RGB kernels repeated and halved, and the
-/// matching encoder's stem and stages (its reduce_conv stays random). Each network loads its
-/// own copy, so parameter ids (and optimiser states) stay distinct.
-fn init_from_imagenet(
-    models: &mut TrainModels,
-    file: &Path,
-    depth: ResnetDepth,
-    device: &Device,
-) -> Result<()> {
-    models.mono.encoder = load_imagenet(file, depth, device)?;
-    let mut pose = load_imagenet(file, depth, device)?;
-    pose.encoder.conv1.weight = pose
-        .encoder
-        .conv1
-        .weight
-        .map(|w| Tensor::cat(vec![w.clone(), w], 1).div_scalar(2.0));
-    models.pose.encoder = pose;
-    let tv = load_imagenet(file, depth, device)?.encoder;
-    let m = &mut models.encoder;
-    m.layer0.conv = tv.conv1;
-    m.layer0.bn = tv.bn1;
-    m.layer1 = tv.layer1;
-    m.layer2 = tv.layer2;
-    m.layer3 = tv.layer3;
-    m.layer4 = tv.layer4;
-    Ok(())
-}
 
 /// How a run ended.
 #[derive(Debug, Clone)]
@@ -382,32 +147,6 @@ pub struct Trainer {
     stop: Option<Arc<AtomicBool>>,
 }
 
-/// Takes the run folder for this process: an advisory lock on `.lock` (released when the
-/// process ends, however it ends), holding its process id for the message another run gets.
-fn lock_run(run_dir: &Path) -> Result<File> {
-    std::fs::create_dir_all(run_dir).at(run_dir)?;
-    let path = run_dir.join(".lock");
-    let mut file = std::fs::OpenOptions::new()
-        .create(true)
-        .truncate(false)
-        .read(true)
-        .write(true)
-        .open(&path)
-        .at(&path)?;
-    match file.try_lock() {
-        Ok(()) => {
-            file.set_len(0).at(&path)?;
-            write!(file, "{}", std::process::id()).at(&path)?;
-            Ok(file)
-        }
-        Err(std::fs::TryLockError::WouldBlock) => Err(Error::RunInUse {
-            path: run_dir.to_path_buf(),
-            pid: std::fs::read_to_string(&path).unwrap_or_else(|_| "unknown".into()),
-        }),
-        Err(std::fs::TryLockError::Error(e)) => Err(Error::Io { path, source: e }),
-    }
-}
-
 /// Batches of `source` for the frames `options`' step reads: the loss's frames, which must
 /// exist, and the frames only matched against.
 fn loader_of(options: &TrainOptions, source: Arc<dyn FrameSource>, augment: bool) -> Loader {
@@ -421,6 +160,7 @@ fn loader_of(options: &TrainOptions, source: Arc<dyn FrameSource>, augment: bool
         loss_ids,
         matching_only_ids,
         augment,
+        truth: options.step.truth_needs(),
     }
 }
 
@@ -440,19 +180,16 @@ fn resume_point(
         ));
     };
     let state = TrainState::read(&dir)?;
-    if let Some(field) = state
+    let changes = state
         .options
         .as_ref()
-        .and_then(|s| options.resume_conflict(s))
-    {
-        return Err(Error::option(
-            field,
-            format!(
-                "differs from the run being resumed ({}): a resumed run keeps its networks, \
-                 data and batches; start a new run (another model name) to change it",
-                dir.join(checkpoint::STATE_FILE).display()
-            ),
-        ));
+        .map(|s| options.resume_conflicts(s))
+        .unwrap_or_default();
+    if !changes.is_empty() {
+        return Err(Error::ResumeChanged {
+            state: dir.join(checkpoint::STATE_FILE),
+            changes,
+        });
     }
     Ok(Some((dir, state.continued())))
 }
@@ -477,6 +214,7 @@ impl Trainer {
         }
         let devices: Vec<Device> = devices.iter().map(|d| d.clone().autodiff()).collect();
         let run_dir = options.run.log_dir.join(&options.run.model_name);
+        check_run_folder(&options, &run_dir)?;
         let resume = resume_point(&options, &run_dir.join("models"))?;
         let earlier = last_checkpoint(&run_dir.join("models")).is_some()
             || run_dir.join("log.jsonl").is_file();
@@ -491,7 +229,8 @@ impl Trainer {
             ));
         }
 
-        let (source, left_out) = source_from(&options, "train_files.txt")?;
+        let (loss_ids, reach) = (options.loss_ids(), options.reach());
+        let (source, left_out) = split_source(&options.data, &loss_ids, reach, "train_files.txt")?;
         if source.len() < batch {
             return Err(Error::option(
                 "schedule.batch_size",
@@ -502,7 +241,8 @@ impl Trainer {
             ));
         }
         let loader = Arc::new(loader_of(&options, source, true));
-        let validation = validation_source(&options)?.map(|v| loader_of(&options, v, false));
+        let validation = validation_source(&options.data, &loss_ids, reach)?
+            .map(|v| loader_of(&options, v, false));
 
         let (models, bins) = initial_models(&options, &devices[0])?;
         let (models, optim, state, last_checkpoint) = match resume {
@@ -556,12 +296,26 @@ impl Trainer {
         };
         let result = self
             .prepare_folder(progress)
+            .and_then(|()| self.check_disk())
             .and_then(|()| self.run_epochs(progress));
         drop(lock);
-        if result.is_err() && created && self.last_checkpoint.is_none() {
+        // Only a run that failed before anything worth keeping goes: never one with a
+        // checkpoint (an interrupted first epoch saves one to resume from).
+        let kept = self.last_checkpoint.is_some() || last_checkpoint(&self.models_dir()).is_some();
+        if result.is_err() && created && !kept {
             let _ = std::fs::remove_dir_all(&self.run_dir);
         }
         result
+    }
+
+    /// Refuses a run whose next checkpoint would not fit on its disk (checked before the first
+    /// step, not found at the first save): the networks twice (for inference and for resuming)
+    /// and Adam's two moments, 4 bytes a parameter each.
+    fn check_disk(&self) -> Result<()> {
+        let parameters = self.models().num_params() as u64;
+        let bytes = parameters * 4 * 4 + (1 << 20);
+        manydepth_io::resources::check_disk("a checkpoint of this run", &self.models_dir(), bytes)?;
+        Ok(())
     }
 
     /// The run folder made ready: an earlier run's files removed where asked to, a checkpoint
@@ -600,8 +354,19 @@ impl Trainer {
     }
 
     fn run_epochs(&mut self, progress: &mut dyn Progress) -> Result<TrainSummary> {
-        let mut logs = Logs::open(&self.run_dir)?;
         let mut final_loss = None;
+        if self.steps_done() {
+            progress.note(&format!(
+                "the run is at step {} already, at or beyond its step limit: nothing to train",
+                self.state.step
+            ));
+            return Ok(TrainSummary {
+                steps: self.state.step,
+                last_checkpoint: self.last_checkpoint.clone(),
+                final_loss,
+            });
+        }
+        let mut logs = Logs::open(&self.run_dir)?;
         for epoch in self.state.epoch..self.options.schedule.num_epochs {
             if epoch != self.state.epoch {
                 self.state.epoch = epoch;
@@ -622,6 +387,7 @@ impl Trainer {
                 == self.loader.source.len() / self.options.schedule.batch_size;
             if self.stopped() {
                 let checkpoint = self.save_checkpoint()?;
+                self.last_checkpoint = Some(checkpoint.clone());
                 return Err(Error::Interrupted {
                     step: self.state.step,
                     checkpoint,
@@ -664,11 +430,17 @@ impl Trainer {
             .is_some_and(|m| self.state.step >= m)
     }
 
-    /// The learning rate of the current epoch: StepLR from the schedule's origin.
+    /// The learning rate of the step about to be taken: StepLR from the schedule's origin,
+    /// times the warm-up's ramp from a tenth at step 1 to 1 at `lr_warmup_steps`.
     fn learning_rate(&self) -> f64 {
+        let schedule = &self.options.schedule;
         let epochs = self.state.epoch - self.state.lr_base_epoch;
-        self.options.schedule.learning_rate
-            * 0.1f64.powi((epochs / self.options.schedule.scheduler_step_size) as i32)
+        let step_lr = 0.1f64.powi((epochs / schedule.scheduler_step_size) as i32);
+        let warmup = schedule.lr_warmup_steps.map_or(1.0, |n| {
+            let done = self.state.step as f64 / (n.max(2) - 1) as f64;
+            0.1 + 0.9 * done.min(1.0)
+        });
+        schedule.learning_rate * step_lr * warmup
     }
 
     /// The published freeze: teacher, pose network and bins fixed from now on, and a fresh Adam
@@ -765,8 +537,12 @@ impl Trainer {
             return Err(self.diverged("the loss".into(), loss));
         }
         let lr = self.learning_rate();
+        let mut grads = out.grads;
+        if let Some(max_norm) = self.options.schedule.clip_grad_norm {
+            grads = crate::optim::clip_grad_norm(in_place(&self.models), grads, max_norm);
+        }
         let models = self.models.take().expect(IN_PLACE);
-        self.models = Some(self.optim.step(lr, models, out.grads));
+        self.models = Some(self.optim.step(lr, models, grads));
         if let Some(path) = non_finite_parameter(in_place(&self.models)) {
             return Err(self.diverged(format!("the parameter {path}"), f64::NAN));
         }

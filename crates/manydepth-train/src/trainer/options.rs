@@ -10,78 +10,9 @@ use std::path::PathBuf;
 use manydepth::model::resnet::ResnetDepth;
 use manydepth::{DepthRange, ModelConfig};
 
-use crate::error::{Error, Result};
+pub use crate::data::source::{DataOptions, Dataset, Split};
+use crate::error::{Change, Error, Result};
 use crate::step::StepConfig;
-
-/// The published split folders under the splits folder.
-#[derive(
-    Debug,
-    Clone,
-    Copy,
-    PartialEq,
-    Eq,
-    serde::Serialize,
-    serde::Deserialize,
-    strum::EnumString,
-    strum::Display,
-    strum::VariantNames,
-)]
-#[serde(rename_all = "snake_case")]
-#[strum(serialize_all = "kebab-case")]
-pub enum Split {
-    /// `eigen_zhou`: KITTI raw without static frames (the published default).
-    EigenZhou,
-    /// `eigen_full`.
-    EigenFull,
-    /// `odom`: KITTI odometry sequences.
-    Odom,
-    /// `benchmark`.
-    Benchmark,
-    /// `cityscapes_preprocessed`: triplets.
-    CityscapesPreprocessed,
-    /// `manydepth synth` data (`<splits-dir>/synth`).
-    Synth,
-}
-
-impl Split {
-    /// The split's folder under the splits folder.
-    pub fn folder(self) -> &'static str {
-        match self {
-            Split::EigenZhou => "eigen_zhou",
-            Split::EigenFull => "eigen_full",
-            Split::Odom => "odom",
-            Split::Benchmark => "benchmark",
-            Split::CityscapesPreprocessed => "cityscapes_preprocessed",
-            Split::Synth => "synth",
-        }
-    }
-}
-
-/// The layout of the training data.
-#[derive(
-    Debug,
-    Clone,
-    Copy,
-    PartialEq,
-    Eq,
-    serde::Serialize,
-    serde::Deserialize,
-    strum::EnumString,
-    strum::Display,
-    strum::VariantNames,
-)]
-#[serde(rename_all = "snake_case")]
-#[strum(serialize_all = "kebab-case")]
-pub enum Dataset {
-    /// KITTI raw, stereo-rectified colour frames (`kitti` in the published code).
-    Kitti,
-    /// KITTI odometry sequences.
-    KittiOdom,
-    /// Preprocessed Cityscapes triplets.
-    CityscapesPreprocessed,
-    /// A folder of video frames with one intrinsics JSON.
-    VideoFolder,
-}
 
 /// A network of a model folder, as `--models-to-load` names it.
 #[derive(
@@ -163,38 +94,6 @@ impl Default for ModelOptions {
     }
 }
 
-/// Where the frames come from.
-#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
-pub struct DataOptions {
-    /// Root of the training data.
-    pub data_path: PathBuf,
-    /// Its layout.
-    pub dataset: Dataset,
-    /// Which split's `train_files.txt` (and `val_files.txt`) to read.
-    pub split: Split,
-    /// The split files' folder (the published `splits/`).
-    pub splits_dir: PathBuf,
-    /// Normalised intrinsics JSON (3x3) of a video folder.
-    pub intrinsics: Option<PathBuf>,
-    /// Neighbouring frames are this many frames apart: the supervising frames and the lookup
-    /// frame (KITTI raw, KITTI odometry, video folders).
-    pub frame_stride: usize,
-}
-
-impl Default for DataOptions {
-    /// The published defaults, with the data in `data`.
-    fn default() -> Self {
-        DataOptions {
-            data_path: "data".into(),
-            dataset: Dataset::Kitti,
-            split: Split::EigenZhou,
-            splits_dir: "splits".into(),
-            intrinsics: None,
-            frame_stride: 1,
-        }
-    }
-}
-
 /// How long and how fast: the batch, the optimiser's schedule and the freeze.
 #[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct Schedule {
@@ -216,6 +115,14 @@ pub struct Schedule {
     pub max_steps: Option<usize>,
     /// Seed of the initial weights, the sampling order and the augmentations.
     pub seed: u64,
+    /// The learning rate grows linearly from a tenth at step 1 to the full rate at this step
+    /// (none: the full rate from the first step, as published).
+    #[serde(default)]
+    pub lr_warmup_steps: Option<usize>,
+    /// Before each update the gradients of all trained parameters together are scaled down to
+    /// this L2 norm where they exceed it (none: no clipping, as published).
+    #[serde(default)]
+    pub clip_grad_norm: Option<f64>,
 }
 
 impl Default for Schedule {
@@ -231,6 +138,8 @@ impl Default for Schedule {
             freeze_teacher_step: None,
             max_steps: None,
             seed: 0,
+            lr_warmup_steps: None,
+            clip_grad_norm: None,
         }
     }
 }
@@ -298,6 +207,13 @@ impl TrainOptions {
         }
     }
 
+    /// The offsets every sample must have: the current frame's and the loss's sources'.
+    pub fn loss_ids(&self) -> Vec<i32> {
+        std::iter::once(0)
+            .chain(self.step.source_ids.iter().copied())
+            .collect()
+    }
+
     /// The frames furthest from the current one that a sample needs, counted in the data's
     /// frame spacing.
     pub fn reach(&self) -> usize {
@@ -339,6 +255,17 @@ impl TrainOptions {
         }
         if self.schedule.max_steps == Some(0) {
             return fail("schedule.max_steps", "must be at least 1".into());
+        }
+        if self.schedule.lr_warmup_steps == Some(0) {
+            return fail("schedule.lr_warmup_steps", "must be at least 1".into());
+        }
+        if let Some(norm) = self.schedule.clip_grad_norm {
+            if !(norm.is_finite() && norm > 0.0) {
+                return fail(
+                    "schedule.clip_grad_norm",
+                    format!("must be finite and above 0 (got {norm})"),
+                );
+            }
         }
         if self.run.keep_checkpoints == Some(0) {
             return fail(
@@ -384,37 +311,48 @@ impl TrainOptions {
         Ok(())
     }
 
-    /// The fields whose change would make a resumed run another run: the networks' shapes, the
-    /// data and what a step reads from it, and the batches' composition (batch size and seed
-    /// fix every epoch's order). Returns the first that differs, by its field name.
-    pub fn resume_conflict(&self, stored: &TrainOptions) -> Option<&'static str> {
-        let (a, b) = (self, stored);
-        let fields: [(&'static str, bool); 14] = [
-            ("model.resnet", a.model.resnet == b.model.resnet),
-            ("model.height", a.model.height == b.model.height),
-            ("model.width", a.model.width == b.model.width),
-            (
-                "step.num_depth_bins",
-                a.step.num_depth_bins == b.step.num_depth_bins,
-            ),
-            ("step.binning", a.step.binning == b.step.binning),
-            ("step.source_ids", a.step.source_ids == b.step.source_ids),
-            ("step.lookup_ids", a.step.lookup_ids == b.step.lookup_ids),
-            ("data.data_path", a.data.data_path == b.data.data_path),
-            ("data.dataset", a.data.dataset == b.data.dataset),
-            ("data.split", a.data.split == b.data.split),
-            ("data.intrinsics", a.data.intrinsics == b.data.intrinsics),
-            (
-                "data.frame_stride",
-                a.data.frame_stride == b.data.frame_stride,
-            ),
-            (
-                "schedule.batch_size",
-                a.schedule.batch_size == b.schedule.batch_size,
-            ),
-            ("schedule.seed", a.schedule.seed == b.schedule.seed),
-        ];
-        fields.into_iter().find(|(_, same)| !same).map(|(f, _)| f)
+    /// The options a resumed run may change: how long it runs and how it is logged and kept.
+    /// Every other field decides what the run computes.
+    pub const RESUMABLE: [&'static str; 3] = ["run.", "schedule.num_epochs", "schedule.max_steps"];
+
+    /// Every field (by its name, `schedule.learning_rate`) whose value differs from the stored
+    /// run's, with the stored and the given value, other than those a resumed run may change
+    /// ([`TrainOptions::RESUMABLE`]).
+    pub fn resume_conflicts(&self, stored: &TrainOptions) -> Vec<Change> {
+        let given = serde_json::to_value(self).expect("options serialise");
+        let stored = serde_json::to_value(stored).expect("options serialise");
+        let mut changes = vec![];
+        differences("", &stored, &given, &mut changes);
+        changes.retain(|c| !Self::RESUMABLE.iter().any(|r| c.field.starts_with(r)));
+        changes
+    }
+}
+
+/// Collects the leaf fields where two serialised option trees differ.
+fn differences(at: &str, a: &serde_json::Value, b: &serde_json::Value, out: &mut Vec<Change>) {
+    use serde_json::Value;
+    match (a, b) {
+        (Value::Object(x), Value::Object(y)) => {
+            let keys: std::collections::BTreeSet<&String> = x.keys().chain(y.keys()).collect();
+            for k in keys {
+                let field = if at.is_empty() {
+                    k.clone()
+                } else {
+                    format!("{at}.{k}")
+                };
+                let (va, vb) = (
+                    x.get(k).unwrap_or(&Value::Null),
+                    y.get(k).unwrap_or(&Value::Null),
+                );
+                differences(&field, va, vb, out);
+            }
+        }
+        _ if a != b => out.push(Change {
+            field: at.to_string(),
+            stored: a.to_string(),
+            given: b.to_string(),
+        }),
+        _ => {}
     }
 }
 
@@ -464,17 +402,29 @@ mod tests {
     }
 
     #[test]
-    fn a_resume_that_changes_the_networks_or_the_data_is_named() {
+    fn a_resume_that_changes_what_the_run_computes_lists_every_change() {
         let stored = valid();
         let mut given = valid();
-        given.schedule.learning_rate = 3e-5;
         given.schedule.num_epochs = 40;
-        assert_eq!(given.resume_conflict(&stored), None);
+        given.schedule.max_steps = Some(9);
+        given.run.log_frequency = 7;
+        assert!(given.resume_conflicts(&stored).is_empty());
+        given.schedule.learning_rate = 3e-5;
+        given.step.ssim = false;
         given.model.resnet = ResnetDepth::R34;
-        assert_eq!(given.resume_conflict(&stored), Some("model.resnet"));
-        let mut given = valid();
-        given.data.frame_stride = 3;
-        assert_eq!(given.resume_conflict(&stored), Some("data.frame_stride"));
+        let fields: Vec<String> = given
+            .resume_conflicts(&stored)
+            .into_iter()
+            .map(|c| format!("{} {} {}", c.field, c.stored, c.given))
+            .collect();
+        assert_eq!(
+            fields,
+            [
+                "model.resnet \"r18\" \"r34\"",
+                "schedule.learning_rate 0.0001 3e-5",
+                "step.ssim true false"
+            ]
+        );
     }
 
     #[test]

@@ -16,7 +16,7 @@ use manydepth::paths::{self, PathMapper, PathVisitor};
 
 use crate::data::batch::Batch;
 use crate::step::{StepContext, TrainModels};
-use manydepth::viz::to_vec;
+use manydepth::to_vec;
 
 /// A float tensor of the source, flattened, with its shape and parameter id.
 struct Stored {

@@ -8,7 +8,7 @@ use burn::module::{Module, ModuleVisitor, Param};
 use burn::optim::GradientsParams;
 use burn::tensor::{Device, Tensor};
 use manydepth_testkit::test_device;
-use manydepth_train::data::batch::{Batch, FrameImages};
+use manydepth_train::data::batch::{Batch, BatchTruth, FrameImages};
 use manydepth_train::step::{MatchingAugmentation, StepConfig, StepContext, TrainModels};
 use manydepth_train::trainer::parallel::{data_parallel_step, Replicas};
 
@@ -32,6 +32,7 @@ fn part(b: &Batch, start: usize, len: usize) -> Batch {
             .collect(),
         k: b.k.iter().map(cut3).collect(),
         inv_k: b.inv_k.iter().map(cut3).collect(),
+        truth: BatchTruth::default(),
     }
 }
 

@@ -4,10 +4,10 @@ use std::collections::BTreeMap;
 use std::path::Path;
 
 use burn::tensor::{Device, Tensor};
-use manydepth::checkpoint::{load_model, LoadOptions, Teacher};
+use manydepth::checkpoint::{load_model, LoadOptions, Need};
 use manydepth::geometry::{invert4, matrix_tensor, DepthRange, Mat4};
 use manydepth_testkit::*;
-use manydepth_train::data::batch::{Batch, FrameImages};
+use manydepth_train::data::batch::{Batch, BatchTruth, FrameImages};
 use manydepth_train::step::{
     grad_norms, update_trackers, MatchingAugmentation, StepConfig, StepContext, StepOutputs,
     TrainModels,
@@ -15,7 +15,7 @@ use manydepth_train::step::{
 
 fn models(shared: &Path, device: &Device) -> TrainModels {
     let options = LoadOptions {
-        teacher: Teacher::Required,
+        teacher: Need::Required,
         binning: None,
         ..LoadOptions::default()
     };
@@ -55,7 +55,12 @@ fn batch(shared: &Path, device: &Device) -> Batch {
         inv_k.push(stack(mats.iter().map(|m| invert4(*m).unwrap()).collect()));
         k.push(stack(mats));
     }
-    Batch { frames, k, inv_k }
+    Batch {
+        frames,
+        k,
+        inv_k,
+        truth: BatchTruth::default(),
+    }
 }
 
 /// One step's outputs, gradient norms, the models after it, the manifest and `../shared`.
@@ -67,8 +72,8 @@ struct Run {
     shared: std::path::PathBuf,
 }
 
-fn run(augmentation: &[MatchingAugmentation]) -> Option<Run> {
-    let shared = shared()?;
+fn run(augmentation: &[MatchingAugmentation]) -> Run {
+    let shared = shared();
     let device = test_device().autodiff();
     let models = models(&shared, &device);
     let batch = batch(&shared, &device);
@@ -87,13 +92,13 @@ fn run(augmentation: &[MatchingAugmentation]) -> Option<Run> {
         &std::fs::read_to_string(reference(&shared, "manifest.json")).unwrap(),
     )
     .unwrap();
-    Some(Run {
+    Run {
         out,
         norms,
         models,
         manifest,
         shared,
-    })
+    }
 }
 
 fn scalar(t: &Tensor<1>) -> f64 {
@@ -194,34 +199,36 @@ fn check_grads(norms: &BTreeMap<String, f64>, expected: &serde_json::Value) {
 }
 
 #[test]
+#[cfg_attr(
+    without_shared_data,
+    ignore = "needs the reference data: ../shared or MANYDEPTH_SHARED"
+)]
 fn training_step_matches() {
-    let Some(Run {
+    let Run {
         out,
         norms,
         models,
         manifest,
         shared,
-    }) = run(&[MatchingAugmentation::None; 2])
-    else {
-        return;
-    };
+    } = run(&[MatchingAugmentation::None; 2]);
     let m = &manifest["train"];
     let r = |n: &str| reference(&shared, &format!("train/{n}.npy"));
+    let student = out.student.as_ref().expect("the student trains");
     assert_abs(
         "cam_T_cam_-1",
-        out.cam_t_cam[&-1].clone(),
+        student.cam_t_cam[&-1].clone(),
         &r("cam_T_cam_-1"),
         1e-5,
     );
     assert_abs(
         "cam_T_cam_1",
-        out.cam_t_cam[&1].clone(),
+        student.cam_t_cam[&1].clone(),
         &r("cam_T_cam_1"),
         1e-5,
     );
     assert_abs(
         "relative_pose_-1",
-        out.relative_poses[&-1].clone(),
+        student.relative_poses[&-1].clone(),
         &r("relative_pose_-1"),
         1e-5,
     );
@@ -234,15 +241,19 @@ fn training_step_matches() {
         );
         assert_abs(
             &format!("disp{i}"),
-            out.disp[i].clone(),
+            student.disp[i].clone(),
             &r(&format!("disp{i}")),
             1e-4,
         );
     }
-    let lowest = equal_fraction("lowest_cost", out.lowest_cost.clone(), &r("lowest_cost"));
+    let lowest = equal_fraction(
+        "lowest_cost",
+        student.lowest_cost.clone(),
+        &r("lowest_cost"),
+    );
     let cmask = equal_fraction(
         "consistency_mask",
-        out.consistency_mask.clone(),
+        student.consistency_mask.clone(),
         &r("consistency_mask"),
     );
     eprintln!("lowest_cost equal on {lowest}, consistency mask on {cmask}");
@@ -274,37 +285,39 @@ fn training_step_matches() {
 }
 
 #[test]
+#[cfg_attr(
+    without_shared_data,
+    ignore = "needs the reference data: ../shared or MANYDEPTH_SHARED"
+)]
 fn augmented_training_step_matches() {
     let aug = [
         MatchingAugmentation::StaticCamera,
         MatchingAugmentation::ZeroCostVolume,
     ];
-    let Some(Run {
+    let Run {
         out,
         norms,
         manifest,
         shared,
         ..
-    }) = run(&aug)
-    else {
-        return;
-    };
+    } = run(&aug);
     let m = &manifest["train_augmented"];
     let r = |n: &str| reference(&shared, &format!("train/{n}.npy"));
+    let student = out.student.as_ref().expect("the student trains");
     assert_abs(
         "augmented_disp0",
-        out.disp[0].clone(),
+        student.disp[0].clone(),
         &r("augmented_disp0"),
         1e-4,
     );
     let lowest = equal_fraction(
         "lowest_cost",
-        out.lowest_cost.clone(),
+        student.lowest_cost.clone(),
         &r("augmented_lowest_cost"),
     );
     let cmask = equal_fraction(
         "consistency_mask",
-        out.consistency_mask.clone(),
+        student.consistency_mask.clone(),
         &r("augmented_consistency_mask"),
     );
     eprintln!("augmented: lowest_cost equal on {lowest}, consistency mask on {cmask}");
@@ -317,9 +330,9 @@ fn augmented_training_step_matches() {
 /// other batch order (the same gradient mathematically) moves some bias-gradient norms by as
 /// much as they differ from the published ones. `cargo test --test parity_train -- --ignored`.
 #[test]
-#[ignore]
+#[ignore = "a measurement behind the tolerances, not a check"]
 fn bias_gradients_depend_on_summation_order() {
-    let Some(shared) = shared() else { return };
+    let shared = shared();
     let device = test_device().autodiff();
     let config = StepConfig::default();
     let swap4 = |t: Tensor<4>| Tensor::cat(vec![t.clone().narrow(0, 1, 1), t.narrow(0, 0, 1)], 0);

@@ -6,20 +6,20 @@ use std::io::Cursor;
 use std::sync::OnceLock;
 
 use manydepth_testkit::mutation::{apply, cases, edits};
-use manydepth_testkit::shared;
+use manydepth_testkit::shared_if_present;
 use manydepth_train::data::cityscapes;
 use manydepth_train::data::dataset::parse_triplet_camera;
 use manydepth_train::data::kitti;
-use manydepth_train::eval::gt::{parse_calib, parse_depth_png, parse_gt, parse_velodyne, write_gt};
-use manydepth_train::eval::pose::parse_poses;
+use manydepth_train::data::kitti::{parse_depth_png, parse_poses};
+use manydepth_train::eval::gt::{parse_calib, parse_gt, parse_velodyne, write_gt};
 use proptest::prelude::*;
 
 const CASES: u32 = 300;
 
 /// A file of `../shared`, or a small stand-in where `../shared` is absent (the mutations still
-/// run; `shared()` fails under CI=true).
+/// run; `shared_if_present()` fails under CI=true).
 fn seed(relative: &str, stand_in: &[u8]) -> Vec<u8> {
-    match shared() {
+    match shared_if_present() {
         Some(dir) => std::fs::read(dir.join(relative)).unwrap(),
         None => stand_in.to_vec(),
     }
@@ -52,7 +52,7 @@ fn split_seed() -> &'static [u8] {
 fn depth_png_seed() -> &'static [u8] {
     static SEED: OnceLock<Vec<u8>> = OnceLock::new();
     SEED.get_or_init(|| {
-        if let Some(dir) = shared() {
+        if let Some(dir) = shared_if_present() {
             return std::fs::read(dir.join("data/samples/kitti_depth_gt/depth/0000000005.png"))
                 .unwrap();
         }
@@ -140,7 +140,7 @@ fn the_seeds_parse() {
     assert!(kitti::parse_split(&text(split_seed())).is_ok());
     assert!(parse_depth_png(depth_png_seed()).is_ok());
     assert_eq!(parse_gt(Cursor::new(npz_seed())).unwrap().len(), 2);
-    if shared().is_some() {
+    if shared_if_present().is_some() {
         assert!(parse_calib(&text(calib_seed())).contains_key("P_rect_02"));
     }
 }

@@ -6,7 +6,7 @@ use manydepth::geometry::DepthRange;
 use manydepth::model::matching_encoder::DepthBinning;
 use manydepth::model::resnet::ResnetDepth;
 use manydepth::{Intrinsics, ModelConfig};
-use manydepth_train::data::batch::{camera_pyramid, Batch, FrameImages, SCALES};
+use manydepth_train::data::batch::{camera_pyramid, Batch, BatchTruth, FrameImages, SCALES};
 
 /// Samples in [`batch`].
 pub const BATCH: usize = 4;
@@ -51,5 +51,10 @@ pub fn batch(device: &Device) -> Batch {
         })
         .collect();
     let (k, inv_k) = camera_pyramid(&[Intrinsics::KITTI; BATCH], SIZE, SIZE, device).unwrap();
-    Batch { frames, k, inv_k }
+    Batch {
+        frames,
+        k,
+        inv_k,
+        truth: BatchTruth::default(),
+    }
 }

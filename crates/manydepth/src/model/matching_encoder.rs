@@ -12,34 +12,25 @@ use crate::geometry::DepthRange;
 use crate::ops::cost_volume;
 
 /// How the depth planes are spaced between the minimum and maximum depth.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[derive(
+    Debug,
+    Clone,
+    Copy,
+    PartialEq,
+    Eq,
+    serde::Serialize,
+    serde::Deserialize,
+    strum::EnumString,
+    strum::Display,
+    strum::VariantNames,
+)]
 #[serde(rename_all = "lowercase")]
+#[strum(serialize_all = "lowercase")]
 pub enum DepthBinning {
     /// Evenly in depth (the published default).
     Linear,
     /// Evenly in disparity.
     Inverse,
-}
-
-impl std::str::FromStr for DepthBinning {
-    type Err = String;
-
-    fn from_str(s: &str) -> Result<Self, String> {
-        match s {
-            "linear" => Ok(DepthBinning::Linear),
-            "inverse" => Ok(DepthBinning::Inverse),
-            _ => Err(format!("'{s}' is not a depth binning (linear or inverse)")),
-        }
-    }
-}
-
-impl std::fmt::Display for DepthBinning {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.write_str(match self {
-            DepthBinning::Linear => "linear",
-            DepthBinning::Inverse => "inverse",
-        })
-    }
 }
 
 /// The depth of each cost-volume plane, increasing.

@@ -111,7 +111,7 @@ impl ModelConfig {
         }
         self.bins.check().map_err(|problem| crate::Error::Invalid {
             what: "depth-bin range",
-            problem,
+            problem: problem.to_string(),
         })
     }
 }

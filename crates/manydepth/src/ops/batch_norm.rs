@@ -46,7 +46,7 @@ pub trait BatchNormBackend: burn::backend::Backend {
 /// - `x`: `[batch, channels, height, width]`
 /// - `gamma`, `beta`: `[channels]`
 /// - output: as `x`; mean and variance `[channels]`
-pub fn batch_norm_train(
+pub(crate) fn batch_norm_train(
     x: Tensor<4>,
     gamma: Tensor<1>,
     beta: Tensor<1>,

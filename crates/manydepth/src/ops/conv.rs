@@ -28,7 +28,7 @@ use burn::tensor::{Shape, Slice, Tensor};
 
 /// What lies beyond the image's edge for [`conv`].
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum Border {
+pub(crate) enum Border {
     /// Zeros (`padding=p` in PyTorch).
     Zero,
     /// The image mirrored without repeating the edge pixel (`ReflectionPad2d(1)`); one pixel
@@ -38,7 +38,7 @@ pub enum Border {
 
 /// How [`conv`] walks its input: a square kernel's stride and the border added on every side.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub struct ConvWindow {
+pub(crate) struct ConvWindow {
     /// The step between output pixels, in input pixels, along both axes.
     pub stride: usize,
     /// Pixels of `border` added on each side of the input.
@@ -49,7 +49,7 @@ pub struct ConvWindow {
 
 impl ConvWindow {
     /// The window of a 3x3 convolution that keeps the size: stride 1, one pixel of `border`.
-    pub fn same_3x3(border: Border) -> Self {
+    pub(crate) fn same_3x3(border: Border) -> Self {
         Self {
             stride: 1,
             padding: 1,
@@ -60,7 +60,7 @@ impl ConvWindow {
 
 /// What [`conv_elu`] and [`conv`] apply to the convolution's result.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum Activation {
+pub(crate) enum Activation {
     /// The result as it is.
     Identity,
     /// ELU with alpha 1: `x` above zero, `exp(x) - 1` otherwise.
@@ -153,7 +153,12 @@ pub trait ConvBackend: burn::backend::Backend {
 ///
 /// # Panics
 /// On a [`Border::Reflect`] window whose padding is not 1.
-pub fn conv(x: Tensor<4>, weight: Tensor<4>, bias: Tensor<1>, window: ConvWindow) -> Tensor<4> {
+pub(crate) fn conv(
+    x: Tensor<4>,
+    weight: Tensor<4>,
+    bias: Tensor<1>,
+    window: ConvWindow,
+) -> Tensor<4> {
     activated(x, weight, bias, window, Activation::Identity)
 }
 
@@ -161,7 +166,12 @@ pub fn conv(x: Tensor<4>, weight: Tensor<4>, bias: Tensor<1>, window: ConvWindow
 ///
 /// # Shapes
 /// As [`conv`].
-pub fn conv_elu(x: Tensor<4>, weight: Tensor<4>, bias: Tensor<1>, window: ConvWindow) -> Tensor<4> {
+pub(crate) fn conv_elu(
+    x: Tensor<4>,
+    weight: Tensor<4>,
+    bias: Tensor<1>,
+    window: ConvWindow,
+) -> Tensor<4> {
     activated(x, weight, bias, window, Activation::Elu)
 }
 

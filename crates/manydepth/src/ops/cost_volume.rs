@@ -9,7 +9,7 @@ use rayon::prelude::*;
 
 /// Shapes of one cost-volume call, batch first.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub struct CostVolumeDims {
+pub(crate) struct CostVolumeDims {
     /// Items in the batch.
     pub batch: usize,
     /// Lookup frames per item.
@@ -26,7 +26,7 @@ pub struct CostVolumeDims {
 
 /// Host inputs, all row-major f32: `current` (B,C,H,W), `lookup` (B,N,C,H,W), `poses` (B,N,4,4),
 /// `k` and `inv_k` (B,4,4), `depth_bins` (D).
-pub struct CostVolumeInputs<'a> {
+pub(crate) struct CostVolumeInputs<'a> {
     /// The current frame's features.
     pub current: &'a [f32],
     /// The lookup frames' features.
@@ -43,7 +43,7 @@ pub struct CostVolumeInputs<'a> {
 
 /// The volume (B,D,H,W), with missing entries replaced by the pixel's maximum over planes, and
 /// the missing mask (B,D,H,W) as 0/1.
-pub struct CostVolumeOutputs {
+pub(crate) struct CostVolumeOutputs {
     /// Mean feature distance per plane and pixel.
     pub volume: Vec<f32>,
     /// 1 where no lookup frame matched.
@@ -54,7 +54,10 @@ pub struct CostVolumeOutputs {
 pub(crate) const BORDER: usize = 2;
 
 /// Computes the cost volume on the CPU, parallel over depth planes.
-pub fn cost_volume_cpu(dims: CostVolumeDims, inputs: &CostVolumeInputs) -> CostVolumeOutputs {
+pub(crate) fn cost_volume_cpu(
+    dims: CostVolumeDims,
+    inputs: &CostVolumeInputs,
+) -> CostVolumeOutputs {
     let CostVolumeDims {
         batch,
         frames,

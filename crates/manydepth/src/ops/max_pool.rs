@@ -38,7 +38,7 @@ fn pooled(n: usize) -> usize {
 /// # Shapes
 /// - `x`: `[batch, channels, height, width]`
 /// - output: `[batch, channels, (height - 1) / 2 + 1, (width - 1) / 2 + 1]`
-pub fn max_pool_3x3_s2(x: Tensor<4>) -> Tensor<4> {
+pub(crate) fn max_pool_3x3_s2(x: Tensor<4>) -> Tensor<4> {
     #[cfg(feature = "flex")]
     {
         use burn::backend::Dispatch;

@@ -8,27 +8,29 @@
 #[cfg(feature = "train")]
 pub use adam::{adam_step, has_adam_step, AdamStep};
 #[cfg(feature = "train")]
-pub use batch_norm::batch_norm_train;
-pub use conv::{conv, conv_elu, Border, ConvWindow};
+pub(crate) use batch_norm::batch_norm_train;
+pub(crate) use conv::{conv, conv_elu, Border, ConvWindow};
 #[cfg(feature = "train")]
 pub use dssim::dssim;
 #[cfg(feature = "train")]
 pub use grid_sample::grid_sample_border;
-pub use max_pool::max_pool_3x3_s2;
+pub(crate) use max_pool::max_pool_3x3_s2;
 
 #[cfg(feature = "train")]
-pub mod adam;
+pub(crate) mod adam;
 #[cfg(feature = "train")]
-pub mod batch_norm;
-pub mod conv;
-pub mod cost_volume;
+pub(crate) mod batch_norm;
+pub(crate) mod conv;
+pub(crate) mod cost_volume;
 #[cfg(feature = "cubecl")]
 mod cube;
+#[cfg(all(test, feature = "train"))]
+mod devices;
 #[cfg(feature = "train")]
-pub mod dssim;
+pub(crate) mod dssim;
 #[cfg(feature = "train")]
-pub mod grid_sample;
-pub mod max_pool;
+pub(crate) mod grid_sample;
+pub(crate) mod max_pool;
 
 use burn::backend::tensor::FloatTensor;
 #[cfg(feature = "flex")]
@@ -116,7 +118,7 @@ impl CostVolumeBackend for burn::backend::Flex {
 /// - `k`, `inv_k`: `[batch, 4, 4]`
 /// - `depth_bins`: `[planes]`
 /// - output: `([batch, planes, h, w], [batch, planes, h, w])`
-pub fn cost_volume(
+pub(crate) fn cost_volume(
     current: Tensor<4>,
     lookup: Tensor<5>,
     poses: Tensor<4>,

@@ -4,7 +4,7 @@ use std::collections::BTreeSet;
 use std::path::Path;
 
 use burn::tensor::Tensor;
-use manydepth::checkpoint::{load_model, save_model, LoadOptions, Teacher};
+use manydepth::checkpoint::{load_model, save_model, LoadOptions, Need};
 use manydepth::geometry::Intrinsics;
 use manydepth::model::matching_encoder::DepthBinning;
 use manydepth::model::resnet::ResnetDepth;
@@ -42,14 +42,18 @@ fn pth_keys(path: &Path) -> BTreeSet<String> {
 }
 
 #[test]
+#[cfg_attr(
+    without_shared_data,
+    ignore = "needs the reference data: ../shared or MANYDEPTH_SHARED"
+)]
 fn saved_folder_uses_official_names_and_predicts_the_same() {
-    let Some(shared) = shared() else { return };
+    let shared = shared();
     let device = test_device();
     let weights = reference(&shared, "weights");
     let model = load_model(
         &weights,
         LoadOptions {
-            teacher: Teacher::Required,
+            teacher: Need::Required,
             binning: None,
             ..LoadOptions::default()
         },
@@ -73,7 +77,7 @@ fn saved_folder_uses_official_names_and_predicts_the_same() {
     let again = load_model(
         dir.path(),
         LoadOptions {
-            teacher: Teacher::Required,
+            teacher: Need::Required,
             binning: None,
             ..LoadOptions::default()
         },
@@ -117,7 +121,7 @@ fn resnet50_models_round_trip() {
     let again = load_model(
         dir.path(),
         LoadOptions {
-            teacher: Teacher::Required,
+            teacher: Need::Required,
             binning: None,
             ..LoadOptions::default()
         },
@@ -138,8 +142,12 @@ fn resnet50_models_round_trip() {
 }
 
 #[test]
+#[cfg_attr(
+    without_shared_data,
+    ignore = "needs the reference data: ../shared or MANYDEPTH_SHARED"
+)]
 fn broken_files_name_the_file() {
-    let Some(shared) = shared() else { return };
+    let shared = shared();
     let device = test_device();
     let weights = reference(&shared, "weights");
     let tmp = tempfile::tempdir().unwrap();
@@ -150,7 +158,7 @@ fn broken_files_name_the_file() {
     let err = load_model(
         tmp.path(),
         LoadOptions {
-            teacher: Teacher::Required,
+            teacher: Need::Required,
             binning: None,
             ..LoadOptions::default()
         },
@@ -164,7 +172,7 @@ fn broken_files_name_the_file() {
     let err = load_model(
         tmp.path(),
         LoadOptions {
-            teacher: Teacher::Skip,
+            teacher: Need::Skip,
             binning: None,
             ..LoadOptions::default()
         },
@@ -183,7 +191,7 @@ fn broken_files_name_the_file() {
     let err = load_model(
         tmp.path(),
         LoadOptions {
-            teacher: Teacher::Skip,
+            teacher: Need::Skip,
             binning: None,
             ..LoadOptions::default()
         },

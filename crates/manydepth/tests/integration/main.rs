@@ -2,6 +2,5 @@
 //! the whole stack (burn, and wgpu where compiled in) is linked once, not once per file.
 
 mod checkpoint;
-mod devices;
 mod parity_infer;
 mod parsers;

@@ -1,7 +1,7 @@
 //! Parity with the published code's inference (`../shared/reference/infer`).
 
 use burn::tensor::{Device, Tensor};
-use manydepth::checkpoint::{load_model, LoadOptions, Teacher};
+use manydepth::checkpoint::{load_model, LoadOptions, Need};
 use manydepth::geometry::Intrinsics;
 use manydepth::model::matching_encoder::MatchingIntrinsics;
 use manydepth::model::ManyDepth;
@@ -17,13 +17,13 @@ struct Setup {
     k: MatchingIntrinsics,
 }
 
-fn setup() -> Option<Setup> {
-    let shared = shared()?;
+fn setup() -> Setup {
+    let shared = shared();
     let device = test_device();
     let model = load_model(
         &reference(&shared, "weights"),
         LoadOptions {
-            teacher: Teacher::Required,
+            teacher: Need::Required,
             binning: None,
             ..LoadOptions::default()
         },
@@ -37,19 +37,23 @@ fn setup() -> Option<Setup> {
         k: tensor(&r("K_quarter"), &device),
         inv_k: tensor(&r("invK_quarter"), &device),
     };
-    Some(Setup {
+    Setup {
         shared,
         device,
         model,
         target,
         source,
         k,
-    })
+    }
 }
 
 #[test]
+#[cfg_attr(
+    without_shared_data,
+    ignore = "needs the reference data: ../shared or MANYDEPTH_SHARED"
+)]
 fn config_and_intrinsics_match_the_checkpoint() {
-    let Some(s) = setup() else { return };
+    let s = setup();
     let c = *s.model.config();
     assert_eq!((c.width, c.height, c.num_depth_bins), (640, 192, 96));
     assert_eq!((c.bins.min, c.bins.max), (0.75, 23.5));
@@ -66,8 +70,12 @@ fn config_and_intrinsics_match_the_checkpoint() {
 }
 
 #[test]
+#[cfg_attr(
+    without_shared_data,
+    ignore = "needs the reference data: ../shared or MANYDEPTH_SHARED"
+)]
 fn pose_network_matches() {
-    let Some(s) = setup() else { return };
+    let s = setup();
     let r = |n: &str| reference(&s.shared, &format!("infer/{n}.npy"));
     let feats = s
         .model
@@ -91,7 +99,7 @@ fn pose_network_matches() {
 }
 
 fn check_mode(mode: Mode) {
-    let Some(s) = setup() else { return };
+    let s = setup();
     let dir = format!("infer/{}", mode.name());
     let r = |n: &str| reference(&s.shared, &format!("{dir}/{n}.npy"));
     let pred = s
@@ -149,23 +157,39 @@ fn check_mode(mode: Mode) {
 }
 
 #[test]
+#[cfg_attr(
+    without_shared_data,
+    ignore = "needs the reference data: ../shared or MANYDEPTH_SHARED"
+)]
 fn multi_mode_matches() {
     check_mode(Mode::Multi);
 }
 
 #[test]
+#[cfg_attr(
+    without_shared_data,
+    ignore = "needs the reference data: ../shared or MANYDEPTH_SHARED"
+)]
 fn mono_mode_matches() {
     check_mode(Mode::Mono);
 }
 
 #[test]
+#[cfg_attr(
+    without_shared_data,
+    ignore = "needs the reference data: ../shared or MANYDEPTH_SHARED"
+)]
 fn static_mode_matches() {
     check_mode(Mode::Static);
 }
 
 #[test]
+#[cfg_attr(
+    without_shared_data,
+    ignore = "needs the reference data: ../shared or MANYDEPTH_SHARED"
+)]
 fn teacher_loads_and_runs() {
-    let Some(s) = setup() else { return };
+    let s = setup();
     let mono = s
         .model
         .teacher()

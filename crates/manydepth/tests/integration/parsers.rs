@@ -10,14 +10,15 @@ use manydepth::image::decode_rgb;
 use manydepth::model::pose::PoseDecoderConfig;
 use manydepth::{Intrinsics, ManyDepth};
 use manydepth_testkit::mutation::{apply, cases, edits};
-use manydepth_testkit::{reference, shared, test_device};
+use manydepth_testkit::{reference, shared_if_present, test_device};
 use proptest::prelude::*;
 
 /// The pose decoder's checkpoint: the published `pose.pth` (5 MB), or none without `../shared`.
 fn pth_seed() -> Option<&'static [u8]> {
     static SEED: OnceLock<Option<Vec<u8>>> = OnceLock::new();
     SEED.get_or_init(|| {
-        shared().map(|s| std::fs::read(reference(&s, "weights").join("pose.pth")).unwrap())
+        shared_if_present()
+            .map(|s| std::fs::read(reference(&s, "weights").join("pose.pth")).unwrap())
     })
     .as_deref()
 }

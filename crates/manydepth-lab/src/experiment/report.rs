@@ -5,7 +5,7 @@ use std::collections::BTreeSet;
 
 use manydepth::Mode;
 use manydepth_train::eval::metrics::DepthMetrics;
-use manydepth_train::eval::EvalReport;
+use manydepth_train::eval::{Diagnostics, EvalReport};
 
 use super::published::PublishedRun;
 use super::{ExperimentResults, Scored, SeedRun, Variant};
@@ -97,13 +97,10 @@ pub fn scored_steps(runs: &[SeedRun], variant: Variant) -> BTreeSet<usize> {
 /// Means and spreads over seeds for every variant, score and step.
 pub fn summarise(runs: &[SeedRun]) -> Vec<Summary> {
     let mut out = vec![];
-    for variant in [Variant::Manydepth, Variant::NoMotionMasking] {
-        let Some(first) = runs.iter().find(|r| r.variant == variant) else {
-            continue;
-        };
-        for point in &first.curve {
-            for scored in Scored::ALL {
-                let reports = reports(runs, variant, scored, point.step);
+    for variant in Variant::ALL {
+        for step in scored_steps(runs, variant) {
+            for &scored in variant.scored() {
+                let reports = reports(runs, variant, scored, step);
                 let metric = |f: fn(&DepthMetrics) -> f64| {
                     let v: Vec<f64> = reports
                         .iter()
@@ -132,7 +129,7 @@ pub fn summarise(runs: &[SeedRun]) -> Vec<Summary> {
                 out.push(Summary {
                     variant,
                     scored,
-                    step: point.step,
+                    step,
                     abs_rel,
                     sq_rel,
                     rmse,
@@ -347,6 +344,14 @@ pub fn findings(runs: &[SeedRun], steps: usize, freeze: usize) -> Vec<Finding> {
             "abs_rel",
             abs_rel,
         ),
+        compare(
+            runs,
+            "The pose network does as well as the true poses",
+            side(md, multi, steps),
+            side(Variant::GtPose, multi, steps),
+            "abs_rel",
+            abs_rel,
+        ),
     ]
     .into_iter()
     .chain(frozen_phase(runs, steps, freeze))
@@ -395,6 +400,7 @@ pub fn markdown(results: &ExperimentResults, plots: &[(String, String)]) -> Stri
     s.push_str(&runs_section(results));
     s.push_str(&final_table(results));
     s.push_str(&curve_table(results));
+    s.push_str(&diagnostics_table(results));
     for (description, file) in plots {
         s.push_str(&format!("\n![{description}]({file})\n"));
     }
@@ -450,8 +456,11 @@ fn runs_section(results: &ExperimentResults) -> String {
         let frozen = r
             .teacher_frozen_at
             .map_or("not frozen".into(), |s| format!("frozen at step {s}"));
+        let stopped = r.off_track.as_ref().map_or(String::new(), |o| {
+            format!("; **stopped off track at step {}**: {}", o.step, o.reason)
+        });
         s.push_str(&format!(
-            "- `{}` seed {}: {} steps, {frozen}, {:.0} min of training here\n",
+            "- `{}` seed {}: {} steps, {frozen}, {:.0} min of training here{stopped}\n",
             r.variant.name(),
             r.seed,
             r.steps,
@@ -478,10 +487,11 @@ fn final_table(results: &ExperimentResults) -> String {
         if row.step == 0 && row.variant != Variant::Manydepth {
             continue;
         }
-        let model = if row.step == 0 {
-            "untrained".to_string()
-        } else {
-            row.variant.name().to_string()
+        let model = match (row.step, row.variant) {
+            (0, _) => "untrained".to_string(),
+            (_, Variant::Supervised) => "supervised (true depth: the ceiling)".to_string(),
+            (_, Variant::GtPose) => "gt_pose (true poses: a control)".to_string(),
+            (_, v) => v.name().to_string(),
         };
         s.push_str(&format!(
             "| {model} | {} | {} | {} | {} | {} | {} | {} |\n",
@@ -538,15 +548,77 @@ fn findings_section(results: &ExperimentResults) -> String {
     s
 }
 
+/// What the predictions looked like at each scored step, per variant, as means over seeds.
+fn diagnostics_table(results: &ExperimentResults) -> String {
+    let mut s = String::from(
+        "\n## Diagnostics\n\nMeans over seeds at each scored step: the correlation of the pose \
+         network's translation length with the true one over the test frames (and their mean \
+         ratio: the network's scale), the mean predicted disparity of the images' top and \
+         bottom thirds (a top nearer than the bottom is the collapse), both of the headline \
+         score (multi, or the teacher of the supervised control), and the share of pixels the \
+         teacher's automasking kept at the last logged training step.\n\n\
+         | variant | step | translation r | translation ratio | disparity top / bottom | automask share |\n\
+         |---|---|---|---|---|---|\n",
+    );
+    let mean = |v: Vec<f64>| Stat::of(&v).map_or("-".into(), |st| format!("{:.3}", st.mean));
+    for variant in Variant::ALL {
+        for step in scored_steps(&results.runs, variant) {
+            let runs: Vec<&SeedRun> = results
+                .runs
+                .iter()
+                .filter(|r| r.variant == variant)
+                .collect();
+            let diagnostics: Vec<_> = runs
+                .iter()
+                .filter_map(|r| r.score(step, variant.headline())?.diagnostics)
+                .collect();
+            if diagnostics.is_empty() {
+                continue;
+            }
+            let pick = |f: fn(&Diagnostics) -> Option<f64>| {
+                mean(diagnostics.iter().filter_map(f).collect())
+            };
+            let shares: Vec<f64> = runs
+                .iter()
+                .filter_map(|r| r.curve.iter().find(|p| p.step == step)?.automask_share)
+                .collect();
+            s.push_str(&format!(
+                "| {} | {step} | {} | {} | {} / {} | {} |\n",
+                variant.name(),
+                pick(|d| d.translation_correlation),
+                pick(|d| d.translation_ratio),
+                pick(|d| Some(d.disparity_top_third)),
+                pick(|d| Some(d.disparity_bottom_third)),
+                mean(shares),
+            ));
+        }
+    }
+    s
+}
+
 /// abs_rel against step for this implementation and, where given, the published one.
 fn curve_table(results: &ExperimentResults) -> String {
-    let ours = |scored: Scored, step: usize| {
+    let of = |variant: Variant, scored: Scored, step: usize| {
         results
             .summary
             .iter()
-            .find(|r| r.variant == Variant::Manydepth && r.scored == scored && r.step == step)
+            .find(|r| r.variant == variant && r.scored == scored && r.step == step)
             .map(|r| r.abs_rel)
     };
+    let ours = |scored: Scored, step: usize| of(Variant::Manydepth, scored, step);
+    let has = |variant: Variant| results.runs.iter().any(|r| r.variant == variant);
+    let controls: Vec<(Variant, Scored, &str)> = [
+        (
+            Variant::GtPose,
+            Scored::Network(Mode::Multi),
+            "gt-pose multi",
+        ),
+        (Variant::GtPose, Scored::Teacher, "gt-pose teacher"),
+        (Variant::Supervised, Scored::Teacher, "supervised"),
+    ]
+    .into_iter()
+    .filter(|(v, _, _)| has(*v))
+    .collect();
     let mut steps: Vec<usize> = results
         .summary
         .iter()
@@ -558,6 +630,13 @@ fn curve_table(results: &ExperimentResults) -> String {
             .published
             .iter()
             .flat_map(|p| p.curve.iter().map(|c| c.step)),
+    );
+    steps.extend(
+        results
+            .summary
+            .iter()
+            .filter(|r| controls.iter().any(|(v, _, _)| *v == r.variant))
+            .map(|r| r.step),
     );
     steps.sort_unstable();
     steps.dedup();
@@ -576,18 +655,26 @@ fn curve_table(results: &ExperimentResults) -> String {
             }
         })
     };
+    let control_heads: String = controls.iter().map(|(_, _, h)| format!(" {h} |")).collect();
     let mut s = format!(
         "\n## Learning curves (abs_rel)\n\nOurs and the published code's: mean ± standard \
-         deviation over seeds. The last two columns: the paired per-seed difference of ours \
-         ± its standard error, `*` where beyond twice it. No network: a constant depth {:.3}, \
-         the training split's row medians {:.3}.\n\n\
-         | step | multi | mono | static | teacher | published multi | published zero cv | published teacher | multi - mono | multi - teacher |\n\
-         |---|---|---|---|---|---|---|---|---|---|\n",
-        results.reference.constant.abs_rel, results.reference.row_median.abs_rel
+         deviation over seeds. The paired columns: the per-seed difference of ours ± its \
+         standard error, `*` where beyond twice it. No network: a constant depth {:.3}, the \
+         training split's row medians {:.3}. The controls, where run: gt-pose (ManyDepth with \
+         the true poses) and supervised (the teacher's network on the true depth).\n\n\
+         | step | multi | mono | static | teacher | published multi | published zero cv | published teacher | multi - mono | multi - teacher |{control_heads}\n\
+         |---|---|---|---|---|---|---|---|---|---|{}\n",
+        results.reference.constant.abs_rel,
+        results.reference.row_median.abs_rel,
+        "---|".repeat(controls.len())
     );
     for step in steps {
+        let control_cells: String = controls
+            .iter()
+            .map(|&(v, scored, _)| format!(" {} |", cell(of(v, scored, step))))
+            .collect();
         s.push_str(&format!(
-            "| {step} | {} | {} | {} | {} | {} | {} | {} | {} | {} |\n",
+            "| {step} | {} | {} | {} | {} | {} | {} | {} | {} | {} |{control_cells}\n",
             cell(ours(Scored::Network(Mode::Multi), step)),
             cell(ours(Scored::Network(Mode::Mono), step)),
             cell(ours(Scored::Network(Mode::Static), step)),
@@ -650,8 +737,10 @@ mod tests {
                                 }
                             })
                             .to_vec(),
+                        automask_share: None,
                     })
                     .collect(),
+                off_track: None,
             })
             .collect()
     }

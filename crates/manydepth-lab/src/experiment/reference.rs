@@ -5,8 +5,9 @@
 use std::path::Path;
 
 use anyhow::Result;
+use manydepth_train::data::kitti::read_depth_png;
 use manydepth_train::data::kitti::{read_split, KittiRaw};
-use manydepth_train::eval::gt::{read_depth_png, read_gt};
+use manydepth_train::eval::gt::read_gt;
 use manydepth_train::eval::metrics::{evaluate_frame, DepthMetrics, Protocol, Scaling};
 
 use crate::synth::parallax::{self, Parallax};

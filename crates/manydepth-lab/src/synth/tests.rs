@@ -4,8 +4,7 @@
 use std::path::Path;
 
 use manydepth::geometry::{invert4, mat4_mul};
-use manydepth_train::eval::gt::read_depth_png;
-use manydepth_train::eval::pose::read_poses;
+use manydepth_train::data::kitti::{read_depth_png, read_poses};
 
 use super::world::{World, WorldOptions, CAMERA_HEIGHT};
 use super::{camera, drive_folder, run_synth, SynthOptions};

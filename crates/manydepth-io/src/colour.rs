@@ -1,13 +1,30 @@
-//! Pictures: colour maps of disparity and error, saved atomically, and tensors read back for
-//! them.
+//! Pictures: colour maps of disparity and error (matplotlib's maps, 256 levels), saved whole or
+//! not at all.
 
 use std::path::Path;
 
-use burn::tensor::Tensor;
 use image::RgbImage;
 
 use crate::error::{Error, Result};
-use crate::io::atomic_write_with;
+use crate::output::Transaction;
+
+/// The colour maps offered.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum ColourMap {
+    /// matplotlib's magma: the published demo's for disparity.
+    Magma,
+    /// Google's turbo (the error maps).
+    Turbo,
+}
+
+impl ColourMap {
+    fn gradient(self) -> colorous::Gradient {
+        match self {
+            ColourMap::Magma => colorous::MAGMA,
+            ColourMap::Turbo => colorous::TURBO,
+        }
+    }
+}
 
 /// The q-th percentile (0..100) with linear interpolation, as numpy computes it.
 pub fn percentile(values: &[f32], q: f64) -> f32 {
@@ -22,16 +39,17 @@ pub fn percentile(values: &[f32], q: f64) -> f32 {
     v[lo] + (v[hi] - v[lo]) * t
 }
 
-/// Colour-maps a (H, W) field row-major with `gradient`, `vmin..vmax` to its ends (clamped;
-/// NaN maps to the low end).
+/// Colour-maps a (H, W) field row-major with `map`, `vmin..vmax` to its ends (clamped; NaN
+/// maps to the low end).
 pub fn colorize(
     values: &[f32],
     width: u32,
     height: u32,
     vmin: f32,
     vmax: f32,
-    gradient: colorous::Gradient,
+    map: ColourMap,
 ) -> RgbImage {
+    let gradient = map.gradient();
     let span = if vmax > vmin { vmax - vmin } else { 1.0 };
     RgbImage::from_fn(width, height, |x, y| {
         let v = values[(y * width + x) as usize];
@@ -48,11 +66,28 @@ pub fn colorize(
 pub fn colorize_disparity(values: &[f32], width: u32, height: u32) -> RgbImage {
     let vmin = values.iter().copied().fold(f32::INFINITY, f32::min);
     let vmax = percentile(values, 95.0);
-    colorize(values, width, height, vmin, vmax, colorous::MAGMA)
+    colorize(values, width, height, vmin, vmax, ColourMap::Magma)
 }
 
-/// Saves an image (colour, 8- or 16-bit grey) atomically; the format follows the extension.
+/// Saves an image (colour, 8- or 16-bit grey) whole or not at all; the format follows the
+/// extension.
 pub fn save_image<P>(img: &image::ImageBuffer<P, Vec<P::Subpixel>>, path: &Path) -> Result<()>
+where
+    P: image::PixelWithColorType,
+    [P::Subpixel]: image::EncodableLayout,
+{
+    let mut transaction = Transaction::new();
+    stage_image(&mut transaction, img, path)?;
+    transaction.commit()
+}
+
+/// Writes an image as `path` in `transaction` (renamed into place when it commits); returns
+/// the temporary name it has until then.
+pub fn stage_image<P>(
+    transaction: &mut Transaction,
+    img: &image::ImageBuffer<P, Vec<P::Subpixel>>,
+    path: &Path,
+) -> Result<std::path::PathBuf>
 where
     P: image::PixelWithColorType,
     [P::Subpixel]: image::EncodableLayout,
@@ -63,17 +98,8 @@ where
     };
     let format = image::ImageFormat::from_path(path)
         .map_err(|_| fail("unknown image format (use .png)".into()))?;
-    atomic_write_with(path, |tmp| {
-        img.save_with_format(tmp, format)
-            .map_err(|e| fail(format!("cannot write: {e}")))
-    })
-}
-
-/// A tensor's values as a flat f32 vector (read back from its device).
-pub fn to_vec<const D: usize>(tensor: Tensor<D>) -> Vec<f32> {
-    tensor
-        .into_data()
-        .convert::<f32>()
-        .try_into_vec::<f32>()
-        .expect("converted to f32")
+    let tmp = transaction.stage(path)?;
+    img.save_with_format(&tmp, format)
+        .map_err(|e| fail(format!("cannot write: {e}")))?;
+    Ok(tmp)
 }

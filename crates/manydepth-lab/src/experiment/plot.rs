@@ -27,10 +27,27 @@ struct Curve {
 }
 
 fn ours(results: &ExperimentResults, scored: Scored, colour: RGBColor) -> Curve {
-    let points = scored_steps(&results.runs, Variant::Manydepth)
+    of(
+        results,
+        Variant::Manydepth,
+        scored,
+        format!("ours, {}", scored.name()),
+        colour,
+    )
+}
+
+/// A variant's score against step.
+fn of(
+    results: &ExperimentResults,
+    variant: Variant,
+    scored: Scored,
+    label: String,
+    colour: RGBColor,
+) -> Curve {
+    let points = scored_steps(&results.runs, variant)
         .into_iter()
         .filter_map(|step| {
-            let values: Vec<f64> = reports(&results.runs, Variant::Manydepth, scored, step)
+            let values: Vec<f64> = reports(&results.runs, variant, scored, step)
                 .into_iter()
                 .filter_map(|(_, r)| r.metrics.map(|m| m.abs_rel))
                 .collect();
@@ -38,7 +55,7 @@ fn ours(results: &ExperimentResults, scored: Scored, colour: RGBColor) -> Curve 
         })
         .collect();
     Curve {
-        label: format!("ours, {}", scored.name()),
+        label,
         points,
         colour,
     }
@@ -109,10 +126,25 @@ pub fn learning_curves(results: &ExperimentResults, stem: &Path) -> Result<Vec<(
         ),
         ours(results, Scored::Network(Mode::Mono), RGBColor(255, 127, 14)),
         ours(results, Scored::Teacher, RGBColor(44, 160, 44)),
+        of(
+            results,
+            Variant::GtPose,
+            Scored::Network(Mode::Multi),
+            "gt-pose control, multi".into(),
+            RGBColor(23, 190, 207),
+        ),
+        of(
+            results,
+            Variant::Supervised,
+            Scored::Teacher,
+            "supervised ceiling".into(),
+            RGBColor(188, 189, 34),
+        ),
     ];
-    let last = scored_steps(&results.runs, Variant::Manydepth)
-        .last()
-        .copied()
+    let last = Variant::ALL
+        .iter()
+        .filter_map(|&v| scored_steps(&results.runs, v).last().copied())
+        .max()
         .unwrap_or(1) as f64;
     let level = |label: &str, value: f64, colour| Curve {
         label: format!("{label} {value:.3}"),
@@ -250,7 +282,7 @@ fn draw(curves: &[Curve], caption: &str, y_desc: &str, path: &Path) -> Result<()
         root.present()?;
     }
     let image = image::RgbImage::from_raw(w, h, buffer).expect("one RGB pixel per buffer entry");
-    manydepth::viz::save_image(&image, path)?;
+    manydepth_io::colour::save_image(&image, path)?;
     Ok(())
 }
 

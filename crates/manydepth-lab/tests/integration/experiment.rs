@@ -11,7 +11,7 @@ fn tiny_experiment(out: &Path) -> std::process::Output {
 }
 
 fn tiny_experiment_with(out: &Path, extra: &[&str]) -> std::process::Output {
-    Command::new(env!("CARGO_BIN_EXE_manydepth"))
+    Command::new(env!("CARGO_BIN_EXE_manydepth-lab"))
         .args(["experiment", "--out", out.to_str().unwrap()])
         .args(extra)
         .args(["--sequences", "4", "--frames", "5"])

@@ -9,9 +9,8 @@ use std::path::Path;
 use anyhow::{bail, Context, Result};
 use manydepth::geometry::{mat4_mul, Mat4};
 use manydepth::Intrinsics;
-use manydepth_train::data::kitti::{KittiRaw, SplitLine};
-use manydepth_train::eval::gt::read_depth_png;
-use manydepth_train::eval::pose::{invert_rigid, read_poses};
+use manydepth_train::data::kitti::{read_depth_png, read_poses, KittiRaw, SplitLine};
+use manydepth_train::eval::pose::invert_rigid;
 
 /// The depth error whose image separation is measured (the paper's gap between ManyDepth and a
 /// single-frame network on KITTI is about 15% of abs_rel).

@@ -4,10 +4,11 @@
 //! flex against itself.
 
 use burn::tensor::{Device, Tensor, TensorData};
-use manydepth::geometry::{invert4, matrix_tensor};
-use manydepth::ops::{conv, cost_volume, Border, ConvWindow};
-use manydepth::Intrinsics;
 use manydepth_testkit::{test_device, values};
+
+use super::{conv, cost_volume, Border, ConvWindow};
+use crate::geometry::{invert4, matrix_tensor};
+use crate::Intrinsics;
 
 /// Deterministic pseudo-random values in [0, 1).
 fn noise(n: usize, seed: u32) -> Vec<f32> {
@@ -68,7 +69,7 @@ fn volume(device: &Device) -> (Vec<f32>, Vec<f32>) {
 #[test]
 fn the_device_kernel_matches_the_cpu_kernel() {
     let device = test_device();
-    let (cpu_volume, cpu_missing) = volume(&manydepth::DeviceSpec::Cpu.open().unwrap());
+    let (cpu_volume, cpu_missing) = volume(&crate::DeviceSpec::Cpu.open().unwrap());
     let (volume, missing) = volume(&device);
     let scale = cpu_volume.iter().fold(0f32, |m, v| m.max(v.abs()));
     let diff = cpu_volume
@@ -119,7 +120,7 @@ fn convolution(device: &Device, window: ConvWindow, k: usize, size: [usize; 5]) 
 #[test]
 fn the_convolution_and_its_gradients_match_the_cpu() {
     let device = test_device();
-    let cpu_device = manydepth::DeviceSpec::Cpu.open().unwrap();
+    let cpu_device = crate::DeviceSpec::Cpu.open().unwrap();
     let same = ConvWindow::same_3x3;
     let stem = ConvWindow {
         stride: 2,

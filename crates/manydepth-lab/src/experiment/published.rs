@@ -7,7 +7,7 @@ use std::path::Path;
 
 use anyhow::{Context, Result};
 
-use crate::train::WeightsInit;
+use manydepth_cli::values::WeightsInit;
 
 use super::report::Stat;
 use super::Recipe;
@@ -26,8 +26,27 @@ pub struct PublishedPoint {
 /// script's versions before `LR` and `STRIDE`).
 const LEARNING_RATE: f64 = 1e-4;
 
+/// The line a run's log may start with to record the script's `WARMUP` and `CLIP` settings,
+/// which its own header does not print: `published options: warmup N, clip X` (0: off).
+const OPTIONS_LINE: &str = "published options: ";
+
+/// The warm-up and clipping a log records (none where it has no options line).
+fn parse_options(text: &str) -> (Option<usize>, Option<f64>) {
+    let Some(line) = text.lines().find_map(|l| l.strip_prefix(OPTIONS_LINE)) else {
+        return (None, None);
+    };
+    let value = |key: &str| {
+        line.split(", ")
+            .find_map(|f| f.strip_prefix(key))
+            .and_then(|v| v.trim().parse::<f64>().ok())
+            .filter(|v| *v > 0.0)
+    };
+    (value("warmup ").map(|v| v as usize), value("clip "))
+}
+
 /// Reads the recipe from a log's first line, `published code on ROOT: N train, M test, WxH bB,
 /// S steps, freeze at F, seed S[, stride N, lr R]`; the script always starts from scratch.
+/// Warm-up and clipping are read from the options line; the gt-pose scale does not apply.
 fn parse_recipe(header: &str) -> Option<Recipe> {
     let rest = header.strip_prefix("published code on ")?;
     let fields: Vec<&str> = rest.rsplit_once(": ")?.1.split(", ").collect();
@@ -51,6 +70,10 @@ fn parse_recipe(header: &str) -> Option<Recipe> {
         learning_rate,
         encoder_init: WeightsInit::Scratch,
         frame_stride: stride,
+        lr_warmup_steps: None,
+        clip_grad_norm: None,
+        v1_multiscale: false,
+        gt_pose_scale: 0.0,
     })
 }
 
@@ -104,12 +127,14 @@ pub fn read_logs(dir: &Path, expected: &Recipe) -> Result<Vec<PublishedRun>> {
         .map(|path| {
             let text = std::fs::read_to_string(path)
                 .with_context(|| format!("{}: unreadable", path.display()))?;
-            let recipe = text.lines().find_map(parse_recipe).with_context(|| {
+            let mut recipe = text.lines().find_map(parse_recipe).with_context(|| {
                 format!(
                     "{}: no `published code on ...` line giving the recipe",
                     path.display()
                 )
             })?;
+            (recipe.lr_warmup_steps, recipe.clip_grad_norm) = parse_options(&text);
+            recipe.gt_pose_scale = expected.gt_pose_scale;
             if recipe != *expected {
                 anyhow::bail!(
                     "{}: trained with {recipe}, this experiment with {expected}: the curves \

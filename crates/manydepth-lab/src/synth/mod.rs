@@ -23,13 +23,13 @@ pub mod world;
 use std::path::{Path, PathBuf};
 
 use anyhow::{bail, Context, Result};
-use manydepth::io::atomic_write;
-use manydepth::viz::save_image;
 use manydepth::Intrinsics;
+use manydepth_io::colour::save_image;
+use manydepth_io::output::atomic_write;
 use manydepth_train::data::kitti::read_split;
 
-use crate::progress::Bar;
-use crate::values::{count, number32};
+use manydepth_cli::progress::Bar;
+use manydepth_cli::values::{count, number32};
 pub use render::{Camera, Frame};
 pub use world::{World, WorldOptions};
 
@@ -292,26 +292,75 @@ impl SynthOptions {
         }
         // A frame's colour rays (three floats each), its depth, mask and image.
         let per_frame = self.width * self.height * (self.supersample.pow(2) * 12 + 16);
-        crate::memory::check_fits("rendering a frame", per_frame as u64)?;
-        manydepth::io::check_writable(&self.out.join("synth.json"))?;
+        manydepth_cli::memory::check_fits("rendering a frame", per_frame as u64)?;
+        use manydepth_io::output::{check, Output};
+        check(&[], &[Output::replaced("--out", &self.out)])?;
         Ok(())
     }
 }
 
-/// Generates the data set; `synth.json` is written last, so its presence means complete.
+/// Bytes a data set of these options takes on disk, about: each frame's colour PNG (about
+/// 2.5 bytes a pixel for rendered streets), 16-bit depth PNG and mask.
+fn disk_estimate(opts: &SynthOptions) -> u64 {
+    let pixels = (opts.width * opts.height) as u64;
+    (opts.sequences * opts.frames) as u64 * pixels * 4 + (1 << 20)
+}
+
+/// Generates the data set: rendered into a temporary folder beside `--out`, which takes its
+/// place when every file is written (`synth.json` last), so that a failure or an interrupt
+/// leaves what was there before. An earlier data set there is replaced with `overwrite`;
+/// anything else there is never removed.
 pub fn run_synth(opts: &SynthOptions) -> Result<SynthManifest> {
     opts.validate()?;
-    let manifest_path = opts.out.join("synth.json");
-    if manifest_path.is_file() && !opts.overwrite {
-        bail!(
-            "{}: a data set is already there (--overwrite replaces it)",
-            opts.out.display()
-        );
+    let target = &opts.out;
+    if target.exists() {
+        let empty = std::fs::read_dir(target).is_ok_and(|mut d| d.next().is_none());
+        if target.join("synth.json").is_file() && !opts.overwrite {
+            bail!(
+                "{}: a data set is already there (--overwrite replaces it)",
+                target.display()
+            );
+        }
+        if !(empty || target.join("synth.json").is_file()) {
+            bail!(
+                "--out {}: holds other files than a data set of this program; choose an empty or \
+                 new folder",
+                target.display()
+            );
+        }
     }
-    let _ = std::fs::remove_file(&manifest_path);
+    manydepth_io::resources::check_disk("the data set", target, disk_estimate(opts))?;
+    let name = target.file_name().map(|n| n.to_string_lossy().into_owned());
+    let staging = target.with_file_name(format!(
+        ".{}.tmp-{}",
+        name.unwrap_or_default(),
+        std::process::id()
+    ));
+    let _ = std::fs::remove_dir_all(&staging);
+    std::fs::create_dir_all(&staging).with_context(|| format!("creating {}", staging.display()))?;
+    manydepth_io::output::register_scratch(&staging);
+    let result = render_into(opts, &staging).and_then(|manifest| {
+        if target.exists() {
+            std::fs::remove_dir_all(target)
+                .with_context(|| format!("replacing {}", target.display()))?;
+        }
+        std::fs::rename(&staging, target)
+            .with_context(|| format!("moving the data set into {}", target.display()))?;
+        Ok(manifest)
+    });
+    if result.is_err() {
+        let _ = std::fs::remove_dir_all(&staging);
+    }
+    manydepth_io::output::forget_scratch(&staging);
+    result
+}
+
+/// Renders every file of the data set into `out`.
+fn render_into(opts: &SynthOptions, out: &Path) -> Result<SynthManifest> {
+    let manifest_path = out.join("synth.json");
     let cam = camera(opts.width, opts.height);
     for (name, text) in calib_files(&cam) {
-        atomic_write(&opts.out.join(DATE).join(name), text.as_bytes())?;
+        atomic_write(&out.join(DATE).join(name), text.as_bytes())?;
     }
     let mut bar = Bar::default();
     bar.start("frames", (opts.sequences * opts.frames) as u64);
@@ -321,7 +370,7 @@ pub fn run_synth(opts: &SynthOptions) -> Result<SynthManifest> {
     for s in 0..opts.sequences {
         let world = world(opts, s);
         let folder = drive_folder(s);
-        let drive = opts.out.join(&folder);
+        let drive = out.join(&folder);
         for t in 0..opts.frames {
             write_frame(
                 &world.render(t, &cam, opts.supersample),
@@ -364,16 +413,13 @@ pub fn run_synth(opts: &SynthOptions) -> Result<SynthManifest> {
         let mut text = lines.join("\n");
         text.push('\n');
         atomic_write(
-            &opts
-                .out
-                .join("splits/synth")
-                .join(format!("{name}_files.txt")),
+            &out.join("splits/synth").join(format!("{name}_files.txt")),
             text.as_bytes(),
         )?;
     }
     let k = Intrinsics::KITTI.k;
     atomic_write(
-        &opts.out.join("intrinsics.json"),
+        &out.join("intrinsics.json"),
         serde_json::to_string_pretty(&k)?.as_bytes(),
     )?;
     let manifest = SynthManifest {

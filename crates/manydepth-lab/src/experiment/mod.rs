@@ -14,27 +14,25 @@ use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use anyhow::{bail, Context, Result};
-use manydepth::io::atomic_write;
 use manydepth::{Device, Mode};
+use manydepth_io::output::atomic_write;
 use manydepth_train::eval::metrics::Scaling;
 use manydepth_train::eval::{export_gt, run_eval, EvalReport, EvalRequest, EvalSplit};
-use manydepth_train::step::StepConfig;
-use manydepth_train::trainer::checkpoint::{
-    last_checkpoint, save_folder_atomically, save_untrained, TrainState,
-};
+use manydepth_train::step::{PoseSource, StepConfig, Supervision};
+use manydepth_train::trainer::checkpoint::{last_checkpoint, save_folder_atomically, TrainState};
 use manydepth_train::trainer::initial_models;
 use manydepth_train::trainer::options::{
     DataOptions, Dataset, EncoderInit, ModelOptions, RunOptions, Schedule, Split,
 };
 use manydepth_train::{run_train, TrainOptions};
 
-use crate::memory;
-use crate::progress::Bar;
 use crate::synth::{run_synth, SynthManifest, SynthOptions};
-use crate::train::WeightsInit;
-use crate::values::{count, number, number32};
-use crate::DeviceArgs;
 use manydepth::model::resnet::ResnetDepth;
+use manydepth_cli::memory;
+use manydepth_cli::progress::Bar;
+use manydepth_cli::values::WeightsInit;
+use manydepth_cli::values::{count, number, number32};
+use manydepth_cli::DeviceArgs;
 use published::PublishedRun;
 use reference::ReferenceLines;
 use report::{findings, markdown, summarise, Finding, Summary};
@@ -47,15 +45,47 @@ pub enum Variant {
     Manydepth,
     /// The same, trained with --disable-motion-masking (no consistency mask).
     NoMotionMasking,
+    /// A control: ManyDepth with the true poses (translations scaled by --gt-pose-scale) in
+    /// place of the pose network, for the reprojection and the cost volume. It tells "depth
+    /// cannot be learnt from this photometric signal" from "the pose network does not
+    /// bootstrap".
+    GtPose,
+    /// A control: the teacher's network trained on the true depth (scale-invariant log loss)
+    /// at the same size, batch, rate and steps: the ceiling of that budget.
+    Supervised,
 }
 
 impl Variant {
+    /// Every variant, in report order.
+    pub const ALL: [Variant; 4] = [
+        Variant::Manydepth,
+        Variant::NoMotionMasking,
+        Variant::GtPose,
+        Variant::Supervised,
+    ];
+
     /// The name in file names and tables.
     pub fn name(self) -> &'static str {
         match self {
             Variant::Manydepth => "manydepth",
             Variant::NoMotionMasking => "no_motion_masking",
+            Variant::GtPose => "gt_pose",
+            Variant::Supervised => "supervised",
         }
+    }
+
+    /// What is scored of it: every mode and the teacher, or the teacher alone where only the
+    /// teacher trains.
+    pub fn scored(self) -> &'static [Scored] {
+        match self {
+            Variant::Supervised => &[Scored::Teacher],
+            _ => &Scored::ALL,
+        }
+    }
+
+    /// The score its learning is judged by.
+    pub fn headline(self) -> Scored {
+        self.scored()[0]
     }
 }
 
@@ -145,6 +175,33 @@ pub struct ExperimentOptions {
     /// Which models to train in this invocation (the others are reported if already trained).
     #[arg(long, value_enum, value_delimiter = ',', default_values_t = [Variant::Manydepth, Variant::NoMotionMasking])]
     pub variants: Vec<Variant>,
+    /// Held-out sequences rendered for testing (every --test-stride-th frame of each is
+    /// scored: 30 frames per sequence of 150).
+    #[arg(long, default_value_t = 2, allow_negative_numbers = true, value_parser = count(1, 1000))]
+    pub test_sequences: usize,
+    /// The gt-pose control's factor on the true translations (metres), so that they fit the
+    /// untrained networks' depths of about 0.2 units.
+    #[arg(long, default_value_t = 0.1, allow_negative_numbers = true, value_parser = number(0.0, 1000.0, true))]
+    pub gt_pose_scale: f64,
+    /// Warm-up: the learning rate grows linearly from a tenth at step 1 to the full rate at
+    /// step N (`train --lr-warmup-steps`).
+    #[arg(long, allow_negative_numbers = true, value_parser = count(1, 1_000_000_000))]
+    pub lr_warmup_steps: Option<usize>,
+    /// Clip the joint gradient norm of all trained parameters (`train --clip-grad-norm`).
+    #[arg(long, allow_negative_numbers = true, value_parser = number(0.0, 1e12, true))]
+    pub clip_grad_norm: Option<f64>,
+    /// Every loss at its scale's own resolution (`train --v1-multiscale`): the coarse scales
+    /// see motions of many pixels at full resolution as a few.
+    #[arg(long)]
+    pub v1_multiscale: bool,
+    /// Keep training runs that go off track (their headline abs_rel more than
+    /// --off-track-margin above the untrained networks', or the top third predicted nearer
+    /// than the bottom) instead of stopping them there.
+    #[arg(long)]
+    pub keep_off_track: bool,
+    /// How far above the untrained abs_rel a scored step may be before its run is stopped.
+    #[arg(long, default_value_t = 0.1, allow_negative_numbers = true, value_parser = number(0.0, 100.0, true))]
+    pub off_track_margin: f64,
     /// torchvision's ImageNet ResNet-18 checkpoint (`resnet18-f37072fd.pth`): both encoders
     /// start from it, as in the paper (`train --weights-init pretrained`); from scratch without.
     #[arg(long)]
@@ -180,6 +237,22 @@ pub struct Recipe {
     /// The supervising and lookup frames are this many frames apart.
     #[serde(default = "one")]
     pub frame_stride: usize,
+    /// The warm-up's length in steps, where there is one.
+    #[serde(default)]
+    pub lr_warmup_steps: Option<usize>,
+    /// The joint gradient norm clipped to, where clipped.
+    #[serde(default)]
+    pub clip_grad_norm: Option<f64>,
+    /// Losses at each scale's own resolution.
+    #[serde(default)]
+    pub v1_multiscale: bool,
+    /// The gt-pose control's factor on the true translations.
+    #[serde(default = "tenth")]
+    pub gt_pose_scale: f64,
+}
+
+fn tenth() -> f64 {
+    0.1
 }
 
 fn one() -> usize {
@@ -208,7 +281,17 @@ impl std::fmt::Display for Recipe {
             self.learning_rate,
             self.encoders(),
             self.frame_stride
-        )
+        )?;
+        if let Some(n) = self.lr_warmup_steps {
+            write!(f, ", warm-up {n} steps")?;
+        }
+        if let Some(norm) = self.clip_grad_norm {
+            write!(f, ", gradient norm clipped at {norm}")?;
+        }
+        if self.v1_multiscale {
+            write!(f, ", losses at each scale's resolution (v1)")?;
+        }
+        Ok(())
     }
 }
 
@@ -228,9 +311,42 @@ pub struct CurvePoint {
     pub step: usize,
     /// Every kind of score.
     pub scores: Vec<Score>,
+    /// The teacher's automasking at the last logged training step up to this one: the share
+    /// of pixels whose reprojection it kept.
+    pub automask_share: Option<f64>,
 }
 
 impl CurvePoint {
+    /// One line for the log: the headline abs_rel and the diagnostics.
+    pub fn summary(&self, variant: Variant) -> String {
+        let headline = variant.headline();
+        let Some(report) = self.get(headline) else {
+            return "not scored".into();
+        };
+        let mut line = match report.metrics {
+            Some(m) => format!(
+                "{} abs_rel {:.3} (a1 {:.2})",
+                headline.name(),
+                m.abs_rel,
+                m.a1
+            ),
+            None => format!("{} scored", headline.name()),
+        };
+        if let Some(d) = report.diagnostics {
+            line.push_str(&format!(
+                ", disparity top/bottom {:.3}/{:.3}",
+                d.disparity_top_third, d.disparity_bottom_third
+            ));
+            if let (Some(r), Some(ratio)) = (d.translation_correlation, d.translation_ratio) {
+                line.push_str(&format!(", translation r {r:.2} (length ratio {ratio:.3})"));
+            }
+        }
+        if let Some(share) = self.automask_share {
+            line.push_str(&format!(", automask share {share:.2}"));
+        }
+        line
+    }
+
     /// The score of `scored`, where evaluated.
     pub fn get(&self, scored: Scored) -> Option<&EvalReport> {
         self.scores
@@ -255,6 +371,17 @@ pub struct SeedRun {
     pub seconds: f64,
     /// The learning curve.
     pub curve: Vec<CurvePoint>,
+    /// Where the run was stopped for going off track, and why.
+    pub off_track: Option<OffTrack>,
+}
+
+/// A run stopped early: at a scored step it was off track (see [`off_track`]).
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct OffTrack {
+    /// The scored step.
+    pub step: usize,
+    /// What was wrong there.
+    pub reason: String,
 }
 
 impl SeedRun {
@@ -325,7 +452,7 @@ impl ExperimentOptions {
             stops: 1.0,
             speed_scale: self.speed_scale,
             val_sequences: 1,
-            test_sequences: 2,
+            test_sequences: self.test_sequences,
             test_stride: 5,
             supersample: 2,
             max_gt_depth: 80.0,
@@ -346,6 +473,10 @@ impl ExperimentOptions {
                 None => WeightsInit::Scratch,
             },
             frame_stride: self.frame_stride,
+            lr_warmup_steps: self.lr_warmup_steps,
+            clip_grad_norm: self.clip_grad_norm,
+            v1_multiscale: self.v1_multiscale,
+            gt_pose_scale: self.gt_pose_scale,
         }
     }
 
@@ -373,6 +504,17 @@ impl ExperimentOptions {
             },
             step: StepConfig {
                 motion_masking: variant != Variant::NoMotionMasking,
+                v1_multiscale: self.v1_multiscale,
+                poses: match variant {
+                    Variant::GtPose => PoseSource::GroundTruth {
+                        translation_scale: self.gt_pose_scale,
+                    },
+                    _ => PoseSource::Network,
+                },
+                supervision: match variant {
+                    Variant::Supervised => Supervision::GroundTruthDepth,
+                    _ => Supervision::Photometric,
+                },
                 ..defaults.step
             },
             data: DataOptions {
@@ -390,6 +532,8 @@ impl ExperimentOptions {
                 freeze_teacher_step: Some(self.freeze_step()),
                 max_steps: Some(steps),
                 seed,
+                lr_warmup_steps: self.lr_warmup_steps,
+                clip_grad_norm: self.clip_grad_norm,
                 ..defaults.schedule
             },
             run: RunOptions {
@@ -540,7 +684,9 @@ pub fn prepare(opts: &ExperimentOptions, device: &Device) -> Result<Prepared> {
         if !dir.join("encoder.safetensors").is_file() {
             let options = opts.train_options(Variant::Manydepth, seed, opts.steps);
             let (models, bins) = initial_models(&options, &device.clone().autodiff())?;
-            save_untrained(&models, options.model_config(bins), &dir)?;
+            // The baseline that training is compared with, as a model folder.
+            let model = models.to_model(options.model_config(bins));
+            save_folder_atomically(&dir, |tmp| Ok(model.save(tmp)?))?;
         }
     }
     let reference = reference::measure(
@@ -648,30 +794,43 @@ fn score_file(opts: &ExperimentOptions, name: &str, step: usize, scored: Scored)
         .join(format!("{name}_step{step}_{}.json", scored.name()))
 }
 
-/// The scores of a model at one step, where an earlier invocation wrote them all.
-fn cached(opts: &ExperimentOptions, name: &str, step: usize) -> Option<CurvePoint> {
-    let scores = Scored::ALL
-        .into_iter()
-        .map(|scored| {
+/// The scores `scored` of a model at one step, where an earlier invocation wrote them all.
+fn cached(
+    opts: &ExperimentOptions,
+    name: &str,
+    step: usize,
+    scored: &[Scored],
+) -> Option<CurvePoint> {
+    let scores = scored
+        .iter()
+        .map(|&scored| {
             let text = std::fs::read_to_string(score_file(opts, name, step, scored)).ok()?;
             let report = serde_json::from_str(&text).ok()?;
             Some(Score { scored, report })
         })
         .collect::<Option<Vec<_>>>()?;
-    Some(CurvePoint { step, scores })
+    Some(CurvePoint {
+        step,
+        scores,
+        automask_share: None,
+    })
 }
 
-/// Every score of a model folder at one step, each kept in `eval/` for later invocations.
+/// The scores `scored` of a model folder at one step, each kept in `eval/` for later
+/// invocations. `true_poses`: the gt-pose control's cost volume from the true poses, scaled.
+#[allow(clippy::too_many_arguments)]
 fn score(
     opts: &ExperimentOptions,
     prepared: &Prepared,
     name: &str,
     model: &Path,
     step: usize,
+    scored: &[Scored],
+    true_poses: Option<f64>,
     device: &Device,
 ) -> Result<CurvePoint> {
     let mut scores = vec![];
-    for scored in Scored::ALL {
+    for &scored in scored {
         let req = EvalRequest {
             model: model.to_path_buf(),
             data_path: opts.data_dir(),
@@ -696,15 +855,69 @@ fn score(
             ttr_steps: 0,
             moving_masks: true,
             frame_stride: opts.frame_stride,
+            true_poses,
         };
         let report = run_eval(&req, device, &mut Bar::default())?;
         scores.push(Score { scored, report });
     }
-    Ok(CurvePoint { step, scores })
+    Ok(CurvePoint {
+        step,
+        scores,
+        automask_share: None,
+    })
+}
+
+/// Why a scored step is off track, where it is: the variant's headline abs_rel above the
+/// untrained networks' by more than `margin`, or the image's top third predicted far nearer
+/// than its bottom (the collapse of the unstable recipes: a street's top is far).
+pub fn off_track(
+    variant: Variant,
+    untrained: &CurvePoint,
+    point: &CurvePoint,
+    margin: f64,
+) -> Option<String> {
+    let headline = variant.headline();
+    let now = point.get(headline)?;
+    let before = untrained.get(headline)?.metrics?.abs_rel;
+    let after = now.metrics?.abs_rel;
+    if after > before + margin {
+        return Some(format!(
+            "{} abs_rel {after:.3}, more than {margin} above the untrained networks' {before:.3}",
+            headline.name()
+        ));
+    }
+    let d = now.diagnostics?;
+    (d.disparity_top_third > 1.5 * d.disparity_bottom_third).then(|| {
+        format!(
+            "the top third predicted nearer than the bottom (mean disparity {:.3} against {:.3})",
+            d.disparity_top_third, d.disparity_bottom_third
+        )
+    })
+}
+
+fn off_track_file(opts: &ExperimentOptions, variant: Variant, seed: u64) -> PathBuf {
+    opts.run_dir(variant, seed).join("off_track.json")
+}
+
+/// The teacher's automask share at the last training step logged up to `step` (the run's
+/// `log.jsonl`; none where nothing was logged).
+fn automask_share(
+    opts: &ExperimentOptions,
+    variant: Variant,
+    seed: u64,
+    step: usize,
+) -> Option<f64> {
+    let text = std::fs::read_to_string(opts.run_dir(variant, seed).join("log.jsonl")).ok()?;
+    text.lines()
+        .filter_map(|line| serde_json::from_str::<serde_json::Value>(line).ok())
+        .filter(|v| v["step"].as_u64().is_some_and(|s| s as usize <= step))
+        .filter_map(|v| v["automask_share"].as_f64())
+        .last()
 }
 
 /// A variant from a seed: trained to each evaluation step in turn and scored there (or read
-/// back where scored before). Without `train`, only what is already scored is reported.
+/// back where scored before), until the last step or until it goes off track. Without
+/// `train`, only what is already scored is reported.
 fn seed_run(
     opts: &ExperimentOptions,
     prepared: &Prepared,
@@ -714,7 +927,7 @@ fn seed_run(
     device: &Device,
 ) -> Result<Option<SeedRun>> {
     let untrained = format!("untrained_seed{seed}");
-    let start = match cached(opts, &untrained, 0) {
+    let mut start = match cached(opts, &untrained, 0, &Scored::ALL) {
         Some(point) => point,
         None => score(
             opts,
@@ -722,36 +935,77 @@ fn seed_run(
             &untrained,
             &untrained_dir(opts, seed),
             0,
+            &Scored::ALL,
+            None,
             device,
         )?,
     };
+    start
+        .scores
+        .retain(|s| variant.scored().contains(&s.scored));
     let name = ExperimentOptions::run_name(variant, seed);
+    let stopped_file = off_track_file(opts, variant, seed);
+    let mut stopped: Option<OffTrack> = std::fs::read_to_string(&stopped_file)
+        .ok()
+        .and_then(|t| serde_json::from_str(&t).ok());
     let mut curve = vec![start];
     for step in opts.eval_steps() {
-        if let Some(point) = cached(opts, &name, step) {
-            curve.push(point);
-            continue;
+        if stopped.as_ref().is_some_and(|s| step > s.step) {
+            break;
         }
-        if !train {
-            return Ok(None);
-        }
-        let dir = train_to(opts, variant, seed, step, device)?;
-        let state = TrainState::read(&dir)?;
-        if state.step != step {
-            bail!(
-                "{}: at step {}, where the experiment scores step {step} (remove the run to redo it)",
-                dir.display(),
-                state.step
-            );
-        }
-        let point = score(opts, prepared, &name, &dir, step, device)?;
-        let multi = |p: &CurvePoint| {
-            p.get(Scored::Network(Mode::Multi))
-                .and_then(|r| r.metrics)
-                .map_or(f64::INFINITY, |m| m.abs_rel)
+        let point = match cached(opts, &name, step, variant.scored()) {
+            Some(point) => point,
+            None if !train => return Ok(None),
+            None => {
+                let dir = train_to(opts, variant, seed, step, device)?;
+                let state = TrainState::read(&dir)?;
+                if state.step != step {
+                    bail!(
+                        "{}: at step {}, where the experiment scores step {step} (remove the \
+                         run to redo it)",
+                        dir.display(),
+                        state.step
+                    );
+                }
+                let true_poses = (variant == Variant::GtPose).then_some(opts.gt_pose_scale);
+                let point = score(
+                    opts,
+                    prepared,
+                    &name,
+                    &dir,
+                    step,
+                    variant.scored(),
+                    true_poses,
+                    device,
+                )?;
+                let headline = |p: &CurvePoint| {
+                    p.get(variant.headline())
+                        .and_then(|r| r.metrics)
+                        .map_or(f64::INFINITY, |m| m.abs_rel)
+                };
+                if curve[1..].iter().all(|p| headline(&point) < headline(p)) {
+                    keep_best(&dir, &opts.run_dir(variant, seed).join("best"))?;
+                }
+                if let (false, Some(reason)) = (
+                    opts.keep_off_track,
+                    off_track(variant, &curve[0], &point, opts.off_track_margin),
+                ) {
+                    eprintln!(
+                        "{name}: off track at step {step} ({reason}): stopped, not trained further"
+                    );
+                    let record = OffTrack { step, reason };
+                    atomic_write(&stopped_file, serde_json::to_string(&record)?.as_bytes())?;
+                    stopped = Some(record);
+                }
+                point
+            }
         };
-        if curve[1..].iter().all(|p| multi(&point) < multi(p)) {
-            keep_best(&dir, &opts.run_dir(variant, seed).join("best"))?;
+        let point = CurvePoint {
+            automask_share: automask_share(opts, variant, seed, step),
+            ..point
+        };
+        if train {
+            eprintln!("{name} step {step}: {}", point.summary(variant));
         }
         curve.push(point);
     }
@@ -759,10 +1013,11 @@ fn seed_run(
     Ok(Some(SeedRun {
         variant,
         seed,
-        steps: opts.steps,
+        steps: curve.last().map_or(0, |p| p.step),
         teacher_frozen_at: state.and_then(|s| s.teacher_frozen_at),
         seconds: seconds_so_far(opts, variant, seed),
         curve,
+        off_track: stopped,
     }))
 }
 
@@ -791,7 +1046,7 @@ pub fn run_experiment(opts: &ExperimentOptions, device: &Device) -> Result<Exper
         (5 * networks) as f64 / 1e9
     );
     let mut runs = vec![];
-    for variant in [Variant::Manydepth, Variant::NoMotionMasking] {
+    for variant in Variant::ALL {
         for &seed in &opts.seeds {
             let train = opts.variants.contains(&variant);
             runs.extend(seed_run(opts, &prepared, variant, seed, train, device)?);

@@ -1,0 +1,4 @@
+//! The lab program's end-to-end tests, in one test binary.
+
+mod bad_input;
+mod experiment;

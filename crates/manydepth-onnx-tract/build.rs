@@ -1,0 +1,1 @@
+include!("../manydepth-testkit/shared_data.rs");

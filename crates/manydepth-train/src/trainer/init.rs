@@ -1,0 +1,106 @@
+//! The networks a run starts from: fresh from the seed, ImageNet encoders, and networks taken
+//! from earlier model folders.
+
+use std::path::Path;
+
+use burn::tensor::{Device, Tensor};
+use manydepth::checkpoint::{
+    load_imagenet, load_network, network_path, read_config, NetworkFile, DEPTH, ENCODER,
+    MONO_DEPTH, MONO_ENCODER, POSE, POSE_ENCODER,
+};
+use manydepth::geometry::DepthRange;
+use manydepth::model::resnet::ResnetDepth;
+
+use super::options::{EncoderInit, LoadWeights, Network, TrainOptions};
+use crate::error::{Error, Result};
+use crate::step::TrainModels;
+
+/// The networks a run starts from: fresh (following `--seed`), ImageNet-initialised, and with
+/// the networks `--models-to-load` names from `--load-weights-folder` and the teacher of
+/// `--mono-weights-folder`. Returns them with the cost volume's range to start from.
+pub fn initial_models(opts: &TrainOptions, device: &Device) -> Result<(TrainModels, DepthRange)> {
+    device.seed(opts.schedule.seed);
+    let config = opts.model_config(DepthRange::INITIAL_BINS);
+    let mut models = TrainModels::new(config, device);
+    if let EncoderInit::ImageNet(file) = &opts.model.encoder_init {
+        init_from_imagenet(&mut models, file, config.resnet, device)?;
+    }
+    let mut bins = DepthRange::INITIAL_BINS;
+    // Only the networks asked for are read: a folder may hold just those.
+    let file = |dir: &Path, net: NetworkFile| {
+        network_path(dir, net).ok_or_else(|| {
+            Error::file(
+                dir,
+                format!(
+                    "no {0}.safetensors or {0}.pth, which is to be loaded",
+                    net.stem
+                ),
+            )
+        })
+    };
+    if let Some(LoadWeights { folder, networks }) = &opts.model.load_weights {
+        let m = &mut models;
+        for &network in networks {
+            match network {
+                Network::Encoder => {
+                    bins = read_config(folder, Some(opts.step.binning))?.bins;
+                    m.encoder = load_network(m.encoder.clone(), &file(folder, ENCODER)?, ENCODER)?;
+                }
+                Network::Depth => {
+                    m.depth = load_network(m.depth.clone(), &file(folder, DEPTH)?, DEPTH)?;
+                }
+                Network::PoseEncoder => {
+                    let f = file(folder, POSE_ENCODER)?;
+                    m.pose.encoder = load_network(m.pose.encoder.clone(), &f, POSE_ENCODER)?;
+                }
+                Network::Pose => {
+                    let f = file(folder, POSE)?;
+                    m.pose.decoder = load_network(m.pose.decoder.clone(), &f, POSE)?;
+                }
+                Network::MonoEncoder => {
+                    let f = file(folder, MONO_ENCODER)?;
+                    m.mono.encoder = load_network(m.mono.encoder.clone(), &f, MONO_ENCODER)?;
+                }
+                Network::MonoDepth => {
+                    let f = file(folder, MONO_DEPTH)?;
+                    m.mono.decoder = load_network(m.mono.decoder.clone(), &f, MONO_DEPTH)?;
+                }
+            }
+        }
+    }
+    if let Some(dir) = &opts.model.mono_weights_folder {
+        let m = &mut models.mono;
+        m.encoder = load_network(m.encoder.clone(), &file(dir, MONO_ENCODER)?, MONO_ENCODER)?;
+        m.decoder = load_network(m.decoder.clone(), &file(dir, MONO_DEPTH)?, MONO_DEPTH)?;
+    }
+    Ok((models, bins))
+}
+
+/// ImageNet weights in every encoder, as the published code builds them: the teacher's as they
+/// are, the pose encoder's 6-channel conv1 from the RGB kernels repeated and halved, and the
+/// matching encoder's stem and stages (its reduce_conv stays random). Each network loads its
+/// own copy, so parameter ids (and optimiser states) stay distinct.
+fn init_from_imagenet(
+    models: &mut TrainModels,
+    file: &Path,
+    depth: ResnetDepth,
+    device: &Device,
+) -> Result<()> {
+    models.mono.encoder = load_imagenet(file, depth, device)?;
+    let mut pose = load_imagenet(file, depth, device)?;
+    pose.encoder.conv1.weight = pose
+        .encoder
+        .conv1
+        .weight
+        .map(|w| Tensor::cat(vec![w.clone(), w], 1).div_scalar(2.0));
+    models.pose.encoder = pose;
+    let tv = load_imagenet(file, depth, device)?.encoder;
+    let m = &mut models.encoder;
+    m.layer0.conv = tv.conv1;
+    m.layer0.bn = tv.bn1;
+    m.layer1 = tv.layer1;
+    m.layer2 = tv.layer2;
+    m.layer3 = tv.layer3;
+    m.layer4 = tv.layer4;
+    Ok(())
+}
