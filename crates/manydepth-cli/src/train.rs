@@ -171,6 +171,11 @@ pub struct TrainFlags {
     /// each step where they exceed it (not published: off by default).
     #[arg(long, allow_negative_numbers = true, value_parser = number(0.0, 1e12, true))]
     pub clip_grad_norm: Option<f64>,
+    /// Train the pose network alone for the first N steps, so that it learns the camera's
+    /// motion before the depth networks learn their scale from it (not published: off by
+    /// default).
+    #[arg(long, allow_negative_numbers = true, value_parser = count(1, 1_000_000_000))]
+    pub pose_warmup_steps: Option<usize>,
 }
 
 /// The networks `--load-weights-folder` gives by default, as published.
@@ -277,6 +282,7 @@ impl TrainFlags {
                 seed: self.seed,
                 lr_warmup_steps: self.lr_warmup_steps,
                 clip_grad_norm: self.clip_grad_norm,
+                pose_warmup_steps: self.pose_warmup_steps,
             },
             run: RunOptions {
                 log_dir: self.log_dir.clone(),

@@ -240,6 +240,8 @@ struct Maps {
     pose: Option<Vec<f32>>,
     lowest_cost: Vec<f32>,
     cost_size: (usize, usize),
+    /// The prediction gives one disparity everywhere (a collapsed or broken network).
+    constant: bool,
 }
 
 impl Maps {
@@ -265,23 +267,35 @@ impl Maps {
                 .map(|p| to_vec(p.cam_t_cam.clone().narrow(0, b, 1))),
             lowest_cost: to_vec(lowest),
             cost_size: (ch, cw),
+            constant: prediction.is_constant(),
         }
     }
 
-    fn into_py(self, py: Python<'_>) -> Prediction {
+    /// The maps as numpy arrays; a RuntimeWarning where the disparity is constant (which a
+    /// warnings filter may turn into the exception).
+    fn into_py(self, py: Python<'_>) -> PyResult<Prediction> {
+        if self.constant {
+            PyErr::warn(
+                py,
+                &py.get_type::<pyo3::exceptions::PyRuntimeWarning>(),
+                c"the model predicts one disparity over the whole frame: a collapsed or broken \
+                  network, whose depth says nothing about the scene",
+                1,
+            )?;
+        }
         let array = |values: Vec<f32>, (h, w): (usize, usize)| {
             Array2::from_shape_vec((h, w), values)
                 .expect("one value per pixel")
                 .into_pyarray(py)
                 .unbind()
         };
-        Prediction {
+        Ok(Prediction {
             mode: self.mode,
             disparity: array(self.disparity, self.size),
             depth: array(self.depth, self.size),
             pose: self.pose.map(|p| array(p, (4, 4))),
             lowest_cost: array(self.lowest_cost, self.cost_size),
-        }
+        })
     }
 }
 
@@ -482,7 +496,8 @@ impl Model {
         let maps = without_gil(py, move || {
             predict_batch(&model, targets, sources, &k, mode, resize_to)
         })?;
-        let predictions: Vec<Prediction> = maps.into_iter().map(|m| m.into_py(py)).collect();
+        let predictions: Vec<Prediction> =
+            maps.into_iter().map(|m| m.into_py(py)).collect::<PyResult<_>>()?;
         match batched {
             true => predictions.into_py_any(py),
             false => predictions
@@ -599,7 +614,7 @@ impl Stream {
             let prediction = stream.push_image(&image, mode)?;
             Ok(Maps::of(&prediction, 0, resize_to))
         })?;
-        Ok(maps.into_py(py))
+        maps.into_py(py)
     }
 
     /// Forgets the past (a cut in the video): the next frame is predicted in mono mode.
@@ -659,7 +674,6 @@ fn point_cloud<'py>(
 /// Rust, without PyTorch. Loads the authors' checkpoints and gives their depth.
 #[pymodule]
 fn manydepth_rs(m: &Bound<'_, PyModule>) -> PyResult<()> {
-    let py = m.py();
     m.add_class::<Model>()?;
     m.add_class::<Prediction>()?;
     m.add_class::<Stream>()?;

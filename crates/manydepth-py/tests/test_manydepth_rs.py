@@ -229,3 +229,34 @@ def test_no_file_handle_is_left_open(model, K, tmp_path):
             model.predict(str(tmp_path / "none.png"), intrinsics=K)
         manydepth_rs.Model.load(WEIGHTS)
     assert open_files() <= before
+
+
+def test_arrays_of_any_layout_are_read_in_their_logical_order(model, K):
+    rng = np.random.default_rng(1)
+    frame = rng.integers(0, 256, (96, 320, 3), dtype=np.uint8)
+    expected = model.predict(frame, intrinsics=K).disparity
+    fortran = np.asfortranarray(frame)
+    assert not fortran.flags.c_contiguous
+    np.testing.assert_array_equal(model.predict(fortran, intrinsics=K).disparity, expected)
+    transposed = np.ascontiguousarray(frame.transpose(1, 0, 2)).transpose(1, 0, 2)
+    np.testing.assert_array_equal(model.predict(transposed, intrinsics=K).disparity, expected)
+
+
+def test_frames_the_cli_refuses_are_refused_here_too(model, K):
+    for shape in [(1, 1, 3), (5000, 1, 3), (8, 640, 3)]:
+        with pytest.raises(ValueError, match="too small"):
+            model.predict(np.zeros(shape, np.uint8), intrinsics=K)
+    stream = model.stream(K)
+    stream.push(np.zeros((96, 320, 3), np.uint8))
+    with pytest.raises(manydepth_rs.InputShapeError):
+        stream.push(np.zeros((200, 320, 3), np.uint8))
+    for bad in [np.asarray(K, dtype=complex), np.ones((3, 3), bool), [[True, 0, 0.5], [0, 1, 0.5], [0, 0, 1]]]:
+        with pytest.raises(TypeError, match="intrinsics"):
+            model.predict(np.zeros((96, 320, 3), np.uint8), intrinsics=bad)
+
+
+def test_what_would_not_fit_in_memory_raises_memory_error_before_allocating(model, K):
+    # A broadcast view costs numpy nothing; its copy and prediction would need hundreds of GB.
+    huge = np.broadcast_to(np.zeros((1, 1, 3), np.uint8), (100_000, 100_000, 3))
+    with pytest.raises(MemoryError):
+        model.predict(huge, intrinsics=K)

@@ -134,6 +134,23 @@ mod tests {
     }
 }
 
+/// The gradients of the pose network alone: the depth networks' are dropped, so that the
+/// optimiser leaves them as they are.
+pub fn pose_only(models: &TrainModels, grads: GradientsParams) -> GradientsParams {
+    /// Removes each visited parameter's gradient.
+    struct Drop(GradientsParams);
+    impl ModuleVisitor for Drop {
+        fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
+            let _ = self.0.remove::<D>(param.id);
+        }
+    }
+    let mut drop = Drop(grads);
+    models.encoder.visit(&mut drop);
+    models.depth.visit(&mut drop);
+    models.mono.visit(&mut drop);
+    drop.0
+}
+
 /// The gradients scaled by `max_norm / norm` where their joint L2 norm over every trained
 /// parameter exceeds `max_norm` (as `torch.nn.utils.clip_grad_norm_`).
 pub fn clip_grad_norm(

@@ -73,6 +73,7 @@ fn parse_recipe(header: &str) -> Option<Recipe> {
         lr_warmup_steps: None,
         clip_grad_norm: None,
         v1_multiscale: false,
+        pose_warmup_steps: None,
         gt_pose_scale: 0.0,
     })
 }
@@ -189,6 +190,11 @@ mod tests {
                 learning_rate: LEARNING_RATE,
                 encoder_init: WeightsInit::Scratch,
                 frame_stride: 1,
+                lr_warmup_steps: None,
+                clip_grad_norm: None,
+                v1_multiscale: false,
+                pose_warmup_steps: None,
+                gt_pose_scale: 0.0,
             }
         );
         assert_eq!(parse_recipe("published code on x: 990 train"), None);

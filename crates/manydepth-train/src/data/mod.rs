@@ -8,6 +8,7 @@ pub mod cityscapes;
 pub mod dataset;
 pub mod kitti;
 pub mod source;
+mod truth;
 
 use image::RgbImage;
 pub use manydepth::image::load_rgb;

@@ -1,7 +1,16 @@
 //! Odometry evaluation: absolute trajectory error on 5-frame snippets, scale aligned, as the
 //! published pose evaluation computes it.
 
+use burn::tensor::{Device, Tensor};
+use manydepth::checkpoint::{load_model, LoadOptions};
 use manydepth::geometry::{mat4_mul as mul, Mat4};
+use manydepth::{to_vec, Mode};
+
+use super::{EvalReport, EvalRequest};
+use crate::data::kitti::{read_split, KittiOdometry, SplitLine};
+use crate::data::load_rgb;
+use crate::error::{Error, Result};
+use crate::progress::Progress;
 
 /// The camera positions along chained relative transforms, starting at the origin.
 pub fn dump_xyz(steps: &[Mat4]) -> Vec<[f64; 3]> {
@@ -74,6 +83,83 @@ pub fn trajectory_error(pred: &[Mat4], gt_global: &[Mat4]) -> (f64, f64) {
     let mean = ates.iter().sum::<f64>() / n;
     let std = (ates.iter().map(|a| (a - mean).powi(2)).sum::<f64>() / n).sqrt();
     (mean, std)
+}
+
+
+/// The odometry evaluation: the pose network on consecutive frames (cat[I_i, I_i+1]) against
+/// `poses/NN.txt`, as ATE over 5-frame snippets.
+pub(super) fn run_pose_eval(
+    req: &EvalRequest,
+    sequence: u32,
+    device: &Device,
+    progress: &mut dyn Progress,
+) -> Result<EvalReport> {
+    let lines = read_split(&req.lines_file)?;
+    let odom = KittiOdometry {
+        root: req.data_path.clone(),
+    };
+    let poses_path = req.data_path.join(format!("poses/{sequence:02}.txt"));
+    let gt = crate::data::kitti::read_poses(&poses_path)?;
+    let first = lines[0].frame.max(0) as usize;
+    let last = first + lines.len();
+    if gt.len() <= last {
+        return Err(Error::file(
+            &poses_path,
+            format!(
+                "{} poses, the split needs frames {first}..={last}",
+                gt.len()
+            ),
+        ));
+    }
+    let model = load_model(&req.model, LoadOptions::default(), device)?;
+    let load = |line: &SplitLine| -> Result<Tensor<4>> {
+        let path = odom.image(line)?;
+        Ok(model.prepare(&load_rgb(&path)?))
+    };
+    progress.start("pairs", lines.len() as u64);
+    let mut pred = Vec::with_capacity(lines.len());
+    for line in &lines {
+        let pose = model.pose().ok_or_else(|| {
+            Error::file(
+                &req.model,
+                "the odometry splits score the pose network, which is not there",
+            )
+        })?;
+        let out = pose.forward(load(line)?, load(&line.offset(1))?);
+        let m = to_vec(manydepth::model::pose_matrix(&out, false));
+        pred.push(std::array::from_fn(|r| {
+            std::array::from_fn(|c| m[r * 4 + c] as f64)
+        }));
+        progress.advance(1, "");
+    }
+    progress.finish();
+    let (mean, std) = trajectory_error(&pred, &gt[first..=last]);
+    let report = EvalReport {
+        split: req.split,
+        ttr_steps: 0,
+        mode: Mode::Multi,
+        eval_teacher: false,
+        frames: pred.len(),
+        median_scaling: false,
+        scale_factor: 1.0,
+        ratio_median: None,
+        ratio_std: None,
+        metrics: None,
+        moving: None,
+        static_pixels: None,
+        trajectory_error: Some(TrajectoryError { mean, std }),
+        diagnostics: None,
+    };
+    Ok(report)
+}
+
+/// Absolute trajectory error over 5-frame snippets.
+#[derive(Debug, Clone, Copy, serde::Serialize, serde::Deserialize)]
+pub struct TrajectoryError {
+    /// The mean.
+    pub mean: f64,
+    /// The standard deviation.
+    pub std: f64,
 }
 
 #[cfg(test)]

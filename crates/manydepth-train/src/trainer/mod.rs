@@ -538,6 +538,14 @@ impl Trainer {
         }
         let lr = self.learning_rate();
         let mut grads = out.grads;
+        if self
+            .options
+            .schedule
+            .pose_warmup_steps
+            .is_some_and(|n| self.state.step < n)
+        {
+            grads = crate::optim::pose_only(in_place(&self.models), grads);
+        }
         if let Some(max_norm) = self.options.schedule.clip_grad_norm {
             grads = crate::optim::clip_grad_norm(in_place(&self.models), grads, max_norm);
         }

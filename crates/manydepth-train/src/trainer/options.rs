@@ -123,6 +123,11 @@ pub struct Schedule {
     /// this L2 norm where they exceed it (none: no clipping, as published).
     #[serde(default)]
     pub clip_grad_norm: Option<f64>,
+    /// The first this many steps train the pose network alone (the depth networks' gradients
+    /// are dropped): it learns the camera's motion against the untrained networks' near-uniform
+    /// depth before the depth learns its scale from it (none: as published).
+    #[serde(default)]
+    pub pose_warmup_steps: Option<usize>,
 }
 
 impl Default for Schedule {
@@ -140,6 +145,7 @@ impl Default for Schedule {
             seed: 0,
             lr_warmup_steps: None,
             clip_grad_norm: None,
+            pose_warmup_steps: None,
         }
     }
 }
@@ -253,11 +259,15 @@ impl TrainOptions {
                 return fail(field, "must be at least 1".into());
             }
         }
-        if self.schedule.max_steps == Some(0) {
-            return fail("schedule.max_steps", "must be at least 1".into());
-        }
-        if self.schedule.lr_warmup_steps == Some(0) {
-            return fail("schedule.lr_warmup_steps", "must be at least 1".into());
+        let optional = [
+            ("schedule.max_steps", self.schedule.max_steps),
+            ("schedule.lr_warmup_steps", self.schedule.lr_warmup_steps),
+            ("schedule.pose_warmup_steps", self.schedule.pose_warmup_steps),
+        ];
+        for (field, value) in optional {
+            if value == Some(0) {
+                return fail(field, "must be at least 1".into());
+            }
         }
         if let Some(norm) = self.schedule.clip_grad_norm {
             if !(norm.is_finite() && norm > 0.0) {
