@@ -403,8 +403,8 @@ mod tests {
         }
         assert_eq!(
             std::fs::read_dir(dir.path()).unwrap().count(),
-            3,
-            "nothing left behind"
+            1 + usize::from(cfg!(unix)),
+            "nothing left behind but the data and the link"
         );
     }
 

@@ -457,16 +457,15 @@ impl Default for LoadOptions {
 
 /// Loads a model folder (official `.pth` files or our `.safetensors`).
 pub fn load_model(dir: &Path, options: LoadOptions, device: &Device) -> Result<ManyDepth> {
-    match crate::weights::ModelRef::of(dir)? {
-        crate::weights::ModelRef::Folder(dir) => load_folder(dir, options, device),
-        crate::weights::ModelRef::Published(model) => {
-            let folder = crate::weights::resolve(dir)?;
-            load_folder(&folder, options, device).map_err(|e| Error::CachedModel {
-                name: model.name,
-                source: Box::new(e),
-            })
-        }
-    }
+    let folder = crate::weights::resolve(dir)?;
+    // A published model's cached folder that does not load is fetched again, not mended.
+    load_folder(&folder, options, device).map_err(|e| match crate::weights::cached_at(&folder) {
+        Some(model) => Error::CachedModel {
+            name: model.name,
+            source: Box::new(e),
+        },
+        None => e,
+    })
 }
 
 fn load_folder(dir: &Path, options: LoadOptions, device: &Device) -> Result<ManyDepth> {

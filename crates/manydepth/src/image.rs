@@ -230,7 +230,7 @@ mod decoding_tests {
         let bytes = jpeg();
         assert_eq!(decode_rgb(&bytes).unwrap().dimensions(), (64, 48));
         let err = decode_rgb(&bytes[..bytes.len() / 2]).unwrap_err();
-        assert!(err.contains("truncated"), "{err}");
+        assert!(err.0.contains("truncated"), "{err}");
         assert!(decode_rgb(b"not an image").is_err());
         assert!(decode_rgb(&[]).is_err());
     }

@@ -173,6 +173,14 @@ impl Published {
     }
 }
 
+/// The published model whose folder in the cache `dir` is, if any.
+pub fn cached_at(dir: &Path) -> Option<&'static Published> {
+    let dir = std::fs::canonicalize(dir).ok()?;
+    PUBLISHED
+        .iter()
+        .find(|m| std::fs::canonicalize(m.folder()).is_ok_and(|f| f == dir))
+}
+
 /// The known names, comma-separated.
 pub fn known_names() -> String {
     PUBLISHED.map(|m| m.name).join(", ")

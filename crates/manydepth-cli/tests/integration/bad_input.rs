@@ -287,10 +287,12 @@ fn empty_and_meaningless_evaluations_are_refused() {
     let empty = tmp.path().join("empty.txt");
     std::fs::write(&empty, "\n").unwrap();
     let gt = tmp.path().join("gt.npz");
+    let data = tmp.path().join("data");
+    std::fs::create_dir(&data).unwrap();
     let run = manydepth(&[
         "export-gt",
         "--data-path",
-        s(tmp.path()),
+        s(&data),
         "--split",
         "eigen-benchmark",
         "--split-file",

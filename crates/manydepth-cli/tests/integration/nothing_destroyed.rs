@@ -139,6 +139,8 @@ fn devices_and_fifos_given_as_outputs_are_left_untouched() {
     for f in ["0.jpg", "1.jpg"] {
         std::fs::copy(demo("target.jpg"), frames.join(f)).unwrap();
     }
+    let intrinsics = a.join("test_sequence_intrinsics.json");
+    let video_out = tmp.path().join("video");
     let before = snapshot(tmp.path());
     for special in &specials {
         let runs: [(Vec<&str>, &str); 5] = [
@@ -168,9 +170,9 @@ fn devices_and_fifos_given_as_outputs_are_left_untouched() {
                     "--input",
                     s(&frames),
                     "--intrinsics",
-                    s(&a.join("test_sequence_intrinsics.json")),
+                    s(&intrinsics),
                     "--out",
-                    s(&tmp.path().join("video")),
+                    s(&video_out),
                     "--gif",
                     s(special),
                 ],

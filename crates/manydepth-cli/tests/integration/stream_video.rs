@@ -188,7 +188,7 @@ fn video_over_a_folder_of_frames() {
     without_shared_data,
     ignore = "needs the reference data: ../shared or MANYDEPTH_SHARED"
 )]
-fn bad_frames_stop_the_run_but_keep_what_came_before() {
+fn bad_frames_stop_the_run_and_leave_nothing() {
     let shared = shared();
     let frames = odometry_frames(&shared);
     let tmp = tempfile::tempdir().unwrap();
@@ -209,15 +209,15 @@ fn bad_frames_stop_the_run_but_keep_what_came_before() {
         "refused before any work"
     );
 
-    // A frame whose header reads but whose pixels are cut off stops the run there.
+    // A frame whose header reads but whose pixels are cut off stops the run there, and the
+    // outputs of the frames before it are not kept: they are committed all together or not.
     let bytes = std::fs::read(&frames[1]).unwrap();
     std::fs::write(broken.join("002.png"), &bytes[..bytes.len() / 2]).unwrap();
     let run = video(&shared, broken.to_str().unwrap(), &out, &[]);
     let err = String::from_utf8_lossy(&run.stderr);
     assert!(!run.status.success());
     assert!(err.contains("002.png"), "{err}");
-    assert!(out.join("001_disp.npy").is_file() && out.join("001_disp.png").is_file());
-    assert!(!out.join("003_disp.npy").exists());
+    assert!(!out.exists(), "no partial output");
 
     // Mixed sizes: found by the scan, before any frame is predicted.
     let mixed = tmp.path().join("mixed");

@@ -430,8 +430,8 @@ mod tests {
         assert_eq!(
             fields,
             [
-                "model.resnet \"r18\" \"r34\"",
-                "schedule.learning_rate 0.0001 3e-5",
+                "model.resnet \"R18\" \"R34\"",
+                "schedule.learning_rate 0.0001 0.00003",
                 "step.ssim true false"
             ]
         );
