@@ -129,8 +129,8 @@ class Model:
     @overload
     def predict(
         self,
-        target: Sequence[Frame],
-        source: Optional[Sequence[Frame]] = None,
+        target: list[Frame],
+        source: Optional[list[Frame]] = None,
         *,
         intrinsics: Intrinsics,
         mode: Optional[Mode] = None,

@@ -176,6 +176,9 @@ pub struct TrainFlags {
     /// default).
     #[arg(long, allow_negative_numbers = true, value_parser = count(1, 1_000_000_000))]
     pub pose_warmup_steps: Option<usize>,
+    /// The pose network learns at N times the learning rate (not published: 1 by default).
+    #[arg(long, allow_negative_numbers = true, value_parser = number(0.0, 1e6, true))]
+    pub pose_lr_scale: Option<f64>,
 }
 
 /// The networks `--load-weights-folder` gives by default, as published.
@@ -283,6 +286,7 @@ impl TrainFlags {
                 lr_warmup_steps: self.lr_warmup_steps,
                 clip_grad_norm: self.clip_grad_norm,
                 pose_warmup_steps: self.pose_warmup_steps,
+                pose_lr_scale: self.pose_lr_scale,
             },
             run: RunOptions {
                 log_dir: self.log_dir.clone(),

@@ -56,7 +56,7 @@ def main() -> None:
         pred = stream.push(frame)
         colours = manydepth_rs.colorize(pred.disparity)
         if args.show:
-            import cv2  # type: ignore[import-not-found]
+            import cv2  # (mypy reports a missing cv2 once, above)
 
             cv2.imshow("manydepth_rs", cv2.cvtColor(colours, cv2.COLOR_RGB2BGR))
             if cv2.waitKey(1) == 27:

@@ -496,8 +496,10 @@ impl Model {
         let maps = without_gil(py, move || {
             predict_batch(&model, targets, sources, &k, mode, resize_to)
         })?;
-        let predictions: Vec<Prediction> =
-            maps.into_iter().map(|m| m.into_py(py)).collect::<PyResult<_>>()?;
+        let predictions: Vec<Prediction> = maps
+            .into_iter()
+            .map(|m| m.into_py(py))
+            .collect::<PyResult<_>>()?;
         match batched {
             true => predictions.into_py_any(py),
             false => predictions

@@ -134,21 +134,29 @@ mod tests {
     }
 }
 
-/// The gradients of the pose network alone: the depth networks' are dropped, so that the
-/// optimiser leaves them as they are.
-pub fn pose_only(models: &TrainModels, grads: GradientsParams) -> GradientsParams {
-    /// Removes each visited parameter's gradient.
-    struct Drop(GradientsParams);
-    impl ModuleVisitor for Drop {
+/// The pose network's gradients apart from the others', to step each at its own rate.
+pub fn split_pose(
+    models: &TrainModels,
+    grads: GradientsParams,
+) -> (GradientsParams, GradientsParams) {
+    /// Moves each visited parameter's gradient from `from` into `to`.
+    struct Move {
+        from: GradientsParams,
+        to: GradientsParams,
+    }
+    impl ModuleVisitor for Move {
         fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
-            let _ = self.0.remove::<D>(param.id);
+            if let Some(g) = self.from.remove::<D>(param.id) {
+                self.to.register(param.id, g);
+            }
         }
     }
-    let mut drop = Drop(grads);
-    models.encoder.visit(&mut drop);
-    models.depth.visit(&mut drop);
-    models.mono.visit(&mut drop);
-    drop.0
+    let mut split = Move {
+        from: grads,
+        to: GradientsParams::new(),
+    };
+    models.pose.visit(&mut split);
+    (split.to, split.from)
 }
 
 /// The gradients scaled by `max_norm / norm` where their joint L2 norm over every trained

@@ -94,6 +94,9 @@ pub struct ExperimentOptions {
     /// The first N steps train the pose network alone (`train --pose-warmup-steps`).
     #[arg(long, allow_negative_numbers = true, value_parser = count(1, 1_000_000_000))]
     pub pose_warmup_steps: Option<usize>,
+    /// The pose network learns at N times the learning rate (`train --pose-lr-scale`).
+    #[arg(long, allow_negative_numbers = true, value_parser = number(0.0, 1e6, true))]
+    pub pose_lr_scale: Option<f64>,
     /// Every loss at its scale's own resolution (`train --v1-multiscale`): the coarse scales
     /// see motions of many pixels at full resolution as a few.
     #[arg(long)]
@@ -153,6 +156,9 @@ pub struct Recipe {
     /// The pose network's steps alone at the start, where there are any.
     #[serde(default)]
     pub pose_warmup_steps: Option<usize>,
+    /// The pose network's learning rate as a multiple of the rate, where it differs.
+    #[serde(default)]
+    pub pose_lr_scale: Option<f64>,
     /// The gt-pose control's factor on the true translations.
     #[serde(default = "tenth")]
     pub gt_pose_scale: f64,
@@ -200,6 +206,9 @@ impl std::fmt::Display for Recipe {
         }
         if let Some(n) = self.pose_warmup_steps {
             write!(f, ", the pose network alone for {n} steps")?;
+        }
+        if let Some(scale) = self.pose_lr_scale {
+            write!(f, ", the pose network at {scale}x the rate")?;
         }
         Ok(())
     }
@@ -268,6 +277,7 @@ impl ExperimentOptions {
             clip_grad_norm: self.clip_grad_norm,
             v1_multiscale: self.v1_multiscale,
             pose_warmup_steps: self.pose_warmup_steps,
+            pose_lr_scale: self.pose_lr_scale,
             gt_pose_scale: self.gt_pose_scale,
         }
     }
@@ -327,6 +337,7 @@ impl ExperimentOptions {
                 lr_warmup_steps: self.lr_warmup_steps,
                 clip_grad_norm: self.clip_grad_norm,
                 pose_warmup_steps: self.pose_warmup_steps,
+                pose_lr_scale: self.pose_lr_scale,
                 ..defaults.schedule
             },
             run: RunOptions {

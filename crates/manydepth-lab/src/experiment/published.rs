@@ -74,6 +74,7 @@ fn parse_recipe(header: &str) -> Option<Recipe> {
         clip_grad_norm: None,
         v1_multiscale: false,
         pose_warmup_steps: None,
+        pose_lr_scale: None,
         gt_pose_scale: 0.0,
     })
 }
@@ -194,6 +195,7 @@ mod tests {
                 clip_grad_norm: None,
                 v1_multiscale: false,
                 pose_warmup_steps: None,
+                pose_lr_scale: None,
                 gt_pose_scale: 0.0,
             }
         );

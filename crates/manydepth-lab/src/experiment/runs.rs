@@ -11,8 +11,8 @@ use manydepth_cli::progress::Bar;
 use manydepth_io::output::atomic_write;
 use manydepth_train::eval::metrics::Scaling;
 use manydepth_train::eval::{run_eval, EvalRequest, EvalSplit};
-use manydepth_train::trainer::checkpoint::{last_checkpoint, save_folder_atomically, TrainState};
 use manydepth_train::run_train;
+use manydepth_train::trainer::checkpoint::{last_checkpoint, save_folder_atomically, TrainState};
 
 use super::{CurvePoint, ExperimentOptions, OffTrack, Prepared, Score, Scored, SeedRun, Variant};
 
@@ -247,7 +247,9 @@ impl Runner<'_> {
                 self.score(&name, &dir, 0, &Scored::ALL, None)?
             }
         };
-        point.scores.retain(|s| variant.scored().contains(&s.scored));
+        point
+            .scores
+            .retain(|s| variant.scored().contains(&s.scored));
         Ok(point)
     }
 
@@ -343,4 +345,3 @@ impl Runner<'_> {
         }))
     }
 }
-

@@ -19,8 +19,8 @@ use super::augment::ColorJitter;
 use super::batch::{camera_pyramid, Batch, BatchTruth, FrameImages, TruthNeeds, SCALES};
 use super::cityscapes::{crop_ego_car, Cityscapes, CityscapesLine};
 use super::kitti::{read_depth_png, KittiOdometry, KittiRaw, SplitLine};
-use super::truth::{mirrored, PoseFiles, IDENTITY};
 pub use super::truth::DepthMap;
+use super::truth::{mirrored, PoseFiles, IDENTITY};
 use super::{load_rgb, pyramid};
 use crate::error::{Error, IoContext, Result};
 

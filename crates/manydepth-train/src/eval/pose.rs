@@ -85,7 +85,6 @@ pub fn trajectory_error(pred: &[Mat4], gt_global: &[Mat4]) -> (f64, f64) {
     (mean, std)
 }
 
-
 /// The odometry evaluation: the pose network on consecutive frames (cat[I_i, I_i+1]) against
 /// `poses/NN.txt`, as ATE over 5-frame snippets.
 pub(super) fn run_pose_eval(

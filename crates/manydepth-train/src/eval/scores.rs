@@ -1,9 +1,9 @@
 //! The scores of an evaluation as its frames come: each frame's metrics, the moving and static
 //! pixels apart, the median-scaling ratios and the diagnostics, summed up into the report.
 
+use burn::tensor::Tensor;
 use manydepth::geometry::{invert4, mat4_mul};
 use manydepth::to_vec;
-use burn::tensor::Tensor;
 
 use super::depth::FrameMaps;
 use super::metrics::{evaluate_frame, ratio_summary, DepthMetrics, Protocol, Scaling};
@@ -80,7 +80,13 @@ impl Scores {
 
     /// The frame's moving-object and static pixels scored apart, at the frame's own scale
     /// (regions with fewer than [`MIN_REGION_PIXELS`] ground-truth pixels are left out).
-    pub(super) fn add_regions(&mut self, frame: &FrameMaps, mask: &[bool], protocol: Protocol, scale: f64) {
+    pub(super) fn add_regions(
+        &mut self,
+        frame: &FrameMaps,
+        mask: &[bool],
+        protocol: Protocol,
+        scale: f64,
+    ) {
         let fixed = Scaling {
             median: false,
             factor: scale,

@@ -544,12 +544,18 @@ impl Trainer {
             .pose_warmup_steps
             .is_some_and(|n| self.state.step < n)
         {
-            grads = crate::optim::pose_only(in_place(&self.models), grads);
+            // The depth networks' gradients dropped: the optimiser leaves them as they are.
+            grads = crate::optim::split_pose(in_place(&self.models), grads).0;
         }
         if let Some(max_norm) = self.options.schedule.clip_grad_norm {
             grads = crate::optim::clip_grad_norm(in_place(&self.models), grads, max_norm);
         }
-        let models = self.models.take().expect(IN_PLACE);
+        let mut models = self.models.take().expect(IN_PLACE);
+        if let Some(scale) = self.options.schedule.pose_lr_scale {
+            let pose;
+            (pose, grads) = crate::optim::split_pose(&models, grads);
+            models = self.optim.step(lr * scale, models, pose);
+        }
         self.models = Some(self.optim.step(lr, models, grads));
         if let Some(path) = non_finite_parameter(in_place(&self.models)) {
             return Err(self.diverged(format!("the parameter {path}"), f64::NAN));

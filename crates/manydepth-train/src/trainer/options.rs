@@ -128,6 +128,12 @@ pub struct Schedule {
     /// depth before the depth learns its scale from it (none: as published).
     #[serde(default)]
     pub pose_warmup_steps: Option<usize>,
+    /// The pose network learns at this multiple of the learning rate (none: at the rate, as
+    /// published). Adam moves each weight by about the rate whatever the gradient's size, and
+    /// the pose decoder scales its output by 0.01: from scratch its translations take
+    /// thousands of steps to reach the scene's scale.
+    #[serde(default)]
+    pub pose_lr_scale: Option<f64>,
 }
 
 impl Default for Schedule {
@@ -146,6 +152,7 @@ impl Default for Schedule {
             lr_warmup_steps: None,
             clip_grad_norm: None,
             pose_warmup_steps: None,
+            pose_lr_scale: None,
         }
     }
 }
@@ -262,11 +269,22 @@ impl TrainOptions {
         let optional = [
             ("schedule.max_steps", self.schedule.max_steps),
             ("schedule.lr_warmup_steps", self.schedule.lr_warmup_steps),
-            ("schedule.pose_warmup_steps", self.schedule.pose_warmup_steps),
+            (
+                "schedule.pose_warmup_steps",
+                self.schedule.pose_warmup_steps,
+            ),
         ];
         for (field, value) in optional {
             if value == Some(0) {
                 return fail(field, "must be at least 1".into());
+            }
+        }
+        if let Some(scale) = self.schedule.pose_lr_scale {
+            if !(scale.is_finite() && scale > 0.0) {
+                return fail(
+                    "schedule.pose_lr_scale",
+                    format!("must be finite and above 0 (got {scale})"),
+                );
             }
         }
         if let Some(norm) = self.schedule.clip_grad_norm {

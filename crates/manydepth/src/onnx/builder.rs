@@ -6,8 +6,8 @@ use onnx_protobuf::attribute_proto::AttributeType;
 pub(super) use onnx_protobuf::tensor_proto::DataType;
 use onnx_protobuf::tensor_shape_proto::{dimension, Dimension};
 use onnx_protobuf::{
-    type_proto, AttributeProto, GraphProto, ModelProto, NodeProto, OperatorSetIdProto,
-    TensorProto, TensorShapeProto, TypeProto, ValueInfoProto,
+    type_proto, AttributeProto, GraphProto, ModelProto, NodeProto, OperatorSetIdProto, TensorProto,
+    TensorShapeProto, TypeProto, ValueInfoProto,
 };
 
 use super::{OnnxExport, OnnxNetwork};
@@ -106,7 +106,6 @@ pub(super) fn value_info(name: &str, dims: Vec<Dim>) -> ValueInfoProto {
     }
 }
 
-
 impl Builder {
     pub(super) fn new(export: &OnnxExport) -> Self {
         Self {
@@ -194,7 +193,13 @@ impl Builder {
         name
     }
 
-    pub(super) fn node_named(&mut self, op: &str, inputs: &[&str], attrs: Vec<AttributeProto>, out: &str) {
+    pub(super) fn node_named(
+        &mut self,
+        op: &str,
+        inputs: &[&str],
+        attrs: Vec<AttributeProto>,
+        out: &str,
+    ) {
         self.nodes.push(NodeProto {
             op_type: op.into(),
             name: out.into(),

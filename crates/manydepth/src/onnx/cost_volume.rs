@@ -156,5 +156,4 @@ impl Builder {
             lowest_cost,
         }
     }
-
 }

@@ -195,4 +195,3 @@ impl ManyDepth {
         g.disparity_outputs(&disp, h, w);
     }
 }
-

@@ -132,7 +132,11 @@ impl Builder {
 
     /// The matching encoder's stem and layer 1 of an image; for a second frame the same
     /// initialisers.
-    pub(super) fn matching_stem(&mut self, image: &str, enc: &ResnetEncoderMatching) -> (String, String) {
+    pub(super) fn matching_stem(
+        &mut self,
+        image: &str,
+        enc: &ResnetEncoderMatching,
+    ) -> (String, String) {
         let x = self.normalize(image);
         let f0 = self.conv_bn(
             &x,
@@ -169,7 +173,12 @@ impl Builder {
     }
 
     /// The depth decoder's full-resolution sigmoid disparity.
-    pub(super) fn decoder(&mut self, features: &[String; 5], dec: &DepthDecoder, path: &str) -> String {
+    pub(super) fn decoder(
+        &mut self,
+        features: &[String; 5],
+        dec: &DepthDecoder,
+        path: &str,
+    ) -> String {
         let mut x = features[4].clone();
         for (step, i) in (0..5).rev().enumerate() {
             let y = self.conv3x3(
@@ -286,5 +295,4 @@ impl Builder {
         let bottom = self.binary("Add", &zeros, &last);
         self.concat(&[&top, &bottom], 1)
     }
-
 }
