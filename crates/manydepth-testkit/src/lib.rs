@@ -125,14 +125,27 @@ pub fn assert_abs<const D: usize>(name: &str, got: Tensor<D>, want: &Path, tol: 
 
 /// Max abs difference relative to the reference tensor's largest magnitude.
 pub fn assert_rel_max<const D: usize>(name: &str, got: Tensor<D>, want: &Path, tol: f32) {
-    let (_, w) = npy(want);
+    let (gs, g) = values(got);
+    let (ws, w) = npy(want);
+    assert_eq!(gs, ws, "{name}: shape");
     let scale = w.iter().fold(0f32, |m, v| m.max(v.abs())).max(1e-12);
-    let d = max_abs_diff(name, got, want);
+    let diffs: Vec<f32> = g.iter().zip(&w).map(|(a, b)| (a - b).abs()).collect();
+    let d = diffs.iter().copied().fold(0.0, f32::max);
     eprintln!("{name}: max abs diff {d:e} ({:e} of max)", d / scale);
+    // Where it fails: how many entries, and the first, to tell a shifted border from noise.
+    let over: Vec<usize> = (0..diffs.len())
+        .filter(|&i| diffs[i] > tol * scale)
+        .collect();
     assert!(
-        d / scale <= tol,
-        "{name}: max abs diff {d:e} is {:e} of max {scale:e}",
-        d / scale
+        over.is_empty(),
+        "{name}: max abs diff {d:e} is {:e} of max {scale:e}; {} of {} entries over the \
+         tolerance, the first at flat index {} (got {}, want {})",
+        d / scale,
+        over.len(),
+        diffs.len(),
+        over[0],
+        g[over[0]],
+        w[over[0]]
     );
 }
 

@@ -2,6 +2,7 @@
 //! the whole stack (burn, and wgpu where compiled in) is linked once, not once per file.
 
 mod bad_input;
+mod bad_runs;
 mod cli_infer;
 mod eval;
 mod nothing_destroyed;

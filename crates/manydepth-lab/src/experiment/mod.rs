@@ -5,6 +5,7 @@
 //! logs). Every stage is skipped when its output exists, so an interrupted run picks up where it
 //! stopped (training resumes from its last checkpoint, mid-epoch included).
 
+mod markdown;
 mod options;
 mod plot;
 mod published;
@@ -23,10 +24,11 @@ use manydepth_train::trainer::initial_models;
 
 use crate::synth::{run_synth, SynthManifest, SynthOptions};
 use manydepth_cli::progress::Bar;
+use markdown::markdown;
 pub use options::{ExperimentOptions, Recipe};
 use published::PublishedRun;
 use reference::ReferenceLines;
-use report::{findings, markdown, summarise, Finding, Summary};
+use report::{findings, summarise, Finding, Summary};
 use runs::{untrained_dir, Runner};
 
 /// The trained models of the experiment.
