@@ -98,8 +98,11 @@ pub fn resolved(path: &Path) -> PathBuf {
     }
 }
 
-/// The device and inode of an existing path (none elsewhere, or off Unix).
-fn identity(path: &Path) -> Option<(u64, u64)> {
+/// A file's device and inode: two paths with one identity are one file.
+type FileId = (u64, u64);
+
+/// The identity of an existing path (none elsewhere, or off Unix).
+fn identity(path: &Path) -> Option<FileId> {
     #[cfg(unix)]
     {
         use std::os::unix::fs::MetadataExt;
@@ -140,7 +143,7 @@ pub fn check(inputs: &[(&str, &Path)], outputs: &[Output]) -> Result<()> {
         path: o.path.to_path_buf(),
         problem,
     };
-    let inputs: Vec<(&str, PathBuf, Option<(u64, u64)>)> = inputs
+    let inputs: Vec<(&str, PathBuf, Option<FileId>)> = inputs
         .iter()
         .map(|(option, p)| (*option, resolved(p), identity(p)))
         .collect();

@@ -18,7 +18,8 @@ enum Command {
     Synth(synth::SynthOptions),
     /// The proof on synthetic data: generate, train, evaluate trained vs untrained, every
     /// mode, with its controls; writes results.md and results.json.
-    Experiment(experiment::ExperimentOptions),
+    // Boxed: its options are several times the size of synth's.
+    Experiment(Box<experiment::ExperimentOptions>),
 }
 
 fn main() -> std::process::ExitCode {

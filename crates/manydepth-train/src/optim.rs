@@ -84,56 +84,6 @@ impl Optimizer for Adam {
     }
 }
 
-#[cfg(test)]
-mod tests {
-    use burn::tensor::Distribution;
-
-    use super::*;
-
-    /// PyTorch's first Adam step moves every parameter by about the learning rate, however
-    /// small its gradient (burn's default epsilon of 1e-5 would move one with gradients of 1e-6
-    /// by a tenth of it).
-    #[test]
-    fn a_first_step_moves_by_the_learning_rate_even_for_tiny_gradients() {
-        let device = manydepth::DeviceSpec::Cpu.open().unwrap();
-        let param = Tensor::<1>::zeros([4], &device);
-        let grad = Tensor::<1>::from_floats([1e-6, -1e-6, 1e-3, -1.0], &device);
-        let (moved, _) = Adam::pytorch().step(1e-4, param, grad, None);
-        for (v, sign) in moved
-            .into_data()
-            .try_to_vec::<f32>()
-            .unwrap()
-            .iter()
-            .zip([-1.0, 1.0, -1.0, 1.0])
-        {
-            assert!((v / 1e-4 - sign).abs() < 0.02, "moved by {v}");
-        }
-    }
-
-    /// The fused update gives burn's Adam's values exactly, moments included, over steps where
-    /// some gradients are far below epsilon and some far above.
-    #[test]
-    fn the_fused_update_equals_burns_adam() {
-        let device = manydepth::DeviceSpec::Cpu.open().unwrap();
-        let uniform = || Tensor::<2>::random([30, 100], Distribution::Uniform(-1.0, 1.0), &device);
-        let fused = Adam::pytorch();
-        assert!(has_adam_step(&device));
-        let param = uniform();
-        let (mut ours, mut theirs) = ((param.clone(), None), (param, None));
-        for _ in 0..3 {
-            let grad = uniform() * uniform().powi_scalar(6);
-            ours = fused.step(1e-3, ours.0, grad.clone(), ours.1.take());
-            theirs = fused.composed.step(1e-3, theirs.0, grad, theirs.1.take());
-        }
-        let values = |t: Tensor<2>| t.into_data().try_to_vec::<f32>().unwrap();
-        let (a, b) = (ours.1.unwrap().momentum, theirs.1.unwrap().momentum);
-        assert_eq!(a.time, b.time);
-        assert_eq!(values(a.moment_1), values(b.moment_1));
-        assert_eq!(values(a.moment_2), values(b.moment_2));
-        assert_eq!(values(ours.0), values(theirs.0));
-    }
-}
-
 /// The pose network's gradients apart from the others', to step each at its own rate.
 pub fn split_pose(
     models: &TrainModels,
@@ -208,4 +158,54 @@ pub fn clip_grad_norm(
     clip.factor = Some(max_norm / (norm + 1e-6));
     models.visit(&mut clip);
     clip.grads
+}
+
+#[cfg(test)]
+mod tests {
+    use burn::tensor::Distribution;
+
+    use super::*;
+
+    /// PyTorch's first Adam step moves every parameter by about the learning rate, however
+    /// small its gradient (burn's default epsilon of 1e-5 would move one with gradients of 1e-6
+    /// by a tenth of it).
+    #[test]
+    fn a_first_step_moves_by_the_learning_rate_even_for_tiny_gradients() {
+        let device = manydepth::DeviceSpec::Cpu.open().unwrap();
+        let param = Tensor::<1>::zeros([4], &device);
+        let grad = Tensor::<1>::from_floats([1e-6, -1e-6, 1e-3, -1.0], &device);
+        let (moved, _) = Adam::pytorch().step(1e-4, param, grad, None);
+        for (v, sign) in moved
+            .into_data()
+            .try_to_vec::<f32>()
+            .unwrap()
+            .iter()
+            .zip([-1.0, 1.0, -1.0, 1.0])
+        {
+            assert!((v / 1e-4 - sign).abs() < 0.02, "moved by {v}");
+        }
+    }
+
+    /// The fused update gives burn's Adam's values exactly, moments included, over steps where
+    /// some gradients are far below epsilon and some far above.
+    #[test]
+    fn the_fused_update_equals_burns_adam() {
+        let device = manydepth::DeviceSpec::Cpu.open().unwrap();
+        let uniform = || Tensor::<2>::random([30, 100], Distribution::Uniform(-1.0, 1.0), &device);
+        let fused = Adam::pytorch();
+        assert!(has_adam_step(&device));
+        let param = uniform();
+        let (mut ours, mut theirs) = ((param.clone(), None), (param, None));
+        for _ in 0..3 {
+            let grad = uniform() * uniform().powi_scalar(6);
+            ours = fused.step(1e-3, ours.0, grad.clone(), ours.1.take());
+            theirs = fused.composed.step(1e-3, theirs.0, grad, theirs.1.take());
+        }
+        let values = |t: Tensor<2>| t.into_data().try_to_vec::<f32>().unwrap();
+        let (a, b) = (ours.1.unwrap().momentum, theirs.1.unwrap().momentum);
+        assert_eq!(a.time, b.time);
+        assert_eq!(values(a.moment_1), values(b.moment_1));
+        assert_eq!(values(a.moment_2), values(b.moment_2));
+        assert_eq!(values(ours.0), values(theirs.0));
+    }
 }

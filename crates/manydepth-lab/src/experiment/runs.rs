@@ -172,7 +172,7 @@ fn automask_share(
         .filter_map(|line| serde_json::from_str::<serde_json::Value>(line).ok())
         .filter(|v| v["step"].as_u64().is_some_and(|s| s as usize <= step))
         .filter_map(|v| v["automask_share"].as_f64())
-        .last()
+        .next_back()
 }
 
 /// What the runs of one invocation share: the options, the prepared data and the device.

@@ -161,7 +161,7 @@ fn split_of(opts: &SynthOptions, sequence: usize) -> &'static str {
 fn poses_text(world: &World) -> String {
     let (r0, c0) = world.camera.pose(0);
     let mut out = String::new();
-    for t in 0..world.camera.len() {
+    for t in 0..world.camera.frames() {
         let (r, c) = world.camera.pose(t);
         // R0^T R and R0^T (c - c0).
         let mut m = [[0.0f32; 4]; 3];

@@ -118,7 +118,7 @@ fn a_seed_reproduces_the_world_and_its_frames() {
             );
         }
     }
-    for t in 1..a.camera.len() {
+    for t in 1..a.camera.frames() {
         assert!(
             a.camera.step_length(t) <= 1.5 + 1e-3,
             "frame {t} moves too far"

@@ -149,7 +149,8 @@ pub struct Trajectory {
 }
 
 impl Trajectory {
-    pub fn len(&self) -> usize {
+    /// The number of frames it covers.
+    pub fn frames(&self) -> usize {
         self.z.len()
     }
 
@@ -443,7 +444,7 @@ impl World {
     }
 
     fn add_traffic(&mut self, rng: &mut StdRng, density: f32, z0: f32, z1: f32) {
-        let n = self.camera.len();
+        let n = self.camera.frames();
         let count = (density * (z1 - z0) / 100.0).round() as usize;
         let car = |rng: &mut StdRng, start, across, motion| Car {
             start,
