@@ -105,11 +105,17 @@ pub fn values<const D: usize>(t: Tensor<D>) -> (Vec<usize>, Vec<f32>) {
     )
 }
 
-/// Largest absolute difference, after checking shapes agree.
-pub fn max_abs_diff<const D: usize>(name: &str, got: Tensor<D>, want: &Path) -> f32 {
+/// Our values, the reference's, after checking shapes agree.
+fn against<const D: usize>(name: &str, got: Tensor<D>, want: &Path) -> (Vec<f32>, Vec<f32>) {
     let (gs, g) = values(got);
     let (ws, w) = npy(want);
     assert_eq!(gs, ws, "{name}: shape");
+    (g, w)
+}
+
+/// Largest absolute difference, after checking shapes agree.
+pub fn max_abs_diff<const D: usize>(name: &str, got: Tensor<D>, want: &Path) -> f32 {
+    let (g, w) = against(name, got, want);
     g.iter()
         .zip(&w)
         .map(|(a, b)| (a - b).abs())
@@ -125,16 +131,15 @@ pub fn assert_abs<const D: usize>(name: &str, got: Tensor<D>, want: &Path, tol: 
 
 /// Max abs difference relative to the reference tensor's largest magnitude.
 pub fn assert_rel_max<const D: usize>(name: &str, got: Tensor<D>, want: &Path, tol: f32) {
-    let (gs, g) = values(got);
-    let (ws, w) = npy(want);
-    assert_eq!(gs, ws, "{name}: shape");
+    let (g, w) = against(name, got, want);
     let scale = w.iter().fold(0f32, |m, v| m.max(v.abs())).max(1e-12);
     let diffs: Vec<f32> = g.iter().zip(&w).map(|(a, b)| (a - b).abs()).collect();
     let d = diffs.iter().copied().fold(0.0, f32::max);
     eprintln!("{name}: max abs diff {d:e} ({:e} of max)", d / scale);
-    // Where it fails: how many entries, and the first, to tell a shifted border from noise.
+    // Where it fails: how many entries, and the first, to tell a shifted border from noise
+    // (a NaN counts as over).
     let over: Vec<usize> = (0..diffs.len())
-        .filter(|&i| diffs[i] > tol * scale)
+        .filter(|&i| diffs[i].is_nan() || diffs[i] > tol * scale)
         .collect();
     assert!(
         over.is_empty(),
@@ -151,9 +156,7 @@ pub fn assert_rel_max<const D: usize>(name: &str, got: Tensor<D>, want: &Path, t
 
 /// Fraction of entries that are exactly equal.
 pub fn equal_fraction<const D: usize>(name: &str, got: Tensor<D>, want: &Path) -> f64 {
-    let (gs, g) = values(got);
-    let (ws, w) = npy(want);
-    assert_eq!(gs, ws, "{name}: shape");
+    let (g, w) = against(name, got, want);
     g.iter().zip(&w).filter(|(a, b)| a == b).count() as f64 / g.len() as f64
 }
 

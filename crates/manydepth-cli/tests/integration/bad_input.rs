@@ -8,16 +8,7 @@ use manydepth::checkpoint::{load_model, LoadOptions, Need};
 use manydepth::ManyDepth;
 use manydepth_testkit::*;
 
-pub(crate) fn manydepth(args: &[&str]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_manydepth"))
-        .args(args)
-        .output()
-        .expect("run manydepth")
-}
-
-pub(crate) fn s(p: &Path) -> &str {
-    p.to_str().unwrap()
-}
+use crate::common::{manydepth, s, snapshot, train_command};
 
 /// Every file under `dir`, recursively.
 pub(crate) fn files(dir: &Path) -> Vec<PathBuf> {
@@ -50,30 +41,16 @@ pub(crate) fn samples(shared: &Path) -> Samples {
     }
 }
 
-/// A tiny training run on the sample frames, with `extra` options.
+/// A tiny training run on the sample frames, with `extra` options (one sample per step and one
+/// epoch unless they say otherwise).
 pub(crate) fn train(sm: &Samples, log_dir: &Path, extra: &[&str]) -> Output {
-    let mut args = vec![
-        "train",
-        "--dataset",
-        "video-folder",
-        "--data-path",
-        s(&sm.frames),
-        "--intrinsics",
-        s(&sm.demo.intrinsics),
-        "--width",
-        "96",
-        "--height",
-        "64",
-        "--log-dir",
-        s(log_dir),
-    ];
+    let mut command = train_command(&sm.frames, &sm.demo.intrinsics, log_dir);
     for (option, value) in [("--batch-size", "1"), ("--num-epochs", "1")] {
         if !extra.contains(&option) {
-            args.extend([option, value]);
+            command.args([option, value]);
         }
     }
-    args.extend_from_slice(extra);
-    manydepth(&args)
+    command.args(extra).output().expect("run manydepth")
 }
 
 #[test]
@@ -297,19 +274,6 @@ fn empty_and_meaningless_evaluations_are_refused() {
     );
     let json = gt.join("report.json");
     assert_refused(&eval(&["--json", s(&json)]), "gt.npz");
-}
-
-/// The bytes of every file under `dir`, to show that inputs are untouched.
-fn snapshot(dir: &Path) -> Vec<(PathBuf, Vec<u8>)> {
-    let mut all: Vec<_> = files(dir)
-        .into_iter()
-        .map(|f| {
-            let bytes = std::fs::read(&f).unwrap();
-            (f, bytes)
-        })
-        .collect();
-    all.sort();
-    all
 }
 
 #[test]

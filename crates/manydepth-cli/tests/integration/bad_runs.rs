@@ -1,11 +1,10 @@
 //! Bad training requests: refused before any work with the option named, no run folder left
 //! behind, runs that cannot collide, a busy folder refused, an interrupted run resumed.
 
-use std::process::Command;
-
 use manydepth_testkit::*;
 
-use crate::bad_input::{files, s, samples, train};
+use crate::bad_input::{files, samples, train};
+use crate::common::{train_command, wait_until};
 
 #[test]
 #[cfg_attr(
@@ -97,34 +96,13 @@ fn a_second_run_into_a_busy_folder_is_refused() {
     let sm = samples(&shared);
     let tmp = tempfile::tempdir().unwrap();
     let runs = tmp.path().join("runs");
-    let mut first = Command::new(env!("CARGO_BIN_EXE_manydepth"))
-        .args([
-            "train",
-            "--dataset",
-            "video-folder",
-            "--data-path",
-            s(&sm.frames),
-            "--intrinsics",
-            s(&sm.demo.intrinsics),
-            "--width",
-            "96",
-            "--height",
-            "64",
-            "--batch-size",
-            "1",
-            "--num-epochs",
-            "100000",
-            "--log-dir",
-            s(&runs),
-        ])
+    let mut first = train_command(&sm.frames, &sm.demo.intrinsics, &runs)
+        .args(["--batch-size", "1", "--num-epochs", "100000"])
         .stderr(std::process::Stdio::null())
         .spawn()
         .unwrap();
     let lock = runs.join("mdp/.lock");
-    let started = std::time::Instant::now();
-    while !lock.is_file() && started.elapsed().as_secs() < 120 {
-        std::thread::sleep(std::time::Duration::from_millis(50));
-    }
+    wait_until(120, || lock.is_file());
     let run = train(&sm, &runs, &["--overwrite"]);
     first.kill().unwrap();
     first.wait().unwrap();
@@ -141,37 +119,16 @@ fn an_interrupted_run_saves_a_checkpoint_and_resumes() {
     let sm = samples(&shared);
     let tmp = tempfile::tempdir().unwrap();
     let runs = tmp.path().join("runs");
-    let child = Command::new(env!("CARGO_BIN_EXE_manydepth"))
-        .args([
-            "train",
-            "--dataset",
-            "video-folder",
-            "--data-path",
-            s(&sm.frames),
-            "--intrinsics",
-            s(&sm.demo.intrinsics),
-            "--width",
-            "96",
-            "--height",
-            "64",
-            "--batch-size",
-            "1",
-            "--num-epochs",
-            "100000",
-            "--log-dir",
-            s(&runs),
-        ])
+    let child = train_command(&sm.frames, &sm.demo.intrinsics, &runs)
+        .args(["--batch-size", "1", "--num-epochs", "100000"])
         .stderr(std::process::Stdio::piped())
         .spawn()
         .unwrap();
     // Wait for the first step's log line, then interrupt.
     let log = runs.join("mdp/log.jsonl");
-    let started = std::time::Instant::now();
-    while std::fs::read_to_string(&log).map_or(true, |t| t.is_empty())
-        && started.elapsed().as_secs() < 300
-    {
-        std::thread::sleep(std::time::Duration::from_millis(50));
-    }
+    wait_until(300, || {
+        std::fs::read_to_string(&log).is_ok_and(|t| !t.is_empty())
+    });
     // SAFETY: kill only sends a signal to the child's process id.
     unsafe { libc::kill(child.id() as i32, libc::SIGINT) };
     let out = child.wait_with_output().unwrap();

@@ -1,12 +1,13 @@
 //! `export-gt` and `eval` on a tiny KITTI tree built from the samples, and the metrics.
 
 use std::path::{Path, PathBuf};
-use std::process::Command;
 
 use manydepth_testkit::*;
 use manydepth_train::data::kitti::read_depth_png;
 use manydepth_train::eval::gt::{read_calib, read_gt, VeloToImage};
 use manydepth_train::eval::metrics::{evaluate_frame, garg_crop, Protocol, Scaling};
+
+use crate::common::manydepth;
 
 const DRIVE: &str = "2011_09_26/2011_09_26_drive_0001_sync";
 const FRAMES: [u32; 3] = [5, 50, 100];
@@ -183,13 +184,6 @@ fn metrics_on_the_sample_ground_truth() {
             "frame {f}"
         );
     }
-}
-
-fn manydepth(args: &[&str]) -> std::process::Output {
-    Command::new(env!("CARGO_BIN_EXE_manydepth"))
-        .args(args)
-        .output()
-        .expect("run manydepth")
 }
 
 #[test]

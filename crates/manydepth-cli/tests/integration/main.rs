@@ -4,6 +4,7 @@
 mod bad_input;
 mod bad_runs;
 mod cli_infer;
+mod common;
 mod eval;
 mod nothing_destroyed;
 mod stream_video;

@@ -9,36 +9,7 @@ use std::process::{Command, Output};
 
 use manydepth_testkit::*;
 
-fn manydepth(args: &[&str]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_manydepth"))
-        .args(args)
-        .output()
-        .expect("run manydepth")
-}
-
-fn s(p: &Path) -> &str {
-    p.to_str().unwrap()
-}
-
-/// Every file under `dir` with its bytes (FIFOs and devices by their kind).
-fn snapshot(dir: &Path) -> Vec<(PathBuf, Vec<u8>)> {
-    let mut all = vec![];
-    let mut stack = vec![dir.to_path_buf()];
-    while let Some(d) = stack.pop() {
-        for e in std::fs::read_dir(&d).unwrap().flatten() {
-            let (p, t) = (e.path(), e.file_type().unwrap());
-            if t.is_dir() {
-                stack.push(p);
-            } else if t.is_file() {
-                all.push((p.clone(), std::fs::read(&p).unwrap()));
-            } else {
-                all.push((p, b"special".to_vec()));
-            }
-        }
-    }
-    all.sort();
-    all
-}
+use crate::common::{manydepth, s, snapshot, train_command, wait_until};
 
 /// A FIFO of our own, in `dir`.
 fn fifo(dir: &Path, name: &str) -> PathBuf {
@@ -432,28 +403,14 @@ fn frames_are_listed_and_decoded_strictly() {
     assert_refused(&run, "corrupt.jpg");
 }
 
-/// A tiny training run on the demo pair's frames with `extra` options.
+/// A tiny training run on the demo pair's frames, one sample per step, with `extra` options.
 fn train(data: &Path, runs: &Path, extra: &[&str]) -> Output {
     let k = assets().join("test_sequence_intrinsics.json");
-    let mut args = vec![
-        "train",
-        "--dataset",
-        "video-folder",
-        "--data-path",
-        s(data),
-        "--intrinsics",
-        s(&k),
-        "--width",
-        "96",
-        "--height",
-        "64",
-        "--batch-size",
-        "1",
-        "--log-dir",
-        s(runs),
-    ];
-    args.extend_from_slice(extra);
-    manydepth(&args)
+    train_command(data, &k, runs)
+        .args(["--batch-size", "1"])
+        .args(extra)
+        .output()
+        .expect("run manydepth")
 }
 
 fn step_of(runs: &Path) -> u64 {
@@ -531,33 +488,15 @@ fn sigterm_in_the_first_epoch_keeps_a_checkpoint_to_resume_from() {
     }
     let runs = tmp.path().join("runs");
     let k = assets().join("test_sequence_intrinsics.json");
-    let child = Command::new(env!("CARGO_BIN_EXE_manydepth"))
-        .args([
-            "train",
-            "--dataset",
-            "video-folder",
-            "--data-path",
-            s(&data),
-        ])
-        .args(["--intrinsics", s(&k), "--width", "96", "--height", "64"])
-        .args([
-            "--batch-size",
-            "1",
-            "--log-frequency",
-            "1",
-            "--log-dir",
-            s(&runs),
-        ])
+    let child = train_command(&data, &k, &runs)
+        .args(["--batch-size", "1", "--log-frequency", "1"])
         .stderr(std::process::Stdio::piped())
         .spawn()
         .unwrap();
     let log = runs.join("mdp/log.jsonl");
-    let started = std::time::Instant::now();
-    while std::fs::read_to_string(&log).map_or(true, |t| t.is_empty())
-        && started.elapsed().as_secs() < 300
-    {
-        std::thread::sleep(std::time::Duration::from_millis(20));
-    }
+    wait_until(300, || {
+        std::fs::read_to_string(&log).is_ok_and(|t| !t.is_empty())
+    });
     // SAFETY: kill only sends a signal to the child's process id.
     unsafe { libc::kill(child.id() as i32, libc::SIGTERM) };
     let out = child.wait_with_output().unwrap();
