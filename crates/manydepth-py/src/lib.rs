@@ -245,8 +245,22 @@ struct Maps {
 }
 
 impl Maps {
-    /// Sample `b` of `prediction`, its maps resized to `resize_to` (height, width) if given.
-    fn of(prediction: &manydepth::Prediction, b: usize, resize_to: Option<(usize, usize)>) -> Self {
+    /// Each sample of `prediction`, its maps resized to `resize_to` (height, width) if given.
+    fn all(prediction: &manydepth::Prediction, resize_to: Option<(usize, usize)>) -> Vec<Self> {
+        let constant = prediction.is_constant();
+        let [batch, ..] = prediction.disp[0].dims();
+        (0..batch)
+            .map(|b| Maps::of(prediction, b, resize_to, constant))
+            .collect()
+    }
+
+    /// Sample `b` of `prediction`, resized to `resize_to` if given.
+    fn of(
+        prediction: &manydepth::Prediction,
+        b: usize,
+        resize_to: Option<(usize, usize)>,
+        constant: bool,
+    ) -> Self {
         let disp = prediction.disp[0].clone().narrow(0, b, 1);
         let disp = match resize_to {
             Some((h, w)) => resize_bilinear(disp, h, w),
@@ -267,7 +281,7 @@ impl Maps {
                 .map(|p| to_vec(p.cam_t_cam.clone().narrow(0, b, 1))),
             lowest_cost: to_vec(lowest),
             cost_size: (ch, cw),
-            constant: prediction.is_constant(),
+            constant,
         }
     }
 
@@ -578,9 +592,7 @@ fn predict_batch(
         &model.matching_intrinsics(k, batch)?,
         mode,
     )?;
-    Ok((0..batch)
-        .map(|b| Maps::of(&prediction, b, resize_to))
-        .collect())
+    Ok(Maps::all(&prediction, resize_to))
 }
 
 /// Online depth for a video (see `Model.stream`).
@@ -614,7 +626,7 @@ impl Stream {
                 .lock()
                 .unwrap_or_else(|poisoned| poisoned.into_inner());
             let prediction = stream.push_image(&image, mode)?;
-            Ok(Maps::of(&prediction, 0, resize_to))
+            Ok(Maps::all(&prediction, resize_to).remove(0))
         })?;
         maps.into_py(py)
     }

@@ -23,6 +23,7 @@ pub trait MaxPoolBackend: burn::backend::Backend {
     fn max_pool_3x3_s2(x: FloatTensor<Self>) -> FloatTensor<Self>;
 
     /// The gradient with respect to `x`, given the output's `grad`.
+    #[cfg_attr(not(feature = "train"), allow(dead_code))] // the backward pass: training only
     fn max_pool_3x3_s2_backward(x: FloatTensor<Self>, grad: FloatTensor<Self>)
         -> FloatTensor<Self>;
 }

@@ -290,10 +290,12 @@ fn correlate(
 /// Partial sums of the weights' gradient: enough to spread over the threads, and a number
 /// fixed by the shapes alone, so that the sum's rounding never depends on the scheduling
 /// (a resumed training run must repeat the uninterrupted one bit for bit).
+#[cfg_attr(not(feature = "train"), allow(dead_code))] // the backward pass: training only
 const PARTIAL_SUMS: usize = 8;
 
 /// The weights' gradient, `[c_out, patch_rows]`: for every block the output's gradient
 /// there times the block's patches, summed.
+#[cfg_attr(not(feature = "train"), allow(dead_code))] // the backward pass: training only
 fn weight_gradient(input: &[f32], l: Layout, grad: &[f32], c_out: usize) -> Vec<f32> {
     let (rows, plane, blocks) = (l.patch_rows(), l.out_plane(), l.blocks());
     let parallelism = parallelism(&blocks);
@@ -374,6 +376,7 @@ fn pad(x: &[f32], [batch, channels, h, w]: [usize; 4], padding: usize, border: B
 
 /// The gradient of [`pad`] by one reflected pixel: each padded plane's border added onto
 /// the pixels it copied.
+#[cfg_attr(not(feature = "train"), allow(dead_code))] // the backward pass: training only
 fn fold_reflection_f32(grad: &[f32], [batch, channels, h, w]: [usize; 4]) -> Vec<f32> {
     let (hp, wp) = (h + 2, w + 2);
     let mut folded = vec![0f32; batch * channels * h * w];

@@ -77,6 +77,7 @@ impl Activation {
     }
 
     /// The derivative at the input whose activation is `output`.
+    #[cfg_attr(not(feature = "train"), allow(dead_code))] // the backward pass: training only
     fn slope(self, output: f32) -> f32 {
         match self {
             Self::Identity => 1.0,
@@ -105,6 +106,7 @@ pub trait ConvBackend: burn::backend::Backend {
     }
 
     /// The gradient before `activation`, given its `output` and the gradient there.
+    #[cfg_attr(not(feature = "train"), allow(dead_code))] // the backward pass: training only
     fn activation_backward(
         output: FloatTensor<Self>,
         grad: FloatTensor<Self>,
@@ -114,6 +116,7 @@ pub trait ConvBackend: burn::backend::Backend {
     }
 
     /// The gradient of [`conv`] with respect to `x`, given the output's gradient `grad`.
+    #[cfg_attr(not(feature = "train"), allow(dead_code))] // the backward pass: training only
     fn conv_x_backward(
         x: FloatTensor<Self>,
         weight: FloatTensor<Self>,
@@ -124,6 +127,7 @@ pub trait ConvBackend: burn::backend::Backend {
     }
 
     /// The gradient of [`conv`] with respect to `weight`, given the output's gradient `grad`.
+    #[cfg_attr(not(feature = "train"), allow(dead_code))] // the backward pass: training only
     fn conv_weight_backward(
         x: FloatTensor<Self>,
         weight: FloatTensor<Self>,
@@ -134,6 +138,7 @@ pub trait ConvBackend: burn::backend::Backend {
     }
 
     /// The gradient of [`conv`] with respect to `bias`, given the output's gradient `grad`.
+    #[cfg_attr(not(feature = "train"), allow(dead_code))] // the backward pass: training only
     fn conv_bias_backward(grad: FloatTensor<Self>) -> FloatTensor<Self> {
         let channels = grad.shape()[1];
         Self::float_reshape(
@@ -252,6 +257,7 @@ fn composed_activation<B: burn::backend::Backend>(
     }
 }
 
+#[cfg_attr(not(feature = "train"), allow(dead_code))] // the backward pass: training only
 fn composed_activation_backward<B: burn::backend::Backend>(
     output: FloatTensor<B>,
     grad: FloatTensor<B>,
@@ -266,6 +272,7 @@ fn composed_activation_backward<B: burn::backend::Backend>(
     }
 }
 
+#[cfg_attr(not(feature = "train"), allow(dead_code))] // the backward pass: training only
 fn composed_x_backward<B: burn::backend::Backend>(
     x: FloatTensor<B>,
     weight: FloatTensor<B>,
@@ -283,6 +290,7 @@ fn composed_x_backward<B: burn::backend::Backend>(
 /// The weight gradient as one batched product per kernel tap: tap (ky, kx) of every output
 /// pixel reads the padded input at `stride * (y, x) + (ky, kx)`, so its gradient is the output's
 /// gradient times that strided window, summed over the batch.
+#[cfg_attr(not(feature = "train"), allow(dead_code))] // the backward pass: training only
 fn weight_grad_by_taps<B: burn::backend::Backend>(
     x: FloatTensor<B>,
     weight: FloatTensor<B>,
@@ -322,6 +330,7 @@ fn weight_grad_by_taps<B: burn::backend::Backend>(
 
 /// The gradient of one-pixel reflection padding along `dim`: the padded border's gradient is
 /// added onto the pixels it copied (index 1 and size - 2) and the border removed.
+#[cfg_attr(not(feature = "train"), allow(dead_code))] // the backward pass: training only
 fn fold_reflection<B: burn::backend::Backend>(grad: FloatTensor<B>, dim: usize) -> FloatTensor<B> {
     let shape = grad.shape();
     let size = shape[dim] - 2;
