@@ -63,6 +63,19 @@ impl BatchNorm {
         )
     }
 
+    /// The running statistics as one scale and shift per channel, what [`Self::forward`]
+    /// computes off training: `gamma / sqrt(var + epsilon)` and `beta - mean * scale`.
+    ///
+    /// # Shapes
+    /// - output: two `[channels]`
+    pub(crate) fn folded(&self, device: &Device) -> [Tensor<1>; 2] {
+        let var = self.running_var.value().to_device(device);
+        let mean = self.running_mean.value().to_device(device);
+        let scale = self.gamma.val() / var.add_scalar(self.epsilon).sqrt();
+        let shift = self.beta.val() - mean * scale.clone();
+        [scale, shift]
+    }
+
     /// Batch statistics, and the running statistics updated with them.
     #[cfg(feature = "train")]
     fn forward_train(&self, input: Tensor<4>) -> Tensor<4> {

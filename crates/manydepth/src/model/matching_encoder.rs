@@ -7,7 +7,9 @@ use burn::tensor::activation::relu;
 use burn::tensor::{Device, Int, Tensor, TensorData};
 
 use super::batch_norm::BatchNorm;
-use super::resnet::{conv, forward_conv, normalize, run_stage, stages, stem, ResnetDepth, Stage};
+use super::resnet::{
+    conv, conv_bn, forward_conv, normalize, run_stage, stages, stem, ResnetDepth, Stage,
+};
 use crate::geometry::DepthRange;
 use crate::ops::cost_volume;
 
@@ -166,8 +168,13 @@ impl ResnetEncoderMatching {
     /// - `image`: `[batch, 3, height, width]`
     /// - output: `([batch, 64, height / 2, width / 2], [batch, C1, height / 4, width / 4])`
     pub fn extract(&self, image: Tensor<4>) -> (Tensor<4>, Tensor<4>) {
-        let stem = forward_conv(&self.layer0.conv, normalize(image));
-        let f0 = relu(self.layer0.bn.forward(stem));
+        let f0 = conv_bn(
+            &self.layer0.conv,
+            &self.layer0.bn,
+            normalize(image),
+            None,
+            true,
+        );
         let f1 = run_stage(&self.layer1, crate::ops::max_pool_3x3_s2(f0.clone()));
         (f0, f1)
     }

@@ -5,8 +5,7 @@ use burn::nn::conv::{Conv2d, Conv2dConfig};
 use burn::nn::PaddingConfig2d;
 
 use super::batch_norm::BatchNorm;
-use crate::ops::{self, Border, ConvWindow};
-use burn::tensor::activation::relu;
+use crate::ops::{self, Activation, Border, ConvWindow};
 use burn::tensor::{Device, Tensor};
 
 /// Which ResNet: the depth of the network selects the block type and counts.
@@ -92,6 +91,16 @@ pub(crate) fn conv(
 /// - `x`: `[batch, c_in, h, w]`
 /// - output: `[batch, c_out, h', w']` as the convolution's options give
 pub(crate) fn forward_conv(layer: &Conv2d, x: Tensor<4>) -> Tensor<4> {
+    let Some(window) = plain_window(layer) else {
+        return layer.forward(x);
+    };
+    let bias = bias_or_zeros(layer, &x.device());
+    ops::conv(x, layer.weight.val(), bias, window)
+}
+
+/// The window of `layer` where [`ops::conv`] runs it: a square kernel, one stride, symmetric
+/// zero padding, no dilation or groups.
+fn plain_window(layer: &Conv2d) -> Option<ConvWindow> {
     let [k, kw] = layer.kernel_size;
     let [stride, stride_w] = layer.stride;
     let padding = match layer.padding {
@@ -105,15 +114,49 @@ pub(crate) fn forward_conv(layer: &Conv2d, x: Tensor<4>) -> Tensor<4> {
     };
     let plain = k == kw && stride == stride_w && layer.dilation == [1, 1] && layer.groups == 1;
     let (true, Some(padding)) = (plain, padding) else {
-        return layer.forward(x);
+        return None;
     };
-    let window = ConvWindow {
+    Some(ConvWindow {
         stride,
         padding,
         border: Border::Zero,
+    })
+}
+
+/// `layer`, then `bn`, then `residual` added, then ReLU where `relu` says: off an autodiff
+/// device (inference) one op with the BatchNorm folded into the convolution's output
+/// ([`ops::conv_affine`]); on one, the modules in turn, as training needs them.
+///
+/// # Shapes
+/// - `x`: `[batch, c_in, h, w]`
+/// - `residual`, output: `[batch, c_out, h', w']` as the convolution's options give
+pub(crate) fn conv_bn(
+    layer: &Conv2d,
+    bn: &BatchNorm,
+    x: Tensor<4>,
+    residual: Option<Tensor<4>>,
+    relu: bool,
+) -> Tensor<4> {
+    let device = x.device();
+    if let (false, Some(window)) = (device.is_autodiff(), plain_window(layer)) {
+        let activation = if relu {
+            Activation::Relu
+        } else {
+            Activation::Identity
+        };
+        let folded = bn.folded(&device);
+        return ops::conv_affine(x, layer.weight.val(), folded, residual, window, activation);
+    }
+    let out = bn.forward(forward_conv(layer, x));
+    let out = match residual {
+        Some(residual) => out + residual,
+        None => out,
     };
-    let bias = bias_or_zeros(layer, &x.device());
-    ops::conv(x, layer.weight.val(), bias, window)
+    if relu {
+        burn::tensor::activation::relu(out)
+    } else {
+        out
+    }
 }
 
 /// The convolution's bias, or zeros where it has none.
@@ -192,16 +235,17 @@ impl Block {
     /// - output: `[batch, c_out, h / stride, w / stride]`
     pub fn forward(&self, x: Tensor<4>) -> Tensor<4> {
         let identity = match &self.downsample {
-            Some(d) => d.bn.forward(forward_conv(&d.conv, x.clone())),
+            Some(d) => conv_bn(&d.conv, &d.bn, x.clone(), None, false),
             None => x.clone(),
         };
-        let out = relu(self.bn1.forward(forward_conv(&self.conv1, x)));
-        let out = self.bn2.forward(forward_conv(&self.conv2, out));
-        let out = match (&self.conv3, &self.bn3) {
-            (Some(conv3), Some(bn3)) => bn3.forward(forward_conv(conv3, relu(out))),
-            _ => out,
-        };
-        relu(out + identity)
+        let out = conv_bn(&self.conv1, &self.bn1, x, None, true);
+        match (&self.conv3, &self.bn3) {
+            (Some(conv3), Some(bn3)) => {
+                let out = conv_bn(&self.conv2, &self.bn2, out, None, true);
+                conv_bn(conv3, bn3, out, Some(identity), true)
+            }
+            _ => conv_bn(&self.conv2, &self.bn2, out, Some(identity), true),
+        }
     }
 }
 
@@ -311,7 +355,7 @@ impl ResnetEncoder {
     /// - output `[i]`: `[batch, channels()[i], height / 2^(i+1), width / 2^(i+1)]`
     pub fn forward(&self, image: Tensor<4>) -> Vec<Tensor<4>> {
         let net = &self.encoder;
-        let f0 = relu(net.bn1.forward(forward_conv(&net.conv1, normalize(image))));
+        let f0 = conv_bn(&net.conv1, &net.bn1, normalize(image), None, true);
         let f1 = run_stage(&net.layer1, ops::max_pool_3x3_s2(f0.clone()));
         let f2 = run_stage(&net.layer2, f1.clone());
         let f3 = run_stage(&net.layer3, f2.clone());

@@ -132,68 +132,79 @@ struct Frame<'a> {
 }
 
 impl Frame<'_> {
-    /// Adds this frame's matching cost at one depth to a plane of costs.
+    /// Adds this frame's matching cost at one depth to a plane of costs, the loop compiled for
+    /// the CPU's widest vectors.
     fn accumulate(&self, depth: f32, costs: &mut [f32], counts: &mut [u16]) {
-        let (h, w, c) = (self.height, self.width, self.channels);
+        let (h, w) = (self.height, self.width);
         if h <= 2 * BORDER || w <= 2 * BORDER {
             return;
         }
-        let (wm1, hm1) = ((w - 1) as f32, (h - 1) as f32);
-        let p = &self.proj;
-        for y in BORDER..h - BORDER {
-            for x in BORDER..w - BORDER {
-                let i = y * w + x;
-                let r = self.rays[i];
-                let cam = [depth * r[0], depth * r[1], depth * r[2]];
-                let row =
-                    |k: usize| p[k][0] * cam[0] + p[k][1] * cam[1] + p[k][2] * cam[2] + p[k][3];
-                let z = row(2) + 1e-7;
-                // Normalised to [-1, 1] exactly as the published projector does, then mapped back
-                // the way grid_sample and the edge mask do, so that the masks agree bit for bit.
-                let u = (row(0) / z / wm1 - 0.5) * 2.0;
-                let v = (row(1) / z / hm1 - 0.5) * 2.0;
-                let xe = (u / 2.0 + 0.5) * wm1;
-                let ye = (v / 2.0 + 0.5) * hm1;
-                let lo = BORDER as f32;
-                if !(xe >= lo && xe <= (w - BORDER) as f32 && ye >= lo && ye <= (h - BORDER) as f32)
-                {
-                    continue;
-                }
-                let ix = (u + 1.0) / 2.0 * wm1;
-                let iy = (v + 1.0) / 2.0 * hm1;
-                let (x0, y0) = (ix.floor(), iy.floor());
-                let (fx, fy) = (ix - x0, iy - y0);
-                let (wnw, wne) = ((1.0 - fx) * (1.0 - fy), fx * (1.0 - fy));
-                let (wsw, wse) = ((1.0 - fx) * fy, fx * fy);
-                let (x0, y0) = (x0 as usize, y0 as usize);
-                // Inside the edge mask all four corners are in bounds (x0 + 1 <= w - 1).
-                let base = (y0 * w + x0) * c;
-                let nw = &self.lookup[base..base + c];
-                let ne = &self.lookup[base + c..base + 2 * c];
-                let sw = &self.lookup[base + w * c..base + w * c + c];
-                let se = &self.lookup[base + w * c + c..base + w * c + 2 * c];
-                let cur = &self.current[i * c..(i + 1) * c];
-                let warped = |ch: usize| nw[ch] * wnw + ne[ch] * wne + sw[ch] * wsw + se[ch] * wse;
-                // Sixteen running sums rather than one, so that the sum vectorises.
-                let mut lanes = [0f32; LANES];
-                let lanes_of = |s: &[f32], start: usize| -> [f32; LANES] {
-                    s[start..start + LANES].try_into().expect("LANES values")
-                };
-                for start in (0..c - c % LANES).step_by(LANES) {
-                    let [nw, ne, sw, se, cur] = [nw, ne, sw, se, cur].map(|s| lanes_of(s, start));
-                    for l in 0..LANES {
-                        let warped = nw[l] * wnw + ne[l] * wne + sw[l] * wsw + se[l] * wse;
-                        lanes[l] += (warped - cur[l]).abs();
+        pulp::Arch::new().dispatch(|| {
+            for y in BORDER..h - BORDER {
+                for x in BORDER..w - BORDER {
+                    let i = y * w + x;
+                    if let Some(diff) = self.cost(depth, x, y) {
+                        costs[i] += diff;
+                        counts[i] += 1;
                     }
                 }
-                let rest = (c - c % LANES..c).map(|ch| (warped(ch) - cur[ch]).abs());
-                let diff = (lanes.iter().sum::<f32>() + rest.sum::<f32>()) / c as f32;
-                if diff > 0.0 {
-                    costs[i] += diff;
-                    counts[i] += 1;
-                }
+            }
+        })
+    }
+
+    /// The channel-mean distance between the current features at pixel (x, y) and the lookup
+    /// features where that pixel lands at `depth`; none outside the edge mask or where the
+    /// distance is zero.
+    #[inline(always)]
+    fn cost(&self, depth: f32, x: usize, y: usize) -> Option<f32> {
+        let (h, w, c) = (self.height, self.width, self.channels);
+        let (wm1, hm1) = ((w - 1) as f32, (h - 1) as f32);
+        let p = &self.proj;
+        let i = y * w + x;
+        let r = self.rays[i];
+        let cam = [depth * r[0], depth * r[1], depth * r[2]];
+        let row = |k: usize| p[k][0] * cam[0] + p[k][1] * cam[1] + p[k][2] * cam[2] + p[k][3];
+        let z = row(2) + 1e-7;
+        // Normalised to [-1, 1] exactly as the published projector does, then mapped back the
+        // way grid_sample and the edge mask do, so that the masks agree bit for bit.
+        let u = (row(0) / z / wm1 - 0.5) * 2.0;
+        let v = (row(1) / z / hm1 - 0.5) * 2.0;
+        let xe = (u / 2.0 + 0.5) * wm1;
+        let ye = (v / 2.0 + 0.5) * hm1;
+        let lo = BORDER as f32;
+        if !(xe >= lo && xe <= (w - BORDER) as f32 && ye >= lo && ye <= (h - BORDER) as f32) {
+            return None;
+        }
+        let ix = (u + 1.0) / 2.0 * wm1;
+        let iy = (v + 1.0) / 2.0 * hm1;
+        // Positive inside the edge mask, so truncation is the floor (and no call to libm).
+        let (x0, y0) = (ix as usize, iy as usize);
+        let (fx, fy) = (ix - x0 as f32, iy - y0 as f32);
+        let (wnw, wne) = ((1.0 - fx) * (1.0 - fy), fx * (1.0 - fy));
+        let (wsw, wse) = ((1.0 - fx) * fy, fx * fy);
+        // Inside the edge mask all four corners are in bounds (x0 + 1 <= w - 1).
+        let base = (y0 * w + x0) * c;
+        let nw = &self.lookup[base..base + c];
+        let ne = &self.lookup[base + c..base + 2 * c];
+        let sw = &self.lookup[base + w * c..base + w * c + c];
+        let se = &self.lookup[base + w * c + c..base + w * c + 2 * c];
+        let cur = &self.current[i * c..(i + 1) * c];
+        let warped = |ch: usize| nw[ch] * wnw + ne[ch] * wne + sw[ch] * wsw + se[ch] * wse;
+        // Sixteen running sums rather than one, so that the sum vectorises.
+        let mut lanes = [0f32; LANES];
+        for start in (0..c - c % LANES).step_by(LANES) {
+            let at = |s: &[f32]| -> [f32; LANES] {
+                s[start..start + LANES].try_into().expect("LANES values")
+            };
+            let (nw, ne, sw, se, cur) = (at(nw), at(ne), at(sw), at(se), at(cur));
+            for l in 0..LANES {
+                let warped = nw[l] * wnw + ne[l] * wne + sw[l] * wsw + se[l] * wse;
+                lanes[l] += (warped - cur[l]).abs();
             }
         }
+        let rest = (c - c % LANES..c).map(|ch| (warped(ch) - cur[ch]).abs());
+        let diff = (lanes.iter().sum::<f32>() + rest.sum::<f32>()) / c as f32;
+        (diff > 0.0).then_some(diff)
     }
 }
 
@@ -202,18 +213,23 @@ fn finish(vol: &mut [f32], counts: &[u16], missing: &mut [f32], planes: usize, p
     for (v, &n) in vol.iter_mut().zip(counts) {
         *v /= n as f32 + 1e-7;
     }
-    for i in 0..plane {
-        let max = (0..planes)
-            .map(|d| vol[d * plane + i])
-            .fold(f32::MIN, f32::max);
-        for d in 0..planes {
-            let v = &mut vol[d * plane + i];
+    // Plane by plane, so that every pass reads contiguous memory.
+    let mut max = vec![f32::MIN; plane];
+    for costs in vol.chunks_exact(plane) {
+        max.iter_mut().zip(costs).for_each(|(m, &v)| *m = m.max(v));
+    }
+    for (costs, missing) in vol
+        .chunks_exact_mut(plane)
+        .zip(missing.chunks_exact_mut(plane))
+    {
+        for ((v, miss), &m) in costs.iter_mut().zip(missing).zip(&max) {
             if *v == 0.0 {
-                missing[d * plane + i] = 1.0;
-                *v = max;
+                *miss = 1.0;
+                *v = m;
             }
         }
     }
+    debug_assert_eq!(vol.len(), planes * plane);
 }
 
 /// (C, H*W) to (H*W, C), so that the channels of one sample position are contiguous.

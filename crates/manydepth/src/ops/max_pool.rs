@@ -133,7 +133,18 @@ mod flex {
         start..(o * STRIDE + KERNEL - PADDING).min(n)
     }
 
+    /// The larger of `m` and `v`, NaN if `v` is (as the scan in `argmax` takes it).
+    #[inline(always)]
+    fn larger(m: f32, v: f32) -> f32 {
+        if v > m || v.is_nan() {
+            v
+        } else {
+            m
+        }
+    }
+
     /// The plane index of the first maximum of output pixel (oy, ox)'s window.
+    #[cfg_attr(not(feature = "train"), allow(dead_code))] // the backward pass: training only
     fn argmax(plane: &[f32], w: usize, h: usize, oy: usize, ox: usize) -> usize {
         let mut best = (f32::NEG_INFINITY, usize::MAX);
         for y in window(oy, h) {
@@ -153,15 +164,30 @@ mod flex {
             let (oh, ow) = (pooled(h), pooled(w));
             let x = host_f32(&x);
             let mut out = vec![0f32; b * c * oh * ow];
+            // Each output row: the maximum down each input column of its window's rows, then
+            // across each window's columns.
             out.par_chunks_mut(oh * ow)
                 .zip(x.par_chunks(h * w))
-                .for_each(|(out, plane)| {
-                    for (oy, row) in out.chunks_exact_mut(ow).enumerate() {
-                        for (ox, o) in row.iter_mut().enumerate() {
-                            *o = plane[argmax(plane, w, h, oy, ox)];
+                .for_each_init(
+                    || vec![0f32; w],
+                    |columns, (out, plane)| {
+                        for (oy, row) in out.chunks_exact_mut(ow).enumerate() {
+                            let mut rows = window(oy, h).map(|y| &plane[y * w..][..w]);
+                            columns.copy_from_slice(rows.next().expect("a window has rows"));
+                            for input in rows {
+                                columns
+                                    .iter_mut()
+                                    .zip(input)
+                                    .for_each(|(m, &v)| *m = larger(*m, v));
+                            }
+                            for (ox, o) in row.iter_mut().enumerate() {
+                                let mut across = columns[window(ox, w)].iter();
+                                let first = *across.next().expect("a window has columns");
+                                *o = across.fold(first, |m, &v| larger(m, v));
+                            }
                         }
-                    }
-                });
+                    },
+                );
             FloatTensor::<Flex>::from_data(TensorData::new(out, [b, c, oh, ow]))
         }
 

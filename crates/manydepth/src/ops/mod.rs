@@ -9,7 +9,7 @@
 pub use adam::{adam_step, has_adam_step, AdamStep};
 #[cfg(feature = "train")]
 pub(crate) use batch_norm::batch_norm_train;
-pub(crate) use conv::{conv, conv_elu, Border, ConvWindow};
+pub(crate) use conv::{conv, conv_affine, conv_elu, Activation, Border, ConvWindow};
 #[cfg(feature = "train")]
 pub use dssim::dssim;
 #[cfg(feature = "train")]

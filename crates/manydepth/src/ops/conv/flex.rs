@@ -84,6 +84,7 @@ impl Layout {
 
     /// The patches of `block` from the whole padded `input` (`[patch_rows, block.columns()]`):
     /// row (ci, ky, kx) holds the input value each of its pixels weighs by that tap.
+    #[inline(always)]
     fn patches(&self, input: &[f32], block: Block, patch: &mut [f32]) {
         let (ow, s, k) = (self.out_width(), self.stride, self.kernel);
         let (first, n, columns) = (block.first, block.pixels, block.columns());
@@ -208,16 +209,117 @@ unsafe fn product(
     );
 }
 
-/// The correlation of every image of `input` (laid out as `l`) with `weight` (`[c_out,
-/// patch_rows]`), plus `bias`, through `activation`: `[batch, c_out, out_height,
-/// out_width]`.
-fn correlate(
-    input: &[f32],
-    l: Layout,
-    weight: &[f32],
-    bias: Option<&[f32]>,
+/// What [`correlate`] does to each output value `v` of channel `c` while its block is in
+/// cache: `activation(v * scale[c] + shift[c] + residual)`, each part where given.
+#[derive(Clone, Copy)]
+struct Epilogue<'a> {
+    scale: Option<&'a [f32]>,
+    shift: Option<&'a [f32]>,
+    /// Laid out as the output.
+    residual: Option<&'a [f32]>,
     activation: Activation,
-) -> Vec<f32> {
+}
+
+impl Epilogue<'_> {
+    /// The plain correlation.
+    const NONE: Self = Epilogue {
+        scale: None,
+        shift: None,
+        residual: None,
+        activation: Activation::Identity,
+    };
+
+    /// Applied to `values` of `channel`, which start at element `offset` of the output.
+    #[inline(always)]
+    fn apply(&self, values: &mut [f32], channel: usize, offset: usize) {
+        let (s, b) = (
+            self.scale.map_or(1.0, |s| s[channel]),
+            self.shift.map_or(0.0, |s| s[channel]),
+        );
+        let residual = self.residual.map(|r| &r[offset..][..values.len()]);
+        if (s, b, residual, self.activation) == (1.0, 0.0, None, Activation::Identity) {
+            return;
+        }
+        // One loop per activation, so that each is vectorised.
+        match self.activation {
+            Activation::Identity => scale_shift(values, s, b, residual, |v| v),
+            Activation::Relu => scale_shift(values, s, b, residual, |v| v.max(0.0)),
+            Activation::Elu => scale_shift(values, s, b, residual, elu),
+        }
+    }
+}
+
+/// `values[i] = f(values[i] * s + b + residual[i])`.
+#[inline(always)]
+fn scale_shift(
+    values: &mut [f32],
+    s: f32,
+    b: f32,
+    residual: Option<&[f32]>,
+    f: impl Fn(f32) -> f32,
+) {
+    match residual {
+        Some(r) => values
+            .iter_mut()
+            .zip(r)
+            .for_each(|(v, r)| *v = f(*v * s + b + r)),
+        None => values.iter_mut().for_each(|v| *v = f(*v * s + b)),
+    }
+}
+
+/// ELU (alpha 1) without a call to libm, so that its loop is vectorised: `exp(x) - 1` below
+/// zero as `2^n (expm1(r)) + (2^n - 1)` with `x = n ln 2 + r`, `|r| <= ln 2 / 2`, `expm1(r)` by
+/// its Taylor series to degree 7 (error under 1e-8). Within 2 ulp of `f32::exp_m1`.
+#[inline(always)]
+fn elu(x: f32) -> f32 {
+    // Rounds to the nearest integer while that is exact (|x| < 2^22); `round` is a call on
+    // the baseline target.
+    const ROUND: f32 = 12_582_912.0;
+    const LN2_HI: f32 = 0.693_145_75;
+    const LN2_LO: f32 = 1.428_606_8e-6;
+    let t = x.clamp(-87.0, 0.0);
+    let n = (t * std::f32::consts::LOG2_E + ROUND) - ROUND;
+    let r = (t - n * LN2_HI) - n * LN2_LO;
+    let p = r + r
+        * r
+        * (0.5
+            + r * (1.0 / 6.0
+                + r * (1.0 / 24.0 + r * (1.0 / 120.0 + r * (1.0 / 720.0 + r / 5040.0)))));
+    let scale = f32::from_bits(((n as i32 + 127) as u32) << 23);
+    let below = scale * p + (scale - 1.0);
+    if x > 0.0 {
+        x
+    } else {
+        below
+    }
+}
+
+thread_local! {
+    /// Each thread's patch and staging buffers, kept from block to block and call to call
+    /// rather than allocated (and zeroed) for every piece of work.
+    static SCRATCH: std::cell::Cell<[Vec<f32>; 2]> = std::cell::Cell::default();
+}
+
+/// `f` on this thread's two scratch buffers at `lens` elements (contents unspecified), run
+/// compiled for the CPU's widest vectors. A block that the product's own threads start on
+/// this thread meanwhile finds the buffers taken and makes its own.
+#[inline(always)]
+fn with_scratch<R>(lens: [usize; 2], f: impl FnOnce([&mut [f32]; 2]) -> R) -> R {
+    let mut buffers = SCRATCH.take();
+    for (buffer, &len) in buffers.iter_mut().zip(&lens) {
+        if buffer.len() < len {
+            buffer.resize(len, 0.0);
+        }
+    }
+    let [a, b] = &mut buffers;
+    let result = pulp::Arch::new().dispatch(|| f([&mut a[..lens[0]], &mut b[..lens[1]]]));
+    SCRATCH.set(buffers);
+    result
+}
+
+/// The correlation of every image of `input` (laid out as `l`) with `weight` (`[c_out,
+/// patch_rows]`), through `epilogue`: `[batch, c_out, out_height, out_width]`.
+fn correlate(input: &[f32], l: Layout, weight: &[f32], epilogue: Epilogue) -> Vec<f32> {
     let (rows, plane) = (l.patch_rows(), l.out_plane());
     let c_out = weight.len() / rows;
     let len = l.batch * c_out * plane;
@@ -232,10 +334,8 @@ fn correlate(
     } else {
         0
     };
-    let buffers = || (vec![0f32; rows * widest], vec![0f32; staged]);
-    blocks
-        .par_iter()
-        .for_each_init(buffers, |(patch, staged), &block| {
+    blocks.par_iter().for_each(|&block| {
+        with_scratch([rows * widest, staged], |[patch, staged]| {
             let (n, columns) = (block.pixels, block.columns());
             l.patches(input, block, patch);
             let at = |image: usize, channel: usize| (image * c_out + channel) * plane + block.first;
@@ -273,15 +373,11 @@ fn correlate(
                     }
                     // SAFETY: the same pixels, now written by the product or the copy.
                     let values = unsafe { std::slice::from_raw_parts_mut(row, n) };
-                    if bias.is_some() || activation != Activation::Identity {
-                        let b = bias.map_or(0.0, |bias| bias[channel]);
-                        values
-                            .iter_mut()
-                            .for_each(|v| *v = activation.apply(*v + b));
-                    }
+                    epilogue.apply(values, channel, at(block.image + j, channel));
                 }
             }
-        });
+        })
+    });
     // SAFETY: the blocks cover every output pixel of every image and channel.
     unsafe { out.set_len(len) };
     out
@@ -428,6 +524,43 @@ fn padded_input(x: &FloatTensor<Flex>, kernel: usize, window: ConvWindow) -> (Ve
     (pad(&host_f32(x), dims, p, window.border), layout)
 }
 
+/// [`ConvBackend::conv_affine`] and its residual variant on flex.
+fn affine(
+    x: FloatTensor<Flex>,
+    weight: FloatTensor<Flex>,
+    [scale, shift]: [FloatTensor<Flex>; 2],
+    residual: Option<FloatTensor<Flex>>,
+    window: ConvWindow,
+    activation: Activation,
+) -> FloatTensor<Flex> {
+    let all_f32 = [&scale, &shift]
+        .into_iter()
+        .chain(residual.as_ref())
+        .all(|t| t.dtype() == DType::F32);
+    if !direct(&x, &weight, window) || !all_f32 {
+        return super::composed_affine::<Flex>(
+            x,
+            weight,
+            [scale, shift],
+            residual,
+            window,
+            activation,
+        );
+    }
+    let [c_out, _, k, _] = weight.shape().dims::<4>();
+    let (input, l) = padded_input(&x, k, window);
+    let (weight, scale, shift) = (host_f32(&weight), host_f32(&scale), host_f32(&shift));
+    let residual = residual.as_ref().map(host_f32);
+    let epilogue = Epilogue {
+        scale: Some(&scale),
+        shift: Some(&shift),
+        residual: residual.as_deref(),
+        activation,
+    };
+    let out = correlate(&input, l, &weight, epilogue);
+    tensor(out, [l.batch, c_out, l.out_height(), l.out_width()])
+}
+
 impl ConvBackend for Flex {
     fn conv(
         x: FloatTensor<Self>,
@@ -443,8 +576,43 @@ impl ConvBackend for Flex {
         let [c_out, _, k, _] = weight.shape().dims::<4>();
         let (input, l) = padded_input(&x, k, window);
         let (weight, bias) = (host_f32(&weight), host_f32(&bias));
-        let out = correlate(&input, l, &weight, Some(&bias), activation);
+        let epilogue = Epilogue {
+            shift: Some(&bias),
+            activation,
+            ..Epilogue::NONE
+        };
+        let out = correlate(&input, l, &weight, epilogue);
         tensor(out, [l.batch, c_out, l.out_height(), l.out_width()])
+    }
+
+    fn conv_affine(
+        x: FloatTensor<Self>,
+        weight: FloatTensor<Self>,
+        scale: FloatTensor<Self>,
+        shift: FloatTensor<Self>,
+        window: ConvWindow,
+        activation: Activation,
+    ) -> FloatTensor<Self> {
+        affine(x, weight, [scale, shift], None, window, activation)
+    }
+
+    fn conv_affine_residual(
+        x: FloatTensor<Self>,
+        weight: FloatTensor<Self>,
+        scale: FloatTensor<Self>,
+        shift: FloatTensor<Self>,
+        residual: FloatTensor<Self>,
+        window: ConvWindow,
+        activation: Activation,
+    ) -> FloatTensor<Self> {
+        affine(
+            x,
+            weight,
+            [scale, shift],
+            Some(residual),
+            window,
+            activation,
+        )
     }
 
     /// For stride 1, the gradient of the padded input is the output's gradient, padded by
@@ -484,7 +652,7 @@ impl ConvBackend for Flex {
             border: Border::Zero,
         };
         let (grad, l) = padded_input(&grad, k, grad_window);
-        let grad_padded = correlate(&grad, l, &flipped, None, Activation::Identity);
+        let grad_padded = correlate(&grad, l, &flipped, Epilogue::NONE);
         if window.border == Border::Zero {
             return tensor(grad_padded, [batch, c_in, h, w]);
         }
@@ -540,5 +708,23 @@ impl ConvBackend for Flex {
         debug_assert_eq!(grad.len(), batch * channels * h * w);
         let sums = sums.into_iter().map(|v| v as f32).collect::<Vec<_>>();
         FloatTensor::<Flex>::from_data(TensorData::new(sums, [channels]))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    #[test]
+    fn elu_is_within_two_ulp_of_libm() {
+        for i in 0..=200_000 {
+            let x = -20.0 + i as f32 * 1e-4;
+            let want = if x > 0.0 { x } else { x.exp_m1() };
+            let got = super::elu(x);
+            let ulp = f32::EPSILON * want.abs().max(f32::MIN_POSITIVE);
+            assert!(
+                (got - want).abs() <= 2.0 * ulp,
+                "elu({x}) = {got}, libm {want}"
+            );
+        }
+        assert_eq!(super::elu(-200.0), -1.0);
     }
 }

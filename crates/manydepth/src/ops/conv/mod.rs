@@ -65,17 +65,11 @@ pub(crate) enum Activation {
     Identity,
     /// ELU with alpha 1: `x` above zero, `exp(x) - 1` otherwise.
     Elu,
+    /// ReLU: `x` above zero, zero otherwise.
+    Relu,
 }
 
 impl Activation {
-    fn apply(self, v: f32) -> f32 {
-        match self {
-            Self::Identity => v,
-            Self::Elu if v > 0.0 => v,
-            Self::Elu => v.exp_m1(),
-        }
-    }
-
     /// The derivative at the input whose activation is `output`.
     #[cfg_attr(not(feature = "train"), allow(dead_code))] // the backward pass: training only
     fn slope(self, output: f32) -> f32 {
@@ -84,6 +78,8 @@ impl Activation {
             Self::Elu if output > 0.0 => 1.0,
             // exp(x) = ELU(x) + 1 below zero.
             Self::Elu => output + 1.0,
+            Self::Relu if output > 0.0 => 1.0,
+            Self::Relu => 0.0,
         }
     }
 }
@@ -101,6 +97,38 @@ pub trait ConvBackend: burn::backend::Backend {
     ) -> FloatTensor<Self> {
         composed_activation::<Self>(
             composed_forward::<Self>(x, weight, bias, window),
+            activation,
+        )
+    }
+
+    /// See [`conv_affine`] (without a residual).
+    fn conv_affine(
+        x: FloatTensor<Self>,
+        weight: FloatTensor<Self>,
+        scale: FloatTensor<Self>,
+        shift: FloatTensor<Self>,
+        window: ConvWindow,
+        activation: Activation,
+    ) -> FloatTensor<Self> {
+        composed_affine::<Self>(x, weight, [scale, shift], None, window, activation)
+    }
+
+    /// See [`conv_affine`] (with a residual; the extension macro takes no optional tensor).
+    fn conv_affine_residual(
+        x: FloatTensor<Self>,
+        weight: FloatTensor<Self>,
+        scale: FloatTensor<Self>,
+        shift: FloatTensor<Self>,
+        residual: FloatTensor<Self>,
+        window: ConvWindow,
+        activation: Activation,
+    ) -> FloatTensor<Self> {
+        composed_affine::<Self>(
+            x,
+            weight,
+            [scale, shift],
+            Some(residual),
+            window,
             activation,
         )
     }
@@ -180,6 +208,43 @@ pub(crate) fn conv_elu(
     activated(x, weight, bias, window, Activation::Elu)
 }
 
+/// `activation(conv(x, weight) * scale + shift + residual)`, `scale` and `shift` per output
+/// channel: a convolution, the BatchNorm after it (its running statistics folded into `scale`
+/// and `shift`), a residual connection and the activation as one op, the output written once.
+/// For inference: on an autodiff device it is composed of burn's ops.
+///
+/// # Shapes
+/// - `x`, `weight`: as [`conv`]
+/// - `scale`, `shift`: `[c_out]`
+/// - `residual`, output: as [`conv`]'s output
+pub(crate) fn conv_affine(
+    x: Tensor<4>,
+    weight: Tensor<4>,
+    [scale, shift]: [Tensor<1>; 2],
+    residual: Option<Tensor<4>>,
+    window: ConvWindow,
+    activation: Activation,
+) -> Tensor<4> {
+    assert!(
+        window.border == Border::Zero || window.padding == 1,
+        "a reflected border is one pixel wide"
+    );
+    let (x, weight) = (x.into_dispatch(), weight.into_dispatch());
+    let (scale, shift) = (scale.into_dispatch(), shift.into_dispatch());
+    Tensor::from_dispatch(match residual {
+        Some(residual) => <Dispatch as ConvBackend>::conv_affine_residual(
+            x,
+            weight,
+            scale,
+            shift,
+            residual.into_dispatch(),
+            window,
+            activation,
+        ),
+        None => <Dispatch as ConvBackend>::conv_affine(x, weight, scale, shift, window, activation),
+    })
+}
+
 fn activated(
     x: Tensor<4>,
     weight: Tensor<4>,
@@ -243,6 +308,27 @@ fn composed_forward<B: burn::backend::Backend>(
     )
 }
 
+fn composed_affine<B: burn::backend::Backend>(
+    x: FloatTensor<B>,
+    weight: FloatTensor<B>,
+    [scale, shift]: [FloatTensor<B>; 2],
+    residual: Option<FloatTensor<B>>,
+    window: ConvWindow,
+    activation: Activation,
+) -> FloatTensor<B> {
+    let per_channel = |t: FloatTensor<B>| {
+        let c = t.shape()[0];
+        B::float_reshape(t, Shape::new([1, c, 1, 1]))
+    };
+    let out = B::conv2d(conv_input::<B>(x, window), weight, None, options(window));
+    let out = B::float_add(B::float_mul(out, per_channel(scale)), per_channel(shift));
+    let out = match residual {
+        Some(residual) => B::float_add(out, residual),
+        None => out,
+    };
+    composed_activation::<B>(out, activation)
+}
+
 fn composed_activation<B: burn::backend::Backend>(
     x: FloatTensor<B>,
     activation: Activation,
@@ -254,6 +340,7 @@ fn composed_activation<B: burn::backend::Backend>(
             B::float_clamp_min(x.clone(), 0.0.into()),
             B::float_sub_scalar(B::float_exp(B::float_clamp_max(x, 0.0.into())), 1.0.into()),
         ),
+        Activation::Relu => B::relu(x),
     }
 }
 
@@ -269,6 +356,7 @@ fn composed_activation_backward<B: burn::backend::Backend>(
             let slope = B::float_add_scalar(B::float_clamp_max(output, 0.0.into()), 1.0.into());
             B::float_mul(grad, slope)
         }
+        Activation::Relu => B::relu_backward(output, grad),
     }
 }
 

@@ -173,3 +173,59 @@ fn the_weight_gradient_by_taps_matches_burns() {
         );
     }
 }
+
+/// The inference op (a folded BatchNorm, a residual, ReLU) against burn's ops one by one.
+#[test]
+fn the_affine_op_matches_conv_then_scale_shift_residual_and_activation() {
+    let device = DeviceSpec::Cpu.open().unwrap();
+    let zero = |stride, padding| ConvWindow {
+        stride,
+        padding,
+        border: Border::Zero,
+    };
+    let cases = [(zero(1, 1), 3), (zero(2, 3), 7), (zero(2, 0), 1)];
+    for (window, k) in cases {
+        for [b, c_in, c_out, h, w] in [[1, 5, 4, 6, 7], [3, 16, 8, 20, 30]] {
+            let x = seeded([b, c_in, h, w], 1, &device);
+            let weight = seeded([c_out, c_in, k, k], 2, &device);
+            let per_channel = |seed| seeded([1, 1, 1, c_out], seed, &device).reshape([c_out]);
+            let (scale, shift) = (per_channel(3), per_channel(4));
+            let plain =
+                composed(window)(x.clone(), weight.clone(), Tensor::zeros([c_out], &device));
+            let residual = seeded(plain.dims(), 5, &device);
+            let affine = plain * scale.clone().reshape([1, c_out, 1, 1])
+                + shift.clone().reshape([1, c_out, 1, 1]);
+            for (with_residual, activation) in [
+                (false, Activation::Identity),
+                (false, Activation::Relu),
+                (true, Activation::Relu),
+                (true, Activation::Elu),
+            ] {
+                let residual = with_residual.then(|| residual.clone());
+                let want = match &residual {
+                    Some(r) => affine.clone() + r.clone(),
+                    None => affine.clone(),
+                };
+                let want = match activation {
+                    Activation::Identity => want,
+                    Activation::Relu => burn::tensor::activation::relu(want),
+                    Activation::Elu => burn::tensor::activation::elu(want, 1.0),
+                };
+                let pair = [scale.clone(), shift.clone()];
+                let got = conv_affine(
+                    x.clone(),
+                    weight.clone(),
+                    pair,
+                    residual,
+                    window,
+                    activation,
+                );
+                assert_close(
+                    &flat(got),
+                    &flat(want),
+                    &format!("{window:?} {activation:?} residual {with_residual}"),
+                );
+            }
+        }
+    }
+}
