@@ -13,7 +13,9 @@
 //!
 //! An activation that follows a convolution directly (the depth decoder's ELU) is part of the
 //! op: on flex it is applied to each block of output while that block is in cache, and its
-//! gradient is taken from the output, so no separate tensors are made for it.
+//! gradient is taken from the output, so no separate tensors are made for it. At inference a
+//! ResNet convolution's BatchNorm (folded into a scale and shift per channel), its residual and
+//! its ReLU are applied the same way ([`conv_affine`]).
 //!
 //! Correctness on the CubeCL backends: burn 0.22.1's weight gradient there is wrong once the
 //! output plane exceeds about 20 000 pixels (30% off at 96x320, exact at 64x320, on wgpu), which
