@@ -50,6 +50,15 @@ pub(crate) struct ConvWindow {
 }
 
 impl ConvWindow {
+    /// # Panics
+    /// On a [`Border::Reflect`] window whose padding is not 1 (the only one the ops run).
+    fn assert_runnable(&self) {
+        assert!(
+            self.border == Border::Zero || self.padding == 1,
+            "a reflected border is one pixel wide"
+        );
+    }
+
     /// The window of a 3x3 convolution that keeps the size: stride 1, one pixel of `border`.
     pub(crate) fn same_3x3(border: Border) -> Self {
         Self {
@@ -227,10 +236,7 @@ pub(crate) fn conv_affine(
     window: ConvWindow,
     activation: Activation,
 ) -> Tensor<4> {
-    assert!(
-        window.border == Border::Zero || window.padding == 1,
-        "a reflected border is one pixel wide"
-    );
+    window.assert_runnable();
     let (x, weight) = (x.into_dispatch(), weight.into_dispatch());
     let (scale, shift) = (scale.into_dispatch(), shift.into_dispatch());
     Tensor::from_dispatch(match residual {
@@ -254,10 +260,7 @@ fn activated(
     window: ConvWindow,
     activation: Activation,
 ) -> Tensor<4> {
-    assert!(
-        window.border == Border::Zero || window.padding == 1,
-        "a reflected border is one pixel wide"
-    );
+    window.assert_runnable();
     Tensor::from_dispatch(<Dispatch as ConvBackend>::conv(
         x.into_dispatch(),
         weight.into_dispatch(),
@@ -453,6 +456,8 @@ mod autodiff;
 #[cfg(feature = "cubecl")]
 impl ConvBackend for burn::backend::Cube {}
 
+#[cfg(feature = "flex")]
+mod epilogue;
 #[cfg(feature = "flex")]
 mod flex;
 
