@@ -24,54 +24,70 @@ use manydepth_io::output::atomic_write;
 
 /// How one network's official key names map onto this crate's module paths. Each rule is a
 /// literal fragment pair (official, ours); a leading `^` anchors it at the start of the key.
-pub type KeyRules = &'static [(&'static str, &'static str)];
+pub(crate) type KeyRules = &'static [(&'static str, &'static str)];
 
-/// One network file of a model folder.
-#[derive(Debug, Clone, Copy)]
-pub struct NetworkFile {
-    /// The file name without its extension.
-    pub stem: &'static str,
-    /// The key rules between its official names and the module's.
-    pub rules: &'static [KeyRules],
+/// A network file of a model folder (`encoder.pth`, ...), as `--models-to-load` names it.
+#[derive(
+    Debug,
+    Clone,
+    Copy,
+    PartialEq,
+    Eq,
+    serde::Serialize,
+    serde::Deserialize,
+    strum::EnumString,
+    strum::Display,
+    strum::VariantNames,
+)]
+#[serde(rename_all = "snake_case")]
+#[strum(serialize_all = "kebab-case")]
+pub enum Network {
+    /// The student's matching encoder, `encoder.pth`.
+    Encoder,
+    /// The student's depth decoder, `depth.pth`.
+    Depth,
+    /// The pose network's encoder, `pose_encoder.pth`.
+    PoseEncoder,
+    /// The pose decoder, `pose.pth`.
+    Pose,
+    /// The teacher's encoder, `mono_encoder.pth`.
+    MonoEncoder,
+    /// The teacher's decoder, `mono_depth.pth`.
+    MonoDepth,
 }
 
-/// The multi-frame encoder, `encoder.pth`.
-pub const ENCODER: NetworkFile = NetworkFile {
-    stem: "encoder",
-    rules: &[MATCHING_KEYS, RESNET_KEYS],
-};
-/// The multi-frame depth decoder, `depth.pth`.
-pub const DEPTH: NetworkFile = NetworkFile {
-    stem: "depth",
-    rules: &[DEPTH_KEYS],
-};
-/// The pose network's encoder, `pose_encoder.pth`.
-pub const POSE_ENCODER: NetworkFile = NetworkFile {
-    stem: "pose_encoder",
-    rules: &[RESNET_KEYS],
-};
-/// The pose decoder, `pose.pth`.
-pub const POSE: NetworkFile = NetworkFile {
-    stem: "pose",
-    rules: &[],
-};
-/// The teacher's encoder, `mono_encoder.pth`.
-pub const MONO_ENCODER: NetworkFile = NetworkFile {
-    stem: "mono_encoder",
-    rules: &[RESNET_KEYS],
-};
-/// The teacher's decoder, `mono_depth.pth`.
-pub const MONO_DEPTH: NetworkFile = NetworkFile {
-    stem: "mono_depth",
-    rules: &[DEPTH_KEYS],
-};
+impl Network {
+    /// The file name without its extension.
+    pub fn stem(self) -> &'static str {
+        self.file().stem
+    }
+
+    fn file(self) -> NetworkFile {
+        let (stem, rules): (_, &'static [KeyRules]) = match self {
+            Network::Encoder => ("encoder", &[MATCHING_KEYS, RESNET_KEYS]),
+            Network::Depth => ("depth", &[DEPTH_KEYS]),
+            Network::PoseEncoder => ("pose_encoder", &[RESNET_KEYS]),
+            Network::Pose => ("pose", &[]),
+            Network::MonoEncoder => ("mono_encoder", &[RESNET_KEYS]),
+            Network::MonoDepth => ("mono_depth", &[DEPTH_KEYS]),
+        };
+        NetworkFile { stem, rules }
+    }
+}
+
+/// A network file's name and key rules: a [`Network`]'s, or torchvision's ImageNet ResNet.
+#[derive(Debug, Clone, Copy)]
+struct NetworkFile {
+    stem: &'static str,
+    rules: &'static [KeyRules],
+}
 
 /// torchvision's ResNet keys (`conv1.weight`, `layer1.0.bn1.weight`, ...) onto a
 /// `ResnetEncoder` (`encoder.` + the same).
 const TORCHVISION_KEYS: KeyRules = &[("^", "^encoder.")];
 
 /// A torchvision ImageNet ResNet file.
-pub const IMAGENET: NetworkFile = NetworkFile {
+const IMAGENET: NetworkFile = NetworkFile {
     stem: "imagenet",
     rules: &[TORCHVISION_KEYS, RESNET_KEYS],
 };
@@ -120,10 +136,10 @@ fn remapper(rules: &[KeyRules], load: bool) -> KeyRemapper {
 }
 
 /// The file of `net` in `dir`: `.safetensors` if present, else `.pth`.
-pub fn network_path(dir: &Path, net: NetworkFile) -> Option<PathBuf> {
+pub fn network_path(dir: &Path, net: Network) -> Option<PathBuf> {
     ["safetensors", "pth"]
         .iter()
-        .map(|ext| dir.join(format!("{}.{ext}", net.stem)))
+        .map(|ext| dir.join(format!("{}.{ext}", net.stem())))
         .find(|p| p.is_file())
 }
 
@@ -134,7 +150,11 @@ fn is_safetensors(path: &Path) -> bool {
 /// Loads one network's weights into `module`, failing with the file and key on any tensor that
 /// is missing, has the wrong shape or holds non-finite values. Entries the module has no place
 /// for (torchvision's `fc`, the encoder's geometry buffers) are ignored.
-pub fn load_network<M: Module>(module: M, path: &Path, net: NetworkFile) -> Result<M> {
+pub fn load_network<M: Module>(module: M, path: &Path, net: Network) -> Result<M> {
+    load_file(module, path, net.file())
+}
+
+fn load_file<M: Module>(module: M, path: &Path, net: NetworkFile) -> Result<M> {
     let mut module = module;
     let problem = |problem| Error::checkpoint(path, problem);
     let result: ApplyResult = if is_safetensors(path) {
@@ -160,7 +180,7 @@ pub fn load_network<M: Module>(module: M, path: &Path, net: NetworkFile) -> Resu
                 expected,
                 found,
             } => CheckpointProblem::WrongShape {
-                name: official_name(key, net),
+                name: renamed(key, net),
                 found: found.to_vec(),
                 expected: expected.to_vec(),
             },
@@ -172,13 +192,13 @@ pub fn load_network<M: Module>(module: M, path: &Path, net: NetworkFile) -> Resu
     }
     if let Some((key, _)) = result.missing.first() {
         return Err(problem(CheckpointProblem::MissingTensor {
-            name: official_name(key, net),
+            name: renamed(key, net),
             count: result.missing.len(),
         }));
     }
     if let Some(key) = first_non_finite(&module) {
         return Err(problem(CheckpointProblem::NonFinite {
-            name: official_name(&key, net),
+            name: renamed(&key, net),
         }));
     }
     Ok(module)
@@ -221,7 +241,11 @@ pub fn first_non_finite<M: Module>(module: &M) -> Option<String> {
 }
 
 /// The official name of one of our module paths (for messages).
-pub fn official_name(key: &str, net: NetworkFile) -> String {
+pub fn official_name(key: &str, net: Network) -> String {
+    renamed(key, net.file())
+}
+
+fn renamed(key: &str, net: NetworkFile) -> String {
     let key = key.replace(".gamma", ".weight").replace(".beta", ".bias");
     directed(net.rules, false).fold(key, |k, (anchored, from, to)| match anchored {
         true => match k.strip_prefix(from) {
@@ -236,9 +260,10 @@ pub fn official_name(key: &str, net: NetworkFile) -> String {
 pub fn save_network<M: Module>(
     module: &M,
     dir: &Path,
-    net: NetworkFile,
+    net: Network,
     metadata: &[(&str, String)],
 ) -> Result<PathBuf> {
+    let net = net.file();
     let path = dir.join(format!("{}.safetensors", net.stem));
     let mut store = SafetensorsStore::from_bytes(None)
         .with_to_adapter(BurnToPyTorchAdapter)
@@ -307,10 +332,12 @@ fn read_safetensors_header(path: &Path) -> Result<Vec<u8>> {
 
 /// Works out the model configuration of a folder from its encoder file.
 pub fn read_config(dir: &Path, binning: Option<DepthBinning>) -> Result<ModelConfig> {
-    let path = network_path(dir, ENCODER).ok_or_else(|| {
+    let path = network_path(dir, Network::Encoder).ok_or_else(|| {
         Error::checkpoint(
             dir,
-            CheckpointProblem::MissingNetwork { stem: ENCODER.stem },
+            CheckpointProblem::MissingNetwork {
+                stem: Network::Encoder.stem(),
+            },
         )
     })?;
     let metadata = |m: String| Error::checkpoint(&path, CheckpointProblem::Metadata(m));
@@ -473,33 +500,46 @@ fn load_folder(dir: &Path, options: LoadOptions, device: &Device) -> Result<Many
         return Err(Error::checkpoint(dir, CheckpointProblem::FolderNotFound));
     }
     let config = read_config(dir, options.binning)?;
-    let require = |net: NetworkFile| {
+    let require = |net: Network| {
         network_path(dir, net).ok_or_else(|| {
-            Error::checkpoint(dir, CheckpointProblem::MissingNetwork { stem: net.stem })
+            Error::checkpoint(dir, CheckpointProblem::MissingNetwork { stem: net.stem() })
         })
     };
     let fresh = ManyDepth::new(config, false, device);
-    let encoder = load_network(fresh.encoder, &require(ENCODER)?, ENCODER)?;
-    let depth = load_network(fresh.depth, &require(DEPTH)?, DEPTH)?;
-    let has_pose = network_path(dir, POSE_ENCODER).is_some() && network_path(dir, POSE).is_some();
+    let encoder = load_network(fresh.encoder, &require(Network::Encoder)?, Network::Encoder)?;
+    let depth = load_network(fresh.depth, &require(Network::Depth)?, Network::Depth)?;
+    let has_pose = network_path(dir, Network::PoseEncoder).is_some()
+        && network_path(dir, Network::Pose).is_some();
     let pose = match (options.pose, fresh.pose) {
         (Need::Skip, _) | (_, None) => None,
         (Need::IfPresent, _) if !has_pose => None,
         (_, Some(fresh)) => Some(PoseNet {
-            encoder: load_network(fresh.encoder, &require(POSE_ENCODER)?, POSE_ENCODER)?,
-            decoder: load_network(fresh.decoder, &require(POSE)?, POSE)?,
+            encoder: load_network(
+                fresh.encoder,
+                &require(Network::PoseEncoder)?,
+                Network::PoseEncoder,
+            )?,
+            decoder: load_network(fresh.decoder, &require(Network::Pose)?, Network::Pose)?,
         }),
     };
-    let present =
-        network_path(dir, MONO_ENCODER).is_some() && network_path(dir, MONO_DEPTH).is_some();
+    let present = network_path(dir, Network::MonoEncoder).is_some()
+        && network_path(dir, Network::MonoDepth).is_some();
     let mono = match options.teacher {
         Need::Skip => None,
         Need::IfPresent if !present => None,
         _ => {
             let m = MonoDepth::new(config.resnet, device);
             Some(MonoDepth {
-                encoder: load_network(m.encoder, &require(MONO_ENCODER)?, MONO_ENCODER)?,
-                decoder: load_network(m.decoder, &require(MONO_DEPTH)?, MONO_DEPTH)?,
+                encoder: load_network(
+                    m.encoder,
+                    &require(Network::MonoEncoder)?,
+                    Network::MonoEncoder,
+                )?,
+                decoder: load_network(
+                    m.decoder,
+                    &require(Network::MonoDepth)?,
+                    Network::MonoDepth,
+                )?,
             })
         }
     };
@@ -526,15 +566,15 @@ pub fn save_model(model: &ManyDepth, dir: &Path) -> Result<()> {
         ("min_depth_bin", c.bins.min.to_string()),
         ("max_depth_bin", c.bins.max.to_string()),
     ];
-    save_network(&model.encoder, dir, ENCODER, &meta)?;
-    save_network(&model.depth, dir, DEPTH, &[])?;
+    save_network(&model.encoder, dir, Network::Encoder, &meta)?;
+    save_network(&model.depth, dir, Network::Depth, &[])?;
     if let Some(pose) = &model.pose {
-        save_network(&pose.encoder, dir, POSE_ENCODER, &[])?;
-        save_network(&pose.decoder, dir, POSE, &[])?;
+        save_network(&pose.encoder, dir, Network::PoseEncoder, &[])?;
+        save_network(&pose.decoder, dir, Network::Pose, &[])?;
     }
     if let Some(m) = &model.mono {
-        save_network(&m.encoder, dir, MONO_ENCODER, &[])?;
-        save_network(&m.decoder, dir, MONO_DEPTH, &[])?;
+        save_network(&m.encoder, dir, Network::MonoEncoder, &[])?;
+        save_network(&m.decoder, dir, Network::MonoDepth, &[])?;
     }
     Ok(())
 }
@@ -552,7 +592,7 @@ pub fn load_imagenet(path: &Path, depth: ResnetDepth, device: &Device) -> Result
             },
         ));
     }
-    load_network(mono_encoder(depth, 1, device), path, IMAGENET)
+    load_file(mono_encoder(depth, 1, device), path, IMAGENET)
 }
 
 impl ManyDepth {
@@ -576,21 +616,18 @@ mod tests {
     #[test]
     fn official_names_undo_the_key_rules() {
         assert_eq!(
-            official_name("layer0.conv.weight", ENCODER),
+            official_name("layer0.conv.weight", Network::Encoder),
             "layer0.0.weight"
         );
         assert_eq!(
-            official_name("layer1.0.downsample.bn.gamma", ENCODER),
+            official_name("layer1.0.downsample.bn.gamma", Network::Encoder),
             "layer1.1.0.downsample.1.weight"
         );
         assert_eq!(
-            official_name("dispconv.2.conv.bias", DEPTH),
+            official_name("dispconv.2.conv.bias", Network::Depth),
             "decoder.12.conv.bias"
         );
-        assert_eq!(
-            official_name("encoder.conv1.weight", IMAGENET),
-            "conv1.weight"
-        );
+        assert_eq!(renamed("encoder.conv1.weight", IMAGENET), "conv1.weight");
     }
 
     #[test]

@@ -253,7 +253,7 @@ pub type Result<T, E = Error> = std::result::Result<T, E>;
 
 impl Error {
     /// An I/O error on `path`.
-    pub fn io(path: impl Into<PathBuf>, source: std::io::Error) -> Self {
+    pub(crate) fn io(path: impl Into<PathBuf>, source: std::io::Error) -> Self {
         Error::Io {
             path: path.into(),
             source,
@@ -261,7 +261,7 @@ impl Error {
     }
 
     /// A problem with the model folder or network file `path`.
-    pub fn checkpoint(path: impl Into<PathBuf>, problem: CheckpointProblem) -> Self {
+    pub(crate) fn checkpoint(path: impl Into<PathBuf>, problem: CheckpointProblem) -> Self {
         Error::Checkpoint {
             path: path.into(),
             problem,

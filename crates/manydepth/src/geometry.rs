@@ -61,7 +61,7 @@ impl DepthRange {
 /// # Shapes
 /// - `vec`: `[batch, 3]`
 /// - output: `[batch, 4, 4]`
-pub fn rot_from_axisangle(vec: Tensor<2>) -> Tensor<3> {
+pub(crate) fn rot_from_axisangle(vec: Tensor<2>) -> Tensor<3> {
     let angle = vec.clone().powi_scalar(2).sum_dim(1).sqrt(); // (B,1)
     let axis = vec.div(angle.clone().add_scalar(1e-7));
     let (ca, sa) = (angle.clone().cos(), angle.sin());
@@ -108,7 +108,7 @@ pub fn rot_from_axisangle(vec: Tensor<2>) -> Tensor<3> {
 /// # Shapes
 /// - `t`: `[batch, 3]`
 /// - output: `[batch, 4, 4]`
-pub fn translation_matrix(t: Tensor<2>) -> Tensor<3> {
+pub(crate) fn translation_matrix(t: Tensor<2>) -> Tensor<3> {
     let comp = |i: usize| t.clone().narrow(1, i, 1);
     let zero = comp(0).zeros_like();
     let one = zero.ones_like();
@@ -141,7 +141,7 @@ pub fn translation_matrix(t: Tensor<2>) -> Tensor<3> {
 /// # Shapes
 /// - `axisangle`, `translation`: `[batch, 3]`
 /// - output: `[batch, 4, 4]`
-pub fn transformation_from_parameters(
+pub(crate) fn transformation_from_parameters(
     axisangle: Tensor<2>,
     translation: Tensor<2>,
     invert: bool,

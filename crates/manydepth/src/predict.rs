@@ -351,7 +351,7 @@ pub fn inference_memory(width: usize, height: usize, bins: usize, batch: usize) 
 
 /// The smallest frame side depth is predicted from: below it a frame holds too little to
 /// resize from (every front end applies this rule).
-pub const MIN_FRAME_SIDE: u32 = 16;
+pub(crate) const MIN_FRAME_SIDE: u32 = 16;
 
 /// Refuses a frame with a side under [`MIN_FRAME_SIDE`] pixels.
 pub fn check_frame_size((width, height): (u32, u32)) -> Result<()> {

@@ -21,11 +21,11 @@ pub const URL_VARIABLE: &str = "MANYDEPTH_WEIGHTS_URL";
 pub const HOME_VARIABLE: &str = "MANYDEPTH_HOME";
 
 /// Where the authors publish their archives.
-pub const PUBLISHED_BASE_URL: &str =
+pub(crate) const PUBLISHED_BASE_URL: &str =
     "https://storage.googleapis.com/niantic-lon-static/research/manydepth/models";
 
 /// The record of a fetch, kept beside the networks.
-pub const RECORD_FILE: &str = "fetched.json";
+pub(crate) const RECORD_FILE: &str = "fetched.json";
 
 /// One of the authors' pretrained models.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -72,11 +72,6 @@ pub const PUBLISHED: [Published; 3] = [
         trained_on: "Cityscapes (preprocessed triplets)",
     },
 ];
-
-/// The networks every archive must hold.
-const NETWORKS: [&str; 4] = ["encoder", "depth", "pose_encoder", "pose"];
-/// The teacher's, in the archives that have it.
-const TEACHER: [&str; 2] = ["mono_encoder", "mono_depth"];
 
 /// What a fetch recorded: where from, what it was.
 #[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
@@ -154,13 +149,17 @@ impl Published {
         serde_json::from_str(&text).ok()
     }
 
-    /// The network files its archive must hold.
-    pub fn networks(&self) -> Vec<&'static str> {
-        let mut all = NETWORKS.to_vec();
-        if self.teacher {
-            all.extend(TEACHER);
-        }
-        all
+    /// The network files its archive must hold: the student's and the pose network's, and the
+    /// teacher's where the authors published it.
+    #[cfg(feature = "fetch")]
+    pub(crate) fn networks(&self) -> Vec<&'static str> {
+        use crate::checkpoint::Network::*;
+        let teacher = [MonoEncoder, MonoDepth].into_iter().filter(|_| self.teacher);
+        [Encoder, Depth, PoseEncoder, Pose]
+            .into_iter()
+            .chain(teacher)
+            .map(crate::checkpoint::Network::stem)
+            .collect()
     }
 
     /// The error for a fetch that failed: the address, and the folder to unzip it into by hand.
@@ -174,7 +173,7 @@ impl Published {
 }
 
 /// The published model whose folder in the cache `dir` is, if any.
-pub fn cached_at(dir: &Path) -> Option<&'static Published> {
+pub(crate) fn cached_at(dir: &Path) -> Option<&'static Published> {
     let dir = std::fs::canonicalize(dir).ok()?;
     PUBLISHED
         .iter()
@@ -182,7 +181,7 @@ pub fn cached_at(dir: &Path) -> Option<&'static Published> {
 }
 
 /// The known names, comma-separated.
-pub fn known_names() -> String {
+pub(crate) fn known_names() -> String {
     PUBLISHED.map(|m| m.name).join(", ")
 }
 
@@ -221,7 +220,7 @@ impl<'a> ModelRef<'a> {
 /// The folder of a model argument: the folder itself, or a published model's folder in the
 /// cache, fetched first where it is not there yet (silently: a program that shows progress
 /// fetches with [`fetch`] before).
-pub fn resolve(spec: &Path) -> Result<PathBuf> {
+pub(crate) fn resolve(spec: &Path) -> Result<PathBuf> {
     match ModelRef::of(spec)? {
         ModelRef::Folder(dir) => Ok(dir.to_path_buf()),
         ModelRef::Published(model) => {

@@ -71,12 +71,14 @@ fn non_finite_weights_are_refused_naming_the_tensor() {
     let mut parts = load_model(&sm.demo.weights, options, &device)
         .unwrap()
         .into_parts();
-    parts.depth.dispconv[0].conv.weight = parts.depth.dispconv[0]
+    parts.encoder.layer0.conv.weight = parts
+        .encoder
+        .layer0
         .conv
         .weight
         .clone()
         .map(|w| w.mul_scalar(f32::NAN));
-    let model = ManyDepth::from_parts(parts);
+    let model = ManyDepth::from_parts(parts).unwrap();
     let nan_model = tmp.path().join("nan_model");
     model.save(&nan_model).unwrap();
     let out = tmp.path().join("out");
@@ -91,7 +93,7 @@ fn non_finite_weights_are_refused_naming_the_tensor() {
         "--out",
         s(&out),
     ]);
-    assert_refused(&run, "decoder.10.conv.weight");
+    assert_refused(&run, "layer0.0.weight");
     assert_refused(&run, "non-finite");
     assert!(!out.exists());
 }

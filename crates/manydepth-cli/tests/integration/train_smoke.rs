@@ -338,14 +338,15 @@ fn kitti_training_logs_validation_and_tensorboard() {
 )]
 fn imagenet_weights_initialise_every_encoder() {
     use burn::tensor::Tensor;
-    use manydepth::checkpoint::{save_network, Need, IMAGENET};
+    use manydepth::checkpoint::{save_network, Need, Network};
     let shared = shared();
     let tmp = tempfile::tempdir().unwrap();
     let device = test_device();
-    // A file in torchvision's layout: conv1.weight, bn1.weight, layer1.0.downsample.0.weight...
+    // A file in torchvision's layout (conv1.weight, bn1.weight, layer1.0.downsample.0.weight...):
+    // a teacher encoder's ResNet saved without its `encoder.` prefix.
     let imagenet =
         manydepth::model::mono_encoder(manydepth::model::resnet::ResnetDepth::R18, 1, &device);
-    let file = save_network(&imagenet, tmp.path(), IMAGENET, &[]).unwrap();
+    let file = save_network(&imagenet.encoder, tmp.path(), Network::MonoEncoder, &[]).unwrap();
     let keys = String::from_utf8_lossy(&std::fs::read(&file).unwrap()[..4000]).to_string();
     assert!(
         keys.contains("\"conv1.weight\"") && keys.contains("layer2.0.downsample.0.weight"),

@@ -38,7 +38,8 @@ fn recipe_section(results: &ExperimentResults) -> String {
          test frames from {} held-out sequences; eigen_benchmark protocol (every pixel with \
          ground truth, depth capped to [0.001, 80] m, per-image median scaling).\n\
          Networks at {}x{}, batch {}, ResNet-18 {}, Adam {:e}, teacher and pose network \
-         frozen at step {}, supervising and lookup frames {} frame(s) apart (camera speed x{}). \
+         frozen at step {}, supervising and lookup frames {} frame(s) apart (camera speed x{}, {} \
+         moving cars per 100 m, {} stops per 100 frames). \
          Training seeds {}: every figure is the mean ± standard deviation over them.\n\n",
         d.sequences,
         d.frames,
@@ -55,6 +56,8 @@ fn recipe_section(results: &ExperimentResults) -> String {
         r.freeze_step,
         r.frame_stride,
         d.speed_scale,
+        d.moving_cars,
+        d.stops,
         seeds.join(", "),
     );
     let reference = &results.reference;

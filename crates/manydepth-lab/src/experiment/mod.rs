@@ -268,6 +268,8 @@ fn data(opts: &ExperimentOptions) -> Result<SynthManifest> {
             a.height,
             a.seed,
             a.speed_scale,
+            a.moving_cars,
+            a.stops,
         ) != (
             b.sequences,
             b.frames,
@@ -275,6 +277,8 @@ fn data(opts: &ExperimentOptions) -> Result<SynthManifest> {
             b.height,
             b.seed,
             b.speed_scale,
+            b.moving_cars,
+            b.stops,
         ) {
             bail!(
                 "{}: data generated with other options; remove {} or choose another --out",
@@ -344,7 +348,7 @@ pub fn prepare(opts: &ExperimentOptions, device: &Device) -> Result<Prepared> {
             let options = opts.train_options(Variant::Manydepth, seed, opts.steps);
             let (models, bins) = initial_models(&options, &device.clone().autodiff())?;
             // The baseline that training is compared with, as a model folder.
-            let model = models.to_model(options.model_config(bins));
+            let model = models.to_model(options.model_config(bins))?;
             save_folder_atomically(&dir, |tmp| Ok(model.save(tmp)?))?;
         }
     }

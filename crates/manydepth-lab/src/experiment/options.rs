@@ -65,6 +65,13 @@ pub struct ExperimentOptions {
     /// (`synth --speed-scale`).
     #[arg(long, default_value_t = 1.0, allow_negative_numbers = true, value_parser = number32(0.0, 10.0, true))]
     pub speed_scale: f32,
+    /// Moving cars per 100 m of street in the rendered data (`synth --moving-cars`; 0: a static
+    /// world).
+    #[arg(long, default_value_t = 4.0, allow_negative_numbers = true, value_parser = number32(0.0, 100.0, false))]
+    pub moving_cars: f32,
+    /// Stops (camera still, traffic moving) per 100 frames in the rendered data (`synth --stops`).
+    #[arg(long, default_value_t = 1.0, allow_negative_numbers = true, value_parser = number32(0.0, 50.0, false))]
+    pub stops: f32,
     /// The supervising frames and the lookup frame are this many frames apart (-N, 0, +N), in
     /// training and in the evaluation's lookup frame.
     #[arg(long, default_value_t = 1, allow_negative_numbers = true, value_parser = count(1, 100))]
@@ -248,8 +255,8 @@ impl ExperimentOptions {
             width: self.render_width,
             height: self.render_height,
             seed: self.seed,
-            moving_cars: 4.0,
-            stops: 1.0,
+            moving_cars: self.moving_cars,
+            stops: self.stops,
             speed_scale: self.speed_scale,
             val_sequences: 1,
             test_sequences: self.test_sequences,

@@ -84,20 +84,23 @@ impl Refiner {
             self.steps_on(frames, i, &ids)?;
             self.model = None;
         }
-        let c = &self.current;
-        let config = self.config;
-        Ok(self.model.get_or_insert_with(|| {
-            let encoder = c.encoder.valid();
-            let device = encoder.devices().into_iter().next().unwrap_or_default();
-            ManyDepth::from_parts(ModelParts {
-                config,
-                encoder,
-                depth: c.depth.valid(),
-                pose: Some(c.pose.valid()),
-                mono: None,
-                device,
-            })
-        }))
+        let model = match self.model.take() {
+            Some(model) => model,
+            None => {
+                let c = &self.current;
+                let encoder = c.encoder.valid();
+                let device = encoder.devices().into_iter().next().unwrap_or_default();
+                ManyDepth::from_parts(ModelParts {
+                    config: self.config,
+                    encoder,
+                    depth: c.depth.valid(),
+                    pose: Some(c.pose.valid()),
+                    mono: None,
+                    device,
+                })?
+            }
+        };
+        Ok(self.model.insert(model))
     }
 
     fn steps_on(&mut self, frames: &Arc<dyn FrameSource>, i: usize, ids: &[i32]) -> Result<()> {

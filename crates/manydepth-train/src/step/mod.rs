@@ -8,9 +8,7 @@ use burn::module::{Module, ModuleVisitor, Param};
 use burn::tensor::module::interpolate;
 use burn::tensor::ops::{InterpolateMode, InterpolateOptions};
 use burn::tensor::{Device, Gradients, Tensor};
-use manydepth::checkpoint::{
-    official_name, NetworkFile, DEPTH, ENCODER, MONO_DEPTH, MONO_ENCODER, POSE, POSE_ENCODER,
-};
+use manydepth::checkpoint::{official_name, Network};
 use manydepth::geometry::DepthRange;
 use manydepth::model::depth_decoder::DepthDecoder;
 use manydepth::model::matching_encoder::{
@@ -63,8 +61,8 @@ impl TrainModels {
     }
 
     /// The networks as the model `infer` and `eval` use (no autodiff), with the cost volume's
-    /// learned range in `config`.
-    pub fn to_model(&self, config: ModelConfig) -> ManyDepth {
+    /// learned range in `config` (which must be the one the networks were built with).
+    pub fn to_model(&self, config: ModelConfig) -> manydepth::Result<ManyDepth> {
         let encoder = self.encoder.valid();
         let device = encoder.devices().into_iter().next().unwrap_or_default();
         ManyDepth::from_parts(ModelParts {
@@ -369,7 +367,7 @@ impl ModuleVisitor for MoveGrads<'_> {
 /// Collects the L2 norm of each parameter's gradient under its official name.
 struct GradNorms<'a> {
     grads: &'a Gradients,
-    net: NetworkFile,
+    net: Network,
     out: BTreeMap<String, f64>,
 }
 
@@ -377,7 +375,7 @@ impl PathVisitor for GradNorms<'_> {
     fn float<const D: usize>(&mut self, path: &str, param: &Param<Tensor<D>>) {
         if let Some(grad) = param.val().grad(self.grads) {
             let norm: f32 = grad.powi_scalar(2).sum().sqrt().into_scalar();
-            let name = format!("{}.{}", self.net.stem, official_name(path, self.net));
+            let name = format!("{}.{}", self.net.stem(), official_name(path, self.net));
             self.out.insert(name, norm as f64);
         }
     }
@@ -392,12 +390,12 @@ pub fn grad_norms(models: &TrainModels, grads: &Gradients) -> BTreeMap<String, f
         out: BTreeMap::new(),
     };
     [
-        paths::visit(&models.encoder, norms(ENCODER)).out,
-        paths::visit(&models.depth, norms(DEPTH)).out,
-        paths::visit(&models.pose.encoder, norms(POSE_ENCODER)).out,
-        paths::visit(&models.pose.decoder, norms(POSE)).out,
-        paths::visit(&models.mono.encoder, norms(MONO_ENCODER)).out,
-        paths::visit(&models.mono.decoder, norms(MONO_DEPTH)).out,
+        paths::visit(&models.encoder, norms(Network::Encoder)).out,
+        paths::visit(&models.depth, norms(Network::Depth)).out,
+        paths::visit(&models.pose.encoder, norms(Network::PoseEncoder)).out,
+        paths::visit(&models.pose.decoder, norms(Network::Pose)).out,
+        paths::visit(&models.mono.encoder, norms(Network::MonoEncoder)).out,
+        paths::visit(&models.mono.decoder, norms(Network::MonoDepth)).out,
     ]
     .into_iter()
     .flatten()

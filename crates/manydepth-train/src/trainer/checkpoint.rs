@@ -165,7 +165,7 @@ pub fn save_checkpoint(
 ) -> Result<PathBuf> {
     let dir = models_dir.join(format!("weights_{}", state.epoch));
     save_folder_atomically(&dir, |tmp| {
-        models.to_model(config).save(tmp)?;
+        models.to_model(config)?.save(tmp)?;
         std::fs::create_dir_all(tmp.join("resume")).at(tmp)?;
         let mut store = BurnpackStore::from_file(tmp.join(RESUME_MODELS));
         models

@@ -4,10 +4,7 @@
 use std::path::Path;
 
 use burn::tensor::{Device, Tensor};
-use manydepth::checkpoint::{
-    load_imagenet, load_network, network_path, read_config, NetworkFile, DEPTH, ENCODER,
-    MONO_DEPTH, MONO_ENCODER, POSE, POSE_ENCODER,
-};
+use manydepth::checkpoint::{load_imagenet, load_network, network_path, read_config};
 use manydepth::geometry::DepthRange;
 use manydepth::model::resnet::ResnetDepth;
 
@@ -27,13 +24,13 @@ pub fn initial_models(opts: &TrainOptions, device: &Device) -> Result<(TrainMode
     }
     let mut bins = DepthRange::INITIAL_BINS;
     // Only the networks asked for are read: a folder may hold just those.
-    let file = |dir: &Path, net: NetworkFile| {
+    let file = |dir: &Path, net: Network| {
         network_path(dir, net).ok_or_else(|| {
             Error::file(
                 dir,
                 format!(
                     "no {0}.safetensors or {0}.pth, which is to be loaded",
-                    net.stem
+                    net.stem()
                 ),
             )
         })
@@ -44,34 +41,52 @@ pub fn initial_models(opts: &TrainOptions, device: &Device) -> Result<(TrainMode
             match network {
                 Network::Encoder => {
                     bins = read_config(folder, Some(opts.step.binning))?.bins;
-                    m.encoder = load_network(m.encoder.clone(), &file(folder, ENCODER)?, ENCODER)?;
+                    m.encoder = load_network(
+                        m.encoder.clone(),
+                        &file(folder, Network::Encoder)?,
+                        Network::Encoder,
+                    )?;
                 }
                 Network::Depth => {
-                    m.depth = load_network(m.depth.clone(), &file(folder, DEPTH)?, DEPTH)?;
+                    m.depth = load_network(
+                        m.depth.clone(),
+                        &file(folder, Network::Depth)?,
+                        Network::Depth,
+                    )?;
                 }
                 Network::PoseEncoder => {
-                    let f = file(folder, POSE_ENCODER)?;
-                    m.pose.encoder = load_network(m.pose.encoder.clone(), &f, POSE_ENCODER)?;
+                    let f = file(folder, Network::PoseEncoder)?;
+                    m.pose.encoder =
+                        load_network(m.pose.encoder.clone(), &f, Network::PoseEncoder)?;
                 }
                 Network::Pose => {
-                    let f = file(folder, POSE)?;
-                    m.pose.decoder = load_network(m.pose.decoder.clone(), &f, POSE)?;
+                    let f = file(folder, Network::Pose)?;
+                    m.pose.decoder = load_network(m.pose.decoder.clone(), &f, Network::Pose)?;
                 }
                 Network::MonoEncoder => {
-                    let f = file(folder, MONO_ENCODER)?;
-                    m.mono.encoder = load_network(m.mono.encoder.clone(), &f, MONO_ENCODER)?;
+                    let f = file(folder, Network::MonoEncoder)?;
+                    m.mono.encoder =
+                        load_network(m.mono.encoder.clone(), &f, Network::MonoEncoder)?;
                 }
                 Network::MonoDepth => {
-                    let f = file(folder, MONO_DEPTH)?;
-                    m.mono.decoder = load_network(m.mono.decoder.clone(), &f, MONO_DEPTH)?;
+                    let f = file(folder, Network::MonoDepth)?;
+                    m.mono.decoder = load_network(m.mono.decoder.clone(), &f, Network::MonoDepth)?;
                 }
             }
         }
     }
     if let Some(dir) = &opts.model.mono_weights_folder {
         let m = &mut models.mono;
-        m.encoder = load_network(m.encoder.clone(), &file(dir, MONO_ENCODER)?, MONO_ENCODER)?;
-        m.decoder = load_network(m.decoder.clone(), &file(dir, MONO_DEPTH)?, MONO_DEPTH)?;
+        m.encoder = load_network(
+            m.encoder.clone(),
+            &file(dir, Network::MonoEncoder)?,
+            Network::MonoEncoder,
+        )?;
+        m.decoder = load_network(
+            m.decoder.clone(),
+            &file(dir, Network::MonoDepth)?,
+            Network::MonoDepth,
+        )?;
     }
     Ok((models, bins))
 }

@@ -14,35 +14,7 @@ pub use crate::data::source::{DataOptions, Dataset, Split};
 use crate::error::{Change, Error, Result};
 use crate::step::StepConfig;
 
-/// A network of a model folder, as `--models-to-load` names it.
-#[derive(
-    Debug,
-    Clone,
-    Copy,
-    PartialEq,
-    Eq,
-    serde::Serialize,
-    serde::Deserialize,
-    strum::EnumString,
-    strum::Display,
-    strum::VariantNames,
-)]
-#[serde(rename_all = "snake_case")]
-#[strum(serialize_all = "kebab-case")]
-pub enum Network {
-    /// The student's matching encoder.
-    Encoder,
-    /// The student's depth decoder.
-    Depth,
-    /// The pose network's encoder.
-    PoseEncoder,
-    /// The pose decoder.
-    Pose,
-    /// The teacher's encoder.
-    MonoEncoder,
-    /// The teacher's decoder.
-    MonoDepth,
-}
+pub use manydepth::checkpoint::Network;
 
 /// Where the encoders' weights start.
 #[derive(Debug, Clone, PartialEq, Eq, serde::Serialize, serde::Deserialize)]

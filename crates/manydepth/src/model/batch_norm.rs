@@ -30,7 +30,7 @@ pub struct BatchNorm {
 
 impl BatchNorm {
     /// Unit scale, zero shift, running statistics 0 and 1.
-    pub fn new(channels: usize, device: &Device) -> Self {
+    pub(crate) fn new(channels: usize, device: &Device) -> Self {
         Self {
             gamma: Param::from_tensor(Tensor::ones([channels], device)),
             beta: Param::from_tensor(Tensor::zeros([channels], device)),

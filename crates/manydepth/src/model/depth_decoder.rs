@@ -13,14 +13,14 @@ use crate::ops::{conv, conv_elu, Border, ConvWindow};
 
 /// A 3x3 convolution after one pixel of reflection padding (`Conv3x3`).
 #[derive(Module, Debug)]
-pub struct Conv3x3 {
+pub(crate) struct Conv3x3 {
     /// The unpadded 3x3 convolution.
     pub conv: Conv2d,
 }
 
 impl Conv3x3 {
     /// A fresh `c_in` to `c_out` convolution with bias.
-    pub fn new(c_in: usize, c_out: usize, device: &Device) -> Self {
+    pub(crate) fn new(c_in: usize, c_out: usize, device: &Device) -> Self {
         Self {
             conv: Conv2dConfig::new([c_in, c_out], [3, 3]).init(device),
         }
@@ -51,7 +51,7 @@ impl Conv3x3 {
 
 /// Conv3x3 followed by ELU (`ConvBlock`).
 #[derive(Module, Debug)]
-pub struct ConvBlock {
+pub(crate) struct ConvBlock {
     /// The padded convolution.
     pub conv: Conv3x3,
 }
@@ -69,9 +69,9 @@ impl ConvBlock {
 #[derive(Module, Debug)]
 pub struct DepthDecoder {
     /// (upconv i 0, upconv i 1) for i = 4..0, in that order: `decoder.0..9` officially.
-    pub decoder: Vec<ConvBlock>,
+    pub(crate) decoder: Vec<ConvBlock>,
     /// Disparity heads for scales 0..3: `decoder.10..13` officially.
-    pub dispconv: Vec<Conv3x3>,
+    pub(crate) dispconv: Vec<Conv3x3>,
 }
 
 const DECODER_CHANNELS: [usize; 5] = [16, 32, 64, 128, 256];
@@ -85,7 +85,7 @@ pub struct DepthDecoderConfig {
 
 impl DepthDecoderConfig {
     /// A freshly initialised decoder.
-    pub fn init(&self, device: &Device) -> DepthDecoder {
+    pub(crate) fn init(&self, device: &Device) -> DepthDecoder {
         let enc = self.encoder_channels;
         let mut decoder = Vec::with_capacity(10);
         for i in (0..5).rev() {
@@ -115,7 +115,7 @@ impl DepthDecoderConfig {
 /// # Shapes
 /// - `x`: `[batch, channels, h, w]`
 /// - output: `[batch, channels, 2h, 2w]`
-pub fn upsample2(x: Tensor<4>) -> Tensor<4> {
+pub(crate) fn upsample2(x: Tensor<4>) -> Tensor<4> {
     let [_, _, h, w] = x.dims();
     interpolate(
         x,
@@ -149,7 +149,7 @@ impl DepthDecoder {
 }
 
 /// Official key names to this module's.
-pub const DEPTH_KEYS: &[(&str, &str)] = &[
+pub(crate) const DEPTH_KEYS: &[(&str, &str)] = &[
     ("^decoder.10.", "dispconv.0."),
     ("^decoder.11.", "dispconv.1."),
     ("^decoder.12.", "dispconv.2."),

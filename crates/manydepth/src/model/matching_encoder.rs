@@ -94,7 +94,7 @@ pub struct MatchingConfig {
 
 impl MatchingConfig {
     /// A freshly initialised encoder.
-    pub fn init(&self, device: &Device) -> ResnetEncoderMatching {
+    pub(crate) fn init(&self, device: &Device) -> ResnetEncoderMatching {
         let (conv0, bn0) = stem(3, device);
         let [layer1, layer2, layer3, layer4] = stages(self.depth, device);
         let c1 = self.depth.channels()[1];
@@ -310,7 +310,7 @@ impl ResnetEncoderMatching {
 }
 
 /// Official key names to this module's.
-pub const MATCHING_KEYS: &[(&str, &str)] = &[
+pub(crate) const MATCHING_KEYS: &[(&str, &str)] = &[
     (r"^layer0.0.", "layer0.conv."),
     (r"^layer0.1.", "layer0.bn."),
     (r"^layer1.1.", "layer1."),

@@ -1,11 +1,12 @@
 //! The ManyDepth networks and the bundle that runs them together.
 
-pub mod batch_norm;
+pub(crate) mod batch_norm;
 pub mod depth_decoder;
 pub mod matching_encoder;
 pub mod pose;
 pub mod resnet;
 
+use burn::module::Module;
 use burn::tensor::{Device, Tensor};
 
 use crate::geometry::{transformation_from_parameters, DepthRange};
@@ -77,7 +78,7 @@ impl From<ModelConfig> for ModelConfigRecord {
 
 impl ModelConfig {
     /// The matching encoder's configuration.
-    pub fn matching(&self) -> MatchingConfig {
+    pub(crate) fn matching(&self) -> MatchingConfig {
         MatchingConfig {
             depth: self.resnet,
             num_depth_bins: self.num_depth_bins,
@@ -144,7 +145,7 @@ pub struct PoseNet {
 
 impl PoseNet {
     /// A freshly initialised pose network.
-    pub fn new(resnet: ResnetDepth, device: &Device) -> Self {
+    pub(crate) fn new(resnet: ResnetDepth, device: &Device) -> Self {
         Self {
             encoder: mono_encoder(resnet, 2, device),
             decoder: PoseDecoderConfig {
@@ -187,7 +188,7 @@ pub struct MonoDepth {
 
 impl MonoDepth {
     /// A freshly initialised teacher.
-    pub fn new(resnet: ResnetDepth, device: &Device) -> Self {
+    pub(crate) fn new(resnet: ResnetDepth, device: &Device) -> Self {
         Self {
             encoder: mono_encoder(resnet, 1, device),
             decoder: depth_decoder(resnet, device),
@@ -247,8 +248,11 @@ impl ManyDepth {
         }
     }
 
-    /// A model from its networks (trained elsewhere, or edited).
-    pub fn from_parts(parts: ModelParts) -> Self {
+    /// A model from its networks (trained elsewhere, or edited). Fails where the configuration
+    /// is invalid, where a network's tensors do not have the shapes the configuration gives
+    /// them (another ResNet, another number of depth planes), or where a network lives on
+    /// another device than `parts.device`.
+    pub fn from_parts(parts: ModelParts) -> crate::Result<Self> {
         let ModelParts {
             config,
             encoder,
@@ -257,14 +261,26 @@ impl ManyDepth {
             mono,
             device,
         } = parts;
-        Self {
+        config.validate()?;
+        // The networks the configuration builds; their parameters are initialised lazily, so
+        // only their shapes are computed.
+        let fresh = Self::new(config, mono.is_some(), &device);
+        fits("encoder", &encoder, &fresh.encoder, &device)?;
+        fits("depth", &depth, &fresh.depth, &device)?;
+        if let (Some(part), Some(fresh)) = (&pose, &fresh.pose) {
+            fits("pose", part, fresh, &device)?;
+        }
+        if let (Some(part), Some(fresh)) = (&mono, &fresh.mono) {
+            fits("teacher", part, fresh, &device)?;
+        }
+        Ok(Self {
             config,
             encoder,
             depth,
             pose,
             mono,
             device,
-        }
+        })
     }
 
     /// The model's networks.
@@ -308,4 +324,55 @@ impl ManyDepth {
     pub fn device(&self) -> &Device {
         &self.device
     }
+}
+
+/// Checks that `part` has the tensors of `fresh` (the network its configuration builds), each
+/// of the same shape, and lives on `device`.
+fn fits<M: Module>(
+    network: &'static str,
+    part: &M,
+    fresh: &M,
+    device: &Device,
+) -> crate::Result<()> {
+    let invalid = |problem| {
+        Err(crate::Error::Invalid {
+            what: network,
+            problem,
+        })
+    };
+    if part.devices().iter().any(|d| d != device) {
+        return invalid(format!(
+            "its tensors are not on {device:?}, the model's device"
+        ));
+    }
+    let (have, want) = (shapes(part), shapes(fresh));
+    if let Some((path, shape)) = want
+        .iter()
+        .find(|&(path, shape)| have.get(path) != Some(shape))
+    {
+        return invalid(match have.get(path.as_str()) {
+            Some(found) => {
+                format!("{path} has shape {found:?}, where the configuration gives {shape:?}")
+            }
+            None => format!("{path} is missing"),
+        });
+    }
+    if let Some(path) = have.keys().find(|path| !want.contains_key(*path)) {
+        return invalid(format!("{path} has no place in the configured network"));
+    }
+    Ok(())
+}
+
+/// Every tensor's path and shape, without initialising lazy parameters.
+fn shapes<M: Module>(module: &M) -> std::collections::BTreeMap<String, Vec<usize>> {
+    struct Shapes(std::collections::BTreeMap<String, Vec<usize>>);
+    impl crate::paths::PathVisitor for Shapes {
+        fn float<const D: usize>(&mut self, path: &str, param: &burn::module::Param<Tensor<D>>) {
+            self.0.insert(
+                path.to_string(),
+                param.lazy_shape().iter().copied().collect(),
+            );
+        }
+    }
+    crate::paths::visit(module, Shapes(Default::default())).0
 }

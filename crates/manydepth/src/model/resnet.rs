@@ -61,7 +61,7 @@ impl ResnetDepth {
     }
 
     /// Channels of the five feature maps [stem, layer1..layer4].
-    pub fn channels(self) -> [usize; 5] {
+    pub(crate) fn channels(self) -> [usize; 5] {
         let e = if self.bottleneck() { 4 } else { 1 };
         [64, 64 * e, 128 * e, 256 * e, 512 * e]
     }
@@ -173,7 +173,7 @@ fn bn(c: usize, device: &Device) -> BatchNorm {
 
 /// torchvision's `downsample` Sequential(conv1x1, bn): remapped from `.0`/`.1` at load.
 #[derive(Module, Debug)]
-pub struct Downsample {
+pub(crate) struct Downsample {
     /// The strided 1x1 convolution.
     pub conv: Conv2d,
     /// Its BatchNorm.
@@ -196,7 +196,7 @@ pub struct Block {
     /// Its BatchNorm.
     pub bn3: Option<BatchNorm>,
     /// The shortcut's projection where the shape changes.
-    pub downsample: Option<Downsample>,
+    pub(crate) downsample: Option<Downsample>,
 }
 
 impl Block {
@@ -253,7 +253,7 @@ impl Block {
 pub type Stage = Vec<Block>;
 
 /// Runs the blocks of a stage in order.
-pub fn run_stage(stage: &Stage, x: Tensor<4>) -> Tensor<4> {
+pub(crate) fn run_stage(stage: &Stage, x: Tensor<4>) -> Tensor<4> {
     stage.iter().fold(x, |x, block| block.forward(x))
 }
 
@@ -326,7 +326,7 @@ pub struct ResnetEncoderConfig {
 
 impl ResnetEncoderConfig {
     /// A freshly initialised encoder.
-    pub fn init(&self, device: &Device) -> ResnetEncoder {
+    pub(crate) fn init(&self, device: &Device) -> ResnetEncoder {
         let (conv1, bn1) = stem(3 * self.num_input_images, device);
         let [layer1, layer2, layer3, layer4] = stages(self.depth, device);
         ResnetEncoder {
@@ -343,7 +343,7 @@ impl ResnetEncoderConfig {
 }
 
 /// The input normalisation of every published encoder: (x - 0.45) / 0.225.
-pub fn normalize(image: Tensor<4>) -> Tensor<4> {
+pub(crate) fn normalize(image: Tensor<4>) -> Tensor<4> {
     image.sub_scalar(0.45).div_scalar(0.225)
 }
 
@@ -365,7 +365,7 @@ impl ResnetEncoder {
 }
 
 /// Key rewrites from torchvision's names to this module's (the inverse applies when saving).
-pub const RESNET_KEYS: &[(&str, &str)] = &[
+pub(crate) const RESNET_KEYS: &[(&str, &str)] = &[
     (".downsample.0.", ".downsample.conv."),
     (".downsample.1.", ".downsample.bn."),
 ];

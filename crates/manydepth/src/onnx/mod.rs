@@ -66,7 +66,7 @@ impl OnnxNetwork {
     pub const ALL: [OnnxNetwork; 3] = [OnnxNetwork::Multi, OnnxNetwork::Mono, OnnxNetwork::Teacher];
 
     /// Its name on the command line.
-    pub fn name(self) -> &'static str {
+    pub(crate) fn name(self) -> &'static str {
         self.into()
     }
 }

@@ -28,7 +28,7 @@ pub struct AdamStep {
 
 /// Backends with a fused [`adam_step`].
 #[backend_extension(Flex: cfg(feature = "flex"))]
-pub trait AdamBackend: burn::backend::Backend {
+pub(crate) trait AdamBackend: burn::backend::Backend {
     /// See [`adam_step`].
     fn adam_step(
         param: FloatTensor<Self>,

@@ -18,7 +18,7 @@ use burn::tensor::Tensor;
 
 /// Backends with a fused [`batch_norm_train`].
 #[backend_extension(Autodiff, Flex: cfg(feature = "flex"))]
-pub trait BatchNormBackend: burn::backend::Backend {
+pub(crate) trait BatchNormBackend: burn::backend::Backend {
     /// See [`batch_norm_train`]: the output, the batch mean and the biased batch variance.
     fn batch_norm_fused(
         x: FloatTensor<Self>,

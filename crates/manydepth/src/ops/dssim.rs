@@ -24,7 +24,7 @@ const C2: f64 = 0.03 * 0.03;
 
 /// Backends with a fused [`dssim`].
 #[backend_extension(Autodiff, Flex: cfg(feature = "flex"))]
-pub trait DssimBackend: burn::backend::Backend {
+pub(crate) trait DssimBackend: burn::backend::Backend {
     /// See [`dssim`].
     fn dssim(x: FloatTensor<Self>, y: FloatTensor<Self>) -> FloatTensor<Self>;
 

@@ -17,7 +17,7 @@ use burn::tensor::Tensor;
 
 /// Backends with a fused [`grid_sample_border`].
 #[backend_extension(Autodiff, Flex: cfg(feature = "flex"))]
-pub trait GridSampleBackend: burn::backend::Backend {
+pub(crate) trait GridSampleBackend: burn::backend::Backend {
     /// See [`grid_sample_border`].
     fn grid_sample(image: FloatTensor<Self>, grid: FloatTensor<Self>) -> FloatTensor<Self>;
 

@@ -18,7 +18,7 @@ const PADDING: usize = 1;
 
 /// Backends with a fused [`max_pool_3x3_s2`].
 #[backend_extension(Autodiff: cfg(feature = "train"), Flex: cfg(feature = "flex"))]
-pub trait MaxPoolBackend: burn::backend::Backend {
+pub(crate) trait MaxPoolBackend: burn::backend::Backend {
     /// See [`max_pool_3x3_s2`].
     fn max_pool_3x3_s2(x: FloatTensor<Self>) -> FloatTensor<Self>;
 

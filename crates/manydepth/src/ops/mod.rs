@@ -40,7 +40,7 @@ use burn::tensor::Tensor;
 
 /// Backends that can build the matching cost volume.
 #[backend_extension(Flex: cfg(feature = "flex"), Cube: cfg(feature = "cubecl"))]
-pub trait CostVolumeBackend: burn::backend::Backend {
+pub(crate) trait CostVolumeBackend: burn::backend::Backend {
     /// See [`cost_volume()`]; returns the volume and its missing mask.
     fn cost_volume(
         current: FloatTensor<Self>,

@@ -142,6 +142,42 @@ fn resnet50_models_round_trip() {
 }
 
 #[test]
+fn from_parts_refuses_networks_the_config_does_not_build() {
+    let device = test_device();
+    let config = ModelConfig {
+        resnet: ResnetDepth::R18,
+        height: 64,
+        width: 96,
+        num_depth_bins: 16,
+        binning: DepthBinning::Inverse,
+        bins: manydepth::DepthRange {
+            min: 0.5,
+            max: 30.0,
+        },
+    };
+    let parts = || ManyDepth::new(config, true, &device).into_parts();
+    assert!(ManyDepth::from_parts(parts()).is_ok());
+
+    let mut planes = parts();
+    planes.config.num_depth_bins = 32;
+    let err = ManyDepth::from_parts(planes).unwrap_err().to_string();
+    assert!(
+        err.contains("encoder") && err.contains("reduce_conv.weight") && err.contains("shape"),
+        "{err}"
+    );
+
+    let mut resnet = parts();
+    resnet.config.resnet = ResnetDepth::R34;
+    let err = ManyDepth::from_parts(resnet).unwrap_err().to_string();
+    assert!(err.contains("encoder") && err.contains("missing"), "{err}");
+
+    let mut size = parts();
+    size.config.width = 100;
+    let err = ManyDepth::from_parts(size).unwrap_err().to_string();
+    assert!(err.contains("multiples of 32"), "{err}");
+}
+
+#[test]
 #[cfg_attr(
     without_shared_data,
     ignore = "needs the reference data: ../shared or MANYDEPTH_SHARED"

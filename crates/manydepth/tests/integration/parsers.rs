@@ -5,7 +5,7 @@
 use std::path::Path;
 use std::sync::OnceLock;
 
-use manydepth::checkpoint::{load_network, safetensors_metadata, POSE};
+use manydepth::checkpoint::{load_network, safetensors_metadata, Network};
 use manydepth::image::decode_rgb;
 use manydepth::model::pose::PoseDecoderConfig;
 use manydepth::{Intrinsics, ManyDepth};
@@ -70,7 +70,7 @@ fn load_pose(bytes: &[u8], extension: &str) {
     }
     .init(&test_device());
     // Any outcome but a panic.
-    let _ = load_network(fresh, Path::new(&path), POSE);
+    let _ = load_network(fresh, Path::new(&path), Network::Pose);
 }
 
 proptest! {

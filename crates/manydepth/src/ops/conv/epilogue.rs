@@ -19,7 +19,7 @@ pub(super) struct Epilogue<'a> {
 
 impl Epilogue<'_> {
     /// The plain correlation.
-    pub const NONE: Self = Epilogue {
+    pub(crate) const NONE: Self = Epilogue {
         scale: None,
         shift: None,
         residual: None,
@@ -28,7 +28,7 @@ impl Epilogue<'_> {
 
     /// Applied to `values` of `channel`, which start at element `offset` of the output.
     #[inline(always)]
-    pub fn apply(&self, values: &mut [f32], channel: usize, offset: usize) {
+    pub(crate) fn apply(&self, values: &mut [f32], channel: usize, offset: usize) {
         let (s, b) = (
             self.scale.map_or(1.0, |s| s[channel]),
             self.shift.map_or(0.0, |s| s[channel]),

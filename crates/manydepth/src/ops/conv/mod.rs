@@ -97,7 +97,7 @@ impl Activation {
 
 /// Backends that run [`conv`].
 #[backend_extension(Autodiff: cfg(feature = "train"), Flex: cfg(feature = "flex"), Cube: cfg(feature = "cubecl"))]
-pub trait ConvBackend: burn::backend::Backend {
+pub(crate) trait ConvBackend: burn::backend::Backend {
     /// See [`conv`].
     fn conv(
         x: FloatTensor<Self>,
