@@ -392,34 +392,7 @@ pub fn bench_train(
         ..bench_config(width, height)
     };
     let mut models = TrainModels::new(model_config, &device);
-    let pyramid = || -> Vec<Tensor<4>> {
-        (0..SCALES)
-            .map(|s| {
-                Tensor::random(
-                    [batch, 3, height >> s, width >> s],
-                    Distribution::Uniform(0.0, 1.0),
-                    &device,
-                )
-            })
-            .collect()
-    };
-    let frames = config
-        .frame_ids()
-        .into_iter()
-        .map(|f| {
-            let color = pyramid();
-            let color_aug = color[0].clone();
-            (f, FrameImages { color, color_aug })
-        })
-        .collect();
-    let cameras = vec![Intrinsics::KITTI; batch];
-    let (k, inv_k) = camera_pyramid(&cameras, width, height, &device)?;
-    let data = Batch {
-        frames,
-        k,
-        inv_k,
-        truth: BatchTruth::default(),
-    };
+    let data = random_batch(&config, width, height, batch, &device)?;
     let augmentation = vec![MatchingAugmentation::None; batch];
     let noise: Vec<u64> = (0..batch as u64).collect();
     let ctx = StepContext {
@@ -458,6 +431,45 @@ pub fn bench_train(
         backward,
         adam,
         peak_memory_mib: peak_memory_mib(),
+    })
+}
+
+/// A batch of uniform random frames (every frame the step reads, at every scale) seen by the
+/// KITTI camera.
+fn random_batch(
+    config: &StepConfig,
+    width: usize,
+    height: usize,
+    batch: usize,
+    device: &Device,
+) -> Result<Batch> {
+    let pyramid = || -> Vec<Tensor<4>> {
+        (0..SCALES)
+            .map(|s| {
+                Tensor::random(
+                    [batch, 3, height >> s, width >> s],
+                    Distribution::Uniform(0.0, 1.0),
+                    device,
+                )
+            })
+            .collect()
+    };
+    let frames = config
+        .frame_ids()
+        .into_iter()
+        .map(|f| {
+            let color = pyramid();
+            let color_aug = color[0].clone();
+            (f, FrameImages { color, color_aug })
+        })
+        .collect();
+    let cameras = vec![Intrinsics::KITTI; batch];
+    let (k, inv_k) = camera_pyramid(&cameras, width, height, device)?;
+    Ok(Batch {
+        frames,
+        k,
+        inv_k,
+        truth: BatchTruth::default(),
     })
 }
 

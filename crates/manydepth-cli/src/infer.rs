@@ -7,7 +7,7 @@ use manydepth::checkpoint::{load_model, LoadOptions, Need};
 use manydepth::image::load_rgb;
 use manydepth::image::resize_bilinear;
 use manydepth::to_vec;
-use manydepth::{Intrinsics, Mode};
+use manydepth::{Intrinsics, ManyDepth, Mode, Prediction};
 use manydepth_io::colour::{colorize, colorize_disparity, stage_image, ColourMap};
 use manydepth_io::output::{self, Output, Transaction};
 
@@ -147,7 +147,21 @@ pub fn run(args: &InferArgs) -> Result<()> {
     finite(&pred.disp[0], &model_dir)?;
     warn_if_constant(&pred, &model_dir);
 
-    let (ow, oh) = target_img.dimensions();
+    write_outputs(&files, &pred, &model, target_img.dimensions())?;
+    for f in &files {
+        println!("wrote {}", f.display());
+    }
+    Ok(())
+}
+
+/// The four files of a prediction (`files`: disparity and depth arrays, the disparity and the
+/// lowest-cost map as pictures at the input's size), all of them or none.
+fn write_outputs(
+    files: &[PathBuf; 4],
+    pred: &Prediction,
+    model: &ManyDepth,
+    (ow, oh): (u32, u32),
+) -> Result<()> {
     let disp_full = to_vec(resize_bilinear(
         pred.disp[0].clone(),
         oh as usize,
@@ -157,10 +171,9 @@ pub fn run(args: &InferArgs) -> Result<()> {
     let argmin_full = to_vec(resize_bilinear(lowest, oh as usize, ow as usize));
     let bins = model.config().depth_bins();
     let (lo, hi) = (1.0 / bins[bins.len() - 1], 1.0 / bins[0]);
-    // All four land together, or none does.
     let mut outputs = Transaction::new();
     stage_npy(&mut outputs, &files[0], pred.disp[0].clone())?;
-    stage_npy(&mut outputs, &files[1], pred.depth)?;
+    stage_npy(&mut outputs, &files[1], pred.depth.clone())?;
     stage_image(
         &mut outputs,
         &colorize_disparity(&disp_full, ow, oh),
@@ -172,8 +185,5 @@ pub fn run(args: &InferArgs) -> Result<()> {
         &files[3],
     )?;
     outputs.commit()?;
-    for f in &files {
-        println!("wrote {}", f.display());
-    }
     Ok(())
 }

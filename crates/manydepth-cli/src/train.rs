@@ -200,71 +200,16 @@ impl TrainFlags {
     /// The library's options, after the rules only the command line can break (flags that
     /// need or exclude each other).
     pub fn options(&self) -> Result<TrainOptions> {
-        let encoder_init = match (self.weights_init, &self.imagenet_weights) {
-            (WeightsInit::Pretrained, Some(file)) => EncoderInit::ImageNet(file.clone()),
-            (WeightsInit::Pretrained, None) => bail!(
-                "--weights-init pretrained: needs --imagenet-weights FILE, torchvision's ImageNet \
-                 checkpoint (resnet18-f37072fd.pth for ResNet-18, from download.pytorch.org/models); \
-                 or use --weights-init scratch"
-            ),
-            (WeightsInit::Scratch, Some(_)) => bail!(
-                "--imagenet-weights: given with --weights-init scratch, where it would be ignored \
-                 (add --weights-init pretrained to start from it)"
-            ),
-            (WeightsInit::Scratch, None) => EncoderInit::Scratch,
-        };
-        let load_weights = match (&self.load_weights_folder, &self.models_to_load) {
-            (Some(folder), networks) => Some(LoadWeights {
-                folder: folder.clone(),
-                networks: networks
-                    .clone()
-                    .unwrap_or_else(|| DEFAULT_MODELS_TO_LOAD.to_vec()),
-            }),
-            (None, Some(_)) => bail!(
-                "--models-to-load: names networks of --load-weights-folder, which is not given"
-            ),
-            (None, None) => None,
-        };
-        if self.frame_ids.first() != Some(&0) {
-            bail!(
-                "--frame-ids: must start with 0, the current frame (got {:?})",
-                self.frame_ids
-            );
-        }
-        let mut lookup_ids = vec![];
-        if self.use_future_frame {
-            lookup_ids.push(1);
-        }
-        lookup_ids.extend((1..=self.num_matching_frames as i32).map(|i| -i));
-        let step = StepConfig {
-            scales: self.scales.clone(),
-            source_ids: self.frame_ids[1..].to_vec(),
-            lookup_ids,
-            depth: DepthRange {
-                min: self.min_depth,
-                max: self.max_depth,
-            },
-            num_depth_bins: self.num_depth_bins,
-            binning: self.depth_binning,
-            disparity_smoothness: self.disparity_smoothness,
-            v1_multiscale: self.v1_multiscale,
-            avg_reprojection: self.avg_reprojection,
-            automasking: !self.disable_automasking,
-            ssim: !self.no_ssim,
-            motion_masking: !self.disable_motion_masking,
-            matching_augmentation: !self.no_matching_augmentation,
-            ..StepConfig::default()
-        };
         let options = TrainOptions {
             model: ModelOptions {
                 resnet: ResnetDepth::from_layers(self.num_layers).expect("checked by the parser"),
                 height: self.height,
                 width: self.width,
-                encoder_init,
-                load_weights,
+                encoder_init: self.encoder_init()?,
+                load_weights: self.load_weights()?,
                 mono_weights_folder: self.mono_weights_folder.clone(),
             },
-            step,
+            step: self.step_config()?,
             data: DataOptions {
                 data_path: self.data_path.clone(),
                 dataset: self.dataset,
@@ -300,6 +245,74 @@ impl TrainFlags {
         };
         options.validate()?;
         Ok(options)
+    }
+
+    /// `--weights-init` with `--imagenet-weights`, which it needs or excludes.
+    fn encoder_init(&self) -> Result<EncoderInit> {
+        Ok(match (self.weights_init, &self.imagenet_weights) {
+            (WeightsInit::Pretrained, Some(file)) => EncoderInit::ImageNet(file.clone()),
+            (WeightsInit::Pretrained, None) => bail!(
+                "--weights-init pretrained: needs --imagenet-weights FILE, torchvision's ImageNet \
+                 checkpoint (resnet18-f37072fd.pth for ResNet-18, from download.pytorch.org/models); \
+                 or use --weights-init scratch"
+            ),
+            (WeightsInit::Scratch, Some(_)) => bail!(
+                "--imagenet-weights: given with --weights-init scratch, where it would be ignored \
+                 (add --weights-init pretrained to start from it)"
+            ),
+            (WeightsInit::Scratch, None) => EncoderInit::Scratch,
+        })
+    }
+
+    /// `--load-weights-folder` with `--models-to-load`, which needs it.
+    fn load_weights(&self) -> Result<Option<LoadWeights>> {
+        Ok(match (&self.load_weights_folder, &self.models_to_load) {
+            (Some(folder), networks) => Some(LoadWeights {
+                folder: folder.clone(),
+                networks: networks
+                    .clone()
+                    .unwrap_or_else(|| DEFAULT_MODELS_TO_LOAD.to_vec()),
+            }),
+            (None, Some(_)) => bail!(
+                "--models-to-load: names networks of --load-weights-folder, which is not given"
+            ),
+            (None, None) => None,
+        })
+    }
+
+    /// What a step computes: the frames (`--frame-ids` from the current one, the lookup frames
+    /// from `--num-matching-frames` and `--use-future-frame`) and the losses' switches.
+    fn step_config(&self) -> Result<StepConfig> {
+        if self.frame_ids.first() != Some(&0) {
+            bail!(
+                "--frame-ids: must start with 0, the current frame (got {:?})",
+                self.frame_ids
+            );
+        }
+        let mut lookup_ids = vec![];
+        if self.use_future_frame {
+            lookup_ids.push(1);
+        }
+        lookup_ids.extend((1..=self.num_matching_frames as i32).map(|i| -i));
+        Ok(StepConfig {
+            scales: self.scales.clone(),
+            source_ids: self.frame_ids[1..].to_vec(),
+            lookup_ids,
+            depth: DepthRange {
+                min: self.min_depth,
+                max: self.max_depth,
+            },
+            num_depth_bins: self.num_depth_bins,
+            binning: self.depth_binning,
+            disparity_smoothness: self.disparity_smoothness,
+            v1_multiscale: self.v1_multiscale,
+            avg_reprojection: self.avg_reprojection,
+            automasking: !self.disable_automasking,
+            ssim: !self.no_ssim,
+            motion_masking: !self.disable_motion_masking,
+            matching_augmentation: !self.no_matching_augmentation,
+            ..StepConfig::default()
+        })
     }
 }
 

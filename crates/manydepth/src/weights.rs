@@ -154,7 +154,9 @@ impl Published {
     #[cfg(feature = "fetch")]
     pub(crate) fn networks(&self) -> Vec<&'static str> {
         use crate::checkpoint::Network::*;
-        let teacher = [MonoEncoder, MonoDepth].into_iter().filter(|_| self.teacher);
+        let teacher = [MonoEncoder, MonoDepth]
+            .into_iter()
+            .filter(|_| self.teacher);
         [Encoder, Depth, PoseEncoder, Pose]
             .into_iter()
             .chain(teacher)
@@ -355,22 +357,7 @@ mod fetch {
         progress: &mut dyn FnMut(Transfer),
     ) -> Result<u64> {
         let url = model.url();
-        // ring's provider is deprecated for want of post-quantum key exchange; the weights are
-        // public files, and aws-lc, which has it, builds a C library for minutes.
-        #[allow(deprecated)]
-        let provider = rustls::crypto::ring::default_provider();
-        let tls = ureq::tls::TlsConfig::builder()
-            .provider(ureq::tls::TlsProvider::Rustls)
-            .unversioned_rustls_crypto_provider(std::sync::Arc::new(provider))
-            .build();
-        let agent: ureq::Agent = ureq::Agent::config_builder()
-            .tls_config(tls)
-            .timeout_connect(Some(Duration::from_secs(15)))
-            .timeout_recv_response(Some(Duration::from_secs(60)))
-            .timeout_recv_body(Some(Duration::from_secs(60)))
-            .http_status_as_error(false)
-            .build()
-            .into();
+        let agent = agent();
         let mut last_problem = String::new();
         for _ in 0..ATTEMPTS {
             let have = part.metadata().map_err(|e| Error::io(part_path, e))?.len();
@@ -409,21 +396,9 @@ mod fetch {
             part.seek(std::io::SeekFrom::Start(start))
                 .map_err(|e| Error::io(part_path, e))?;
             let mut body = response.into_body().into_reader();
-            let mut bytes = start;
-            let mut buffer = vec![0u8; 1 << 16];
-            let outcome = loop {
-                match body.read(&mut buffer) {
-                    Ok(0) => break Ok(()),
-                    Ok(n) => {
-                        part.write_all(&buffer[..n])
-                            .map_err(|e| Error::io(part_path, e))?;
-                        bytes += n as u64;
-                        progress(Transfer::Downloaded { bytes, total });
-                    }
-                    Err(e) => break Err(e.to_string()),
-                }
-            };
-            part.flush().map_err(|e| Error::io(part_path, e))?;
+            let (outcome, bytes) = append(&mut body, part, part_path, start, &mut |bytes| {
+                progress(Transfer::Downloaded { bytes, total })
+            })?;
             match (outcome, total) {
                 (Ok(()), Some(total)) if bytes == total => return Ok(bytes),
                 (Ok(()), None) => return Ok(bytes),
@@ -437,6 +412,54 @@ mod fetch {
             "{last_problem} ({ATTEMPTS} attempts; the partial file is kept and resumed by the \
              next fetch)"
         )))
+    }
+
+    /// The HTTPS client: rustls with ring's cryptography, timeouts, statuses as answers.
+    fn agent() -> ureq::Agent {
+        // ring's provider is deprecated for want of post-quantum key exchange; the weights are
+        // public files, and aws-lc, which has it, builds a C library for minutes.
+        #[allow(deprecated)]
+        let provider = rustls::crypto::ring::default_provider();
+        let tls = ureq::tls::TlsConfig::builder()
+            .provider(ureq::tls::TlsProvider::Rustls)
+            .unversioned_rustls_crypto_provider(std::sync::Arc::new(provider))
+            .build();
+        ureq::Agent::config_builder()
+            .tls_config(tls)
+            .timeout_connect(Some(Duration::from_secs(15)))
+            .timeout_recv_response(Some(Duration::from_secs(60)))
+            .timeout_recv_body(Some(Duration::from_secs(60)))
+            .http_status_as_error(false)
+            .build()
+            .into()
+    }
+
+    /// Appends `body` to `part` from byte `start`, reporting the bytes held after each piece;
+    /// returns whether the body ended cleanly (or how it broke off) and the bytes held. A write
+    /// that fails is an error.
+    fn append(
+        body: &mut dyn Read,
+        part: &mut File,
+        part_path: &Path,
+        start: u64,
+        progress: &mut dyn FnMut(u64),
+    ) -> Result<(std::result::Result<(), String>, u64)> {
+        let mut bytes = start;
+        let mut buffer = vec![0u8; 1 << 16];
+        let outcome = loop {
+            match body.read(&mut buffer) {
+                Ok(0) => break Ok(()),
+                Ok(n) => {
+                    part.write_all(&buffer[..n])
+                        .map_err(|e| Error::io(part_path, e))?;
+                    bytes += n as u64;
+                    progress(bytes);
+                }
+                Err(e) => break Err(e.to_string()),
+            }
+        };
+        part.flush().map_err(|e| Error::io(part_path, e))?;
+        Ok((outcome, bytes))
     }
 
     /// Checks the archive (its SHA-256, the networks in it, every tensor of them loaded) and

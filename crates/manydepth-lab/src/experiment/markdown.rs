@@ -241,42 +241,10 @@ fn curve_table(results: &ExperimentResults) -> String {
     .into_iter()
     .filter(|(v, _, _)| has(*v))
     .collect();
-    let mut steps: Vec<usize> = results
-        .summary
-        .iter()
-        .filter(|r| r.variant == Variant::Manydepth)
-        .map(|r| r.step)
-        .collect();
-    steps.extend(
-        results
-            .published
-            .iter()
-            .flat_map(|p| p.curve.iter().map(|c| c.step)),
-    );
-    steps.extend(
-        results
-            .summary
-            .iter()
-            .filter(|r| controls.iter().any(|(v, _, _)| *v == r.variant))
-            .map(|r| r.step),
-    );
-    steps.sort_unstable();
-    steps.dedup();
+    let control_variants: Vec<Variant> = controls.iter().map(|c| c.0).collect();
+    let steps = curve_steps(results, &control_variants);
     let published = |name: &str, step: usize| PublishedRun::abs_rel(&results.published, name, step);
-    // The paired difference of multi and `other` at `step`, `*` where beyond twice its error.
-    let paired = |other: Scored, step: usize| {
-        multi_against(&results.runs, other, step).map_or("-".into(), |f| {
-            let beyond = if f.verdict == Verdict::NoClearDifference {
-                ""
-            } else {
-                " *"
-            };
-            match f.seeds {
-                1 => format!("{:+.3}", f.difference),
-                _ => format!("{:+.3} ± {:.3}{beyond}", f.difference, f.standard_error),
-            }
-        })
-    };
+    let paired = |other: Scored, step: usize| paired_cell(results, other, step);
     let control_heads: String = controls.iter().map(|(_, _, h)| format!(" {h} |")).collect();
     let mut s = format!(
         "\n## Learning curves (abs_rel)\n\nOurs and the published code's: mean ± standard \
@@ -309,4 +277,38 @@ fn curve_table(results: &ExperimentResults) -> String {
         ));
     }
     s
+}
+
+/// Every step scored by ManyDepth, the published runs or one of `controls`, in order.
+fn curve_steps(results: &ExperimentResults, controls: &[Variant]) -> Vec<usize> {
+    let mut steps: Vec<usize> = results
+        .summary
+        .iter()
+        .filter(|r| r.variant == Variant::Manydepth || controls.contains(&r.variant))
+        .map(|r| r.step)
+        .collect();
+    steps.extend(
+        results
+            .published
+            .iter()
+            .flat_map(|p| p.curve.iter().map(|c| c.step)),
+    );
+    steps.sort_unstable();
+    steps.dedup();
+    steps
+}
+
+/// The paired difference of multi and `other` at `step`, `*` where beyond twice its error.
+fn paired_cell(results: &ExperimentResults, other: Scored, step: usize) -> String {
+    multi_against(&results.runs, other, step).map_or("-".into(), |f| {
+        let beyond = if f.verdict == Verdict::NoClearDifference {
+            ""
+        } else {
+            " *"
+        };
+        match f.seeds {
+            1 => format!("{:+.3}", f.difference),
+            _ => format!("{:+.3} ± {:.3}{beyond}", f.difference, f.standard_error),
+        }
+    })
 }

@@ -199,32 +199,13 @@ pub fn learning_curves(results: &ExperimentResults, stem: &Path) -> Result<Vec<(
 
 /// Draws `curves` (each a line through its centres over a shaded band) into the PNG `path`.
 fn draw(curves: &[Curve], caption: &str, y_desc: &str, path: &Path) -> Result<()> {
-    // Registered once: ab_glyph keeps the font for the process.
-    static LABELS: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
-    let labels = *LABELS.get_or_init(|| {
-        FONTS
-            .iter()
-            .find_map(|f| std::fs::read(f).ok())
-            .is_some_and(|bytes| {
-                let bytes: &'static [u8] = Box::leak(bytes.into_boxed_slice());
-                plotters::style::register_font("sans-serif", FontStyle::Normal, bytes).is_ok()
-            })
-    });
+    let labels = font_registered();
     let (w, h) = (960u32, 600u32);
     let mut buffer = vec![0u8; (w * h * 3) as usize];
     {
         let root = BitMapBackend::with_buffer(&mut buffer, (w, h)).into_drawing_area();
         root.fill(&WHITE)?;
-        let x_max = curves
-            .iter()
-            .flat_map(|c| c.points.iter().map(|p| p.0))
-            .fold(1.0, f64::max);
-        let (y_lo, y_hi) = curves
-            .iter()
-            .flat_map(|c| c.points.iter().flat_map(|p| [p.2, p.3]))
-            .fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), v| {
-                (a.min(v), b.max(v))
-            });
+        let (x_max, (y_lo, y_hi)) = extent(curves);
         let pad = (y_hi - y_lo).max(0.01) * 0.08;
         let mut builder = ChartBuilder::on(&root);
         builder.margin(20);
@@ -284,6 +265,36 @@ fn draw(curves: &[Curve], caption: &str, y_desc: &str, path: &Path) -> Result<()
     let image = image::RgbImage::from_raw(w, h, buffer).expect("one RGB pixel per buffer entry");
     manydepth_io::colour::save_image(&image, path)?;
     Ok(())
+}
+
+/// Whether a font for the labels is there (registered once: ab_glyph keeps it for the
+/// process); without one the plot has no text.
+fn font_registered() -> bool {
+    static LABELS: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
+    *LABELS.get_or_init(|| {
+        FONTS
+            .iter()
+            .find_map(|f| std::fs::read(f).ok())
+            .is_some_and(|bytes| {
+                let bytes: &'static [u8] = Box::leak(bytes.into_boxed_slice());
+                plotters::style::register_font("sans-serif", FontStyle::Normal, bytes).is_ok()
+            })
+    })
+}
+
+/// The last step of `curves` (at least 1) and the range of their bands.
+fn extent(curves: &[Curve]) -> (f64, (f64, f64)) {
+    let x_max = curves
+        .iter()
+        .flat_map(|c| c.points.iter().map(|p| p.0))
+        .fold(1.0, f64::max);
+    let y = curves
+        .iter()
+        .flat_map(|c| c.points.iter().flat_map(|p| [p.2, p.3]))
+        .fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), v| {
+            (a.min(v), b.max(v))
+        });
+    (x_max, y)
 }
 
 #[cfg(test)]

@@ -87,19 +87,13 @@ pub fn measure(
             let file = data.join(&line.folder).join("poses.txt");
             poses.insert(&line.folder, read_poses(&file)?);
         }
-        let sequence = &poses[line.folder.as_str()];
-        let (Some(current), Some(previous)) = (
-            sequence.get(line.frame as usize),
-            sequence.get(lookup as usize),
-        ) else {
-            bail!(
-                "{}: no pose for frame {} or {lookup}",
-                data.join(&line.folder).join("poses.txt").display(),
-                line.frame
-            );
-        };
-        // Current camera to lookup camera: inverse(previous) * current, both camera-to-world.
-        let to_lookup = mat4_mul(&invert_rigid(previous), current);
+        let to_lookup = current_to_lookup(&poses[line.folder.as_str()], line.frame, lookup)
+            .with_context(|| {
+                data.join(&line.folder)
+                    .join("poses.txt")
+                    .display()
+                    .to_string()
+            })?;
         let moved = (0..3).map(|r| to_lookup[r][3].powi(2)).sum::<f64>().sqrt();
         if moved < STILL_M {
             still_frames += 1;
@@ -126,21 +120,7 @@ pub fn measure(
                     (y as f64 - frame[1][2]) / frame[1][1],
                     1.0,
                 ];
-                let project = |scale: f64| {
-                    let p: [f64; 3] = std::array::from_fn(|r| {
-                        (0..3)
-                            .map(|c| to_lookup[r][c] * ray[c] * z * scale)
-                            .sum::<f64>()
-                            + to_lookup[r][3]
-                    });
-                    let zc = p[2].max(1e-6);
-                    (
-                        cost_volume[0][0] * p[0] / zc + cost_volume[0][2],
-                        cost_volume[1][1] * p[1] / zc + cost_volume[1][2],
-                    )
-                };
-                let (a, b) = (project(1.0), project(DEPTH_ERROR));
-                separations.push(((a.0 - b.0).powi(2) + (a.1 - b.1).powi(2)).sqrt());
+                separations.push(separation(&to_lookup, &cost_volume, ray, z));
             }
         }
     }
@@ -163,4 +143,35 @@ pub fn measure(
         frames,
         still_frames,
     })
+}
+
+/// How far apart (in pixels of the grid `cost_volume` projects onto) the point `ray * z` of the
+/// current camera and the same point at [`DEPTH_ERROR`] times its depth land in the lookup
+/// frame.
+fn separation(to_lookup: &Mat4, cost_volume: &Mat4, ray: [f64; 3], z: f64) -> f64 {
+    let project = |scale: f64| {
+        let p: [f64; 3] = std::array::from_fn(|r| {
+            (0..3)
+                .map(|c| to_lookup[r][c] * ray[c] * z * scale)
+                .sum::<f64>()
+                + to_lookup[r][3]
+        });
+        let zc = p[2].max(1e-6);
+        (
+            cost_volume[0][0] * p[0] / zc + cost_volume[0][2],
+            cost_volume[1][1] * p[1] / zc + cost_volume[1][2],
+        )
+    };
+    let (a, b) = (project(1.0), project(DEPTH_ERROR));
+    ((a.0 - b.0).powi(2) + (a.1 - b.1).powi(2)).sqrt()
+}
+
+/// The transform from camera `frame` to camera `lookup` of a sequence's camera-to-world poses:
+/// inverse(lookup) * frame.
+fn current_to_lookup(poses: &[Mat4], frame: i64, lookup: i64) -> Result<Mat4> {
+    let (Some(current), Some(previous)) = (poses.get(frame as usize), poses.get(lookup as usize))
+    else {
+        bail!("no pose for frame {frame} or {lookup}");
+    };
+    Ok(mat4_mul(&invert_rigid(previous), current))
 }

@@ -354,27 +354,7 @@ fn albedo(hit: &Hit, world_point: [f32; 3], world: &World) -> [f32; 3] {
     let height = CAMERA_HEIGHT - p[1];
     let grey = |g: f32| [g, g, g];
     match hit.material {
-        Material::Road => {
-            let (x, z) = (world_point[0], world_point[2]);
-            let mut g = 0.3 + 0.35 * fbm([x, 0.0, z], 1.3) + 0.12 * grain(x, z, 0.04, 1);
-            if !world.in_crossing(z) {
-                let centre = x.abs() < 0.08 && z.rem_euclid(9.0) < 3.0;
-                let edge = (x.abs() - (ROAD_HALF - 2.2)).abs() < 0.09;
-                if centre || edge {
-                    g = 0.85 + 0.1 * grain(x, z, 0.05, 2);
-                }
-            } else if x.abs() < ROAD_HALF && (x.rem_euclid(1.2) < 0.6) && {
-                let c = world
-                    .crossings
-                    .iter()
-                    .map(|c| (z - c).abs())
-                    .fold(f32::MAX, f32::min);
-                c > 3.0 && c < 4.8
-            } {
-                g = 0.8; // zebra crossing
-            }
-            grey(g)
-        }
+        Material::Road => grey(road_grey(world_point, world)),
         Material::Sidewalk if hit.normal[1] < -0.5 => {
             let (tu, tv) = ((u / 0.6).floor() as i32, (v / 0.6).floor() as i32);
             let grout = (u / 0.6).fract().abs() < 0.05 || (v / 0.6).fract().abs() < 0.05;
@@ -386,32 +366,7 @@ fn albedo(hit: &Hit, world_point: [f32; 3], world: &World) -> [f32; 3] {
             [g, g * 0.97, g * 0.92]
         }
         Material::Sidewalk => grey(0.7 + 0.25 * fbm(p, 6.0)),
-        Material::Facade { colour, brick } => {
-            let storey = height.rem_euclid(3.0);
-            let bay = u.rem_euclid(2.8);
-            if height > 0.6 && (0.9..2.3).contains(&storey) && (0.7..2.0).contains(&bay) {
-                let frame = !(0.97..=2.23).contains(&storey) || !(0.77..=1.93).contains(&bay);
-                if frame {
-                    return grey(0.9);
-                }
-                let glass = 0.12 + 0.25 * hash((u / 2.8).floor() as i32, (height / 3.0) as i32, 4);
-                return [glass * 0.8, glass * 0.9, glass + 0.05 * v.fract()];
-            }
-            let shade = if brick {
-                let row = (height / 0.075).floor();
-                let offset = if row as i32 % 2 == 0 { 0.0 } else { 0.11 };
-                let mortar =
-                    (height / 0.075).fract() < 0.15 || ((u + offset) / 0.22).fract() < 0.08;
-                if mortar {
-                    1.1
-                } else {
-                    0.75 + 0.3 * hash(((u + offset) / 0.22).floor() as i32, row as i32, 5)
-                }
-            } else {
-                0.9 + 0.4 * fbm(p, 3.0) + 0.15 * grain(u, v, 0.03, 6)
-            };
-            colour.map(|c| (c * shade).min(1.0))
-        }
+        Material::Facade { colour, brick } => facade(colour, brick, u, v, height, p),
         Material::Wall { colour } => {
             let joint = (u / 0.4).fract() < 0.04 || (height / 0.2).fract() < 0.08;
             let s = if joint { 0.6 } else { 0.85 + 0.5 * fbm(p, 5.0) };
@@ -453,4 +408,56 @@ fn albedo(hit: &Hit, world_point: [f32; 3], world: &World) -> [f32; 3] {
             [0.25 * s, 0.55 * s, 0.18 * s]
         }
     }
+}
+
+/// The road's grey at a world point: asphalt, its lane markings, zebra crossings.
+fn road_grey(world_point: [f32; 3], world: &World) -> f32 {
+    let (x, z) = (world_point[0], world_point[2]);
+    let mut g = 0.3 + 0.35 * fbm([x, 0.0, z], 1.3) + 0.12 * grain(x, z, 0.04, 1);
+    if !world.in_crossing(z) {
+        let centre = x.abs() < 0.08 && z.rem_euclid(9.0) < 3.0;
+        let edge = (x.abs() - (ROAD_HALF - 2.2)).abs() < 0.09;
+        if centre || edge {
+            g = 0.85 + 0.1 * grain(x, z, 0.05, 2);
+        }
+    } else if x.abs() < ROAD_HALF && (x.rem_euclid(1.2) < 0.6) && {
+        let c = world
+            .crossings
+            .iter()
+            .map(|c| (z - c).abs())
+            .fold(f32::MAX, f32::min);
+        c > 3.0 && c < 4.8
+    } {
+        g = 0.8; // zebra crossing
+    }
+    g
+}
+
+/// A facade's colour at `(u, v)` on its face, `height` above the ground: windows in bays of
+/// 2.8 m by storeys of 3 m, bricks or rendered plaster between them.
+fn facade(colour: [f32; 3], brick: bool, u: f32, v: f32, height: f32, p: [f32; 3]) -> [f32; 3] {
+    let grey = |g: f32| [g, g, g];
+    let storey = height.rem_euclid(3.0);
+    let bay = u.rem_euclid(2.8);
+    if height > 0.6 && (0.9..2.3).contains(&storey) && (0.7..2.0).contains(&bay) {
+        let frame = !(0.97..=2.23).contains(&storey) || !(0.77..=1.93).contains(&bay);
+        if frame {
+            return grey(0.9);
+        }
+        let glass = 0.12 + 0.25 * hash((u / 2.8).floor() as i32, (height / 3.0) as i32, 4);
+        return [glass * 0.8, glass * 0.9, glass + 0.05 * v.fract()];
+    }
+    let shade = if brick {
+        let row = (height / 0.075).floor();
+        let offset = if row as i32 % 2 == 0 { 0.0 } else { 0.11 };
+        let mortar = (height / 0.075).fract() < 0.15 || ((u + offset) / 0.22).fract() < 0.08;
+        if mortar {
+            1.1
+        } else {
+            0.75 + 0.3 * hash(((u + offset) / 0.22).floor() as i32, row as i32, 5)
+        }
+    } else {
+        0.9 + 0.4 * fbm(p, 3.0) + 0.15 * grain(u, v, 0.03, 6)
+    };
+    colour.map(|c| (c * shade).min(1.0))
 }

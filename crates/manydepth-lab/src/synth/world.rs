@@ -220,6 +220,38 @@ fn colour(rng: &mut StdRng, saturation: f32, value: f32) -> [f32; 3] {
     rgb.map(|c| c * value)
 }
 
+/// Stops of 10-25 frames (at most a third of the `n` frames), `per_100_frames` of them as far
+/// as they fit at least 12 frames apart, in order.
+fn random_stops(rng: &mut StdRng, n: usize, per_100_frames: f32) -> Vec<(usize, usize)> {
+    let n_stops = (per_100_frames * n as f32 / 100.0).round() as usize;
+    let mut stops: Vec<(usize, usize)> = vec![];
+    for _ in 0..n_stops {
+        let len = rng.random_range(10..=25usize).min(n / 3);
+        if n < len + 20 {
+            break;
+        }
+        let start = rng.random_range(8..n - len - 8);
+        if stops
+            .iter()
+            .all(|&(s, e)| start + len + 12 < s || start > e + 12)
+        {
+            stops.push((start, start + len));
+        }
+    }
+    stops.sort();
+    stops
+}
+
+/// A car of a random body colour.
+fn new_car(rng: &mut StdRng, start: [f32; 2], across: bool, motion: Motion) -> Car {
+    Car {
+        start,
+        across,
+        colour: colour(rng, 0.8, 0.95),
+        motion,
+    }
+}
+
 impl World {
     pub fn in_crossing(&self, z: f32) -> bool {
         self.crossings.iter().any(|c| (z - c).abs() < CROSSING_HALF)
@@ -232,22 +264,7 @@ impl World {
         // each stop.
         let base = rng.random_range(0.6..1.3f32);
         let wander = rng.random_range(40.0..90.0f32);
-        let n_stops = (opts.stops_per_100_frames * n as f32 / 100.0).round() as usize;
-        let mut stops: Vec<(usize, usize)> = vec![];
-        for _ in 0..n_stops {
-            let len = rng.random_range(10..=25usize).min(n / 3);
-            if n < len + 20 {
-                break;
-            }
-            let start = rng.random_range(8..n - len - 8);
-            if stops
-                .iter()
-                .all(|&(s, e)| start + len + 12 < s || start > e + 12)
-            {
-                stops.push((start, start + len));
-            }
-        }
-        stops.sort();
+        let stops = random_stops(&mut rng, n, opts.stops_per_100_frames);
         const RAMP: f32 = 5.0;
         let speed = |t: usize| -> f32 {
             let v = (base * (1.0 + 0.25 * (t as f32 / wander).sin())).clamp(0.5, 1.5);
@@ -333,174 +350,131 @@ impl World {
     }
 
     fn add_scenery(&mut self, rng: &mut StdRng, z0: f32, z1: f32) {
-        let g = CAMERA_HEIGHT;
-        let outer = ROAD_HALF + SIDEWALK_WIDTH;
         for (a, b) in self.blocks(z0, z1) {
             for side in [-1.0f32, 1.0] {
-                let span = |x0: f32, x1: f32| (x0.min(x1), x0.max(x1));
-                // The sidewalk: a raised block from the kerb to well behind the facades.
-                let (xa, xb) = span(side * ROAD_HALF, side * 60.0);
-                self.cuboids.push(Cuboid {
-                    min: [xa, g - KERB_HEIGHT, a],
-                    max: [xb, g, b],
-                    material: Material::Sidewalk,
-                });
-                // Far buildings: a backdrop behind gaps and walls.
-                let mut z = a;
-                while z < b {
-                    let len = rng.random_range(15.0..40.0f32).min(b - z);
-                    let (xa, xb) = span(side * 35.0, side * 45.0);
-                    self.cuboids.push(Cuboid {
-                        min: [xa, g - rng.random_range(10.0..30.0), z],
-                        max: [xb, g - KERB_HEIGHT, z + len],
-                        material: Material::Facade {
-                            colour: colour(rng, 0.25, 0.75),
-                            brick: false,
-                        },
-                    });
-                    z += len;
-                }
-                // Facades, walls and gaps along the block.
-                let mut z = a + rng.random_range(0.0..3.0);
-                while z < b - 2.0 {
-                    let len = rng.random_range(6.0..22.0f32).min(b - z);
-                    let setback = rng.random_range(0.0..3.0f32);
-                    match rng.random_range(0..10) {
-                        0..=5 => {
-                            let depth = rng.random_range(8.0..16.0f32);
-                            let (xa, xb) =
-                                span(side * (outer + setback), side * (outer + setback + depth));
-                            self.cuboids.push(Cuboid {
-                                min: [xa, g - rng.random_range(5.0..18.0), z],
-                                max: [xb, g - KERB_HEIGHT, z + len],
-                                material: Material::Facade {
-                                    colour: colour(rng, 0.45, 0.85),
-                                    brick: rng.random_bool(0.5),
-                                },
-                            });
-                        }
-                        6..=7 => {
-                            let (xa, xb) =
-                                span(side * (outer + setback), side * (outer + setback + 0.3));
-                            self.cuboids.push(Cuboid {
-                                min: [xa, g - rng.random_range(1.0..2.5), z],
-                                max: [xb, g - KERB_HEIGHT, z + len],
-                                material: Material::Wall {
-                                    colour: colour(rng, 0.2, 0.8),
-                                },
-                            });
-                        }
-                        _ => {}
-                    }
-                    z += len + rng.random_range(0.0..4.0);
-                }
-                // Poles and trees on the sidewalk.
-                let mut z = a + rng.random_range(2.0..10.0);
-                while z < b - 1.0 {
-                    let x = side * (ROAD_HALF + 0.7);
-                    if rng.random_bool(0.5) {
-                        self.cylinders.push(Cylinder {
-                            x,
-                            z,
-                            radius: 0.09,
-                            top: g - rng.random_range(4.0..7.0),
-                            bottom: g - KERB_HEIGHT,
-                            material: Material::Pole,
-                        });
-                    } else {
-                        let trunk = rng.random_range(2.0..3.5f32);
-                        let radius = rng.random_range(1.2..2.4f32);
-                        self.cylinders.push(Cylinder {
-                            x,
-                            z,
-                            radius: 0.18,
-                            top: g - trunk - radius * 0.5,
-                            bottom: g - KERB_HEIGHT,
-                            material: Material::Bark,
-                        });
-                        self.spheres.push(Sphere {
-                            centre: [x + side * 0.3, g - trunk - radius, z],
-                            radius,
-                            material: Material::Leaves,
-                        });
-                    }
-                    z += rng.random_range(6.0..20.0);
-                }
-                // Parked cars in the parking strip.
-                let mut z = a + rng.random_range(1.0..8.0);
-                while z < b - 3.0 {
-                    if rng.random_bool(0.6) {
-                        self.cars.push(Car {
-                            start: [side * (ROAD_HALF - 1.0), z + 2.2],
-                            across: false,
-                            colour: colour(rng, 0.7, 0.9),
-                            motion: Motion::Parked,
-                        });
-                    }
-                    z += rng.random_range(5.0..9.0);
-                }
+                self.add_buildings(rng, side, a, b);
+                self.add_sidewalk_objects(rng, side, a, b);
             }
         }
     }
 
-    fn add_traffic(&mut self, rng: &mut StdRng, density: f32, z0: f32, z1: f32) {
-        let n = self.camera.frames();
-        let count = (density * (z1 - z0) / 100.0).round() as usize;
-        let car = |rng: &mut StdRng, start, across, motion| Car {
-            start,
-            across,
-            colour: colour(rng, 0.8, 0.95),
-            motion,
-        };
-        let mut cars = vec![];
-        for i in 0..count {
-            let c = match i % 3 {
-                // Oncoming, in the other lane.
-                0 => {
-                    let v = rng.random_range(0.6..1.4f32);
-                    let z = rng.random_range(z0..z1) + v * n as f32 * 0.5;
-                    car(
-                        rng,
-                        [-LANE, z],
-                        false,
-                        Motion::Constant {
-                            velocity: [0.0, -v],
-                        },
-                    )
-                }
-                // Driving away, faster than the camera, starting ahead of it.
-                1 => {
-                    let v = rng.random_range(1.6..2.2f32);
-                    let z = rng.random_range(25.0..(z1 - z0).max(26.0));
-                    car(
-                        rng,
-                        [LANE, z],
-                        false,
-                        Motion::Constant { velocity: [0.0, v] },
-                    )
-                }
-                // Crossing at a crossroad, timed to pass it during the sequence.
-                _ => match self
-                    .crossings
-                    .get(rng.random_range(0..self.crossings.len().max(1)))
-                {
-                    Some(&cz) => {
-                        let dir = if rng.random_bool(0.5) { 1.0 } else { -1.0 };
-                        let v = dir * rng.random_range(0.5..1.2f32);
-                        let t_cross = rng.random_range(0.0..n as f32);
-                        let lane = if dir > 0.0 { cz + LANE } else { cz - LANE };
-                        car(
-                            rng,
-                            [-v * t_cross, lane],
-                            true,
-                            Motion::Constant { velocity: [v, 0.0] },
-                        )
-                    }
-                    None => continue,
+    /// One side (`side` -1 left, 1 right) of the block from `a` to `b`: the sidewalk, the far
+    /// buildings behind and the facades, walls and gaps along it.
+    fn add_buildings(&mut self, rng: &mut StdRng, side: f32, a: f32, b: f32) {
+        let g = CAMERA_HEIGHT;
+        let outer = ROAD_HALF + SIDEWALK_WIDTH;
+        let span = |x0: f32, x1: f32| (x0.min(x1), x0.max(x1));
+        // The sidewalk: a raised block from the kerb to well behind the facades.
+        let (xa, xb) = span(side * ROAD_HALF, side * 60.0);
+        self.cuboids.push(Cuboid {
+            min: [xa, g - KERB_HEIGHT, a],
+            max: [xb, g, b],
+            material: Material::Sidewalk,
+        });
+        // Far buildings: a backdrop behind gaps and walls.
+        let mut z = a;
+        while z < b {
+            let len = rng.random_range(15.0..40.0f32).min(b - z);
+            let (xa, xb) = span(side * 35.0, side * 45.0);
+            self.cuboids.push(Cuboid {
+                min: [xa, g - rng.random_range(10.0..30.0), z],
+                max: [xb, g - KERB_HEIGHT, z + len],
+                material: Material::Facade {
+                    colour: colour(rng, 0.25, 0.75),
+                    brick: false,
                 },
-            };
-            cars.push(c);
+            });
+            z += len;
         }
+        // Facades, walls and gaps along the block.
+        let mut z = a + rng.random_range(0.0..3.0);
+        while z < b - 2.0 {
+            let len = rng.random_range(6.0..22.0f32).min(b - z);
+            let setback = rng.random_range(0.0..3.0f32);
+            match rng.random_range(0..10) {
+                0..=5 => {
+                    let depth = rng.random_range(8.0..16.0f32);
+                    let (xa, xb) = span(side * (outer + setback), side * (outer + setback + depth));
+                    self.cuboids.push(Cuboid {
+                        min: [xa, g - rng.random_range(5.0..18.0), z],
+                        max: [xb, g - KERB_HEIGHT, z + len],
+                        material: Material::Facade {
+                            colour: colour(rng, 0.45, 0.85),
+                            brick: rng.random_bool(0.5),
+                        },
+                    });
+                }
+                6..=7 => {
+                    let (xa, xb) = span(side * (outer + setback), side * (outer + setback + 0.3));
+                    self.cuboids.push(Cuboid {
+                        min: [xa, g - rng.random_range(1.0..2.5), z],
+                        max: [xb, g - KERB_HEIGHT, z + len],
+                        material: Material::Wall {
+                            colour: colour(rng, 0.2, 0.8),
+                        },
+                    });
+                }
+                _ => {}
+            }
+            z += len + rng.random_range(0.0..4.0);
+        }
+    }
+
+    /// The poles, trees and parked cars of one side of a block.
+    fn add_sidewalk_objects(&mut self, rng: &mut StdRng, side: f32, a: f32, b: f32) {
+        let g = CAMERA_HEIGHT;
+        // Poles and trees on the sidewalk.
+        let mut z = a + rng.random_range(2.0..10.0);
+        while z < b - 1.0 {
+            let x = side * (ROAD_HALF + 0.7);
+            if rng.random_bool(0.5) {
+                self.cylinders.push(Cylinder {
+                    x,
+                    z,
+                    radius: 0.09,
+                    top: g - rng.random_range(4.0..7.0),
+                    bottom: g - KERB_HEIGHT,
+                    material: Material::Pole,
+                });
+            } else {
+                let trunk = rng.random_range(2.0..3.5f32);
+                let radius = rng.random_range(1.2..2.4f32);
+                self.cylinders.push(Cylinder {
+                    x,
+                    z,
+                    radius: 0.18,
+                    top: g - trunk - radius * 0.5,
+                    bottom: g - KERB_HEIGHT,
+                    material: Material::Bark,
+                });
+                self.spheres.push(Sphere {
+                    centre: [x + side * 0.3, g - trunk - radius, z],
+                    radius,
+                    material: Material::Leaves,
+                });
+            }
+            z += rng.random_range(6.0..20.0);
+        }
+        // Parked cars in the parking strip.
+        let mut z = a + rng.random_range(1.0..8.0);
+        while z < b - 3.0 {
+            if rng.random_bool(0.6) {
+                self.cars.push(Car {
+                    start: [side * (ROAD_HALF - 1.0), z + 2.2],
+                    across: false,
+                    colour: colour(rng, 0.7, 0.9),
+                    motion: Motion::Parked,
+                });
+            }
+            z += rng.random_range(5.0..9.0);
+        }
+    }
+
+    fn add_traffic(&mut self, rng: &mut StdRng, density: f32, z0: f32, z1: f32) {
+        let count = (density * (z1 - z0) / 100.0).round() as usize;
+        let mut cars: Vec<Car> = (0..count)
+            .filter_map(|i| self.moving_car(rng, i % 3, z0, z1))
+            .collect();
         // Traffic crossing in front of the camera while it waits at each stop.
         for &(s, e) in &self.stops.clone() {
             let cz = self
@@ -514,7 +488,7 @@ impl World {
                 let v = dir * rng.random_range(0.6..1.1f32);
                 let t_cross = rng.random_range(s as f32..e as f32);
                 let lane = cz + dir * LANE;
-                cars.push(car(
+                cars.push(new_car(
                     rng,
                     [-v * t_cross, lane],
                     true,
@@ -529,8 +503,43 @@ impl World {
                 swing: rng.random_range(1.0..3.0),
                 period: rng.random_range(40.0..90.0),
             };
-            cars.push(car(rng, [LANE, 0.0], false, motion));
+            cars.push(new_car(rng, [LANE, 0.0], false, motion));
         }
         self.cars.extend(cars);
+    }
+
+    /// A moving car of one of three kinds: oncoming in the other lane (0), driving away ahead
+    /// of the camera (1), crossing at a crossroad while the sequence passes (2; none where the
+    /// street has no crossroad).
+    fn moving_car(&self, rng: &mut StdRng, kind: usize, z0: f32, z1: f32) -> Option<Car> {
+        let n = self.camera.frames();
+        Some(match kind {
+            0 => {
+                let v = rng.random_range(0.6..1.4f32);
+                let z = rng.random_range(z0..z1) + v * n as f32 * 0.5;
+                let velocity = [0.0, -v];
+                new_car(rng, [-LANE, z], false, Motion::Constant { velocity })
+            }
+            1 => {
+                let v = rng.random_range(1.6..2.2f32);
+                let z = rng.random_range(25.0..(z1 - z0).max(26.0));
+                new_car(
+                    rng,
+                    [LANE, z],
+                    false,
+                    Motion::Constant { velocity: [0.0, v] },
+                )
+            }
+            _ => {
+                let i = rng.random_range(0..self.crossings.len().max(1));
+                let &cz = self.crossings.get(i)?;
+                let dir = if rng.random_bool(0.5) { 1.0 } else { -1.0 };
+                let v = dir * rng.random_range(0.5..1.2f32);
+                let t_cross = rng.random_range(0.0..n as f32);
+                let lane = if dir > 0.0 { cz + LANE } else { cz - LANE };
+                let motion = Motion::Constant { velocity: [v, 0.0] };
+                new_car(rng, [-v * t_cross, lane], true, motion)
+            }
+        })
     }
 }

@@ -171,24 +171,8 @@ fn open_source(
         return Err(Error::file(&data, "data path not found"));
     }
     let stride = opts.frame_stride;
-    // The published splits promise the adjacent frames; with a longer stride the lines near a
-    // sequence's ends have no neighbour that far, and are left out.
     let reachable = |lines: Vec<SplitLine>, exists: &dyn Fn(&SplitLine) -> bool| {
-        let total = lines.len();
-        let kept: Vec<SplitLine> = if stride == 1 {
-            lines
-        } else {
-            lines
-                .into_iter()
-                .filter(|line| {
-                    loss_ids
-                        .iter()
-                        .all(|&f| exists(&line.offset(f as i64 * stride as i64)))
-                })
-                .collect()
-        };
-        let left_out = total - kept.len();
-        (kept, left_out)
+        reachable_lines(lines, loss_ids, stride, exists)
     };
     Ok(match opts.dataset {
         Dataset::Kitti => {
@@ -224,32 +208,63 @@ fn open_source(
                 0,
             )
         }
-        Dataset::VideoFolder => {
-            let k = opts.intrinsics.as_deref().ok_or_else(|| {
-                Error::option(
-                    "data.intrinsics",
-                    "a video folder needs the intrinsics JSON of its camera",
-                )
-            })?;
-            let input = data
-                .to_str()
-                .ok_or_else(|| Error::file(&data, "not a UTF-8 path"))?;
-            let source = VideoFolderSource {
-                frames: list_frames(input)?,
-                stride,
-                intrinsics: Intrinsics::from_json_file(k)?,
-                reach,
-            };
-            if source.is_empty() {
-                return Err(Error::file(
-                    &data,
-                    format!(
-                        "too few frames for offsets up to {reach} at stride {}",
-                        source.stride
-                    ),
-                ));
-            }
-            (Arc::new(source), 0)
-        }
+        Dataset::VideoFolder => (Arc::new(video_folder(opts, reach)?), 0),
     })
+}
+
+/// The lines whose frames at every loss offset times `stride` exist, and how many were left
+/// out: the published splits promise the adjacent frames; with a longer stride the lines near
+/// a sequence's ends have no neighbour that far.
+fn reachable_lines(
+    lines: Vec<SplitLine>,
+    loss_ids: &[i32],
+    stride: usize,
+    exists: &dyn Fn(&SplitLine) -> bool,
+) -> (Vec<SplitLine>, usize) {
+    let total = lines.len();
+    let kept: Vec<SplitLine> = if stride == 1 {
+        lines
+    } else {
+        lines
+            .into_iter()
+            .filter(|line| {
+                loss_ids
+                    .iter()
+                    .all(|&f| exists(&line.offset(f as i64 * stride as i64)))
+            })
+            .collect()
+    };
+    let left_out = total - kept.len();
+    (kept, left_out)
+}
+
+/// A folder of video frames, with the intrinsics JSON it needs, holding enough frames for
+/// offsets up to `reach`.
+fn video_folder(opts: &DataOptions, reach: usize) -> Result<VideoFolderSource> {
+    let data = &opts.data_path;
+    let k = opts.intrinsics.as_deref().ok_or_else(|| {
+        Error::option(
+            "data.intrinsics",
+            "a video folder needs the intrinsics JSON of its camera",
+        )
+    })?;
+    let input = data
+        .to_str()
+        .ok_or_else(|| Error::file(data, "not a UTF-8 path"))?;
+    let source = VideoFolderSource {
+        frames: list_frames(input)?,
+        stride: opts.frame_stride,
+        intrinsics: Intrinsics::from_json_file(k)?,
+        reach,
+    };
+    if source.is_empty() {
+        return Err(Error::file(
+            data,
+            format!(
+                "too few frames for offsets up to {reach} at stride {}",
+                source.stride
+            ),
+        ));
+    }
+    Ok(source)
 }

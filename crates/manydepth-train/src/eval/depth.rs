@@ -100,17 +100,7 @@ pub(super) fn run_depth_eval(
     let frames = test_frames(req)?;
     let gts = read_gt(&req.gt)?;
     check_depth_inputs(req, frames.as_ref(), gts.len())?;
-    let teacher = if req.eval_teacher {
-        Need::Required
-    } else {
-        Need::Skip
-    };
-    let options = LoadOptions {
-        teacher,
-        binning: None,
-        ..LoadOptions::default()
-    };
-    let model = load_model(&req.model, options, device)?;
+    let model = load_model(&req.model, load_options(req), device)?;
     let mut pred_writer = match &req.save_pred_disps {
         Some(p) => Some(PredWriter::new(&outputs.stage(p)?)?),
         None => None,
@@ -135,35 +125,17 @@ pub(super) fn run_depth_eval(
                 format!("the prediction for frame {i} is not finite: the weights overflow"),
             ));
         }
-        let pred_depth: Vec<f32> = pred_disp.iter().map(|d| 1.0 / d).collect();
-        let gt_values: Vec<f32> = gt.iter().copied().collect();
         if let Some(wr) = pred_writer.as_mut() {
             wr.add(i, scaled)?;
         }
-        let protocol = req.split.protocol();
-        let Some(r) = evaluate_frame(&gt_values, &pred_depth, gw, gh, protocol, req.scaling) else {
-            return Err(Error::file(
-                &req.gt,
-                format!("ground truth {i} has no valid pixel"),
-            ));
-        };
-        // The image's own scale, so that each region is judged as part of the whole.
-        let scale = r.ratio.unwrap_or(1.0) * req.scaling.factor;
+        let gt_values: Vec<f32> = gt.iter().copied().collect();
+        let pred_depth: Vec<f32> = pred_disp.iter().map(|d| 1.0 / d).collect();
         let frame = FrameMaps {
             gt: &gt_values,
             depth: &pred_depth,
             size: (gw, gh),
         };
-        if let (Some(dir), true) = (&req.save_error_maps, i < req.error_maps) {
-            let path = dir.join(format!("{i:04}.png"));
-            save_error_map(outputs, &path, &rgb, &frame, scale)?;
-        }
-        if req.moving_masks {
-            let mask = moving_mask(frames.as_ref(), i, gw, gh)?;
-            scores.add_regions(&frame, &mask, protocol, scale);
-        }
-        scores.ratios.extend(r.ratio);
-        scores.frames.push(r.metrics);
+        score_frame(req, frames.as_ref(), i, &frame, &rgb, outputs, &mut scores)?;
         progress.advance(1, "");
     }
     progress.finish();
@@ -171,6 +143,54 @@ pub(super) fn run_depth_eval(
         wr.finish()?;
     }
     Ok(scores.report(req))
+}
+
+/// What `eval` loads: the teacher only where it is scored, the binning from the folder.
+fn load_options(req: &EvalRequest) -> LoadOptions {
+    let teacher = if req.eval_teacher {
+        Need::Required
+    } else {
+        Need::Skip
+    };
+    LoadOptions {
+        teacher,
+        binning: None,
+        ..LoadOptions::default()
+    }
+}
+
+/// Scores test frame `i` into `scores`: the whole image, and its moving and static regions
+/// and error map where asked for.
+fn score_frame(
+    req: &EvalRequest,
+    frames: &dyn FrameSource,
+    i: usize,
+    frame: &FrameMaps,
+    rgb: &image::RgbImage,
+    outputs: &mut Transaction,
+    scores: &mut Scores,
+) -> Result<()> {
+    let (gw, gh) = frame.size;
+    let protocol = req.split.protocol();
+    let Some(r) = evaluate_frame(frame.gt, frame.depth, gw, gh, protocol, req.scaling) else {
+        return Err(Error::file(
+            &req.gt,
+            format!("ground truth {i} has no valid pixel"),
+        ));
+    };
+    // The image's own scale, so that each region is judged as part of the whole.
+    let scale = r.ratio.unwrap_or(1.0) * req.scaling.factor;
+    if let (Some(dir), true) = (&req.save_error_maps, i < req.error_maps) {
+        let path = dir.join(format!("{i:04}.png"));
+        save_error_map(outputs, &path, rgb, frame, scale)?;
+    }
+    if req.moving_masks {
+        let mask = moving_mask(frames, i, gw, gh)?;
+        scores.add_regions(frame, &mask, protocol, scale);
+    }
+    scores.ratios.extend(r.ratio);
+    scores.frames.push(r.metrics);
+    Ok(())
 }
 
 /// A test frame's ground truth and its frame must have one size.

@@ -132,18 +132,7 @@ impl TrainModels {
             let device = target.device();
             let (mask, consistency) = match &masking {
                 Masking::Teacher { noise_seeds } if opts.automasking => {
-                    let identity = opts
-                        .source_ids
-                        .iter()
-                        .map(|f| {
-                            reprojection_loss(
-                                batch.frames[f].color[source_scale].clone(),
-                                target.clone(),
-                                opts.ssim,
-                            )
-                        })
-                        .collect();
-                    let identity = combine_sources(identity, opts.avg_reprojection);
+                    let identity = identity_loss(batch, &target, source_scale, opts);
                     // Noise breaks ties between equal losses (e.g. black borders).
                     let noise = tie_break_noise(noise_seeds, scale, identity.dims(), &device);
                     let mask = automask(reprojection.clone(), identity + noise);
@@ -158,26 +147,12 @@ impl TrainModels {
                     augmentation,
                     mono_depth,
                 } => {
-                    let mut mask = reprojection.ones_like();
-                    if opts.motion_masking {
-                        // With the losses at each scale's own resolution (v1), the mask is taken
-                        // down to it; the published code multiplies the full-resolution mask
-                        // there and fails on the shapes.
-                        let [_, _, sh, sw] = mask.dims();
-                        let consistency = match consistency_mask.dims() {
-                            [_, _, ch, cw] if (ch, cw) != (sh, sw) => interpolate(
-                                consistency_mask.clone(),
-                                InterpolateOptions::new(InterpolateMode::Nearest)
-                                    .with_align_corners(false)
-                                    .with_output_size([sh, sw]),
-                            ),
-                            _ => consistency_mask.clone(),
-                        };
-                        mask = mask * consistency;
-                    }
-                    if opts.matching_augmentation {
-                        mask = mask * augmentation.clone().neg().add_scalar(1.0);
-                    }
+                    let mask = student_mask(
+                        reprojection.ones_like(),
+                        consistency_mask,
+                        augmentation,
+                        opts,
+                    );
                     let elsewhere = mask.clone().neg().add_scalar(1.0);
                     let gap = (rec.depth[i].clone() - mono_depth[i].clone().detach()).abs();
                     (mask, Some((gap * elsewhere).mean()))
@@ -339,4 +314,56 @@ fn tie_break_noise(seeds: &[u64], scale: usize, dims: [usize; 4], device: &Devic
         values.extend((0..per_sample).map(|_| rng.sample::<f32, _>(StandardNormal) * 1e-5));
     }
     Tensor::from_data(TensorData::new(values, dims), device)
+}
+
+/// The photometric loss of the sources left in place (no warp), combined as the reprojection
+/// is: automasking keeps a pixel where warping does better than standing still.
+fn identity_loss(
+    batch: &Batch,
+    target: &Tensor<4>,
+    source_scale: usize,
+    opts: &StepConfig,
+) -> Tensor<4> {
+    let identity = opts
+        .source_ids
+        .iter()
+        .map(|f| {
+            reprojection_loss(
+                batch.frames[f].color[source_scale].clone(),
+                target.clone(),
+                opts.ssim,
+            )
+        })
+        .collect();
+    combine_sources(identity, opts.avg_reprojection)
+}
+
+/// The student's reprojection mask: `ones` times the consistency mask (motion masking) and
+/// without the samples whose matching was augmented.
+fn student_mask(
+    ones: Tensor<4>,
+    consistency_mask: &Tensor<4>,
+    augmentation: &Tensor<4>,
+    opts: &StepConfig,
+) -> Tensor<4> {
+    let mut mask = ones;
+    if opts.motion_masking {
+        // With the losses at each scale's own resolution (v1), the mask is taken down to it;
+        // the published code multiplies the full-resolution mask there and fails on the shapes.
+        let [_, _, sh, sw] = mask.dims();
+        let consistency = match consistency_mask.dims() {
+            [_, _, ch, cw] if (ch, cw) != (sh, sw) => interpolate(
+                consistency_mask.clone(),
+                InterpolateOptions::new(InterpolateMode::Nearest)
+                    .with_align_corners(false)
+                    .with_output_size([sh, sw]),
+            ),
+            _ => consistency_mask.clone(),
+        };
+        mask = mask * consistency;
+    }
+    if opts.matching_augmentation {
+        mask = mask * augmentation.clone().neg().add_scalar(1.0);
+    }
+    mask
 }

@@ -175,23 +175,8 @@ impl TrainModels {
             || self.reconstruct(batch, &disp, &cam_t_cam, true, opts),
         );
 
-        let [_, _, h, w] = batch.frames[&0].color[0].dims();
-        let nearest = |t: Tensor<3>| {
-            interpolate(
-                t.unsqueeze_dim::<4>(1),
-                InterpolateOptions::new(InterpolateMode::Nearest)
-                    .with_align_corners(false)
-                    .with_output_size([h, w]),
-            )
-        };
-        let lowest_cost = nearest(matching.lowest_cost.clone());
-        let mut consistency_mask = nearest(matching.confidence.clone());
-        if opts.motion_masking {
-            // Detached: a mask has no gradient, and an op on both networks' tensors would join
-            // their graphs (see `TrainModels::backward`).
-            let mono_depth = mono.depth[0].clone().detach();
-            consistency_mask = consistency_mask * matching_mask(mono_depth, lowest_cost.clone());
-        }
+        let (lowest_cost, consistency_mask) =
+            consistency(batch, &matching, &mono.depth[0], opts.motion_masking);
         // The teacher's losses only count while it trains.
         let (mono_losses, student_losses) = rayon::join(
             || {
@@ -362,6 +347,34 @@ impl ModuleVisitor for MoveGrads<'_> {
             value.grad_replace(self.to, grad);
         }
     }
+}
+
+/// The cost volume's lowest-cost map and its consistency mask at the loss resolution: the
+/// confidence mask, and with motion masking only where the lowest cost agrees with the
+/// teacher's depth.
+fn consistency(
+    batch: &Batch,
+    matching: &MatchingOutput,
+    mono_depth: &Tensor<4>,
+    motion_masking: bool,
+) -> (Tensor<4>, Tensor<4>) {
+    let [_, _, h, w] = batch.frames[&0].color[0].dims();
+    let nearest = |t: Tensor<3>| {
+        interpolate(
+            t.unsqueeze_dim::<4>(1),
+            InterpolateOptions::new(InterpolateMode::Nearest)
+                .with_align_corners(false)
+                .with_output_size([h, w]),
+        )
+    };
+    let lowest_cost = nearest(matching.lowest_cost.clone());
+    let mut mask = nearest(matching.confidence.clone());
+    if motion_masking {
+        // Detached: a mask has no gradient, and an op on both networks' tensors would join
+        // their graphs (see `TrainModels::backward`).
+        mask = mask * matching_mask(mono_depth.clone().detach(), lowest_cost.clone());
+    }
+    (lowest_cost, mask)
 }
 
 /// Collects the L2 norm of each parameter's gradient under its official name.

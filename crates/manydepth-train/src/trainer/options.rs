@@ -212,7 +212,6 @@ impl TrainOptions {
 
     /// Checks every number and combination before any work, naming the field and the rule.
     pub fn validate(&self) -> Result<()> {
-        let fail = |field: &str, problem: String| Err(Error::option(field, problem));
         self.step.validate()?;
         self.model_config(DepthRange::INITIAL_BINS)
             .validate()
@@ -222,90 +221,21 @@ impl TrainOptions {
                 }
                 other => other.into(),
             })?;
-        let positive = [
-            ("schedule.batch_size", self.schedule.batch_size),
-            ("schedule.num_epochs", self.schedule.num_epochs),
-            (
-                "schedule.scheduler_step_size",
-                self.schedule.scheduler_step_size,
-            ),
-            ("run.log_frequency", self.run.log_frequency),
-            ("run.save_frequency", self.run.save_frequency),
-            ("data.frame_stride", self.data.frame_stride),
-        ];
-        for (field, value) in positive {
-            if value == 0 {
-                return fail(field, "must be at least 1".into());
-            }
-        }
-        let optional = [
-            ("schedule.max_steps", self.schedule.max_steps),
-            ("schedule.lr_warmup_steps", self.schedule.lr_warmup_steps),
-            (
-                "schedule.pose_warmup_steps",
-                self.schedule.pose_warmup_steps,
-            ),
-        ];
-        for (field, value) in optional {
-            if value == Some(0) {
-                return fail(field, "must be at least 1".into());
-            }
-        }
-        if let Some(scale) = self.schedule.pose_lr_scale {
-            if !(scale.is_finite() && scale > 0.0) {
-                return fail(
-                    "schedule.pose_lr_scale",
-                    format!("must be finite and above 0 (got {scale})"),
-                );
-            }
-        }
-        if let Some(norm) = self.schedule.clip_grad_norm {
-            if !(norm.is_finite() && norm > 0.0) {
-                return fail(
-                    "schedule.clip_grad_norm",
-                    format!("must be finite and above 0 (got {norm})"),
-                );
-            }
-        }
-        if self.run.keep_checkpoints == Some(0) {
-            return fail(
-                "run.keep_checkpoints",
-                "must be at least 1 (the newest checkpoint is what a resumed run continues from)"
-                    .into(),
-            );
-        }
-        let lr = self.schedule.learning_rate;
-        if !(lr.is_finite() && lr >= 0.0) {
-            return fail(
-                "schedule.learning_rate",
-                format!("must be finite and not negative (got {lr})"),
-            );
-        }
-        let name = &self.run.model_name;
-        if name.is_empty() || name.contains(['/', '\\']) || name == ".." || name == "." {
-            return fail(
-                "run.model_name",
-                format!("must be a plain folder name (got {name:?})"),
-            );
-        }
-        if self.run.resume && self.run.overwrite {
-            return fail(
-                "run.overwrite",
-                "with resume: a run is either continued or replaced".into(),
-            );
-        }
+        self.schedule.validate()?;
+        self.run.validate()?;
+        at_least_one("data.frame_stride", self.data.frame_stride)?;
         if self.data.dataset == Dataset::VideoFolder && self.data.intrinsics.is_none() {
-            return fail(
+            return Err(Error::option(
                 "data.intrinsics",
-                "a video folder needs the intrinsics JSON of its camera".into(),
-            );
+                "a video folder needs the intrinsics JSON of its camera",
+            ));
         }
         if let Some(load) = &self.model.load_weights {
             if load.networks.is_empty() {
-                return fail(
+                return Err(Error::option(
                     "model.load_weights",
-                    "names no network to take from the folder".into(),
-                );
+                    "names no network to take from the folder",
+                ));
             }
         }
         Ok(())
@@ -325,6 +255,79 @@ impl TrainOptions {
         differences("", &stored, &given, &mut changes);
         changes.retain(|c| !Self::RESUMABLE.iter().any(|r| c.field.starts_with(r)));
         changes
+    }
+}
+
+impl Schedule {
+    /// Counts of at least one, a rate that is finite and not negative, factors above 0.
+    fn validate(&self) -> Result<()> {
+        at_least_one("schedule.batch_size", self.batch_size)?;
+        at_least_one("schedule.num_epochs", self.num_epochs)?;
+        at_least_one("schedule.scheduler_step_size", self.scheduler_step_size)?;
+        let optional = [
+            ("schedule.max_steps", self.max_steps),
+            ("schedule.lr_warmup_steps", self.lr_warmup_steps),
+            ("schedule.pose_warmup_steps", self.pose_warmup_steps),
+        ];
+        for (field, value) in optional {
+            value.map_or(Ok(()), |v| at_least_one(field, v))?;
+        }
+        let factors = [
+            ("schedule.pose_lr_scale", self.pose_lr_scale),
+            ("schedule.clip_grad_norm", self.clip_grad_norm),
+        ];
+        for (field, value) in factors {
+            if let Some(v) = value.filter(|v| !(v.is_finite() && *v > 0.0)) {
+                return Err(Error::option(
+                    field,
+                    format!("must be finite and above 0 (got {v})"),
+                ));
+            }
+        }
+        let lr = self.learning_rate;
+        if !(lr.is_finite() && lr >= 0.0) {
+            return Err(Error::option(
+                "schedule.learning_rate",
+                format!("must be finite and not negative (got {lr})"),
+            ));
+        }
+        Ok(())
+    }
+}
+
+impl RunOptions {
+    /// Frequencies of at least one, a plain folder name, resume or overwrite but not both.
+    fn validate(&self) -> Result<()> {
+        at_least_one("run.log_frequency", self.log_frequency)?;
+        at_least_one("run.save_frequency", self.save_frequency)?;
+        if self.keep_checkpoints == Some(0) {
+            return Err(Error::option(
+                "run.keep_checkpoints",
+                "must be at least 1 (the newest checkpoint is what a resumed run continues from)",
+            ));
+        }
+        let name = &self.model_name;
+        if name.is_empty() || name.contains(['/', '\\']) || name == ".." || name == "." {
+            return Err(Error::option(
+                "run.model_name",
+                format!("must be a plain folder name (got {name:?})"),
+            ));
+        }
+        if self.resume && self.overwrite {
+            return Err(Error::option(
+                "run.overwrite",
+                "with resume: a run is either continued or replaced",
+            ));
+        }
+        Ok(())
+    }
+}
+
+/// A count that must be at least 1.
+fn at_least_one(field: &str, value: usize) -> Result<()> {
+    match value {
+        0 => Err(Error::option(field, "must be at least 1")),
+        _ => Ok(()),
     }
 }
 

@@ -78,51 +78,20 @@ fn accumulate_kernel(
             }
             // An all-zero pose marks a frame without a usable lookup image.
             if pose_sum != 0.0 {
-                // Row r of K·T applied to the camera point: ((K·T)[r] · [cam, 1]).
-                let mut rows = Array::<f32>::new(3usize);
-                for r in 0..3usize {
-                    let mut p = Array::<f32>::new(4usize);
-                    for c in 0..4usize {
-                        let mut v = 0.0f32;
-                        for i in 0..4usize {
-                            v += k[kb + r * 4 + i] * poses[pb + i * 4 + c];
-                        }
-                        p[c] = v;
-                    }
-                    rows[r] = p[0] * cam0 + p[1] * cam1 + p[2] * cam2 + p[3];
-                }
-                let z = rows[2] + 1e-7;
-                let u = (rows[0] / z / wm1 - 0.5) * 2.0;
-                let v = (rows[1] / z / hm1 - 0.5) * 2.0;
+                let row0 = projected_row(k, poses, kb, pb, 0, cam0, cam1, cam2);
+                let row1 = projected_row(k, poses, kb, pb, 1, cam0, cam1, cam2);
+                let z = projected_row(k, poses, kb, pb, 2, cam0, cam1, cam2) + 1e-7;
+                let u = (row0 / z / wm1 - 0.5) * 2.0;
+                let v = (row1 / z / hm1 - 0.5) * 2.0;
                 let xe = (u / 2.0 + 0.5) * wm1;
                 let ye = (v / 2.0 + 0.5) * hm1;
                 if xe >= lo && xe <= x_hi && ye >= lo && ye <= y_hi {
                     let ix = (u + 1.0) / 2.0 * wm1;
                     let iy = (v + 1.0) / 2.0 * hm1;
-                    let x0f = ix.floor();
-                    let y0f = iy.floor();
-                    let fx = ix - x0f;
-                    let fy = iy - y0f;
-                    let wnw = (1.0 - fx) * (1.0 - fy);
-                    let wne = fx * (1.0 - fy);
-                    let wsw = (1.0 - fx) * fy;
-                    let wse = fx * fy;
-                    let x0 = usize::cast_from(x0f);
-                    let y0 = usize::cast_from(y0f);
-                    // Inside the edge mask all four corners are in bounds.
-                    let corner = y0 * w + x0;
                     let lookup_base = (b * frames + n) * channels * plane;
                     let current_base = b * channels * plane + y * w + x;
-                    let mut sum = 0.0f32;
-                    for ch in 0..channels {
-                        let base = lookup_base + ch * plane + corner;
-                        let warped = lookup[base] * wnw
-                            + lookup[base + 1] * wne
-                            + lookup[base + w] * wsw
-                            + lookup[base + w + 1] * wse;
-                        sum += f32::abs(warped - current[current_base + ch * plane]);
-                    }
-                    let diff = sum / f32::cast_from(channels);
+                    let diff =
+                        sampled_difference(current, lookup, ix, iy, lookup_base, current_base, w);
                     if diff > 0.0 {
                         cost += diff;
                         count += 1.0;
@@ -132,6 +101,67 @@ fn accumulate_kernel(
         }
     }
     volume[pos] = cost / (count + 1e-7);
+}
+
+/// Row `r` of K·T applied to the camera point: ((K·T)[r] · [cam, 1]), K at `kb` and T at `pb`
+/// (row-major 4x4).
+#[cube]
+#[allow(clippy::too_many_arguments)]
+fn projected_row(
+    k: &Tensor<f32>,
+    poses: &Tensor<f32>,
+    kb: usize,
+    pb: usize,
+    r: usize,
+    cam0: f32,
+    cam1: f32,
+    cam2: f32,
+) -> f32 {
+    let mut p = Array::<f32>::new(4usize);
+    for c in 0..4usize {
+        let mut v = 0.0f32;
+        for i in 0..4usize {
+            v += k[kb + r * 4 + i] * poses[pb + i * 4 + c];
+        }
+        p[c] = v;
+    }
+    p[0] * cam0 + p[1] * cam1 + p[2] * cam2 + p[3]
+}
+
+/// The channel-mean L1 distance between the current frame's pixel (`current_base`, channel 0)
+/// and the lookup frame (`lookup_base`, `w` wide) sampled bilinearly at `(ix, iy)`; inside the
+/// edge mask all four corners are in bounds.
+#[cube]
+fn sampled_difference(
+    current: &Tensor<f32>,
+    lookup: &Tensor<f32>,
+    ix: f32,
+    iy: f32,
+    lookup_base: usize,
+    current_base: usize,
+    w: usize,
+) -> f32 {
+    let channels = current.shape(1);
+    let plane = current.shape(2) * w;
+    let x0f = ix.floor();
+    let y0f = iy.floor();
+    let fx = ix - x0f;
+    let fy = iy - y0f;
+    let wnw = (1.0 - fx) * (1.0 - fy);
+    let wne = fx * (1.0 - fy);
+    let wsw = (1.0 - fx) * fy;
+    let wse = fx * fy;
+    let corner = usize::cast_from(y0f) * w + usize::cast_from(x0f);
+    let mut sum = 0.0f32;
+    for ch in 0..channels {
+        let base = lookup_base + ch * plane + corner;
+        let warped = lookup[base] * wnw
+            + lookup[base + 1] * wne
+            + lookup[base + w] * wsw
+            + lookup[base + w + 1] * wse;
+        sum += f32::abs(warped - current[current_base + ch * plane]);
+    }
+    sum / f32::cast_from(channels)
 }
 
 /// Marks the entries no frame matched and fills them with the pixel's maximum over planes.
