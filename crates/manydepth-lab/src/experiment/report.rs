@@ -176,6 +176,7 @@ pub struct Finding {
 
 /// One side of a comparison: a variant's score on one metric, at a step or averaged per seed
 /// over several.
+#[derive(Clone)]
 struct Side {
     variant: Variant,
     scored: Scored,
@@ -291,70 +292,54 @@ pub fn multi_against(runs: &[SeedRun], other: Scored, step: usize) -> Option<Fin
 pub fn findings(runs: &[SeedRun], steps: usize, freeze: usize) -> Vec<Finding> {
     let multi = Scored::Network(Mode::Multi);
     let moving = |r: &EvalReport| r.moving.map(|m| m.metrics.abs_rel);
-    let md = Variant::Manydepth;
-    let nomm = Variant::NoMotionMasking;
-    [
-        compare(
-            runs,
-            "Training helps",
-            side(md, multi, steps),
-            side(md, multi, 0),
-            "abs_rel",
-            abs_rel,
-        ),
-        compare(
-            runs,
+    let (md, nomm) = (Variant::Manydepth, Variant::NoMotionMasking);
+    let ours = side(md, multi, steps);
+    // (claim, the other side, metric): each against ManyDepth's multi-frame score at the end.
+    let claims: [(&str, Side, &'static str, fn(&EvalReport) -> Option<f64>); 7] = [
+        ("Training helps", side(md, multi, 0), "abs_rel", abs_rel),
+        (
             "Multi-frame beats its single-frame teacher",
-            side(md, multi, steps),
             side(md, Scored::Teacher, steps),
             "abs_rel",
             abs_rel,
         ),
-        compare(
-            runs,
+        (
             "Multi-frame beats its own mono mode (zero cost volume)",
-            side(md, multi, steps),
             side(md, Scored::Network(Mode::Mono), steps),
             "abs_rel",
             abs_rel,
         ),
-        compare(
-            runs,
+        (
             "Multi-frame beats static mode (I_t, I_t)",
-            side(md, multi, steps),
             side(md, Scored::Network(Mode::Static), steps),
             "abs_rel",
             abs_rel,
         ),
-        compare(
-            runs,
+        (
             "Motion masking lowers the error on moving objects",
-            side(md, multi, steps),
             side(nomm, multi, steps),
             "moving-pixel abs_rel",
             moving,
         ),
-        compare(
-            runs,
+        (
             "Motion masking lowers the error overall",
-            side(md, multi, steps),
             side(nomm, multi, steps),
             "abs_rel",
             abs_rel,
         ),
-        compare(
-            runs,
+        (
             "The pose network does as well as the true poses",
-            side(md, multi, steps),
             side(Variant::GtPose, multi, steps),
             "abs_rel",
             abs_rel,
         ),
-    ]
-    .into_iter()
-    .chain(frozen_phase(runs, steps, freeze))
-    .flatten()
-    .collect()
+    ];
+    claims
+        .into_iter()
+        .map(|(claim, other, metric, pick)| compare(runs, claim, ours.clone(), other, metric, pick))
+        .chain(frozen_phase(runs, steps, freeze))
+        .flatten()
+        .collect()
 }
 
 /// Multi against each single-frame score, averaged per seed over the steps scored after the
