@@ -47,15 +47,21 @@ pub enum Variant {
     /// A control: the teacher's network trained on the true depth (scale-invariant log loss)
     /// at the same size, batch, rate and steps: the ceiling of that budget.
     Supervised,
+    /// A control: the pose network alone, trained photometrically through the true depth
+    /// (depths scaled by --gt-pose-scale) in place of a network's. Its translation's
+    /// correlation with the truth tells whether the pose network can learn this motion when
+    /// the depth is right (the depth networks stay untrained).
+    GtDepth,
 }
 
 impl Variant {
     /// Every variant, in report order.
-    pub const ALL: [Variant; 4] = [
+    pub const ALL: [Variant; 5] = [
         Variant::Manydepth,
         Variant::NoMotionMasking,
         Variant::GtPose,
         Variant::Supervised,
+        Variant::GtDepth,
     ];
 
     /// The name in file names and tables.
@@ -65,6 +71,7 @@ impl Variant {
             Variant::NoMotionMasking => "no_motion_masking",
             Variant::GtPose => "gt_pose",
             Variant::Supervised => "supervised",
+            Variant::GtDepth => "gt_depth",
         }
     }
 

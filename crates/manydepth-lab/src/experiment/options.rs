@@ -87,8 +87,8 @@ pub struct ExperimentOptions {
     /// scored: 30 frames per sequence of 150).
     #[arg(long, default_value_t = 2, allow_negative_numbers = true, value_parser = count(1, 1000))]
     pub test_sequences: usize,
-    /// The gt-pose control's factor on the true translations (metres), so that they fit the
-    /// untrained networks' depths of about 0.2 units.
+    /// The controls' factor on true metres (gt-pose's translations, gt-depth's depths), so
+    /// that the motion fits the untrained networks' depths of about 0.2 units.
     #[arg(long, default_value_t = 0.1, allow_negative_numbers = true, value_parser = number(0.0, 1000.0, true))]
     pub gt_pose_scale: f64,
     /// Warm-up: the learning rate grows linearly from a tenth at step 1 to the full rate at
@@ -166,7 +166,7 @@ pub struct Recipe {
     /// The pose network's learning rate as a multiple of the rate, where it differs.
     #[serde(default)]
     pub pose_lr_scale: Option<f64>,
-    /// The gt-pose control's factor on the true translations.
+    /// The controls' factor on true metres (gt-pose's translations, gt-depth's depths).
     #[serde(default = "tenth")]
     pub gt_pose_scale: f64,
 }
@@ -322,6 +322,9 @@ impl ExperimentOptions {
                 },
                 supervision: match variant {
                     Variant::Supervised => Supervision::GroundTruthDepth,
+                    Variant::GtDepth => Supervision::PoseByTrueDepth {
+                        depth_scale: self.gt_pose_scale,
+                    },
                     _ => Supervision::Photometric,
                 },
                 ..defaults.step

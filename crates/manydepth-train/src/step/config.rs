@@ -62,7 +62,7 @@ pub enum PoseSource {
 }
 
 /// What a step's networks learn from.
-#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[derive(Debug, Clone, Copy, Default, PartialEq, serde::Serialize, serde::Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum Supervision {
     /// Photometric reprojection from the neighbouring frames (as published).
@@ -72,6 +72,16 @@ pub enum Supervision {
     /// loss scale, upsampled to the input as the photometric losses are): what the single-frame
     /// network can learn at the same budget. The student and the pose network are not run.
     GroundTruthDepth,
+    /// A control: the pose network alone, by the photometric loss (automasked, as the
+    /// teacher's) through the true depth times `depth_scale` in place of a network's (where the
+    /// ground truth has none, the sky among it, the far end of the output range): whether the
+    /// pose network can learn the motion when the depth is right. The depth networks are not
+    /// run.
+    PoseByTrueDepth {
+        /// The factor on the true depths (metres), so that the translations to learn are of
+        /// the size the untrained pose network starts near.
+        depth_scale: f64,
+    },
 }
 
 impl Default for StepConfig {
@@ -157,6 +167,14 @@ impl StepConfig {
                 "must be finite and not negative",
             ));
         }
+        if let Supervision::PoseByTrueDepth { depth_scale } = self.supervision {
+            if !(depth_scale.is_finite() && depth_scale > 0.0) {
+                return Err(Error::option(
+                    "step.supervision",
+                    format!("the true depths' scale must be above 0 (got {depth_scale})"),
+                ));
+            }
+        }
         if let PoseSource::GroundTruth { translation_scale } = self.poses {
             if !(translation_scale.is_finite() && translation_scale > 0.0) {
                 return Err(Error::option(
@@ -174,7 +192,10 @@ impl StepConfig {
     pub fn truth_needs(&self) -> TruthNeeds {
         TruthNeeds {
             poses: matches!(self.poses, PoseSource::GroundTruth { .. }),
-            depth: self.supervision == Supervision::GroundTruthDepth,
+            depth: matches!(
+                self.supervision,
+                Supervision::GroundTruthDepth | Supervision::PoseByTrueDepth { .. }
+            ),
         }
     }
 }

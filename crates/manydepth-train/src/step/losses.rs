@@ -238,6 +238,55 @@ impl TrainModels {
             student: None,
         }
     }
+
+    /// The true-depth control's step: the pose network alone, by the teacher's photometric
+    /// loss through the true depth times `depth_scale` (see [`Supervision::PoseByTrueDepth`]).
+    pub(super) fn pose_by_true_depth(
+        &self,
+        batch: &Batch,
+        ctx: &StepContext,
+        depth_scale: f64,
+    ) -> StepOutputs {
+        let opts = ctx.config;
+        let truth =
+            batch.truth.depth.clone().expect(
+                "the loader reads the true depth for this control (StepConfig::truth_needs)",
+            );
+        // The disparity whose depth (DepthRange::disp_to_depth) is the scaled truth, the far
+        // end of the range where there is no truth, at each scale's resolution.
+        let range = opts.depth;
+        let valid = truth.clone().greater_elem(0.0).float();
+        let inverse = (truth.mul_scalar(depth_scale) + valid.clone().neg().add_scalar(1.0)).recip()
+            * valid.clone()
+            + valid.neg().add_scalar(1.0).mul_scalar(1.0 / range.max);
+        let disp = inverse
+            .sub_scalar(1.0 / range.max)
+            .div_scalar(1.0 / range.min - 1.0 / range.max)
+            .clamp(0.0, 1.0);
+        let [_, _, h, w] = batch.frames[&0].color[0].dims();
+        let disp: [Tensor<4>; 4] = std::array::from_fn(|s| {
+            interpolate(
+                disp.clone(),
+                InterpolateOptions::new(InterpolateMode::Nearest)
+                    .with_align_corners(false)
+                    .with_output_size([h >> s, w >> s]),
+            )
+        });
+        let cam_t_cam = self.loss_poses(batch, ctx);
+        let rec = self.reconstruct(batch, &disp, &cam_t_cam, false, opts);
+        let masking = Masking::Teacher {
+            noise_seeds: ctx.noise_seeds,
+        };
+        let losses = self.losses(batch, &disp, &rec, masking, opts);
+        StepOutputs {
+            teacher_objective: Some(losses.total.clone()),
+            losses: losses.detached(),
+            student_objective: None,
+            bin_targets: None,
+            mono_disp: disp,
+            student: None,
+        }
+    }
 }
 
 impl Losses {

@@ -145,8 +145,12 @@ impl TrainModels {
     /// statistics updated, no gradient reaching their weights.
     pub fn step(&self, batch: &Batch, ctx: &StepContext) -> StepOutputs {
         let opts = ctx.config;
-        if opts.supervision == Supervision::GroundTruthDepth {
-            return self.depth_supervised(batch, ctx);
+        match opts.supervision {
+            Supervision::Photometric => {}
+            Supervision::GroundTruthDepth => return self.depth_supervised(batch, ctx),
+            Supervision::PoseByTrueDepth { depth_scale } => {
+                return self.pose_by_true_depth(batch, ctx, depth_scale)
+            }
         }
         // The teacher's forward pass shares nothing with the pose network's and the student's,
         // so the two run side by side (each op is parallel too, but many are too small to fill

@@ -1,0 +1,59 @@
+//! The controls' steps: what each trains.
+
+use burn::tensor::{Tensor, TensorData};
+use manydepth_testkit::test_device;
+use manydepth_train::step::{
+    grad_norms, MatchingAugmentation, StepConfig, StepContext, Supervision, TrainModels,
+};
+
+use crate::synthetic::{batch, config, BATCH, SIZE};
+
+#[test]
+fn the_true_depth_control_trains_the_pose_network_alone() {
+    let device = test_device().autodiff();
+    device.seed(3);
+    let models = TrainModels::new(config(), &device);
+    let mut data = batch(&device);
+    // A ground plane's depth below the horizon, none (the sky) above it.
+    let depth: Vec<f32> = (0..BATCH * SIZE * SIZE)
+        .map(|i| match (i / SIZE) % SIZE {
+            y if y > SIZE / 2 => 40.0 / (y - SIZE / 2) as f32,
+            _ => 0.0,
+        })
+        .collect();
+    data.truth.depth = Some(Tensor::from_data(
+        TensorData::new(depth, [BATCH, 1, SIZE, SIZE]),
+        &device,
+    ));
+    let step = StepConfig {
+        num_depth_bins: config().num_depth_bins,
+        supervision: Supervision::PoseByTrueDepth { depth_scale: 0.05 },
+        ..StepConfig::default()
+    };
+    assert!(step.truth_needs().depth, "the loader must read the depth");
+    let augmentation = [MatchingAugmentation::None; BATCH];
+    let seeds: Vec<u64> = (0..BATCH as u64).collect();
+    let ctx = StepContext {
+        config: &step,
+        trackers: config().bins,
+        train_teacher_and_pose: true,
+        augmentation: &augmentation,
+        noise_seeds: &seeds,
+    };
+    let out = models.step(&data, &ctx);
+    let loss = out.losses.total.clone().into_scalar::<f32>();
+    assert!(loss.is_finite() && loss > 0.0, "loss {loss}");
+    let norms = grad_norms(&models, &models.backward(&out, 1.0));
+    assert!(!norms.is_empty());
+    for (name, norm) in &norms {
+        assert!(
+            name.starts_with("pose_encoder.") || name.starts_with("pose."),
+            "{name} has a gradient"
+        );
+        assert!(norm.is_finite(), "{name}: {norm}");
+    }
+    assert!(
+        norms.values().any(|&n| n > 0.0),
+        "the pose network learns something"
+    );
+}
