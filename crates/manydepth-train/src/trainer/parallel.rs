@@ -113,8 +113,8 @@ pub struct DataParallelOutput {
     pub grads: GradientsParams,
     /// That loss.
     pub loss: f64,
-    /// The mean of the parts' [`crate::step::StepOutputs::bin_targets`], while the teacher
-    /// trains.
+    /// The mean of the parts' [`crate::step::StepOutputs::bin_targets`], where they have them
+    /// (while the teacher trains photometrically).
     pub bin_targets: Option<[f64; 2]>,
     /// The mean of the parts' loss terms under their published names, when asked for.
     pub scalars: Option<Vec<(String, f64)>>,
@@ -160,6 +160,9 @@ pub fn data_parallel_step(
         );
         results
     });
+    // Only steps that move the cost volume's range report its targets (the photometric step
+    // while the teacher trains; not the controls).
+    let has_targets = results.iter().all(|(_, values, _)| values.len() == 3);
     let mut accumulator = GradientsAccumulator::new();
     let mut sums = [0.0; 3];
     let mut scalars: Option<Vec<(String, f64)>> = None;
@@ -179,9 +182,7 @@ pub fn data_parallel_step(
     DataParallelOutput {
         grads: accumulator.grads(),
         loss: sums[0],
-        bin_targets: contexts[0]
-            .train_teacher_and_pose
-            .then_some([sums[1], sums[2]]),
+        bin_targets: has_targets.then_some([sums[1], sums[2]]),
         scalars,
     }
 }

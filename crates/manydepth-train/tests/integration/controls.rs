@@ -5,6 +5,7 @@ use manydepth_testkit::test_device;
 use manydepth_train::step::{
     grad_norms, MatchingAugmentation, StepConfig, StepContext, Supervision, TrainModels,
 };
+use manydepth_train::trainer::parallel::data_parallel_step;
 
 use crate::synthetic::{batch, config, BATCH, SIZE};
 
@@ -56,4 +57,7 @@ fn the_true_depth_control_trains_the_pose_network_alone() {
         norms.values().any(|&n| n > 0.0),
         "the pose network learns something"
     );
+    // No teacher depth: the cost volume's range is left where it is (it once went to zeros).
+    let out = data_parallel_step(&[&models], vec![data], &[ctx], false);
+    assert!(out.bin_targets.is_none());
 }
