@@ -217,11 +217,7 @@ fn side_over(variant: Variant, scored: Scored, steps: &[usize]) -> Side {
 
 /// Each seed's value of `side`: `pick` averaged over its steps, for the seeds scored at all
 /// of them.
-fn per_seed(
-    runs: &[SeedRun],
-    side: &Side,
-    pick: fn(&EvalReport) -> Option<f64>,
-) -> Vec<(u64, f64)> {
+fn per_seed(runs: &[SeedRun], side: &Side, pick: Metric) -> Vec<(u64, f64)> {
     runs.iter()
         .filter(|r| r.variant == side.variant)
         .filter_map(|r| {
@@ -235,13 +231,16 @@ fn per_seed(
         .collect()
 }
 
+/// How a report is judged: one of its numbers, where it has it.
+type Metric = fn(&EvalReport) -> Option<f64>;
+
 fn compare(
     runs: &[SeedRun],
     claim: &str,
     better: Side,
     other: Side,
     metric: &'static str,
-    pick: fn(&EvalReport) -> Option<f64>,
+    pick: Metric,
 ) -> Option<Finding> {
     let b = per_seed(runs, &other, pick);
     let pairs: Vec<(f64, f64)> = per_seed(runs, &better, pick)
@@ -295,7 +294,7 @@ pub fn findings(runs: &[SeedRun], steps: usize, freeze: usize) -> Vec<Finding> {
     let (md, nomm) = (Variant::Manydepth, Variant::NoMotionMasking);
     let ours = side(md, multi, steps);
     // (claim, the other side, metric): each against ManyDepth's multi-frame score at the end.
-    let claims: [(&str, Side, &'static str, fn(&EvalReport) -> Option<f64>); 7] = [
+    let claims: [(&str, Side, &'static str, Metric); 7] = [
         ("Training helps", side(md, multi, 0), "abs_rel", abs_rel),
         (
             "Multi-frame beats its single-frame teacher",
