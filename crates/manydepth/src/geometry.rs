@@ -54,6 +54,20 @@ impl DepthRange {
         let depth = scaled.clone().recip();
         (scaled, depth)
     }
+
+    /// The sigmoid output whose depth ([`Self::disp_to_depth`]) is `depth`, clamped to the
+    /// range.
+    ///
+    /// # Shapes
+    /// - `depth`: any; the output has its shape.
+    pub fn depth_to_disp<const D: usize>(&self, depth: Tensor<D>) -> Tensor<D> {
+        let (min_disp, max_disp) = (1.0 / self.max, 1.0 / self.min);
+        depth
+            .recip()
+            .sub_scalar(min_disp)
+            .div_scalar(max_disp - min_disp)
+            .clamp(0.0, 1.0)
+    }
 }
 
 /// Rotation matrices from axis-angle vectors: Rodrigues' formula.
@@ -547,6 +561,14 @@ mod tests {
         let (_, depth) = DepthRange::OUTPUT.disp_to_depth(d);
         let v = vals(depth);
         assert!((v[0] - 100.0).abs() < 1e-3 && (v[1] - 0.1).abs() < 1e-6);
+        let back = vals(
+            DepthRange::OUTPUT
+                .depth_to_disp(Tensor::<1>::from_floats([100.0, 0.1, 1.0, 1000.0], &dev())),
+        );
+        let (_, one) =
+            DepthRange::OUTPUT.disp_to_depth(Tensor::<1>::from_floats([back[2]], &dev()));
+        assert!(back[0].abs() < 1e-6 && (back[1] - 1.0).abs() < 1e-6 && back[3] == 0.0);
+        assert!((vals(one)[0] - 1.0).abs() < 1e-5);
     }
 
     #[test]

@@ -252,17 +252,11 @@ impl TrainModels {
             batch.truth.depth.clone().expect(
                 "the loader reads the true depth for this control (StepConfig::truth_needs)",
             );
-        // The disparity whose depth (DepthRange::disp_to_depth) is the scaled truth, the far
-        // end of the range where there is no truth, at each scale's resolution.
-        let range = opts.depth;
-        let valid = truth.clone().greater_elem(0.0).float();
-        let inverse = (truth.mul_scalar(depth_scale) + valid.clone().neg().add_scalar(1.0)).recip()
-            * valid.clone()
-            + valid.neg().add_scalar(1.0).mul_scalar(1.0 / range.max);
-        let disp = inverse
-            .sub_scalar(1.0 / range.max)
-            .div_scalar(1.0 / range.min - 1.0 / range.max)
-            .clamp(0.0, 1.0);
+        // The disparity of the scaled truth, of the far end of the range where there is no
+        // truth (0 there), at each scale's resolution.
+        let none = truth.clone().equal_elem(0.0).float();
+        let depth = truth.mul_scalar(depth_scale) + none.mul_scalar(opts.depth.max);
+        let disp = opts.depth.depth_to_disp(depth);
         let [_, _, h, w] = batch.frames[&0].color[0].dims();
         let disp: [Tensor<4>; 4] = std::array::from_fn(|s| {
             interpolate(

@@ -101,11 +101,10 @@ fn saved_folder_uses_official_names_and_predicts_the_same() {
     assert_eq!(a, b, "the reloaded model predicts identically");
 }
 
-#[test]
-fn resnet50_models_round_trip() {
-    let device = test_device();
-    let config = ModelConfig {
-        resnet: ResnetDepth::R50,
+/// A 96x64 model of `resnet` with 16 inverse-spaced planes.
+fn small_config(resnet: ResnetDepth) -> ModelConfig {
+    ModelConfig {
+        resnet,
         height: 64,
         width: 96,
         num_depth_bins: 16,
@@ -114,7 +113,13 @@ fn resnet50_models_round_trip() {
             min: 0.5,
             max: 30.0,
         },
-    };
+    }
+}
+
+#[test]
+fn resnet50_models_round_trip() {
+    let device = test_device();
+    let config = small_config(ResnetDepth::R50);
     let model = ManyDepth::new(config, true, &device);
     let dir = tempfile::tempdir().unwrap();
     save_model(&model, dir.path()).unwrap();
@@ -144,17 +149,7 @@ fn resnet50_models_round_trip() {
 #[test]
 fn from_parts_refuses_networks_the_config_does_not_build() {
     let device = test_device();
-    let config = ModelConfig {
-        resnet: ResnetDepth::R18,
-        height: 64,
-        width: 96,
-        num_depth_bins: 16,
-        binning: DepthBinning::Inverse,
-        bins: manydepth::DepthRange {
-            min: 0.5,
-            max: 30.0,
-        },
-    };
+    let config = small_config(ResnetDepth::R18);
     let parts = || ManyDepth::new(config, true, &device).into_parts();
     assert!(ManyDepth::from_parts(parts()).is_ok());
 
