@@ -13,12 +13,16 @@ fn main() {
         Ok(d) if !d.is_empty() => PathBuf::from(d),
         _ => manifest.join("../../../shared"),
     };
-    // The folder above it changes when the data appears or goes.
-    if let Some(parent) = dir.parent().filter(|p| p.is_dir()) {
-        println!("cargo::rerun-if-changed={}", parent.display());
-    }
+    // One file of the data, not a folder: cargo scans a watched folder recursively, and the
+    // folder above the data holds this workspace, whose `target` changes with every build, so
+    // every cargo command rebuilt the crates. Without the data nothing on disk is watched (a path
+    // that does not exist would rebuild them every time): setting MANYDEPTH_SHARED, or CI=true,
+    // reruns this script.
+    let marker = dir.join("reference").join("README.md");
     let ci = std::env::var("CI").is_ok_and(|v| v == "true");
-    if !dir.join("reference").is_dir() && !ci {
+    if marker.is_file() {
+        println!("cargo::rerun-if-changed={}", marker.display());
+    } else if !ci {
         println!("cargo::rustc-cfg=without_shared_data");
     }
 }
