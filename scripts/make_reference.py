@@ -53,9 +53,13 @@ def save_npy(folder, name, value):
 
 
 def randomise(module, rng):
-    """Every parameter from 7 levels at a He-like scale; BatchNorm statistics off 0/1."""
+    """Every trained parameter from 7 levels at a He-like scale; BatchNorm statistics off 0/1."""
     with torch.no_grad():
         for name, p in module.named_parameters():
+            # The matching encoder's pixel grid (BackprojectDepth's coordinates) is stored as
+            # parameters that do not train: randomised, it warps to random pixels.
+            if not p.requires_grad:
+                continue
             levels = np.arange(-3, 4, dtype=np.float64) / 3.0
             if p.dim() > 1:
                 fan_in = p[0].numel()

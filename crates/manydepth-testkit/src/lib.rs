@@ -80,6 +80,33 @@ pub fn demo_pair(shared: &Path) -> DemoPair {
     }
 }
 
+/// The reference's two input frames (the published code's decoding and resizing of the demo
+/// pair: `infer/target.npy`, `infer/source.npy`) as lossless PNGs in `dir`, under the demo
+/// pair's names: a command given these computes from the same pixels as the published code,
+/// whatever the JPEG decoders' rounding, so its outputs meet the parity tolerances for any
+/// reference weights. Returns the pair with the reference weights.
+pub fn reference_frames(shared: &Path, dir: &Path) -> DemoPair {
+    let png = |name: &str| {
+        let (shape, v) = npy(&reference(shared, &format!("infer/{name}.npy")));
+        let [1, 3, h, w] = shape[..] else {
+            panic!("infer/{name}.npy: shape {shape:?}, want [1, 3, h, w]");
+        };
+        // ToTensor of 8-bit pixels: each value is k / 255 exactly.
+        let image = image::RgbImage::from_fn(w as u32, h as u32, |x, y| {
+            let at = |c: usize| (v[(c * h + y as usize) * w + x as usize] * 255.0).round() as u8;
+            image::Rgb([at(0), at(1), at(2)])
+        });
+        let path = dir.join(format!("test_sequence_{name}.png"));
+        image.save(&path).unwrap();
+        path
+    };
+    DemoPair {
+        target: png("target"),
+        source: png("source"),
+        ..demo_pair(shared)
+    }
+}
+
 /// A float32 or uint8 `.npy` file as (shape, f32 values).
 pub fn npy(path: &Path) -> (Vec<usize>, Vec<f32>) {
     if let Ok(a) = ndarray_npy::read_npy::<_, ArrayD<f32>>(path) {
@@ -88,6 +115,22 @@ pub fn npy(path: &Path) -> (Vec<usize>, Vec<f32>) {
     let a: ArrayD<u8> =
         ndarray_npy::read_npy(path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
     (a.shape().to_vec(), a.iter().map(|&v| v as f32).collect())
+}
+
+/// The largest absolute difference between two `.npy` files of one shape.
+pub fn npy_max_abs_diff(got: &Path, want: &Path) -> f32 {
+    let ((gs, g), (ws, w)) = (npy(got), npy(want));
+    assert_eq!(
+        gs,
+        ws,
+        "{} against {}: shape",
+        got.display(),
+        want.display()
+    );
+    g.iter()
+        .zip(&w)
+        .map(|(a, b)| (a - b).abs())
+        .fold(0.0, f32::max)
 }
 
 /// A `.npy` file as a tensor.

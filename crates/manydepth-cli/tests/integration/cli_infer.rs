@@ -30,22 +30,18 @@ fn infer(d: &DemoPair, out: &Path, extra: &[&str]) -> std::process::Output {
 )]
 fn demo_pair_matches_the_published_disparity() {
     let shared = shared();
-    let d = demo_pair(&shared);
+    let frames = tempfile::tempdir().unwrap();
+    let d = reference_frames(&shared, frames.path());
     let out = tempfile::tempdir().unwrap();
     let run = infer(&d, out.path(), &[]);
     assert_success(&run);
-    let disp = out.path().join("test_sequence_target_disp_multi.npy");
-    let want = reference(&shared, "infer/multi/disp0.npy");
-    let (gs, g) = npy(&disp);
-    let (ws, w) = npy(&want);
-    assert_eq!(gs, ws);
-    let diff = g
-        .iter()
-        .zip(&w)
-        .map(|(a, b)| (a - b).abs())
-        .fold(0.0, f32::max);
+    let diff = npy_max_abs_diff(
+        &out.path().join("test_sequence_target_disp_multi.npy"),
+        &reference(&shared, "infer/multi/disp0.npy"),
+    );
     eprintln!("infer vs published disp0: max abs diff {diff:e}");
-    assert!(diff < 2e-3, "max abs diff {diff}");
+    // The parity tests' tolerance: the same pixels as the published code's.
+    assert!(diff < 1e-4, "max abs diff {diff}");
     for name in ["depth_multi.npy", "disp_multi.png", "lowest_cost_multi.png"] {
         assert!(
             out.path()

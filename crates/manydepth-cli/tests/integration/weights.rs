@@ -172,7 +172,21 @@ fn stderr(run: &Output) -> String {
 /// `infer --model KITTI_MR_640_192` on the demo pair in `assets/`.
 fn infer_by_name(home: &Path, base: &str, out: &Path) -> Output {
     let a = assets();
-    let s = |p: PathBuf| p.to_string_lossy().into_owned();
+    let (target, source) = (
+        a.join("test_sequence_target.jpg"),
+        a.join("test_sequence_source.jpg"),
+    );
+    infer_frames_by_name(home, base, out, &target, &source)
+}
+
+fn infer_frames_by_name(
+    home: &Path,
+    base: &str,
+    out: &Path,
+    target: &Path,
+    source: &Path,
+) -> Output {
+    let s = |p: &Path| p.to_string_lossy().into_owned();
     manydepth(
         home,
         base,
@@ -181,13 +195,13 @@ fn infer_by_name(home: &Path, base: &str, out: &Path) -> Output {
             "--model",
             "KITTI_MR_640_192",
             "--target",
-            &s(a.join("test_sequence_target.jpg")),
+            &s(target),
             "--source",
-            &s(a.join("test_sequence_source.jpg")),
+            &s(source),
             "--intrinsics",
-            &s(a.join("test_sequence_intrinsics.json")),
+            &s(&assets().join("test_sequence_intrinsics.json")),
             "--out",
-            &s(out.to_path_buf()),
+            &s(out),
         ],
     )
 }
@@ -284,20 +298,20 @@ fn an_archive_without_the_networks_is_refused_and_not_kept() {
     ignore = "needs the reference data: ../shared or MANYDEPTH_SHARED"
 )]
 fn a_mirror_serves_the_model_by_name_and_it_gives_the_reference_disparity() {
+    let shared = shared();
     let server = Server::start(reference_zip(), Serve::Whole);
     let home = tempfile::tempdir().unwrap();
     let out = tempfile::tempdir().unwrap();
-    let run = infer_by_name(home.path(), &server.base, out.path());
+    let frames = tempfile::tempdir().unwrap();
+    let d = reference_frames(&shared, frames.path());
+    let run = infer_frames_by_name(home.path(), &server.base, out.path(), &d.target, &d.source);
     assert_success(&run);
     assert!(stderr(&run).contains("sha256"), "{}", stderr(&run));
-    let (_, got) = npy(&out.path().join("test_sequence_target_disp_multi.npy"));
-    let (_, want) = npy(&reference(&shared(), "infer/multi/disp0.npy"));
-    let diff = got
-        .iter()
-        .zip(&want)
-        .map(|(a, b)| (a - b).abs())
-        .fold(0.0, f32::max);
-    assert!(diff < 2e-3, "max abs diff {diff}");
+    let diff = npy_max_abs_diff(
+        &out.path().join("test_sequence_target_disp_multi.npy"),
+        &reference(&shared, "infer/multi/disp0.npy"),
+    );
+    assert!(diff < 1e-4, "max abs diff {diff}");
     // Fetched once: the second run finds it in the cache.
     let again = infer_by_name(home.path(), &server.base, out.path());
     assert_success(&again);

@@ -180,13 +180,14 @@ fn check_grads(norms: &BTreeMap<String, f64>, expected: &serde_json::Value) {
         expected.len(),
         "the same parameters have gradients"
     );
-    // Most norms agree to a few 1e-4 (median 6.0e-4, measured with an earlier convolution
-    // kernel). A few small bias gradients (sums over every pixel with heavy
-    // cancellation) differ by up to 2e-2: the same step with the batch in the other order
-    // moves them as much (`bias_gradients_depend_on_summation_order`: 2.0e-2 on
-    // depth.decoder.12), and so does the one consistency-mask pixel that float rounding flips.
-    // The teacher's and pose network's also carry the automasking noise: up to ~4e-2 between
-    // seeds.
+    // Most norms agree to a few 1e-4 (median 6.0e-4 against the shared reference with an
+    // earlier convolution kernel, 3.2e-4 against a seed-7 one). A few small bias gradients (sums
+    // over every pixel that cancel to under 3% of their convolution's weight gradient) differ by
+    // up to 2e-2; the published code's own float32 step is 1% off its float64 one on those (seed
+    // 7). Our step is deterministic (the batch in the other order gives the same bits,
+    // `bias_gradients_depend_on_summation_order`). The teacher's and pose network's also carry
+    // the automasking noise, which our generator draws differently from torch.randn: another
+    // draw moves them by up to ~4e-2 (that test), the published code's by 1e-1 (seed 7).
     assert!(median < 1e-3, "median relative error {median:e}");
     for (err, k, got, want) in &errs {
         let noisy = k.starts_with("mono_") || k.starts_with("pose");
@@ -327,8 +328,10 @@ fn augmented_training_step_matches() {
 }
 
 /// The measurement behind the gradient tolerances: the same step on the same two samples in the
-/// other batch order (the same gradient mathematically) moves some bias-gradient norms by as
-/// much as they differ from the published ones. `cargo test --test parity_train -- --ignored`.
+/// other batch order (the same gradient mathematically), and with other automasking tie-break
+/// noise (drawn from another generator than the published code's torch.randn), moves some
+/// bias-gradient norms by as much as they differ from the published ones.
+/// `cargo test --test integration -- --ignored summation_order`.
 #[test]
 #[ignore = "a measurement behind the tolerances, not a check"]
 fn bias_gradients_depend_on_summation_order() {
@@ -338,7 +341,7 @@ fn bias_gradients_depend_on_summation_order() {
     let swap4 = |t: Tensor<4>| Tensor::cat(vec![t.clone().narrow(0, 1, 1), t.narrow(0, 0, 1)], 0);
     let swap3 = |t: Tensor<3>| Tensor::cat(vec![t.clone().narrow(0, 1, 1), t.narrow(0, 0, 1)], 0);
     let mut norms = vec![];
-    for reversed in [false, true] {
+    for (reversed, seeds) in [(false, [7, 8]), (true, [8, 7]), (false, [1, 2])] {
         let models = models(&shared, &device);
         let mut b = batch(&shared, &device);
         if reversed {
@@ -349,7 +352,6 @@ fn bias_gradients_depend_on_summation_order() {
             b.k = b.k.into_iter().map(swap3).collect();
             b.inv_k = b.inv_k.into_iter().map(swap3).collect();
         }
-        let seeds = if reversed { [8, 7] } else { [7, 8] };
         let ctx = StepContext {
             config: &config,
             trackers: TRACKERS,
@@ -364,11 +366,17 @@ fn bias_gradients_depend_on_summation_order() {
         "depth.decoder.12.conv.bias",
         "depth.decoder.12.conv.weight",
         "depth.decoder.10.conv.bias",
+        "depth.decoder.13.conv.bias",
+        "mono_depth.decoder.10.conv.bias",
     ] {
-        let rel = (norms[0][k] - norms[1][k]).abs() / norms[0][k];
+        let rel = |i: usize| (norms[0][k] - norms[i][k]).abs() / norms[0][k];
         eprintln!(
-            "{k}: {:.6e} vs {:.6e} in the other order (rel {rel:.1e})",
-            norms[0][k], norms[1][k]
+            "{k}: {:.6e}; in the other order {:.6e} (rel {:.1e}); other noise {:.6e} (rel {:.1e})",
+            norms[0][k],
+            norms[1][k],
+            rel(1),
+            norms[2][k],
+            rel(2)
         );
     }
 }

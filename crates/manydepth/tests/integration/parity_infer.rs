@@ -3,6 +3,7 @@
 use burn::tensor::{Device, Tensor};
 use manydepth::checkpoint::{load_model, LoadOptions, Need};
 use manydepth::geometry::Intrinsics;
+use manydepth::image::load_rgb;
 use manydepth::model::matching_encoder::MatchingIntrinsics;
 use manydepth::model::ManyDepth;
 use manydepth::Mode;
@@ -196,4 +197,33 @@ fn teacher_loads_and_runs() {
         .expect("mono_encoder.pth and mono_depth.pth load");
     let disp = mono.forward(s.target.clone());
     assert_eq!(disp[0].dims(), [1, 1, 192, 640]);
+}
+
+/// The demo JPEGs through this crate's decoder and resize against the published code's (Pillow):
+/// the JPEG decoders round the inverse DCT and the chroma upsampling differently, so the frames
+/// agree to two levels, a fiftieth of one on average, not bit for bit. Given the same pixels, the command line meets the
+/// parity tolerances (`cli_infer`); how much a level moves the depth depends on the weights.
+#[test]
+#[cfg_attr(
+    without_shared_data,
+    ignore = "needs the reference data: ../shared or MANYDEPTH_SHARED"
+)]
+fn the_demo_jpegs_decode_and_resize_within_levels_of_the_published_inputs() {
+    let s = setup();
+    for name in ["target", "source"] {
+        let jpeg = assets().join(format!("test_sequence_{name}.jpg"));
+        let (_, got) = values(s.model.prepare(&load_rgb(&jpeg).unwrap()));
+        let (_, want) = npy(&reference(&s.shared, &format!("infer/{name}.npy")));
+        assert_eq!(got.len(), want.len());
+        let levels: Vec<f32> = got
+            .iter()
+            .zip(&want)
+            .map(|(a, b)| (a - b).abs() * 255.0)
+            .collect();
+        let max = levels.iter().copied().fold(0.0, f32::max);
+        let mean = levels.iter().sum::<f32>() / levels.len() as f32;
+        eprintln!("{name}: {max} levels at most, {mean} on average");
+        // Measured: 2 levels at most, 0.02 on average (2026-12-21).
+        assert!(max <= 2.5 && mean <= 0.05, "{name}: {max} / {mean}");
+    }
 }
