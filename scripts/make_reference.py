@@ -241,6 +241,7 @@ def one_step(weights, inputs, draws, width, height):
         else:
             m.load_state_dict(state)
         m.train()
+    outputs_of = watch_bias_outputs(models)
     tr = trainer_for(models, width, height, 2)
     values = iter(draws)
     published_trainer.random.random = lambda: next(values)
@@ -257,7 +258,35 @@ def one_step(weights, inputs, draws, width, height):
             if p.grad is not None:
                 norms[f"{name}.{pname}"] = float(p.grad.norm())
     scalars = {k: float(v) for k, v in losses.items()}
-    return models, tr, outputs, scalars, norms
+    return models, tr, outputs, scalars, (norms, bias_magnitudes(outputs_of))
+
+
+def watch_bias_outputs(models):
+    """Keeps, for every convolution and BatchNorm with a bias, its outputs that carry gradients
+    (gradient retained; a network called more than once has one per call)."""
+    kept = {}
+    for name, m in models.items():
+        for path, module in m.named_modules():
+            if isinstance(module, (torch.nn.Conv2d, torch.nn.BatchNorm2d)) and module.bias is not None:
+                def hook(_module, _inputs, out, key=f"{name}.{path}.bias"):
+                    if out.requires_grad:
+                        out.retain_grad()
+                        kept.setdefault(key, []).append(out)
+                module.register_forward_hook(hook)
+    return kept
+
+
+def bias_magnitudes(outputs_of):
+    """A bias's gradient is the sum of its outputs' gradients over the calls, the batch and the
+    pixels; where that sum cancels, each implementation's rounding of the summands dominates its
+    relative error. The norm over channels of the summed magnitudes is the scale to compare that
+    error with."""
+    magnitudes = {}
+    for key, outs in outputs_of.items():
+        sums = [o.grad.abs().sum((0, 2, 3)) for o in outs if o.grad is not None]
+        if sums:
+            magnitudes[key] = float(torch.stack(sums).sum(0).norm())
+    return magnitudes
 
 
 def make_train(weights, out, assets, manifest):
@@ -269,7 +298,7 @@ def make_train(weights, out, assets, manifest):
     for s in range(4):
         save_npy(folder, f"K_{s}", inputs[("K", s)])
     # No augmentation: every draw at or above 0.5.
-    models, tr, outputs, losses, norms = one_step(weights, inputs, [0.9, 0.9], width, height)
+    models, tr, outputs, losses, (norms, magnitudes) = one_step(weights, inputs, [0.9, 0.9], width, height)
     save_npy(folder, "cam_T_cam_-1", outputs[("cam_T_cam", 0, -1)])
     save_npy(folder, "cam_T_cam_1", outputs[("cam_T_cam", 0, 1)])
     save_npy(folder, "relative_pose_-1", outputs[("relative_pose", -1)])
@@ -281,18 +310,19 @@ def make_train(weights, out, assets, manifest):
     bn = models["mono_encoder"].encoder.bn1
     manifest["train"] = {
         "batch": 2, "height": height, "width": width, "losses": losses, "grad_norms": norms,
+        "bias_grad_magnitudes": magnitudes,
         "min_depth_tracker_before": TRACKERS[0], "max_depth_tracker_before": TRACKERS[1],
         "min_depth_tracker_after": tr.min_depth_tracker, "max_depth_tracker_after": tr.max_depth_tracker,
         "mono_encoder.encoder.bn1.running_mean[:4]": bn.running_mean[:4].tolist(),
         "mono_encoder.encoder.bn1.running_var[:4]": bn.running_var[:4].tolist(),
     }
     # Item 0 a static camera (draw < 0.25), item 1 without a cost volume (0.25 <= draw < 0.5).
-    _, _, outputs, losses, norms = one_step(weights, inputs, [0.1, 0.3], width, height)
+    _, _, outputs, losses, (norms, magnitudes) = one_step(weights, inputs, [0.1, 0.3], width, height)
     save_npy(folder, "augmented_disp0", outputs[("disp", 0)])
     save_npy(folder, "augmented_lowest_cost", outputs["lowest_cost"])
     save_npy(folder, "augmented_consistency_mask", outputs["consistency_mask"])
     manifest["train_augmented"] = {"augmentation": ["static_camera", "zero_cost_volume"],
-                                   "losses": losses, "grad_norms": norms}
+                                   "losses": losses, "grad_norms": norms, "bias_grad_magnitudes": magnitudes}
 
 
 def main():
