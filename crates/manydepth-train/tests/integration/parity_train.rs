@@ -341,10 +341,10 @@ fn augmented_training_step_matches() {
 }
 
 /// The measurement behind the gradient tolerances: the same step on the same two samples in the
-/// other batch order (the same gradient mathematically), and with other automasking tie-break
-/// noise (drawn from another generator than the published code's torch.randn), moves some
-/// bias-gradient norms by as much as they differ from the published ones.
-/// `cargo test --test integration -- --ignored summation_order`.
+/// other batch order (the same gradient mathematically: it gives the same bits, the step is
+/// deterministic) and with other automasking tie-break noise (our generator draws it
+/// differently from the published code's torch.randn: it moves the teacher's small biases by up
+/// to 4e-2). `cargo test --test integration -- --ignored summation_order`.
 #[test]
 #[ignore = "a measurement behind the tolerances, not a check"]
 fn bias_gradients_depend_on_summation_order() {

@@ -201,8 +201,9 @@ fn teacher_loads_and_runs() {
 
 /// The demo JPEGs through this crate's decoder and resize against the published code's (Pillow):
 /// the JPEG decoders round the inverse DCT and the chroma upsampling differently, so the frames
-/// agree to two levels, a fiftieth of one on average, not bit for bit. Given the same pixels, the command line meets the
-/// parity tolerances (`cli_infer`); how much a level moves the depth depends on the weights.
+/// agree to two levels, a fiftieth of one on average, not bit for bit. Given the same pixels,
+/// the command line meets the parity tolerances (`cli_infer`); how much a level moves the depth
+/// depends on the weights.
 #[test]
 #[cfg_attr(
     without_shared_data,
