@@ -127,9 +127,15 @@ pub fn npy_max_abs_diff(got: &Path, want: &Path) -> f32 {
         got.display(),
         want.display()
     );
-    g.iter()
-        .zip(&w)
-        .map(|(a, b)| (a - b).abs())
+    max_abs_gap(&g, &w)
+}
+
+/// The largest absolute difference between two equally long lists of values.
+pub fn max_abs_gap(a: &[f32], b: &[f32]) -> f32 {
+    assert_eq!(a.len(), b.len(), "as many values on both sides");
+    a.iter()
+        .zip(b)
+        .map(|(x, y)| (x - y).abs())
         .fold(0.0, f32::max)
 }
 
@@ -159,10 +165,7 @@ fn against<const D: usize>(name: &str, got: Tensor<D>, want: &Path) -> (Vec<f32>
 /// Largest absolute difference, after checking shapes agree.
 pub fn max_abs_diff<const D: usize>(name: &str, got: Tensor<D>, want: &Path) -> f32 {
     let (g, w) = against(name, got, want);
-    g.iter()
-        .zip(&w)
-        .map(|(a, b)| (a - b).abs())
-        .fold(0.0, f32::max)
+    max_abs_gap(&g, &w)
 }
 
 /// Fails unless every value is within `tol` of the reference.

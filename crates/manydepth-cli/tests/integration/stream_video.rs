@@ -25,10 +25,7 @@ fn odometry_frames(shared: &Path) -> Vec<PathBuf> {
 fn max_diff(a: Tensor<4>, b: Tensor<4>) -> f32 {
     let (_, a) = values(a);
     let (_, b) = values(b);
-    a.iter()
-        .zip(&b)
-        .map(|(x, y)| (x - y).abs())
-        .fold(0.0, f32::max)
+    max_abs_gap(&a, &b)
 }
 
 #[test]
