@@ -18,7 +18,9 @@ fn main() {
     // every cargo command rebuilt the crates. Without the data nothing on disk is watched (a path
     // that does not exist would rebuild them every time): setting MANYDEPTH_SHARED, or CI=true,
     // reruns this script.
-    let marker = dir.join("reference").join("README.md");
+    // The manifest: every reference has one, the shared one and those
+    // `scripts/make_reference.sh` makes.
+    let marker = dir.join("reference").join("manifest.json");
     let ci = std::env::var("CI").is_ok_and(|v| v == "true");
     if marker.is_file() {
         println!("cargo::rerun-if-changed={}", marker.display());

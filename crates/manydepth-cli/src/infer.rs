@@ -117,6 +117,15 @@ pub fn run(args: &InferArgs) -> Result<()> {
     inputs.push(("--model", model_dir.as_path()));
     let outputs: Vec<Output> = files.iter().map(|f| Output::file("--out", f)).collect();
     output::check(&inputs, &outputs)?;
+    if let Some(source) = &args.source {
+        if output::resolved(source) == output::resolved(&args.target) {
+            eprintln!(
+                "warning: --source {} is the --target frame: without motion between them the \
+                 cost volume matches the frame against itself, as --mode static does",
+                source.display()
+            );
+        }
+    }
     let target_img = load_rgb(&args.target)?;
     let source_img = args.source.as_deref().map(load_rgb).transpose()?;
     let intrinsics =

@@ -15,13 +15,14 @@ pub fn inference(width: usize, height: usize, bins: usize, batch: usize) -> u64 
     manydepth::predict::inference_memory(width, height, bins, batch)
 }
 
-/// Peak memory of a training step: about 10 kB per input pixel and sample (1.2 GB measured at
-/// 4x320x96, the six networks, their gradients and Adam's moments included), with the cost
-/// volume's planes.
+/// Peak memory of a training step: 0.9 GB for the six networks, their gradients, Adam's
+/// moments and the program, 6 kB per input pixel and sample, and the cost volume's planes.
+/// Measured peak address space (release, flex, 2 steps): 0.87 GB at 1x64x64 with 8 planes,
+/// 0.96 GB at 4x192x64 and 1.28 GB at 4x320x96 with 96; the estimate is 0.93, 1.20 and 1.66.
 pub fn training(width: usize, height: usize, bins: usize, batch: usize) -> u64 {
     let pixels = (width * height * batch) as u64;
     let volume = (width / 4 * (height / 4) * bins * batch) as u64 * 4 * 8;
-    pixels * 10_000 + volume + 500_000_000
+    pixels * 6_000 + volume + 900_000_000
 }
 
 #[cfg(test)]

@@ -349,9 +349,11 @@ pub fn run(args: &TrainArgs) -> Result<()> {
         .collect::<Result<Vec<_>, _>>()?;
     // Ctrl-C or SIGTERM ends the run after the step under way, with a checkpoint there; a
     // second one ends it at once.
-    let summary = Trainer::new(options, &devices)?
-        .stop_when(manydepth_cli::interrupt::stop_flag())
-        .run(&mut Bar::default())?;
+    let trainer = Trainer::new(options, &devices)?.stop_when(manydepth_cli::interrupt::stop_flag());
+    if let Some((step, checkpoint)) = trainer.resumed_from() {
+        eprintln!("resuming after step {step} from {}", checkpoint.display());
+    }
+    let summary = trainer.run(&mut Bar::default())?;
     println!(
         "{} steps, last loss {}; checkpoint: {}",
         summary.steps,

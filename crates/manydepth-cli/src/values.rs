@@ -118,7 +118,17 @@ pub fn describe(error: &anyhow::Error) -> String {
                 listed.join(", ")
             )
         }
-        _ => format!("{error:#}"),
+        _ => {
+            // Errors that print their cause themselves (an I/O error after its path) would
+            // otherwise show it twice.
+            let mut text = error.to_string();
+            for cause in error.chain().skip(1).map(|c| c.to_string()) {
+                if !text.contains(&cause) {
+                    text = format!("{text}: {cause}");
+                }
+            }
+            text
+        }
     }
 }
 

@@ -271,12 +271,12 @@ impl FrameOutputs<'_> {
         pred: Prediction,
     ) -> Result<()> {
         let req = self.req;
-        let stem = path
-            .file_stem()
-            .map(|s| s.to_string_lossy().into_owned())
-            .unwrap_or_default();
-        let disp_path = req.out.join(format!("{stem}_disp.npy"));
-        let depth_path = req.out.join(format!("{stem}_depth.npy"));
+        let stem = stem_of(path);
+        let FrameFiles {
+            disp: disp_path,
+            depth: depth_path,
+            ..
+        } = FrameFiles::of(&req.out, &stem);
         let disp = to_vec(pred.disp[0].clone());
         let staged = stage_npy(&mut self.outputs, &disp_path, pred.disp[0].clone())?;
         stage_npy(&mut self.outputs, &depth_path, pred.depth.clone())?;
@@ -311,7 +311,7 @@ impl FrameOutputs<'_> {
         match scale {
             Some(scale) => {
                 let scaled: Vec<f32> = depth.iter().map(|d| d * scale as f32).collect();
-                let ply = req.out.join(format!("{stem}.ply"));
+                let ply = FrameFiles::of(&req.out, stem).cloud;
                 let (bytes, _) = ply_bytes(&scaled, w, &self.camera, small, req.max_depth);
                 self.outputs.write(&ply, &bytes)?;
                 self.files.push(ply);
@@ -320,6 +320,65 @@ impl FrameOutputs<'_> {
         }
         Ok(())
     }
+}
+
+/// The files a frame gets in the output folder: the one naming rule, for writing them and for
+/// checking that no other output is one of them.
+struct FrameFiles {
+    disp: PathBuf,
+    depth: PathBuf,
+    cloud: PathBuf,
+    colour: PathBuf,
+}
+
+impl FrameFiles {
+    fn of(out: &Path, stem: &str) -> Self {
+        FrameFiles {
+            disp: out.join(format!("{stem}_disp.npy")),
+            depth: out.join(format!("{stem}_depth.npy")),
+            cloud: out.join(format!("{stem}.ply")),
+            colour: out.join(format!("{stem}_disp.png")),
+        }
+    }
+}
+
+fn stem_of(frame: &Path) -> String {
+    frame
+        .file_stem()
+        .map(|s| s.to_string_lossy().into_owned())
+        .unwrap_or_default()
+}
+
+/// Refuses `--video` or `--gif` where it is one of the frames' own files, before any frame is
+/// predicted: two outputs of one command on one path.
+fn check_apart_from_frames(req: &VideoArgs, frames: &[PathBuf]) -> Result<()> {
+    let named = [("--video", &req.video), ("--gif", &req.gif)];
+    let named: Vec<(&str, PathBuf)> = named
+        .iter()
+        .filter_map(|(option, path)| Some((*option, output::resolved(path.as_deref()?))))
+        .collect();
+    if named.is_empty() {
+        return Ok(());
+    }
+    for frame in frames {
+        let files = FrameFiles::of(&req.out, &stem_of(frame));
+        let mut written = vec![files.disp, files.depth, files.colour];
+        if req.save_ply {
+            written.push(files.cloud);
+        }
+        for file in written {
+            let file = output::resolved(&file);
+            if let Some((option, path)) = named.iter().find(|(_, p)| *p == file) {
+                bail!(
+                    "{option} {}: is also a file written for frame {}: two outputs of one \
+                     command on one path (choose another name)",
+                    path.display(),
+                    frame.display()
+                );
+            }
+        }
+    }
+    Ok(())
 }
 
 /// Every frame's name and size before any is predicted: the frames must exist, have readable
@@ -381,6 +440,7 @@ fn run_video(req: &VideoArgs, device: &Device) -> Result<VideoSummary> {
     let scratch = Scratch::new()?;
     let frames = frames_of(&req.input, &scratch)?;
     let size = scan_frames(req, &frames)?;
+    check_apart_from_frames(req, &frames)?;
     let intrinsics = Intrinsics::from_json_file_for_image(&req.intrinsics, size)?;
     let model = ManyDepth::load(&req.model, device)?;
     let (w, h) = (model.config().width, model.config().height);
@@ -485,7 +545,7 @@ fn render(
         if req.side_by_side {
             img = stack_vertically(&load_rgb(&d.source)?, &img);
         }
-        let path = req.out.join(format!("{}_disp.png", d.stem));
+        let path = FrameFiles::of(&req.out, &d.stem).colour;
         let staged = stage_image(outputs, &img, &path)?;
         files.push(path);
         sequence.push(staged);

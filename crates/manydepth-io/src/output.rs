@@ -221,7 +221,49 @@ fn check_location(o: &Output) -> std::result::Result<(), String> {
     if !dir.is_dir() {
         return Err(format!("{} is not a folder", dir.display()));
     }
+    names_fit(o.path).map_err(|e| e.to_string())?;
     probe(dir).map_err(|e| format!("{} cannot be written: {e}", dir.display()))
+}
+
+/// Refuses a path that does not exist yet where one of its new names is longer than its file
+/// system takes: found before any work, not when the finished output is renamed into place.
+fn names_fit(path: &Path) -> std::io::Result<()> {
+    let mut new_names = vec![];
+    let mut here = Some(path);
+    while let Some(p) = here.filter(|p| !p.as_os_str().is_empty() && !p.exists()) {
+        new_names.extend(p.file_name());
+        here = p.parent();
+    }
+    let existing = here.filter(|p| !p.as_os_str().is_empty());
+    let limit = name_max(existing.unwrap_or(Path::new(".")));
+    match new_names.iter().find(|n| n.len() > limit) {
+        Some(name) => Err(std::io::Error::new(
+            std::io::ErrorKind::InvalidFilename,
+            format!(
+                "the name {:?} is {} bytes, longer than the {limit} its file system takes",
+                name,
+                name.len()
+            ),
+        )),
+        None => Ok(()),
+    }
+}
+
+/// The longest file name the file system holding `dir` takes (255 where it cannot say).
+fn name_max(dir: &Path) -> usize {
+    #[cfg(unix)]
+    {
+        use std::os::unix::ffi::OsStrExt;
+        if let Ok(path) = std::ffi::CString::new(dir.as_os_str().as_bytes()) {
+            // SAFETY: pathconf reads a NUL-terminated path and returns a number or -1.
+            let max = unsafe { libc::pathconf(path.as_ptr(), libc::_PC_NAME_MAX) };
+            if max > 0 {
+                return max as usize;
+            }
+        }
+    }
+    let _ = dir;
+    255
 }
 
 /// Creates and removes a file in the folder `dir`.
@@ -267,7 +309,10 @@ fn temp_path(path: &Path) -> PathBuf {
         .map(|n| n.to_string_lossy().into_owned())
         .unwrap_or_default();
     // Short enough to fit wherever the destination's name fits, within the usual 255 bytes.
-    let name: String = name.chars().take(200).collect();
+    let mut name = name;
+    while name.len() > 200 {
+        name.pop();
+    }
     path.with_file_name(format!(".{name}.tmp{}", std::process::id()))
 }
 
@@ -278,6 +323,8 @@ fn temp_path(path: &Path) -> PathBuf {
 pub struct Transaction {
     /// (temporary, destination).
     files: Vec<(PathBuf, PathBuf)>,
+    /// The destinations as the file system resolves them: none may be staged twice.
+    destinations: std::collections::HashSet<PathBuf>,
     /// Folders made for the destinations, outermost first.
     made: Vec<PathBuf>,
 }
@@ -288,8 +335,17 @@ impl Transaction {
         Self::default()
     }
 
-    /// The temporary path to write `destination`'s contents to; its folder is made.
+    /// The temporary path to write `destination`'s contents to; its folder is made. A name
+    /// its file system cannot hold is refused here, before anything is written.
     pub fn stage(&mut self, destination: &Path) -> Result<PathBuf> {
+        names_fit(destination).map_err(|e| Error::io(destination, e))?;
+        if !self.destinations.insert(resolved(destination)) {
+            return Err(Error::Output {
+                option: "an output".into(),
+                path: destination.to_path_buf(),
+                problem: "is written twice: two outputs of one command on one path".into(),
+            });
+        }
         if let Some(dir) = destination.parent().filter(|d| !d.as_os_str().is_empty()) {
             self.make_folder(dir)?;
         }
@@ -321,16 +377,30 @@ impl Transaction {
         Ok(())
     }
 
-    /// Renames every staged file into place, replacing what was there.
+    /// Renames every staged file into place, replacing what was there. Where a rename fails,
+    /// the files not yet renamed are removed when the transaction drops.
     pub fn commit(mut self) -> Result<()> {
-        let files = std::mem::take(&mut self.files);
-        for (tmp, destination) in &files {
-            std::fs::rename(tmp, destination).map_err(|e| Error::io(destination, e))?;
-        }
+        let mut placed = 0;
+        let failure = self.files.iter().find_map(|(tmp, destination)| {
+            match std::fs::rename(tmp, destination) {
+                Ok(()) => {
+                    placed += 1;
+                    None
+                }
+                Err(e) => Some(Error::io(destination, e)),
+            }
+        });
+        let placed: Vec<_> = self.files.drain(..placed).collect();
         let mut registry = staged();
-        registry.retain(|p| !files.iter().any(|(tmp, _)| tmp == p) && !self.made.contains(p));
-        self.made.clear();
-        Ok(())
+        registry.retain(|p| !placed.iter().any(|(tmp, _)| tmp == p));
+        match failure {
+            Some(error) => Err(error),
+            None => {
+                registry.retain(|p| !self.made.contains(p));
+                self.made.clear();
+                Ok(())
+            }
+        }
     }
 }
 
@@ -428,5 +498,22 @@ mod tests {
         assert_eq!(std::fs::read(&b).unwrap(), b"b");
         assert_eq!(std::fs::read_dir(dir.path().join("x")).unwrap().count(), 2);
         assert!(!staged().iter().any(|p| p.starts_with(dir.path())));
+    }
+
+    #[test]
+    fn a_name_too_long_is_refused_before_anything_is_written() {
+        let dir = tempfile::tempdir().unwrap();
+        let long = dir.path().join("x").join("n".repeat(300));
+        let err = check(&[], &[Output::file("--out", &long)]).unwrap_err();
+        assert!(err.to_string().contains("300 bytes"), "{err}");
+        {
+            let mut t = Transaction::new();
+            t.write(&dir.path().join("x/a.txt"), b"a").unwrap();
+            let err = t.write(&long, b"b").unwrap_err();
+            assert!(err.to_string().contains("longer than"), "{err}");
+            let err = t.write(&dir.path().join("x/../x/a.txt"), b"c").unwrap_err();
+            assert!(err.to_string().contains("written twice"), "{err}");
+        }
+        assert_eq!(std::fs::read_dir(dir.path()).unwrap().count(), 0);
     }
 }

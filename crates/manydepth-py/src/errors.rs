@@ -162,3 +162,18 @@ pub fn raise(
     let _ = value.setattr("problem", problem);
     err
 }
+
+/// An [`Kind::InputShape`] error (also a `ValueError`) saying `message`.
+pub fn input_shape(message: String) -> PyErr {
+    Python::attach(|py| raise(py, Kind::InputShape, message.clone(), None, message))
+}
+
+/// An [`Kind::InvalidValue`] error (also a `ValueError`) saying `message`.
+pub fn invalid_value(message: String) -> PyErr {
+    Python::attach(|py| raise(py, Kind::InvalidValue, message.clone(), None, message))
+}
+
+/// An [`Kind::Intrinsics`] error (also a `ValueError`) saying `message`.
+pub fn intrinsics(message: String) -> PyErr {
+    Python::attach(|py| raise(py, Kind::Intrinsics, message.clone(), None, message))
+}

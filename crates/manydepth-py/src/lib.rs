@@ -21,7 +21,7 @@ use numpy::ndarray::{Array2, Array3};
 use numpy::{
     IntoPyArray, PyArray2, PyArray3, PyArrayDescrMethods, PyReadonlyArray2, PyUntypedArrayMethods,
 };
-use pyo3::exceptions::{PyTypeError, PyValueError};
+use pyo3::exceptions::PyTypeError;
 use pyo3::prelude::*;
 use pyo3::types::{PyList, PyString};
 use pyo3::IntoPyObjectExt;
@@ -108,24 +108,22 @@ impl Frame {
             )));
         }
         let [h, w, c] = shape[..] else {
-            return Err(PyValueError::new_err(format!(
+            return Err(errors::input_shape(format!(
                 "{what}: expected shape (H, W, 3), got {shape:?}"
             )));
         };
         let pixels = obj.extract::<numpy::PyReadonlyArray3<'_, u8>>()?;
         if c != 3 || h == 0 || w == 0 {
-            return Err(PyValueError::new_err(format!(
+            return Err(errors::input_shape(format!(
                 "{what}: expected shape (H, W, 3) with H, W >= 1, got {shape:?}"
             )));
         }
         let (Ok(h32), Ok(w32)) = (u32::try_from(h), u32::try_from(w)) else {
-            return Err(PyValueError::new_err(format!(
-                "{what}: too large, {shape:?}"
-            )));
+            return Err(errors::input_shape(format!("{what}: too large, {shape:?}")));
         };
         check_frame_size((w32, h32)).map_err(|e| py_error(obj.py(), e))?;
         // The copy and the prediction's work, refused before either is allocated.
-        memory_for(&format!("{what} of {w}x{h}"), frame_memory(w, h))?;
+        pixels_fit(what, w, h, FRAME_BYTES_PER_PIXEL)?;
         // The one copy in: from numpy's buffer into the image, in the array's logical order
         // whatever its strides (a Fortran-ordered or transposed view is read as it indexes).
         let values: Vec<u8> = match (pixels.is_c_contiguous(), pixels.as_slice()) {
@@ -145,10 +143,17 @@ impl Frame {
     }
 }
 
-/// Bytes a frame of `width` x `height` costs beyond the model: its pixels, decoded and as a
-/// tensor, and the resize to the network's input.
-fn frame_memory(width: usize, height: usize) -> u64 {
-    (width as u64) * (height as u64) * (3 + 3 * 4 + 3 * 4)
+/// Bytes a frame costs per pixel beyond the model: its pixels, decoded and as a tensor, and the
+/// resize to the network's input.
+const FRAME_BYTES_PER_PIXEL: u64 = 3 + 3 * 4 + 3 * 4;
+
+/// [`memory_for`] `per_pixel` bytes for each pixel of `what`, `width` x `height` (any size: a
+/// zero-stride view may claim more pixels than memory has bytes).
+fn pixels_fit(what: &str, width: usize, height: usize, per_pixel: u64) -> PyResult<()> {
+    let bytes = (width as u64)
+        .saturating_mul(height as u64)
+        .saturating_mul(per_pixel);
+    memory_for(&format!("{what} of {width}x{height}"), bytes)
 }
 
 /// Raises MemoryError, before allocating, where `bytes` exceed what the process may use.
@@ -200,9 +205,10 @@ fn intrinsics_arg(py: Python<'_>, obj: &Bound<'_, PyAny>) -> PyResult<Intrinsics
     }
     real_numbers(obj)?;
     let k: [[f64; 3]; 3] = obj.extract().map_err(|_| {
-        PyTypeError::new_err(
+        errors::intrinsics(
             "intrinsics: expected a 3x3 matrix of numbers (numpy array or nested lists), \
-             normalised by the image width (row 0) and height (row 1)",
+             normalised by the image width (row 0) and height (row 1)"
+                .into(),
         )
     })?;
     Intrinsics::new(k).map_err(|problem| {
@@ -218,13 +224,13 @@ fn intrinsics_arg(py: Python<'_>, obj: &Bound<'_, PyAny>) -> PyResult<Intrinsics
 
 fn mode_arg(mode: &str) -> PyResult<Mode> {
     mode.parse::<Mode>().map_err(|_| {
-        PyValueError::new_err(format!("mode: '{mode}' is not one of multi, mono, static"))
+        errors::invalid_value(format!("mode: '{mode}' is not one of multi, mono, static"))
     })
 }
 
 fn resize_arg(resize_to: Option<(usize, usize)>) -> PyResult<Option<(usize, usize)>> {
     match resize_to {
-        Some((h, w)) if h == 0 || w == 0 || h > 16384 || w > 16384 => Err(PyValueError::new_err(
+        Some((h, w)) if h == 0 || w == 0 || h > 16384 || w > 16384 => Err(errors::invalid_value(
             format!("resize_to: (height, width) from 1 to 16384 each, got ({h}, {w})"),
         )),
         other => Ok(other),
@@ -489,12 +495,12 @@ impl Model {
         }
         let targets = frames(target, "target")?;
         if targets.is_empty() {
-            return Err(PyValueError::new_err("target: an empty list"));
+            return Err(errors::input_shape("target: an empty list".into()));
         }
         let sources = source.map(|s| frames(s, "source")).transpose()?;
         if let Some(s) = &sources {
             if s.len() != targets.len() {
-                return Err(PyValueError::new_err(format!(
+                return Err(errors::input_shape(format!(
                     "source: {} frames for {} targets",
                     s.len(),
                     targets.len()
@@ -649,8 +655,10 @@ fn colorize<'py>(
 ) -> PyResult<Bound<'py, PyArray3<u8>>> {
     let [h, w] = [disparity.shape()[0], disparity.shape()[1]];
     let (Ok(h32), Ok(w32)) = (u32::try_from(h), u32::try_from(w)) else {
-        return Err(PyValueError::new_err("disparity: too large"));
+        return Err(errors::input_shape("disparity: too large".into()));
     };
+    // The values, their sorted copy for the percentile, the image and the array returned.
+    pixels_fit("disparity", w, h, 4 + 4 + 3 + 3)?;
     let values: Vec<f32> = disparity.as_array().iter().copied().collect();
     let image = py.detach(|| colorize_disparity(&values, w32, h32));
     Ok(Array3::from_shape_vec((h, w, 3), image.into_raw())
@@ -670,11 +678,13 @@ fn point_cloud<'py>(
 ) -> PyResult<Bound<'py, PyArray2<f32>>> {
     let k = intrinsics_arg(py, intrinsics)?;
     if max_depth.is_nan() || max_depth <= 0.0 {
-        return Err(PyValueError::new_err(format!(
+        return Err(errors::invalid_value(format!(
             "max_depth: must be positive, got {max_depth}"
         )));
     }
     let [h, w] = [depth.shape()[0], depth.shape()[1]];
+    // The values, each point with its pixel, the flat copy and the array returned.
+    pixels_fit("depth", w, h, 4 + 20 + 12 + 12)?;
     let values: Vec<f32> = depth.as_array().iter().copied().collect();
     let points = py.detach(|| cloud(&values, w, &k.pinhole(w, h), max_depth));
     let flat: Vec<f32> = points.into_iter().flat_map(|(_, p)| p).collect();

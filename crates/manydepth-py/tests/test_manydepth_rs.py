@@ -173,17 +173,17 @@ def test_bad_input_raises_the_right_exception_naming_the_file_or_argument(model,
     frame = np.zeros((96, 320, 3), np.uint8)
     with pytest.raises(TypeError, match="target"):
         model.predict(frame.astype(np.float32), intrinsics=K)
-    with pytest.raises(ValueError, match="target"):
+    with pytest.raises(manydepth_rs.InputShapeError, match="target"):
         model.predict(np.zeros((96, 320), np.uint8), intrinsics=K)
-    with pytest.raises(ValueError, match="target"):
+    with pytest.raises(manydepth_rs.InputShapeError, match="target"):
         model.predict(np.zeros((96, 320, 4), np.uint8), intrinsics=K)
     with pytest.raises(TypeError, match="target"):
         model.predict(42, intrinsics=K)
-    with pytest.raises(ValueError, match="mode"):
+    with pytest.raises(manydepth_rs.InvalidValueError, match="mode"):
         model.predict(frame, intrinsics=K, mode="fast")
     with pytest.raises(TypeError, match="intrinsics"):
         model.predict(frame, intrinsics="K.json")
-    with pytest.raises(TypeError, match="intrinsics"):
+    with pytest.raises(manydepth_rs.IntrinsicsError, match="intrinsics"):
         model.predict(frame, intrinsics=[[1, 0], [0, 1]])
     with pytest.raises(manydepth_rs.IntrinsicsError):
         model.predict(frame, intrinsics=np.zeros((3, 3)))
@@ -191,9 +191,9 @@ def test_bad_input_raises_the_right_exception_naming_the_file_or_argument(model,
         model.predict(frame, np.zeros((50, 100, 3), np.uint8), intrinsics=K)
     with pytest.raises(manydepth_rs.InputShapeError):
         model.predict(frame, intrinsics=K, mode="multi")
-    with pytest.raises(ValueError, match="source"):
+    with pytest.raises(manydepth_rs.InputShapeError, match="source"):
         model.predict([frame, frame], [frame], intrinsics=K)
-    with pytest.raises(ValueError, match="resize_to"):
+    with pytest.raises(manydepth_rs.InvalidValueError, match="resize_to"):
         model.predict(frame, intrinsics=K, resize_to=(0, 10))
     missing = tmp_path / "missing.png"
     with pytest.raises(manydepth_rs.ImageError) as e:
@@ -211,7 +211,7 @@ def test_bad_input_raises_the_right_exception_naming_the_file_or_argument(model,
         manydepth_rs.Model.load(WEIGHTS, device="tpu")
     with pytest.raises(ValueError, match="stride"):
         model.stream(K, stride=0)
-    with pytest.raises(ValueError, match="max_depth"):
+    with pytest.raises(manydepth_rs.InvalidValueError, match="max_depth"):
         manydepth_rs.point_cloud(np.ones((4, 4), np.float32), K, max_depth=-1)
 
 
@@ -260,3 +260,11 @@ def test_what_would_not_fit_in_memory_raises_memory_error_before_allocating(mode
     huge = np.broadcast_to(np.zeros((1, 1, 3), np.uint8), (100_000, 100_000, 3))
     with pytest.raises(MemoryError):
         model.predict(huge, intrinsics=K)
+    # More pixels than a 64-bit count of bytes holds.
+    with pytest.raises(MemoryError):
+        model.predict(np.broadcast_to(huge[:1, :1], (10**9, 10**9, 3)), intrinsics=K)
+    maps = np.broadcast_to(np.float32(1), (100_000, 100_000))
+    with pytest.raises(MemoryError):
+        manydepth_rs.colorize(maps)
+    with pytest.raises(MemoryError):
+        manydepth_rs.point_cloud(maps, K)

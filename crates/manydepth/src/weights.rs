@@ -287,12 +287,22 @@ mod fetch {
             }
         }
         let downloads = super::home().join("downloads");
+        // The cache's folders this fetch makes, innermost first: a fetch that fails leaves none.
+        let made: Vec<PathBuf> = downloads
+            .ancestors()
+            .take_while(|d| !d.as_os_str().is_empty() && !d.exists())
+            .map(Path::to_path_buf)
+            .collect();
         std::fs::create_dir_all(&downloads).map_err(|e| Error::io(&downloads, e))?;
         let part_path = downloads.join(format!("{}.part", model.archive));
         let mut part = locked(&part_path)?;
         let remove_if_empty = |part: &File| {
             if part.metadata().map(|m| m.len()).unwrap_or(0) == 0 {
                 let _ = std::fs::remove_file(&part_path);
+                for dir in &made {
+                    // Only an empty folder goes: another fetch may be using it.
+                    let _ = std::fs::remove_dir(dir);
+                }
             }
         };
         // Another process may have fetched it while this one waited for the lock.

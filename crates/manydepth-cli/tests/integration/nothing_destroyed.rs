@@ -269,6 +269,68 @@ fn outputs_never_land_on_or_inside_an_input() {
     without_shared_data,
     ignore = "needs the reference data: ../shared or MANYDEPTH_SHARED"
 )]
+fn names_too_long_and_outputs_onto_each_other_are_refused_before_any_work() {
+    let weights = reference(&shared(), "weights");
+    let tmp = tempfile::tempdir().unwrap();
+    let a = assets();
+    let intrinsics = a.join("test_sequence_intrinsics.json");
+    // A target whose outputs' names (stem + `_disp_mono.npy`) are longer than 255 bytes.
+    let target = tmp.path().join(format!("{}.jpg", "t".repeat(245)));
+    std::fs::copy(a.join("test_sequence_target.jpg"), &target).unwrap();
+    let frames = tmp.path().join("frames");
+    std::fs::create_dir(&frames).unwrap();
+    for f in ["0.jpg", "1.jpg"] {
+        std::fs::copy(a.join("test_sequence_target.jpg"), frames.join(f)).unwrap();
+    }
+    let before = snapshot(tmp.path());
+    let out = tmp.path().join("out");
+    let run = manydepth(&[
+        "infer",
+        "--model",
+        s(&weights),
+        "--target",
+        s(&target),
+        "--intrinsics",
+        s(&intrinsics),
+        "--out",
+        s(&out),
+    ]);
+    assert_refused(&run, "longer than");
+    let long = tmp.path().join(format!("{}.onnx", "c".repeat(253)));
+    let run = manydepth(&["export-onnx", "--model", s(&weights), "--out", s(&long)]);
+    assert_refused(&run, "--out");
+    // video's GIF onto a file the video writes for one of its frames.
+    let video = tmp.path().join("video");
+    for (gif, extra) in [("1_disp.npy", None), ("0.ply", Some("--save-ply"))] {
+        let mut args = vec![
+            "video",
+            "--model",
+            s(&weights),
+            "--input",
+            s(&frames),
+            "--intrinsics",
+            s(&intrinsics),
+            "--out",
+            s(&video),
+        ];
+        args.extend(extra);
+        let gif = video.join(gif);
+        args.extend(["--gif", s(&gif)]);
+        assert_refused(&manydepth(&args), "--gif");
+    }
+    assert_eq!(
+        snapshot(tmp.path()),
+        before,
+        "nothing written, nothing changed"
+    );
+    assert!(!out.exists() && !video.exists());
+}
+
+#[test]
+#[cfg_attr(
+    without_shared_data,
+    ignore = "needs the reference data: ../shared or MANYDEPTH_SHARED"
+)]
 fn a_failed_write_leaves_nothing_and_scratch_is_private() {
     use std::os::unix::process::CommandExt;
     let weights = reference(&shared(), "weights");
@@ -473,6 +535,48 @@ fn a_resume_refuses_every_change_of_what_the_run_computes_and_stops_exactly() {
         &["--resume", "--max-steps", "3", "--num-epochs", "10"],
     ));
     assert_eq!(step_of(&runs), 3);
+    // The same data folder written another way is the same run; the resume says where from.
+    let spelled = tmp.path().join("runs/../frames");
+    let run = train(
+        &spelled,
+        &runs,
+        &["--resume", "--max-steps", "4", "--num-epochs", "10"],
+    );
+    assert_success(&run);
+    let err = String::from_utf8_lossy(&run.stderr);
+    assert!(err.contains("resuming after step 3 from"), "{err}");
+    assert_eq!(step_of(&runs), 4);
+}
+
+#[test]
+fn training_that_its_address_space_cannot_hold_is_refused_up_front() {
+    use std::os::unix::process::CommandExt;
+    let tmp = tempfile::tempdir().unwrap();
+    let data = tmp.path().join("frames");
+    std::fs::create_dir(&data).unwrap();
+    for (i, n) in ["source", "target", "source"].iter().enumerate() {
+        let from = assets().join(format!("test_sequence_{n}.jpg"));
+        std::fs::copy(from, data.join(format!("{i}.jpg"))).unwrap();
+    }
+    let runs = tmp.path().join("runs");
+    let k = assets().join("test_sequence_intrinsics.json");
+    let mut command = train_command(&data, &k, &runs);
+    command.args(["--batch-size", "1", "--max-steps", "1"]);
+    // 800 MB of address space: a training step at 96x64 peaks near 0.9 GB.
+    // SAFETY: only async-signal-safe calls between fork and exec.
+    unsafe {
+        command.pre_exec(|| {
+            let limit = libc::rlimit {
+                rlim_cur: 800 << 20,
+                rlim_max: 800 << 20,
+            };
+            libc::setrlimit(libc::RLIMIT_AS, &limit);
+            Ok(())
+        });
+    }
+    let run = command.output().unwrap();
+    assert_refused(&run, "RLIMIT_AS");
+    assert!(!runs.exists(), "no run folder");
 }
 
 #[test]

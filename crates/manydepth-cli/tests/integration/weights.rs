@@ -261,6 +261,11 @@ fn an_unreachable_server_fails_fast_naming_the_address_and_leaves_nothing() {
         "no file in the cache: {:?}",
         files(home.path())
     );
+    assert_eq!(
+        std::fs::read_dir(home.path()).unwrap().count(),
+        0,
+        "no folder either"
+    );
 }
 
 #[test]

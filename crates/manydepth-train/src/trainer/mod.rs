@@ -274,6 +274,14 @@ impl Trainer {
         })
     }
 
+    /// Where a resumed run continues: its step and the checkpoint it was read from (none for a
+    /// new run).
+    pub fn resumed_from(&self) -> Option<(usize, &Path)> {
+        self.last_checkpoint
+            .as_deref()
+            .map(|dir| (self.state.step, dir))
+    }
+
     /// Stops the run after the step under way when `flag` is set (by a Ctrl-C handler, say):
     /// it saves a checkpoint there and returns [`Error::Interrupted`].
     pub fn stop_when(mut self, flag: Arc<AtomicBool>) -> Self {

@@ -5,7 +5,7 @@
 //! [`TrainOptions::validate`] (or the model crate's for the networks' shapes). Errors name the
 //! field (`schedule.batch_size`); a command line maps that to its flag.
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 
 use manydepth::model::resnet::ResnetDepth;
 use manydepth::{DepthRange, ModelConfig};
@@ -350,12 +350,23 @@ fn differences(at: &str, a: &serde_json::Value, b: &serde_json::Value, out: &mut
                 differences(&field, va, vb, out);
             }
         }
+        // A folder or file written another way (relative, absolute, through a link) is the
+        // same option.
+        (Value::String(x), Value::String(y)) if same_existing_path(x, y) => {}
         _ if a != b => out.push(Change {
             field: at.to_string(),
             stored: a.to_string(),
             given: b.to_string(),
         }),
         _ => {}
+    }
+}
+
+/// Whether `a` and `b` both name one existing file or folder.
+fn same_existing_path(a: &str, b: &str) -> bool {
+    match (Path::new(a).canonicalize(), Path::new(b).canonicalize()) {
+        (Ok(x), Ok(y)) => x == y,
+        _ => false,
     }
 }
 
@@ -412,6 +423,12 @@ mod tests {
         given.schedule.max_steps = Some(9);
         given.run.log_frequency = 7;
         assert!(given.resume_conflicts(&stored).is_empty());
+        // The same data folder written another way.
+        let mut relative = valid();
+        relative.data.data_path = PathBuf::from(".");
+        given.data.data_path = std::env::current_dir().unwrap();
+        assert!(given.resume_conflicts(&relative).is_empty());
+        given.data.data_path = stored.data.data_path.clone();
         given.schedule.learning_rate = 3e-5;
         given.step.ssim = false;
         given.model.resnet = ResnetDepth::R34;
