@@ -555,7 +555,7 @@ fn load_folder(dir: &Path, options: LoadOptions, device: &Device) -> Result<Many
 
 /// Saves every network of `model` into `dir` as safetensors under the official names; the
 /// encoder carries the resolution and depth-bin range like the published `encoder.pth`.
-pub fn save_model(model: &ManyDepth, dir: &Path) -> Result<()> {
+fn save_model(model: &ManyDepth, dir: &Path) -> Result<()> {
     std::fs::create_dir_all(dir).map_err(|e| Error::io(dir, e))?;
     let c = &model.config;
     let config = serde_json::to_string(c).expect("a model configuration serialises");

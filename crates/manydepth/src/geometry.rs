@@ -9,8 +9,6 @@ use std::path::Path;
 use burn::tensor::{Device, Int, Tensor, TensorData};
 
 use crate::error::IntrinsicsProblem;
-#[cfg(feature = "train")]
-pub use crate::ops::grid_sample_border;
 
 /// A depth interval: the network's output range, or the cost volume's learned plane range.
 #[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]

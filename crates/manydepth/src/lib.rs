@@ -51,9 +51,9 @@ pub use model::{ManyDepth, ModelConfig, ModelParts};
 pub use predict::{to_vec, Mode, PastFrame, PoseTrace, Prediction};
 
 /// The kernels training needs beside the networks' (the Adam update, the photometric loss's
-/// SSIM): for the training crate, behind the `train` feature.
+/// SSIM and bilinear warping): for the training crate, behind the `train` feature.
 #[cfg(feature = "train")]
 pub mod train_ops {
-    pub use crate::ops::{adam_step, dssim, has_adam_step, AdamStep};
+    pub use crate::ops::{adam_step, dssim, grid_sample_border, has_adam_step, AdamStep};
 }
 pub use stream::{DepthStream, StreamOptions};

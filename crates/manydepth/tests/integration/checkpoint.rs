@@ -4,7 +4,7 @@ use std::collections::BTreeSet;
 use std::path::Path;
 
 use burn::tensor::Tensor;
-use manydepth::checkpoint::{load_model, save_model, LoadOptions, Need};
+use manydepth::checkpoint::{load_model, LoadOptions, Need};
 use manydepth::geometry::Intrinsics;
 use manydepth::model::matching_encoder::DepthBinning;
 use manydepth::model::resnet::ResnetDepth;
@@ -61,7 +61,7 @@ fn saved_folder_uses_official_names_and_predicts_the_same() {
     )
     .unwrap();
     let dir = tempfile::tempdir().unwrap();
-    save_model(&model, dir.path()).unwrap();
+    model.save(dir.path()).unwrap();
     for stem in [
         "encoder",
         "depth",
@@ -122,7 +122,7 @@ fn resnet50_models_round_trip() {
     let config = small_config(ResnetDepth::R50);
     let model = ManyDepth::new(config, true, &device);
     let dir = tempfile::tempdir().unwrap();
-    save_model(&model, dir.path()).unwrap();
+    model.save(dir.path()).unwrap();
     let again = load_model(
         dir.path(),
         LoadOptions {
