@@ -54,6 +54,7 @@ pub use predict::{to_vec, Mode, PastFrame, PoseTrace, Prediction};
 /// SSIM and bilinear warping): for the training crate, behind the `train` feature.
 #[cfg(feature = "train")]
 pub mod train_ops {
-    pub use crate::ops::{adam_step, dssim, grid_sample_border, has_adam_step, AdamStep};
+    pub use crate::ops::adam::{adam_step, has_adam_step, AdamStep};
+    pub use crate::ops::{dssim::dssim, grid_sample::grid_sample_border};
 }
 pub use stream::{DepthStream, StreamOptions};

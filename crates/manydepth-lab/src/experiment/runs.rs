@@ -306,10 +306,24 @@ impl Runner<'_> {
     pub fn seed_run(&self, variant: Variant, seed: u64, train: bool) -> Result<Option<SeedRun>> {
         let opts = self.opts;
         let name = ExperimentOptions::run_name(variant, seed);
-        let mut stopped: Option<OffTrack> =
+        let recorded: Option<OffTrack> =
             std::fs::read_to_string(off_track_file(opts, variant, seed))
                 .ok()
                 .and_then(|t| serde_json::from_str(&t).ok());
+        // An earlier invocation's stop binds only while runs are stopped: with
+        // --keep-off-track the run goes on from its checkpoint there (its curve keeps the
+        // scores that stopped it).
+        let mut stopped = match (recorded, opts.keep_off_track && train) {
+            (Some(s), true) => {
+                eprintln!(
+                    "{name}: off track at step {} ({}); going on (--keep-off-track)",
+                    s.step, s.reason
+                );
+                std::fs::remove_file(off_track_file(opts, variant, seed))?;
+                None
+            }
+            (recorded, _) => recorded,
+        };
         let mut curve = vec![self.untrained(variant, seed)?];
         for step in opts.eval_steps() {
             if stopped.as_ref().is_some_and(|s| step > s.step) {

@@ -89,4 +89,17 @@ fn the_experiment_runs_end_to_end_at_a_tiny_size() {
         stderr.contains("recipe.json") && stderr.contains("Adam 3e-5"),
         "{stderr}"
     );
+    // A run stopped off track stays stopped, until --keep-off-track takes it on from there.
+    let record = out.join("runs/manydepth_seed0/off_track.json");
+    std::fs::write(&record, r#"{"step":1,"reason":"a test's record"}"#).unwrap();
+    let stopped = tiny_experiment(&out);
+    assert_success(&stopped);
+    let results = std::fs::read_to_string(out.join("results.md")).unwrap();
+    assert!(results.contains("stopped off track at step 1"), "{results}");
+    let going_on = tiny_experiment_with(&out, &["--keep-off-track"]);
+    assert_success(&going_on);
+    assert!(String::from_utf8_lossy(&going_on.stderr).contains("going on (--keep-off-track)"));
+    let results = std::fs::read_to_string(out.join("results.md")).unwrap();
+    assert!(!results.contains("stopped off track"), "{results}");
+    assert!(!record.exists(), "the stop is lifted for good");
 }

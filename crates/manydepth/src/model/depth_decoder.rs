@@ -29,7 +29,7 @@ impl Conv3x3 {
     /// # Shapes
     /// - `x`: `[batch, c_in, height, width]`
     /// - output: `[batch, c_out, height, width]`
-    pub fn forward(&self, x: Tensor<4>) -> Tensor<4> {
+    pub(crate) fn forward(&self, x: Tensor<4>) -> Tensor<4> {
         self.forward_with(x, conv)
     }
 
@@ -60,7 +60,7 @@ impl ConvBlock {
     /// # Shapes
     /// - `x`: `[batch, c_in, height, width]`
     /// - output: `[batch, c_out, height, width]`
-    pub fn forward(&self, x: Tensor<4>) -> Tensor<4> {
+    pub(crate) fn forward(&self, x: Tensor<4>) -> Tensor<4> {
         self.conv.forward_with(x, conv_elu)
     }
 }

@@ -6,14 +6,8 @@
 //! uses are compiled with the `train` feature.
 
 #[cfg(feature = "train")]
-pub use adam::{adam_step, has_adam_step, AdamStep};
-#[cfg(feature = "train")]
 pub(crate) use batch_norm::batch_norm_train;
 pub(crate) use conv::{conv, conv_affine, conv_elu, Activation, Border, ConvWindow};
-#[cfg(feature = "train")]
-pub use dssim::dssim;
-#[cfg(feature = "train")]
-pub use grid_sample::grid_sample_border;
 pub(crate) use max_pool::max_pool_3x3_s2;
 
 #[cfg(feature = "train")]
