@@ -110,7 +110,8 @@ pub struct ExperimentOptions {
     pub v1_multiscale: bool,
     /// Keep training runs that go off track (their headline abs_rel more than
     /// --off-track-margin above the untrained networks', or the top third predicted nearer
-    /// than the bottom) instead of stopping them there.
+    /// than the bottom) instead of stopping them there; a run an earlier invocation stopped
+    /// goes on from its checkpoint.
     #[arg(long)]
     pub keep_off_track: bool,
     /// How far above the untrained abs_rel a scored step may be before its run is stopped.
