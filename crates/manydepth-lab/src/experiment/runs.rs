@@ -306,10 +306,10 @@ impl Runner<'_> {
     pub fn seed_run(&self, variant: Variant, seed: u64, train: bool) -> Result<Option<SeedRun>> {
         let opts = self.opts;
         let name = ExperimentOptions::run_name(variant, seed);
-        let recorded: Option<OffTrack> =
-            std::fs::read_to_string(off_track_file(opts, variant, seed))
-                .ok()
-                .and_then(|t| serde_json::from_str(&t).ok());
+        let record = off_track_file(opts, variant, seed);
+        let recorded: Option<OffTrack> = std::fs::read_to_string(&record)
+            .ok()
+            .and_then(|t| serde_json::from_str(&t).ok());
         // An earlier invocation's stop binds only while runs are stopped: with
         // --keep-off-track the run goes on from its checkpoint there (its curve keeps the
         // scores that stopped it).
@@ -319,7 +319,7 @@ impl Runner<'_> {
                     "{name}: off track at step {} ({}); going on (--keep-off-track)",
                     s.step, s.reason
                 );
-                std::fs::remove_file(off_track_file(opts, variant, seed))?;
+                std::fs::remove_file(&record)?;
                 None
             }
             (recorded, _) => recorded,
