@@ -5,6 +5,7 @@ use manydepth::checkpoint::{load_model, LoadOptions, Need};
 use manydepth::onnx::{OnnxExport, OnnxNetwork};
 use manydepth::{Intrinsics, Mode};
 use manydepth_testkit::*;
+use strum::IntoEnumIterator;
 use tract_onnx::prelude::{Framework, InferenceModelExt, IntoRunnable, TValue};
 
 /// Runs a serialised graph on `(shape, values)` inputs; its outputs in graph order.
@@ -75,7 +76,7 @@ fn exported_graphs_give_the_models_depth_and_pose() {
             .predict_tensors(tensor(&target_file, &device), source, &kq, mode)
             .unwrap()
     };
-    for network in OnnxNetwork::ALL {
+    for network in OnnxNetwork::iter() {
         let export = OnnxExport {
             network,
             ..OnnxExport::default()

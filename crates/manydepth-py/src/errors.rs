@@ -3,6 +3,7 @@
 //! bad values and shapes, `OSError` for files. pyo3 gives an exception class one base, so these
 //! are made with Python's `type()` when the module loads.
 
+use std::panic::{catch_unwind, AssertUnwindSafe};
 use std::path::PathBuf;
 
 use pyo3::exceptions::{PyException, PyOSError, PyValueError};
@@ -176,4 +177,51 @@ pub fn invalid_value(message: String) -> PyErr {
 /// An [`Kind::Intrinsics`] error (also a `ValueError`) saying `message`.
 pub fn intrinsics(message: String) -> PyErr {
     Python::attach(|py| raise(py, Kind::Intrinsics, message.clone(), None, message))
+}
+
+/// The Python exception of a library error, with its `path` and `problem`.
+pub fn py_error(py: Python<'_>, error: manydepth::Error) -> PyErr {
+    use manydepth::Error as E;
+    let message = error.to_string();
+    let (kind, path, problem) = match &error {
+        E::Checkpoint { path, problem } => {
+            (Kind::Checkpoint, Some(path.clone()), problem.to_string())
+        }
+        E::CachedModel { source, .. } => (Kind::Checkpoint, None, source.to_string()),
+        E::Fetch {
+            folder, problem, ..
+        } => (Kind::Checkpoint, Some(folder.clone()), problem.clone()),
+        E::UnknownModel { .. } => (Kind::InvalidValue, None, message.clone()),
+        E::Image { path, problem } => (Kind::Image, Some(path.clone()), problem.clone()),
+        E::Intrinsics { path, problem } => (Kind::Intrinsics, path.clone(), problem.to_string()),
+        E::InputShape { .. } | E::FrameSizes { .. } | E::NeedsSource(_) => {
+            (Kind::InputShape, None, message.clone())
+        }
+        E::Device(_) => (Kind::Device, None, message.clone()),
+        E::Invalid { problem, .. } => (Kind::InvalidValue, None, problem.clone()),
+        E::Io { path, source } => (Kind::File, Some(path.clone()), source.to_string()),
+        _ => (Kind::ManyDepth, None, message.clone()),
+    };
+    raise(py, kind, message, path, problem)
+}
+
+/// Runs `work` without the interpreter's lock; a library error becomes its exception and a
+/// panic (a bug) a ManyDepthError, never a PanicException.
+pub fn without_gil<T: Send>(
+    py: Python<'_>,
+    work: impl FnOnce() -> manydepth::Result<T> + Send,
+) -> PyResult<T> {
+    match py.detach(|| catch_unwind(AssertUnwindSafe(work))) {
+        Ok(Ok(value)) => Ok(value),
+        Ok(Err(error)) => Err(py_error(py, error)),
+        Err(panic) => {
+            let what = panic
+                .downcast_ref::<String>()
+                .cloned()
+                .or_else(|| panic.downcast_ref::<&str>().map(|s| s.to_string()))
+                .unwrap_or_else(|| "unknown".into());
+            let message = format!("internal error (please report it): {what}");
+            Err(raise(py, Kind::ManyDepth, message.clone(), None, message))
+        }
+    }
 }

@@ -3,239 +3,30 @@
 //! and one exception class per kind of error. The interpreter's lock is released while the
 //! networks run, so a model serves several Python threads at once.
 
-use std::panic::{catch_unwind, AssertUnwindSafe};
 use std::path::PathBuf;
 use std::sync::{Arc, Mutex};
 
 use image::RgbImage;
 use manydepth::checkpoint::{load_model, LoadOptions, Need};
 use manydepth::geometry::point_cloud as cloud;
-use manydepth::image::{load_rgb, resize_bilinear};
-use manydepth::predict::{check_frame_size, check_pair_sizes};
+use manydepth::image::resize_bilinear;
+use manydepth::predict::check_pair_sizes;
 use manydepth::to_vec;
 use manydepth::{
     DepthRange, DepthStream, DeviceSpec, Intrinsics, ManyDepth, Mode, StreamOptions, Tensor,
 };
 use manydepth_io::colour::colorize_disparity;
 use numpy::ndarray::{Array2, Array3};
-use numpy::{
-    IntoPyArray, PyArray2, PyArray3, PyArrayDescrMethods, PyReadonlyArray2, PyUntypedArrayMethods,
-};
+use numpy::{IntoPyArray, PyArray2, PyArray3, PyReadonlyArray2, PyUntypedArrayMethods};
 use pyo3::exceptions::PyTypeError;
 use pyo3::prelude::*;
-use pyo3::types::{PyList, PyString};
+use pyo3::types::PyList;
 use pyo3::IntoPyObjectExt;
 
+mod args;
 mod errors;
-use errors::Kind;
-
-/// The Python exception of a library error, with its `path` and `problem`.
-fn py_error(py: Python<'_>, error: manydepth::Error) -> PyErr {
-    use manydepth::Error as E;
-    let message = error.to_string();
-    let (kind, path, problem) = match &error {
-        E::Checkpoint { path, problem } => {
-            (Kind::Checkpoint, Some(path.clone()), problem.to_string())
-        }
-        E::CachedModel { source, .. } => (Kind::Checkpoint, None, source.to_string()),
-        E::Fetch {
-            folder, problem, ..
-        } => (Kind::Checkpoint, Some(folder.clone()), problem.clone()),
-        E::UnknownModel { .. } => (Kind::InvalidValue, None, message.clone()),
-        E::Image { path, problem } => (Kind::Image, Some(path.clone()), problem.clone()),
-        E::Intrinsics { path, problem } => (Kind::Intrinsics, path.clone(), problem.to_string()),
-        E::InputShape { .. } | E::FrameSizes { .. } | E::NeedsSource(_) => {
-            (Kind::InputShape, None, message.clone())
-        }
-        E::Device(_) => (Kind::Device, None, message.clone()),
-        E::Invalid { problem, .. } => (Kind::InvalidValue, None, problem.clone()),
-        E::Io { path, source } => (Kind::File, Some(path.clone()), source.to_string()),
-        _ => (Kind::ManyDepth, None, message.clone()),
-    };
-    errors::raise(py, kind, message, path, problem)
-}
-
-/// Runs `work` without the interpreter's lock; a library error becomes its exception and a
-/// panic (a bug) a ManyDepthError, never a PanicException.
-fn without_gil<T: Send>(
-    py: Python<'_>,
-    work: impl FnOnce() -> manydepth::Result<T> + Send,
-) -> PyResult<T> {
-    match py.detach(|| catch_unwind(AssertUnwindSafe(work))) {
-        Ok(Ok(value)) => Ok(value),
-        Ok(Err(error)) => Err(py_error(py, error)),
-        Err(panic) => {
-            let what = panic
-                .downcast_ref::<String>()
-                .cloned()
-                .or_else(|| panic.downcast_ref::<&str>().map(|s| s.to_string()))
-                .unwrap_or_else(|| "unknown".into());
-            let message = format!("internal error (please report it): {what}");
-            Err(errors::raise(
-                py,
-                Kind::ManyDepth,
-                message.clone(),
-                None,
-                message,
-            ))
-        }
-    }
-}
-
-/// A frame as Python gives it: a file to decode, or pixels already copied out of an array.
-enum Frame {
-    File(PathBuf),
-    Pixels(RgbImage),
-}
-
-impl Frame {
-    /// A path (`str` or `os.PathLike`) or an `HxWx3` `uint8` array; `what` names the argument.
-    fn extract(obj: &Bound<'_, PyAny>, what: &str) -> PyResult<Frame> {
-        if obj.is_instance_of::<PyString>() || obj.hasattr("__fspath__")? {
-            return Ok(Frame::File(obj.extract()?));
-        }
-        let Ok(array) = obj.cast::<numpy::PyUntypedArray>() else {
-            return Err(PyTypeError::new_err(format!(
-                "{what}: expected an HxWx3 uint8 numpy array or an image path, got {}",
-                obj.get_type().name()?
-            )));
-        };
-        let shape = array.shape().to_vec();
-        if !array.dtype().is_equiv_to(&numpy::dtype::<u8>(obj.py())) {
-            return Err(PyTypeError::new_err(format!(
-                "{what}: expected a uint8 array of shape (H, W, 3), got {} of shape {shape:?}",
-                array.dtype()
-            )));
-        }
-        let [h, w, c] = shape[..] else {
-            return Err(errors::input_shape(format!(
-                "{what}: expected shape (H, W, 3), got {shape:?}"
-            )));
-        };
-        let pixels = obj.extract::<numpy::PyReadonlyArray3<'_, u8>>()?;
-        if c != 3 || h == 0 || w == 0 {
-            return Err(errors::input_shape(format!(
-                "{what}: expected shape (H, W, 3) with H, W >= 1, got {shape:?}"
-            )));
-        }
-        let (Ok(h32), Ok(w32)) = (u32::try_from(h), u32::try_from(w)) else {
-            return Err(errors::input_shape(format!("{what}: too large, {shape:?}")));
-        };
-        check_frame_size((w32, h32)).map_err(|e| py_error(obj.py(), e))?;
-        // The copy and the prediction's work, refused before either is allocated.
-        pixels_fit(what, w, h, FRAME_BYTES_PER_PIXEL)?;
-        // The one copy in: from numpy's buffer into the image, in the array's logical order
-        // whatever its strides (a Fortran-ordered or transposed view is read as it indexes).
-        let values: Vec<u8> = match (pixels.is_c_contiguous(), pixels.as_slice()) {
-            (true, Ok(contiguous)) => contiguous.to_vec(),
-            _ => pixels.as_array().iter().copied().collect(),
-        };
-        let image = RgbImage::from_raw(w32, h32, values).expect("H x W x 3 values");
-        Ok(Frame::Pixels(image))
-    }
-
-    /// The image, decoding a file.
-    fn image(self) -> manydepth::Result<RgbImage> {
-        match self {
-            Frame::File(path) => load_rgb(&path),
-            Frame::Pixels(image) => Ok(image),
-        }
-    }
-}
-
-/// Bytes a frame costs per pixel beyond the model: its pixels, decoded and as a tensor, and the
-/// resize to the network's input.
-const FRAME_BYTES_PER_PIXEL: u64 = 3 + 3 * 4 + 3 * 4;
-
-/// [`memory_for`] `per_pixel` bytes for each pixel of `what`, `width` x `height` (any size: a
-/// zero-stride view may claim more pixels than memory has bytes).
-fn pixels_fit(what: &str, width: usize, height: usize, per_pixel: u64) -> PyResult<()> {
-    let bytes = (width as u64)
-        .saturating_mul(height as u64)
-        .saturating_mul(per_pixel);
-    memory_for(&format!("{what} of {width}x{height}"), bytes)
-}
-
-/// Raises MemoryError, before allocating, where `bytes` exceed what the process may use.
-fn memory_for(what: &str, bytes: u64) -> PyResult<()> {
-    manydepth_io::resources::check_memory(what, bytes)
-        .map_err(|e| pyo3::exceptions::PyMemoryError::new_err(e.to_string()))
-}
-
-/// Refuses what is not a real number: booleans (which Python counts as integers), complex
-/// numbers, strings, numpy arrays of another kind than float or integer.
-fn real_numbers(obj: &Bound<'_, PyAny>) -> PyResult<()> {
-    let refuse = |what: String| {
-        Err(PyTypeError::new_err(format!(
-            "intrinsics: expected real numbers, got {what}"
-        )))
-    };
-    if let Ok(array) = obj.cast::<numpy::PyUntypedArray>() {
-        let kind = array.dtype().kind();
-        return match kind {
-            b'f' | b'i' | b'u' => Ok(()),
-            _ => refuse(format!("an array of dtype {}", array.dtype())),
-        };
-    }
-    if obj.is_instance_of::<pyo3::types::PyBool>() || obj.is_instance_of::<PyString>() {
-        return refuse(obj.get_type().name()?.to_string());
-    }
-    if obj.is_instance_of::<pyo3::types::PyFloat>() || obj.is_instance_of::<pyo3::types::PyInt>() {
-        return Ok(());
-    }
-    if let Ok(items) = obj.try_iter() {
-        for item in items {
-            real_numbers(&item?)?;
-        }
-        return Ok(());
-    }
-    // numpy scalars: float64, int32, ... (their dtype says what they are).
-    match obj.getattr("dtype").and_then(|d| d.getattr("kind")) {
-        Ok(kind) if matches!(kind.extract::<String>()?.as_str(), "f" | "i" | "u") => Ok(()),
-        _ => refuse(obj.get_type().name()?.to_string()),
-    }
-}
-
-/// The published 3x3 intrinsics normalised by the image size, as a numpy array or nested lists.
-fn intrinsics_arg(py: Python<'_>, obj: &Bound<'_, PyAny>) -> PyResult<Intrinsics> {
-    if obj.is_instance_of::<PyString>() {
-        return Err(PyTypeError::new_err(
-            "intrinsics: expected a 3x3 matrix (numpy array or nested lists), got a string",
-        ));
-    }
-    real_numbers(obj)?;
-    let k: [[f64; 3]; 3] = obj.extract().map_err(|_| {
-        errors::intrinsics(
-            "intrinsics: expected a 3x3 matrix of numbers (numpy array or nested lists), \
-             normalised by the image width (row 0) and height (row 1)"
-                .into(),
-        )
-    })?;
-    Intrinsics::new(k).map_err(|problem| {
-        py_error(
-            py,
-            manydepth::Error::Intrinsics {
-                path: None,
-                problem,
-            },
-        )
-    })
-}
-
-fn mode_arg(mode: &str) -> PyResult<Mode> {
-    mode.parse::<Mode>().map_err(|_| {
-        errors::invalid_value(format!("mode: '{mode}' is not one of multi, mono, static"))
-    })
-}
-
-fn resize_arg(resize_to: Option<(usize, usize)>) -> PyResult<Option<(usize, usize)>> {
-    match resize_to {
-        Some((h, w)) if h == 0 || w == 0 || h > 16384 || w > 16384 => Err(errors::invalid_value(
-            format!("resize_to: (height, width) from 1 to 16384 each, got ({h}, {w})"),
-        )),
-        other => Ok(other),
-    }
-}
+use args::{intrinsics_arg, memory_for, mode_arg, pixels_fit, resize_arg, Frame};
+use errors::{py_error, without_gil};
 
 /// One sample of a prediction, read back from the device: each map once.
 struct Maps {
@@ -359,12 +150,13 @@ impl Prediction {
     /// The mode the cost volume was built in: "multi", "mono" or "static".
     #[getter]
     fn mode(&self) -> &'static str {
-        self.mode.name()
+        self.mode.into()
     }
 
     fn __repr__(&self, py: Python<'_>) -> String {
         let shape = self.disparity.bind(py).shape().to_vec();
-        format!("Prediction(mode={:?}, shape={shape:?})", self.mode.name())
+        let mode: &str = self.mode.into();
+        format!("Prediction(mode={mode:?}, shape={shape:?})")
     }
 }
 

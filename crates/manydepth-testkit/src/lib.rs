@@ -154,6 +154,53 @@ pub fn values<const D: usize>(t: Tensor<D>) -> (Vec<usize>, Vec<f32>) {
     )
 }
 
+/// The published networks' configuration (ResNet-18, 96 linear planes over the initial range)
+/// at `width` x `height`.
+pub fn model_config(width: usize, height: usize) -> manydepth::ModelConfig {
+    manydepth::ModelConfig {
+        resnet: manydepth::model::resnet::ResnetDepth::R18,
+        height,
+        width,
+        num_depth_bins: 96,
+        binning: manydepth::model::matching_encoder::DepthBinning::Linear,
+        bins: manydepth::DepthRange::INITIAL_BINS,
+    }
+}
+
+/// The values of the tensor at `path` in `module` (`encoder.bn1.running_mean`, the dotted
+/// names of [`manydepth::paths`]); panics if there is none.
+pub fn tensor_at<M: burn::module::Module>(module: &M, path: &str) -> Vec<f32> {
+    struct Find<'a>(&'a str, Option<Vec<f32>>);
+    impl manydepth::paths::PathVisitor for Find<'_> {
+        fn float<const D: usize>(&mut self, path: &str, param: &burn::module::Param<Tensor<D>>) {
+            if path == self.0 {
+                self.1 = Some(values(param.val()).1);
+            }
+        }
+    }
+    manydepth::paths::visit(module, Find(path, None))
+        .1
+        .unwrap_or_else(|| panic!("no tensor {path}"))
+}
+
+/// `module` with every value of the tensor at `path` multiplied by `factor`.
+pub fn scale_tensor_at<M: burn::module::Module>(module: M, path: &str, factor: f32) -> M {
+    struct Scale<'a>(&'a str, f32);
+    impl manydepth::paths::PathMapper for Scale<'_> {
+        fn float<const D: usize>(
+            &mut self,
+            path: &str,
+            param: burn::module::Param<Tensor<D>>,
+        ) -> burn::module::Param<Tensor<D>> {
+            match path == self.0 {
+                true => param.map(|t| t.mul_scalar(self.1)),
+                false => param,
+            }
+        }
+    }
+    manydepth::paths::map(module, Scale(path, factor))
+}
+
 /// Our values, the reference's, after checking shapes agree.
 fn against<const D: usize>(name: &str, got: Tensor<D>, want: &Path) -> (Vec<f32>, Vec<f32>) {
     let (gs, g) = values(got);

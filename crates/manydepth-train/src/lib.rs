@@ -15,6 +15,7 @@ pub mod optim;
 pub mod progress;
 pub mod step;
 pub mod trainer;
+pub mod transform;
 
 pub use error::{Error, Result};
 pub use progress::{Progress, Silent};

@@ -580,8 +580,16 @@ fn save_model(model: &ManyDepth, dir: &Path) -> Result<()> {
 }
 
 /// Loads torchvision's ImageNet checkpoint (e.g. `resnet18-f37072fd.pth`, or the same keys as
-/// safetensors) into a fresh single-image encoder; its `fc` is ignored.
-pub fn load_imagenet(path: &Path, depth: ResnetDepth, device: &Device) -> Result<ResnetEncoder> {
+/// safetensors) into a fresh encoder of `images` RGB images stacked on channels; its `fc` is
+/// ignored. For more than one image (the pose encoder's two) conv1's RGB kernels are repeated
+/// for each image and divided by their count, as the published code initialises them, so that
+/// the same image stacked gives ImageNet's response.
+pub fn load_imagenet(
+    path: &Path,
+    depth: ResnetDepth,
+    images: usize,
+    device: &Device,
+) -> Result<ResnetEncoder> {
     if !path.is_file() {
         return Err(Error::checkpoint(
             path,
@@ -592,7 +600,15 @@ pub fn load_imagenet(path: &Path, depth: ResnetDepth, device: &Device) -> Result
             },
         ));
     }
-    load_file(mono_encoder(depth, 1, device), path, IMAGENET)
+    let mut encoder = load_file(mono_encoder(depth, 1, device), path, IMAGENET)?;
+    if images > 1 {
+        let conv1 = &mut encoder.encoder.conv1;
+        conv1.weight = conv1
+            .weight
+            .clone()
+            .map(|w| Tensor::cat(vec![w; images], 1).div_scalar(images as f64));
+    }
+    Ok(encoder)
 }
 
 impl ManyDepth {

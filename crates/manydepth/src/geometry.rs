@@ -294,9 +294,6 @@ pub fn point_cloud(
         .collect()
 }
 
-/// A 4x4 matrix on the host, row-major.
-pub type Mat4 = [[f64; 4]; 4];
-
 /// Camera intrinsics on the host: a 3x3 matrix normalised by image size (row 0 divided by the
 /// width, row 1 by the height), as the published demo's JSON holds it.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -425,7 +422,7 @@ impl Intrinsics {
     }
 
     /// The 4x4 K for an image of `width` x `height` pixels (rows 0 and 1 scaled).
-    pub fn scaled(&self, width: f64, height: f64) -> Mat4 {
+    pub fn scaled(&self, width: f64, height: f64) -> [[f64; 4]; 4] {
         let mut m = [[0.0; 4]; 4];
         for (row, k) in m.iter_mut().zip(&self.k) {
             row[..3].copy_from_slice(k);
@@ -441,13 +438,8 @@ impl Intrinsics {
     }
 }
 
-/// The product `a · b` of two 4x4 matrices.
-pub fn mat4_mul(a: &Mat4, b: &Mat4) -> Mat4 {
-    std::array::from_fn(|r| std::array::from_fn(|c| (0..4).map(|i| a[r][i] * b[i][c]).sum()))
-}
-
 /// Inverse of a 4x4 matrix by Gauss-Jordan elimination; `None` when it is singular.
-pub fn invert4(m: Mat4) -> Option<Mat4> {
+pub fn invert4(m: [[f64; 4]; 4]) -> Option<[[f64; 4]; 4]> {
     let mut a = m;
     let mut inv = [[0.0; 4]; 4];
     for (i, row) in inv.iter_mut().enumerate() {
@@ -482,7 +474,7 @@ pub fn invert4(m: Mat4) -> Option<Mat4> {
 ///
 /// # Shapes
 /// - output: `[batch, 4, 4]`
-pub fn matrix_tensor(m: &Mat4, batch: usize, device: &Device) -> Tensor<3> {
+pub fn matrix_tensor(m: &[[f64; 4]; 4], batch: usize, device: &Device) -> Tensor<3> {
     let data: Vec<f32> = m.iter().flatten().map(|&v| v as f32).collect();
     Tensor::<3>::from_data(TensorData::new(data, [1, 4, 4]), device).repeat_dim(0, batch)
 }
@@ -611,17 +603,6 @@ mod tests {
             Err(IntrinsicsProblem::NotACamera(_))
         ));
         assert!(Intrinsics::new(Intrinsics::KITTI.k).is_ok());
-    }
-
-    #[test]
-    fn matrix_products_compose_translations() {
-        let t = |x: f64| {
-            let mut m = [[0.0; 4]; 4];
-            (0..4).for_each(|i| m[i][i] = 1.0);
-            m[0][3] = x;
-            m
-        };
-        assert_eq!(mat4_mul(&t(1.5), &t(2.0))[0][3], 3.5);
     }
 
     #[test]

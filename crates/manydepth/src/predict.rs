@@ -35,16 +35,6 @@ pub enum Mode {
     Static,
 }
 
-impl Mode {
-    /// Every mode.
-    pub const ALL: [Mode; 3] = [Mode::Multi, Mode::Mono, Mode::Static];
-
-    /// The lower-case name used on the command line and in file names.
-    pub fn name(self) -> &'static str {
-        self.into()
-    }
-}
-
 /// A frame before the current one, as [`ManyDepth::predict_frames`] takes it.
 #[derive(Debug, Clone)]
 pub struct PastFrame {

@@ -71,13 +71,7 @@ fn non_finite_weights_are_refused_naming_the_tensor() {
     let mut parts = load_model(&sm.demo.weights, options, &device)
         .unwrap()
         .into_parts();
-    parts.encoder.layer0.conv.weight = parts
-        .encoder
-        .layer0
-        .conv
-        .weight
-        .clone()
-        .map(|w| w.mul_scalar(f32::NAN));
+    parts.encoder = scale_tensor_at(parts.encoder, "layer0.conv.weight", f32::NAN);
     let model = ManyDepth::from_parts(parts).unwrap();
     let nan_model = tmp.path().join("nan_model");
     model.save(&nan_model).unwrap();

@@ -337,22 +337,33 @@ fn kitti_training_logs_validation_and_tensorboard() {
     ignore = "needs the reference data: ../shared or MANYDEPTH_SHARED"
 )]
 fn imagenet_weights_initialise_every_encoder() {
-    use burn::tensor::Tensor;
-    use manydepth::checkpoint::{save_network, Need, Network};
+    use burn::store::{BurnToPyTorchAdapter, ModuleSnapshot, SafetensorsStore};
+    use manydepth::checkpoint::{load_imagenet, Need};
+    use manydepth::model::resnet::ResnetDepth;
+    use manydepth::ManyDepth;
     let shared = shared();
     let tmp = tempfile::tempdir().unwrap();
     let device = test_device();
     // A file in torchvision's layout (conv1.weight, bn1.weight, layer1.0.downsample.0.weight...):
-    // a teacher encoder's ResNet saved without its `encoder.` prefix.
-    let imagenet =
-        manydepth::model::mono_encoder(manydepth::model::resnet::ResnetDepth::R18, 1, &device);
-    let file = save_network(&imagenet.encoder, tmp.path(), Network::MonoEncoder, &[]).unwrap();
-    let keys = String::from_utf8_lossy(&std::fs::read(&file).unwrap()[..4000]).to_string();
-    assert!(
-        keys.contains("\"conv1.weight\"") && keys.contains("layer2.0.downsample.0.weight"),
-        "torchvision names"
+    // an encoder's ResNet saved without its `encoder.` prefix.
+    let file = tmp.path().join("resnet18.safetensors");
+    let source = ManyDepth::new(model_config(64, 64), true, &device)
+        .into_parts()
+        .mono
+        .unwrap()
+        .encoder;
+    let mut store = SafetensorsStore::from_file(&file)
+        .with_to_adapter(BurnToPyTorchAdapter)
+        .with_key_remapping(r"^encoder\.", "")
+        .with_key_remapping(r"\.downsample\.conv\.", ".downsample.0.")
+        .with_key_remapping(r"\.downsample\.bn\.", ".downsample.1.");
+    source.save_into(&mut store).unwrap();
+    let imagenet = load_imagenet(&file, ResnetDepth::R18, 1, &device).unwrap();
+    assert_eq!(
+        tensor_at(&imagenet, "encoder.layer2.0.downsample.conv.weight"),
+        tensor_at(&source, "encoder.layer2.0.downsample.conv.weight"),
+        "the file is in torchvision's layout"
     );
-
     let k = demo_pair(&shared).intrinsics;
     let runs = tmp.path().join("runs");
     let f = file.to_str().unwrap();
@@ -383,31 +394,30 @@ fn imagenet_weights_initialise_every_encoder() {
         &device,
     )
     .unwrap();
-    let w = imagenet.encoder.conv1.weight.val();
-    let same = |a: Tensor<4>, b: Tensor<4>| values(a).1 == values(b).1;
-    assert!(
-        same(
-            m.teacher().unwrap().encoder.encoder.conv1.weight.val(),
-            w.clone()
-        ),
+    let w = tensor_at(&imagenet, "encoder.conv1.weight");
+    let teacher = &m.teacher().unwrap().encoder;
+    assert_eq!(
+        tensor_at(teacher, "encoder.conv1.weight"),
+        w,
         "teacher conv1"
     );
-    assert!(
-        same(m.encoder().layer0.conv.weight.val(), w.clone()),
+    assert_eq!(
+        tensor_at(m.encoder(), "layer0.conv.weight"),
+        w,
         "matching encoder stem"
     );
-    assert!(
-        same(
-            m.pose().unwrap().encoder.encoder.conv1.weight.val(),
-            Tensor::cat(vec![w.clone(), w], 1).div_scalar(2.0)
-        ),
-        "pose conv1: RGB kernels repeated and halved"
-    );
-    assert!(
-        same(
-            m.encoder().layer4[1].conv2.weight.val(),
-            imagenet.encoder.layer4[1].conv2.weight.val()
-        ),
+    // The pose encoder's conv1 over two stacked frames: [64, 6, 7, 7], each frame's RGB
+    // kernels ImageNet's halved.
+    let pose = tensor_at(&m.pose().unwrap().encoder, "encoder.conv1.weight");
+    let halved: Vec<f32> = w.iter().map(|x| x / 2.0).collect();
+    for (o, kernels) in pose.chunks(6 * 49).enumerate() {
+        let rgb = &halved[o * 3 * 49..(o + 1) * 3 * 49];
+        assert_eq!(&kernels[..3 * 49], rgb, "pose conv1, first frame");
+        assert_eq!(&kernels[3 * 49..], rgb, "pose conv1, second frame");
+    }
+    assert_eq!(
+        tensor_at(m.encoder(), "layer4.1.conv2.weight"),
+        tensor_at(&imagenet, "encoder.layer4.1.conv2.weight"),
         "matching encoder layer4"
     );
 }

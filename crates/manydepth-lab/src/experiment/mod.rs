@@ -112,7 +112,7 @@ impl Scored {
     /// The name in tables and file names.
     pub fn name(self) -> &'static str {
         match self {
-            Scored::Network(mode) => mode.name(),
+            Scored::Network(mode) => mode.into(),
             Scored::Teacher => "teacher",
         }
     }

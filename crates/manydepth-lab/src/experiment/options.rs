@@ -378,7 +378,7 @@ impl ExperimentOptions {
         // The ImageNet file is read now, not after the data set has been rendered.
         if let Some(file) = &self.imagenet_weights {
             let cpu = manydepth::DeviceSpec::Cpu.open()?;
-            manydepth::checkpoint::load_imagenet(file, ResnetDepth::R18, &cpu)?;
+            manydepth::checkpoint::load_imagenet(file, ResnetDepth::R18, 1, &cpu)?;
         }
         let need = memory::training(self.width, self.height, 96, self.batch_size);
         memory::check_fits("a training step of this experiment", need)?;

@@ -7,10 +7,9 @@
 use std::path::Path;
 
 use anyhow::{bail, Context, Result};
-use manydepth::geometry::{mat4_mul, Mat4};
 use manydepth::Intrinsics;
 use manydepth_train::data::kitti::{read_depth_png, read_poses, KittiRaw, SplitLine};
-use manydepth_train::eval::pose::invert_rigid;
+use manydepth_train::transform::{invert_rigid, mul, Mat4};
 
 /// The depth error whose image separation is measured (the paper's gap between ManyDepth and a
 /// single-frame network on KITTI is about 15% of abs_rel).
@@ -173,5 +172,5 @@ fn current_to_lookup(poses: &[Mat4], frame: i64, lookup: i64) -> Result<Mat4> {
     else {
         bail!("no pose for frame {frame} or {lookup}");
     };
-    Ok(mat4_mul(&invert_rigid(previous), current))
+    Ok(mul(&invert_rigid(previous), current))
 }

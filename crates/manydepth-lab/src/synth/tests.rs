@@ -3,8 +3,8 @@
 
 use std::path::Path;
 
-use manydepth::geometry::{invert4, mat4_mul};
 use manydepth_train::data::kitti::{read_depth_png, read_poses};
+use manydepth_train::transform::{invert_rigid, mul};
 
 use super::world::{World, WorldOptions, CAMERA_HEIGHT};
 use super::{camera, drive_folder, run_synth, SynthOptions};
@@ -174,8 +174,8 @@ fn written_poses_and_depths_agree_between_frames() {
     let cam = camera(opts.width, opts.height);
     let ((d2, m2), (d3, m3)) = (read(2), read(3));
     // Camera 2 to camera 3: inv(P3) * P2 (poses map camera points to first-camera points).
-    let p3_inv = invert4(poses[3]).unwrap();
-    let rel = mat4_mul(&p3_inv, &poses[2]);
+    let p3_inv = invert_rigid(&poses[3]);
+    let rel = mul(&p3_inv, &poses[2]);
     let (mut agree, mut checked) = (0, 0);
     for v in 0..opts.height {
         for u in 0..opts.width {

@@ -8,7 +8,7 @@ use std::sync::Arc;
 
 use burn::tensor::{Device, Tensor, TensorData};
 use image::RgbImage;
-use manydepth::geometry::{invert4, mat4_mul, matrix_tensor, Mat4};
+use manydepth::geometry::matrix_tensor;
 use manydepth::image::to_tensor;
 use manydepth::Intrinsics;
 use rand::rngs::StdRng;
@@ -20,9 +20,10 @@ use super::batch::{camera_pyramid, Batch, BatchTruth, FrameImages, TruthNeeds, S
 use super::cityscapes::{crop_ego_car, Cityscapes, CityscapesLine};
 use super::kitti::{read_depth_png, KittiOdometry, KittiRaw, SplitLine};
 pub use super::truth::DepthMap;
-use super::truth::{mirrored, PoseFiles, IDENTITY};
+use super::truth::{mirrored, PoseFiles};
 use super::{load_rgb, pyramid};
 use crate::error::{Error, IoContext, Result};
+use crate::transform::{invert_rigid, mul, Mat4, IDENTITY};
 
 /// Where the frames of samples come from: training batches, the frames evaluation predicts
 /// and test-time refinement trains on. Offsets count the source's own frame spacing (the
@@ -509,10 +510,7 @@ impl Loader {
                 continue;
             }
             let pose = match self.source.pose(i, f)? {
-                Some(other) => {
-                    let inverse = invert4(other).ok_or_else(|| missing(f))?;
-                    mat4_mul(&inverse, &current)
-                }
+                Some(other) => mul(&invert_rigid(&other), &current),
                 None if self.matching_only_ids.contains(&f) => IDENTITY,
                 None => return Err(missing(f)),
             };

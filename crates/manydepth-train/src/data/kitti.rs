@@ -4,7 +4,7 @@
 use manydepth::error::ParseError;
 use std::path::{Path, PathBuf};
 
-use manydepth::geometry::Mat4;
+use crate::transform::Mat4;
 
 use crate::error::{Error, IoContext, Result};
 

@@ -5,18 +5,10 @@ use std::collections::HashMap;
 use std::path::PathBuf;
 use std::sync::{Arc, Mutex};
 
-use manydepth::geometry::Mat4;
+use crate::transform::Mat4;
 
 use super::kitti::read_poses;
 use crate::error::Result;
-
-/// The transform that leaves points where they are.
-pub(super) const IDENTITY: Mat4 = [
-    [1.0, 0.0, 0.0, 0.0],
-    [0.0, 1.0, 0.0, 0.0],
-    [0.0, 0.0, 1.0, 0.0],
-    [0.0, 0.0, 0.0, 1.0],
-];
 
 /// A relative pose as seen in the mirrored images: x negated in both cameras.
 pub(super) fn mirrored(pose: &Mat4) -> Mat4 {

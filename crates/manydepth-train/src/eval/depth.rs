@@ -5,9 +5,9 @@
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
+use crate::transform::{invert_rigid, mul};
 use burn::tensor::{Device, Tensor};
 use manydepth::checkpoint::{load_model, LoadOptions, Need};
-use manydepth::geometry::{invert4, mat4_mul};
 use manydepth::image::{resize_bilinear, resize_lanczos};
 use manydepth::{to_vec, DepthRange, ManyDepth, Mode, PastFrame};
 use manydepth_io::colour::{colorize, colorize_disparity, stage_image, ColourMap};
@@ -311,7 +311,7 @@ fn true_pose(frames: &dyn FrameSource, i: usize, scale: f64, device: &Device) ->
     };
     let current = frames.pose(i, 0)?.ok_or_else(missing)?;
     let lookup = frames.pose(i, -1)?.ok_or_else(missing)?;
-    let mut m = mat4_mul(&invert4(lookup).ok_or_else(missing)?, &current);
+    let mut m = mul(&invert_rigid(&lookup), &current);
     for row in m.iter_mut().take(3) {
         row[3] *= scale;
     }

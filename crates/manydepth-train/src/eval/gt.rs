@@ -6,7 +6,7 @@ use std::collections::HashMap;
 use std::fs::File;
 use std::path::Path;
 
-use manydepth::geometry::mat4_mul;
+use crate::transform::mul;
 use manydepth_io::output::atomic_write_with;
 use ndarray::Array2;
 use ndarray_npy::{NpzReader, NpzWriter};
@@ -92,7 +92,7 @@ impl VeloToImage {
                 format!("S_rect_0{camera} is not an image size: {s:?}"),
             ));
         }
-        let full = mat4_mul(&mat4_mul(&p_rect, &rect), &velo2cam);
+        let full = mul(&mul(&p_rect, &rect), &velo2cam);
         Ok(Self {
             p: [full[0], full[1], full[2]],
             size: (s[1] as usize, s[0] as usize),

@@ -1,9 +1,9 @@
 //! Odometry evaluation: absolute trajectory error on 5-frame snippets, scale aligned, as the
 //! published pose evaluation computes it.
 
+use crate::transform::{invert_rigid, mul, Mat4};
 use burn::tensor::{Device, Tensor};
 use manydepth::checkpoint::{load_model, LoadOptions};
-use manydepth::geometry::{mat4_mul as mul, Mat4};
 use manydepth::{to_vec, Mode};
 
 use super::{EvalReport, EvalRequest};
@@ -49,19 +49,6 @@ pub fn compute_ate(gt: &[[f64; 3]], pred: &[[f64; 3]]) -> f64 {
         .map(|(g, q)| (0..3).map(|i| (q[i] * scale - g[i]).powi(2)).sum::<f64>())
         .sum();
     err.sqrt() / gt.len() as f64
-}
-
-/// Inverse of a rigid 4x4 transform: [Rᵀ | -Rᵀt].
-pub fn invert_rigid(m: &Mat4) -> Mat4 {
-    let mut inv = [[0.0; 4]; 4];
-    for r in 0..3 {
-        for c in 0..3 {
-            inv[r][c] = m[c][r];
-        }
-        inv[r][3] = -(0..3).map(|i| m[i][r] * m[i][3]).sum::<f64>();
-    }
-    inv[3][3] = 1.0;
-    inv
 }
 
 /// Mean and std of the ATE over every 5-frame snippet, from predicted relative poses (frame i to

@@ -1,8 +1,8 @@
 //! The scores of an evaluation as its frames come: each frame's metrics, the moving and static
 //! pixels apart, the median-scaling ratios and the diagnostics, summed up into the report.
 
+use crate::transform::{invert_rigid, mul};
 use burn::tensor::Tensor;
-use manydepth::geometry::{invert4, mat4_mul};
 use manydepth::to_vec;
 
 use super::depth::FrameMaps;
@@ -50,12 +50,10 @@ impl Scores {
             return Ok(());
         };
         if let (Some(current), Some(lookup)) = (frames.pose(i, 0)?, frames.pose(i, -1)?) {
-            let relative = invert4(lookup).map(|inv| mat4_mul(&inv, &current));
-            if let Some(m) = relative {
-                let length = |t: [f64; 3]| t.iter().map(|v| v * v).sum::<f64>().sqrt();
-                let truth = length([m[0][3], m[1][3], m[2][3]]);
-                self.translations.push([length(predicted), truth]);
-            }
+            let m = mul(&invert_rigid(&lookup), &current);
+            let length = |t: [f64; 3]| t.iter().map(|v| v * v).sum::<f64>().sqrt();
+            let truth = length([m[0][3], m[1][3], m[2][3]]);
+            self.translations.push([length(predicted), truth]);
         }
         Ok(())
     }

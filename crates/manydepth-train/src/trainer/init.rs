@@ -3,7 +3,7 @@
 
 use std::path::Path;
 
-use burn::tensor::{Device, Tensor};
+use burn::tensor::Device;
 use manydepth::checkpoint::{load_imagenet, load_network, network_path, read_config};
 use manydepth::geometry::DepthRange;
 use manydepth::model::resnet::ResnetDepth;
@@ -92,30 +92,20 @@ pub fn initial_models(opts: &TrainOptions, device: &Device) -> Result<(TrainMode
 }
 
 /// ImageNet weights in every encoder, as the published code builds them: the teacher's as they
-/// are, the pose encoder's 6-channel conv1 from the RGB kernels repeated and halved, and the
-/// matching encoder's stem and stages (its reduce_conv stays random). Each network loads its
-/// own copy, so parameter ids (and optimiser states) stay distinct.
+/// are, the pose encoder's over its two stacked frames, the matching encoder's stem and stages
+/// (its reduce_conv stays random). Each network loads its own copy, so parameter ids (and
+/// optimiser states) stay distinct.
 fn init_from_imagenet(
     models: &mut TrainModels,
     file: &Path,
     depth: ResnetDepth,
     device: &Device,
 ) -> Result<()> {
-    models.mono.encoder = load_imagenet(file, depth, device)?;
-    let mut pose = load_imagenet(file, depth, device)?;
-    pose.encoder.conv1.weight = pose
+    models.mono.encoder = load_imagenet(file, depth, 1, device)?;
+    models.pose.encoder = load_imagenet(file, depth, 2, device)?;
+    models.encoder = models
         .encoder
-        .conv1
-        .weight
-        .map(|w| Tensor::cat(vec![w.clone(), w], 1).div_scalar(2.0));
-    models.pose.encoder = pose;
-    let tv = load_imagenet(file, depth, device)?.encoder;
-    let m = &mut models.encoder;
-    m.layer0.conv = tv.conv1;
-    m.layer0.bn = tv.bn1;
-    m.layer1 = tv.layer1;
-    m.layer2 = tv.layer2;
-    m.layer3 = tv.layer3;
-    m.layer4 = tv.layer4;
+        .clone()
+        .with_backbone(load_imagenet(file, depth, 1, device)?);
     Ok(())
 }

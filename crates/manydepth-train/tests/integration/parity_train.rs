@@ -5,13 +5,14 @@ use std::path::Path;
 
 use burn::tensor::{Device, Tensor};
 use manydepth::checkpoint::{load_model, LoadOptions, Need};
-use manydepth::geometry::{invert4, matrix_tensor, DepthRange, Mat4};
+use manydepth::geometry::{invert4, matrix_tensor, DepthRange};
 use manydepth_testkit::*;
 use manydepth_train::data::batch::{Batch, BatchTruth, FrameImages};
 use manydepth_train::step::{
     grad_norms, update_trackers, MatchingAugmentation, StepConfig, StepContext, StepOutputs,
     TrainModels,
 };
+use manydepth_train::transform::Mat4;
 
 fn models(shared: &Path, device: &Device) -> TrainModels {
     let options = LoadOptions {
@@ -279,12 +280,8 @@ fn training_step_matches() {
     assert!((t.min - m["min_depth_tracker_after"].as_f64().unwrap()).abs() < 1e-5);
     assert!((t.max - m["max_depth_tracker_after"].as_f64().unwrap()).abs() < 1e-3);
     check_grads(&norms, m);
-    let bn = &models.mono.encoder.encoder.bn1;
-    for (name, state) in [
-        ("running_mean", &bn.running_mean),
-        ("running_var", &bn.running_var),
-    ] {
-        let (_, got) = values(state.value_sync());
+    for name in ["running_mean", "running_var"] {
+        let got = tensor_at(&models.mono.encoder, &format!("encoder.bn1.{name}"));
         let want = m[format!("mono_encoder.encoder.bn1.{name}[:4]")]
             .as_array()
             .unwrap();

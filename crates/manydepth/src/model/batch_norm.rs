@@ -11,7 +11,7 @@ use burn::tensor::{Device, Tensor};
 
 /// BatchNorm2d over channels, with PyTorch's running-statistics update.
 #[derive(Module, Debug)]
-pub struct BatchNorm {
+pub(crate) struct BatchNorm {
     /// Scale per channel (`weight` officially).
     pub gamma: Param<Tensor<1>>,
     /// Shift per channel (`bias` officially).
@@ -47,7 +47,7 @@ impl BatchNorm {
     ///
     /// # Shapes
     /// - `input`, output: `[batch, channels, height, width]`
-    pub fn forward(&self, input: Tensor<4>) -> Tensor<4> {
+    pub(crate) fn forward(&self, input: Tensor<4>) -> Tensor<4> {
         let device = input.device();
         #[cfg(feature = "train")]
         if device.is_autodiff() && self.training.val().is_enabled() {

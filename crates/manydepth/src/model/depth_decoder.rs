@@ -78,7 +78,7 @@ const DECODER_CHANNELS: [usize; 5] = [16, 32, 64, 128, 256];
 
 /// The shapes of a [`DepthDecoder`].
 #[derive(Debug, Clone, Copy)]
-pub struct DepthDecoderConfig {
+pub(crate) struct DepthDecoderConfig {
     /// Channels of the encoder's five feature maps.
     pub encoder_channels: [usize; 5],
 }

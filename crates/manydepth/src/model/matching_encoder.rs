@@ -8,7 +8,8 @@ use burn::tensor::{Device, Int, Tensor, TensorData};
 
 use super::batch_norm::BatchNorm;
 use super::resnet::{
-    conv, conv_bn, forward_conv, normalize, run_stage, stages, stem, ResnetDepth, Stage,
+    conv, conv_bn, forward_conv, normalize, run_stage, stages, stem, ResnetDepth, ResnetEncoder,
+    Stage,
 };
 use crate::geometry::DepthRange;
 use crate::ops::cost_volume;
@@ -57,7 +58,7 @@ pub fn depth_bins(range: DepthRange, count: usize, binning: DepthBinning) -> Vec
 
 /// The stem as the published code names it: `layer0.0` conv, `layer0.1` bn (remapped at load).
 #[derive(Module, Debug)]
-pub struct Layer0 {
+pub(crate) struct Layer0 {
     /// The 7x7 stride-2 convolution.
     pub conv: Conv2d,
     /// Its BatchNorm.
@@ -68,22 +69,22 @@ pub struct Layer0 {
 #[derive(Module, Debug)]
 pub struct ResnetEncoderMatching {
     /// The stem.
-    pub layer0: Layer0,
+    pub(crate) layer0: Layer0,
     /// `layer1.1.*` in the official files (`layer1.0` is the max pool).
-    pub layer1: Stage,
+    pub(crate) layer1: Stage,
     /// ResNet stage 2 (after the cost volume).
-    pub layer2: Stage,
+    pub(crate) layer2: Stage,
     /// ResNet stage 3.
-    pub layer3: Stage,
+    pub(crate) layer3: Stage,
     /// ResNet stage 4.
-    pub layer4: Stage,
+    pub(crate) layer4: Stage,
     /// Reduces [layer1 features, cost volume] back to layer-1 channels (`reduce_conv.0`).
-    pub reduce_conv: Conv2d,
+    pub(crate) reduce_conv: Conv2d,
 }
 
 /// The shapes of a [`ResnetEncoderMatching`].
 #[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
-pub struct MatchingConfig {
+pub(crate) struct MatchingConfig {
     /// The ResNet.
     pub depth: ResnetDepth,
     /// Cost-volume planes (input channels of `reduce_conv` beyond the features).
@@ -162,6 +163,24 @@ pub struct MatchingOutput {
 }
 
 impl ResnetEncoderMatching {
+    /// This encoder with the stem and the four stages of `backbone`, a one-image encoder of the
+    /// same ResNet (ImageNet's, say, from [`crate::checkpoint::load_imagenet`]), as the
+    /// published code initialises it; the cost volume's `reduce_conv` is kept.
+    pub fn with_backbone(self, backbone: ResnetEncoder) -> Self {
+        let net = backbone.encoder;
+        Self {
+            layer0: Layer0 {
+                conv: net.conv1,
+                bn: net.bn1,
+            },
+            layer1: net.layer1,
+            layer2: net.layer2,
+            layer3: net.layer3,
+            layer4: net.layer4,
+            reduce_conv: self.reduce_conv,
+        }
+    }
+
     /// The stem and layer 1 of one batch of images in [0, 1].
     ///
     /// # Shapes

@@ -118,7 +118,7 @@ impl ModelConfig {
 }
 
 /// A single-frame ResNet encoder: the teacher's (one image) or the pose network's (two).
-pub fn mono_encoder(resnet: ResnetDepth, images: usize, device: &Device) -> ResnetEncoder {
+pub(crate) fn mono_encoder(resnet: ResnetDepth, images: usize, device: &Device) -> ResnetEncoder {
     ResnetEncoderConfig {
         depth: resnet,
         num_input_images: images,
@@ -127,7 +127,7 @@ pub fn mono_encoder(resnet: ResnetDepth, images: usize, device: &Device) -> Resn
 }
 
 /// A depth decoder for the feature maps of `resnet`.
-pub fn depth_decoder(resnet: ResnetDepth, device: &Device) -> DepthDecoder {
+pub(crate) fn depth_decoder(resnet: ResnetDepth, device: &Device) -> DepthDecoder {
     DepthDecoderConfig {
         encoder_channels: resnet.channels(),
     }

@@ -18,7 +18,7 @@ pub struct PoseDecoder {
 
 /// The shapes of a [`PoseDecoder`].
 #[derive(Debug, Clone, Copy)]
-pub struct PoseDecoderConfig {
+pub(crate) struct PoseDecoderConfig {
     /// Channels of the pose encoder's last feature map.
     pub encoder_channels: usize,
     /// Relative poses predicted per input pair (the published model predicts 2, uses the first).
@@ -27,7 +27,7 @@ pub struct PoseDecoderConfig {
 
 impl PoseDecoderConfig {
     /// A freshly initialised decoder.
-    pub fn init(&self, device: &Device) -> PoseDecoder {
+    pub(crate) fn init(&self, device: &Device) -> PoseDecoder {
         PoseDecoder {
             net: vec![
                 conv(self.encoder_channels, 256, 1, 1, true, device),

@@ -182,7 +182,7 @@ pub(crate) struct Downsample {
 
 /// A residual block: basic (two 3x3) for ResNet-18/34, bottleneck (1x1, 3x3, 1x1) beyond.
 #[derive(Module, Debug)]
-pub struct Block {
+pub(crate) struct Block {
     /// First convolution (3x3, or 1x1 in a bottleneck).
     pub conv1: Conv2d,
     /// Its BatchNorm.
@@ -233,7 +233,7 @@ impl Block {
     /// # Shapes
     /// - `x`: `[batch, c_in, h, w]`
     /// - output: `[batch, c_out, h / stride, w / stride]`
-    pub fn forward(&self, x: Tensor<4>) -> Tensor<4> {
+    pub(crate) fn forward(&self, x: Tensor<4>) -> Tensor<4> {
         let identity = match &self.downsample {
             Some(d) => conv_bn(&d.conv, &d.bn, x.clone(), None, false),
             None => x.clone(),
@@ -250,7 +250,7 @@ impl Block {
 }
 
 /// A stage of residual blocks (`layerN` in torchvision).
-pub type Stage = Vec<Block>;
+pub(crate) type Stage = Vec<Block>;
 
 /// Runs the blocks of a stage in order.
 pub(crate) fn run_stage(stage: &Stage, x: Tensor<4>) -> Tensor<4> {
@@ -258,7 +258,7 @@ pub(crate) fn run_stage(stage: &Stage, x: Tensor<4>) -> Tensor<4> {
 }
 
 /// The four stages of a ResNet, built with their input channels.
-pub fn stages(depth: ResnetDepth, device: &Device) -> [Stage; 4] {
+pub(crate) fn stages(depth: ResnetDepth, device: &Device) -> [Stage; 4] {
     let bottleneck = depth.bottleneck();
     let expansion = if bottleneck { 4 } else { 1 };
     let mut c_in = 64;
@@ -283,7 +283,7 @@ pub fn stages(depth: ResnetDepth, device: &Device) -> [Stage; 4] {
 }
 
 /// The 7x7 stride-2 stem: conv1, bn1 (ReLU applied by the caller's forward).
-pub fn stem(input_channels: usize, device: &Device) -> (Conv2d, BatchNorm) {
+pub(crate) fn stem(input_channels: usize, device: &Device) -> (Conv2d, BatchNorm) {
     (
         conv(input_channels, 64, 7, 2, false, device),
         bn(64, device),
@@ -292,7 +292,7 @@ pub fn stem(input_channels: usize, device: &Device) -> (Conv2d, BatchNorm) {
 
 /// torchvision's ResNet without its classifier.
 #[derive(Module, Debug)]
-pub struct ResNet {
+pub(crate) struct ResNet {
     /// The 7x7 stride-2 stem convolution.
     pub conv1: Conv2d,
     /// Its BatchNorm.
@@ -312,12 +312,12 @@ pub struct ResNet {
 #[derive(Module, Debug)]
 pub struct ResnetEncoder {
     /// The ResNet.
-    pub encoder: ResNet,
+    pub(crate) encoder: ResNet,
 }
 
 /// The shapes of a [`ResnetEncoder`].
 #[derive(Debug, Clone, Copy)]
-pub struct ResnetEncoderConfig {
+pub(crate) struct ResnetEncoderConfig {
     /// The ResNet.
     pub depth: ResnetDepth,
     /// RGB images stacked on channels (1 for depth, 2 for pose).

@@ -50,6 +50,7 @@ use onnx_protobuf::Message;
     strum::Display,
     strum::IntoStaticStr,
     strum::VariantNames,
+    strum::EnumIter,
 )]
 #[strum(serialize_all = "lowercase")]
 pub enum OnnxNetwork {
@@ -62,9 +63,6 @@ pub enum OnnxNetwork {
 }
 
 impl OnnxNetwork {
-    /// Every network, in the order `--help` lists them.
-    pub const ALL: [OnnxNetwork; 3] = [OnnxNetwork::Multi, OnnxNetwork::Mono, OnnxNetwork::Teacher];
-
     /// Its name on the command line.
     pub(crate) fn name(self) -> &'static str {
         self.into()

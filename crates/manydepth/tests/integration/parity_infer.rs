@@ -101,7 +101,7 @@ fn pose_network_matches() {
 
 fn check_mode(mode: Mode) {
     let s = setup();
-    let dir = format!("infer/{}", mode.name());
+    let dir = format!("infer/{mode}");
     let r = |n: &str| reference(&s.shared, &format!("{dir}/{n}.npy"));
     let pred = s
         .model
@@ -125,9 +125,9 @@ fn check_mode(mode: Mode) {
         &r("confidence_mask"),
     );
     assert!(conf > 1.0 - 1e-4, "confidence_mask: {conf} equal");
-    eprintln!("{}: masks equal {miss} / {conf}", mode.name());
+    eprintln!("{mode}: masks equal {miss} / {conf}");
     let lowest = equal_fraction("lowest_cost", m.lowest_cost.clone(), &r("lowest_cost"));
-    eprintln!("{}: lowest_cost equal on {lowest}", mode.name());
+    eprintln!("{mode}: lowest_cost equal on {lowest}");
     assert!(lowest >= 0.995, "lowest_cost: only {lowest} equal");
     let first = if mode == Mode::Multi { 0 } else { 2 };
     for i in first..5 {

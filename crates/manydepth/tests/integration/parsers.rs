@@ -7,10 +7,9 @@ use std::sync::OnceLock;
 
 use manydepth::checkpoint::{load_network, safetensors_metadata, Network};
 use manydepth::image::decode_rgb;
-use manydepth::model::pose::PoseDecoderConfig;
 use manydepth::{Intrinsics, ManyDepth};
 use manydepth_testkit::mutation::{apply, cases, edits};
-use manydepth_testkit::{reference, shared_if_present, test_device};
+use manydepth_testkit::{model_config, reference, shared_if_present, test_device};
 use proptest::prelude::*;
 
 /// The pose decoder's checkpoint: the published `pose.pth` (5 MB), or none without `../shared`.
@@ -64,11 +63,11 @@ fn load_pose(bytes: &[u8], extension: &str) {
     let dir = tempfile::tempdir().unwrap();
     let path = dir.path().join(format!("pose.{extension}"));
     std::fs::write(&path, bytes).unwrap();
-    let fresh = PoseDecoderConfig {
-        encoder_channels: 512,
-        frames: 2,
-    }
-    .init(&test_device());
+    let fresh = ManyDepth::new(model_config(64, 64), false, &test_device())
+        .into_parts()
+        .pose
+        .expect("a fresh model has its pose network")
+        .decoder;
     // Any outcome but a panic.
     let _ = load_network(fresh, Path::new(&path), Network::Pose);
 }
