@@ -215,22 +215,6 @@ impl ResnetEncoderMatching {
         }
     }
 
-    /// Encodes `current`; without `lookup` the cost volume is zero (mono mode).
-    ///
-    /// # Shapes
-    /// - `current`: `[batch, 3, height, width]` in [0, 1]
-    /// - `bins`: one depth per plane
-    pub fn forward(
-        &self,
-        current: Tensor<4>,
-        lookup: Option<Lookup>,
-        intrinsics: &MatchingIntrinsics,
-        bins: &[f32],
-    ) -> MatchingOutput {
-        let (f0, f1) = self.extract(current);
-        self.match_and_encode(f0, f1, lookup, intrinsics, bins)
-    }
-
     /// The cost volume and missing mask from the current layer-1 features and, when there are
     /// lookup frames, theirs.
     ///

@@ -17,30 +17,35 @@ use crate::ops::{host_f32, reflect_index};
 /// coarsest scales; measured against 128, 512 and 1024 on the networks' shapes.
 const BLOCK: usize = 256;
 
+/// The smallest output plane that [`correlate`] computes without patches: the encoders' first
+/// stage and the depth decoder's three finest scales at 640x192 (7,680 pixels and more), not
+/// layers 2-4 (1,920 and fewer).
+const SHIFTED_PLANE: usize = 4096;
+
 /// The images of a batch with their border in place, and the window a kernel slides over
 /// them.
 #[derive(Debug, Clone, Copy)]
-struct Layout {
-    batch: usize,
-    channels: usize,
+pub(super) struct Layout {
+    pub batch: usize,
+    pub channels: usize,
     /// Padded height and width.
-    height: usize,
-    width: usize,
-    kernel: usize,
-    stride: usize,
+    pub height: usize,
+    pub width: usize,
+    pub kernel: usize,
+    pub stride: usize,
 }
 
 impl Layout {
-    fn plane(&self) -> usize {
+    pub(super) fn plane(&self) -> usize {
         self.height * self.width
     }
-    fn image(&self) -> usize {
+    pub(super) fn image(&self) -> usize {
         self.channels * self.plane()
     }
-    fn out_height(&self) -> usize {
+    pub(super) fn out_height(&self) -> usize {
         (self.height - self.kernel) / self.stride + 1
     }
-    fn out_width(&self) -> usize {
+    pub(super) fn out_width(&self) -> usize {
         (self.width - self.kernel) / self.stride + 1
     }
     fn out_plane(&self) -> usize {
@@ -147,8 +152,8 @@ impl Block {
 
 /// Threads for one block's product: all of them when there are too few `blocks` to keep
 /// the threads busy, none otherwise.
-fn parallelism(blocks: &[Block]) -> Parallelism {
-    if blocks.len() < 2 * rayon::current_num_threads() {
+pub(super) fn parallelism_for(blocks: usize) -> Parallelism {
+    if blocks < 2 * rayon::current_num_threads() {
         Parallelism::Rayon(0)
     } else {
         Parallelism::None
@@ -157,7 +162,7 @@ fn parallelism(blocks: &[Block]) -> Parallelism {
 
 /// A pointer that blocks writing disjoint parts of one buffer share across threads.
 #[derive(Clone, Copy)]
-struct Shared(*mut f32);
+pub(super) struct Shared(pub *mut f32);
 
 impl Shared {
     /// The element `offset` places on (a method, so that closures capture the whole
@@ -165,7 +170,7 @@ impl Shared {
     ///
     /// # Safety
     /// As [`pointer::add`].
-    unsafe fn at(self, offset: usize) -> *mut f32 {
+    pub(super) unsafe fn at(self, offset: usize) -> *mut f32 {
         self.0.add(offset)
     }
 }
@@ -179,7 +184,7 @@ unsafe impl Sync for Shared {}
 /// # Safety
 /// Every addressed element must lie inside its buffer, and `dst` must not overlap the
 /// inputs.
-unsafe fn product(
+pub(super) unsafe fn product(
     (m, n, k): (usize, usize, usize),
     dst: (*mut f32, usize, usize),
     read_dst: bool,
@@ -220,7 +225,7 @@ thread_local! {
 /// compiled for the CPU's widest vectors. A block that the product's own threads start on
 /// this thread meanwhile finds the buffers taken and makes its own.
 #[inline(always)]
-fn with_scratch<R>(lens: [usize; 2], f: impl FnOnce([&mut [f32]; 2]) -> R) -> R {
+pub(super) fn with_scratch<R>(lens: [usize; 2], f: impl FnOnce([&mut [f32]; 2]) -> R) -> R {
     let mut buffers = SCRATCH.take();
     for (buffer, &len) in buffers.iter_mut().zip(&lens) {
         if buffer.len() < len {
@@ -236,6 +241,13 @@ fn with_scratch<R>(lens: [usize; 2], f: impl FnOnce([&mut [f32]; 2]) -> R) -> R 
 /// The correlation of every image of `input` (laid out as `l`) with `weight` (`[c_out,
 /// patch_rows]`), through `epilogue`: `[batch, c_out, out_height, out_width]`.
 fn correlate(input: &[f32], l: Layout, weight: &[f32], epilogue: Epilogue) -> Vec<f32> {
+    // Large planes at stride 1 need no patches (`shifted`). Strided windows, and the deep
+    // layers' small planes, gather them: there the packed patches that the product reads
+    // beat its reading hundreds of channel planes in place (measured at 640x192: layers 2-4
+    // took 6 ms longer unpacked).
+    if l.stride == 1 && l.out_plane() >= SHIFTED_PLANE {
+        return super::shifted::correlate(input, l, weight, epilogue);
+    }
     let (rows, plane) = (l.patch_rows(), l.out_plane());
     let c_out = weight.len() / rows;
     let len = l.batch * c_out * plane;
@@ -243,7 +255,7 @@ fn correlate(input: &[f32], l: Layout, weight: &[f32], epilogue: Epilogue) -> Ve
     // buffer is not zeroed first.
     let mut out = Vec::<f32>::with_capacity(len);
     let blocks = l.blocks();
-    let (dst, parallelism) = (Shared(out.as_mut_ptr()), parallelism(&blocks));
+    let (dst, parallelism) = (Shared(out.as_mut_ptr()), parallelism_for(blocks.len()));
     let widest = Block::widest(&blocks);
     let staged = if blocks.iter().any(|b| b.images > 1) {
         c_out * widest
@@ -310,7 +322,7 @@ const PARTIAL_SUMS: usize = 8;
 #[cfg_attr(not(feature = "train"), allow(dead_code))] // the backward pass: training only
 fn weight_gradient(input: &[f32], l: Layout, grad: &[f32], c_out: usize) -> Vec<f32> {
     let (rows, plane, blocks) = (l.patch_rows(), l.out_plane(), l.blocks());
-    let parallelism = parallelism(&blocks);
+    let parallelism = parallelism_for(blocks.len());
     let per_sum = blocks.len().div_ceil(PARTIAL_SUMS).max(1);
     let partial = |group: &[Block]| {
         // The group's first product writes every element, the others add to them.

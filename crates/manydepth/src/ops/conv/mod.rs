@@ -460,6 +460,8 @@ impl ConvBackend for burn::backend::Cube {}
 mod epilogue;
 #[cfg(feature = "flex")]
 mod flex;
+#[cfg(feature = "flex")]
+mod shifted;
 
 #[cfg(test)]
 mod tests;

@@ -95,14 +95,16 @@ fn matches_pad_then_conv_forward_and_backward() {
         zero(1, 2, 0),
         zero(1, 1, 0),
     ];
-    // Planes under one block (whole images per product, the last group short) and over
-    // several blocks.
+    // Planes under one block (whole images per product, the last group short), over
+    // several blocks, and (at stride 1) large enough to go without patches, with an output
+    // channel count that is no multiple of the vector width.
     let shapes = [
         [1, 5, 4, 6, 7],
         [3, 2, 1, 2, 9],
         [4, 16, 8, 5, 3],
         [5, 3, 2, 10, 10],
         [2, 2, 3, 20, 30],
+        [2, 3, 5, 64, 70],
     ];
     for (window, k) in cases {
         for dims in shapes {
@@ -121,7 +123,7 @@ fn matches_pad_then_conv_forward_and_backward() {
 #[test]
 fn the_fused_elu_matches_conv_then_elu() {
     let window = ConvWindow::same_3x3(Border::Reflect);
-    for dims in [[1, 5, 4, 6, 7], [2, 16, 3, 9, 5]] {
+    for dims in [[1, 5, 4, 6, 7], [2, 16, 3, 9, 5], [1, 4, 3, 66, 64]] {
         let fused = run(|x, w, b| conv_elu(x, w, b, window), dims, 3);
         let reference = run(
             |x, w, b| burn::tensor::activation::elu(composed(window)(x, w, b), 1.0),
@@ -185,7 +187,7 @@ fn the_affine_op_matches_conv_then_scale_shift_residual_and_activation() {
     };
     let cases = [(zero(1, 1), 3), (zero(2, 3), 7), (zero(2, 0), 1)];
     for (window, k) in cases {
-        for [b, c_in, c_out, h, w] in [[1, 5, 4, 6, 7], [3, 16, 8, 20, 30]] {
+        for [b, c_in, c_out, h, w] in [[1, 5, 4, 6, 7], [3, 16, 8, 20, 30], [2, 8, 5, 64, 66]] {
             let x = seeded([b, c_in, h, w], 1, &device);
             let weight = seeded([c_out, c_in, k, k], 2, &device);
             let per_channel = |seed| seeded([1, 1, 1, c_out], seed, &device).reshape([c_out]);
