@@ -168,7 +168,13 @@ pub fn read_poses(path: &Path) -> Result<Vec<Mat4>> {
     parse_poses(&text).map_err(|e| Error::file(path, e))
 }
 
-/// Parses pose lines (12 finite numbers each), numbering errors from line 1.
+/// How far a pose's rotation may be from orthonormal (`|R Rᵀ - I|`, elementwise): camera poses
+/// are rigid, so their inverses are taken as such ([`crate::transform::invert_rigid`]); KITTI's
+/// are orthonormal to about 1e-6.
+const ROTATION_TOLERANCE: f64 = 1e-3;
+
+/// Parses pose lines (12 finite numbers each, a rotation and a translation), numbering errors
+/// from line 1.
 pub fn parse_poses(text: &str) -> Result<Vec<Mat4>, ParseError> {
     text.lines()
         .enumerate()
@@ -191,6 +197,19 @@ pub fn parse_poses(text: &str) -> Result<Vec<Mat4>, ParseError> {
                 m[r].copy_from_slice(&v[r * 4..r * 4 + 4]);
             }
             m[3][3] = 1.0;
+            let orthonormal = (0..3).all(|a| {
+                (0..3).all(|b| {
+                    let dot: f64 = (0..3).map(|c| m[a][c] * m[b][c]).sum();
+                    (dot - f64::from(u8::from(a == b))).abs() <= ROTATION_TOLERANCE
+                })
+            });
+            if !orthonormal {
+                return Err(ParseError(format!(
+                    "line {}: the first three columns are not a rotation (a camera pose is \
+                     rigid: their rows must be orthonormal within {ROTATION_TOLERANCE})",
+                    i + 1
+                )));
+            }
             Ok(m)
         })
         .collect()
@@ -220,6 +239,17 @@ pub fn parse_depth_png(bytes: &[u8]) -> Result<(usize, usize, Vec<f32>), ParseEr
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn poses_must_be_rigid() {
+        let (s, c) = 0.2f64.sin_cos();
+        let turn = format!("{c} {} 0 1.5 {s} {c} 0 0 0 0 1 -2\n", -s);
+        assert_eq!(parse_poses(&turn).unwrap()[0][1][0], s);
+        let scaled = "2 0 0 0 0 2 0 0 0 0 2 0\n1 0 0 0 0 1 0 0 0 0 1 0\n";
+        let err = parse_poses(scaled).unwrap_err().to_string();
+        assert!(err.contains("line 1") && err.contains("rotation"), "{err}");
+        assert!(parse_poses("0 0 0 0 0 0 0 0 0 0 0 0").is_err());
+    }
 
     #[test]
     fn split_lines_parse_and_bad_lines_name_the_file() {

@@ -5,7 +5,6 @@
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
-use crate::transform::{invert_rigid, mul};
 use burn::tensor::{Device, Tensor};
 use manydepth::checkpoint::{load_model, LoadOptions, Need};
 use manydepth::image::{resize_bilinear, resize_lanczos};
@@ -23,6 +22,7 @@ use crate::data::dataset::{CityscapesTestSource, FrameSource, KittiRawSource};
 use crate::data::kitti::{read_split, KittiRaw};
 use crate::error::{Error, IoContext, Result};
 use crate::progress::Progress;
+use crate::transform::{invert_rigid, mul};
 
 /// The frames of a depth split's request: each test frame, its neighbours (the lookup frame
 /// and, for test-time refinement, the next) and its camera, as training reads frames.

@@ -1,7 +1,6 @@
 //! Odometry evaluation: absolute trajectory error on 5-frame snippets, scale aligned, as the
 //! published pose evaluation computes it.
 
-use crate::transform::{invert_rigid, mul, Mat4};
 use burn::tensor::{Device, Tensor};
 use manydepth::checkpoint::{load_model, LoadOptions};
 use manydepth::{to_vec, Mode};
@@ -11,6 +10,7 @@ use crate::data::kitti::{read_split, KittiOdometry, SplitLine};
 use crate::data::load_rgb;
 use crate::error::{Error, Result};
 use crate::progress::Progress;
+use crate::transform::{invert_rigid, mul, Mat4};
 
 /// The camera positions along chained relative transforms, starting at the origin.
 pub fn dump_xyz(steps: &[Mat4]) -> Vec<[f64; 3]> {

@@ -1,7 +1,6 @@
 //! The scores of an evaluation as its frames come: each frame's metrics, the moving and static
 //! pixels apart, the median-scaling ratios and the diagnostics, summed up into the report.
 
-use crate::transform::{invert_rigid, mul};
 use burn::tensor::Tensor;
 use manydepth::to_vec;
 
@@ -10,6 +9,7 @@ use super::metrics::{evaluate_frame, ratio_summary, DepthMetrics, Protocol, Scal
 use super::{Diagnostics, EvalReport, EvalRequest, RegionMetrics, MIN_REGION_PIXELS};
 use crate::data::dataset::FrameSource;
 use crate::error::Result;
+use crate::transform::{invert_rigid, mul};
 
 /// Per-frame results as they accumulate.
 #[derive(Default)]
