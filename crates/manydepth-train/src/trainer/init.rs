@@ -106,6 +106,6 @@ fn init_from_imagenet(
     models.encoder = models
         .encoder
         .clone()
-        .with_backbone(load_imagenet(file, depth, 1, device)?);
+        .with_backbone(load_imagenet(file, depth, 1, device)?)?;
     Ok(())
 }

@@ -165,10 +165,21 @@ pub struct MatchingOutput {
 impl ResnetEncoderMatching {
     /// This encoder with the stem and the four stages of `backbone`, a one-image encoder of the
     /// same ResNet (ImageNet's, say, from [`crate::checkpoint::load_imagenet`]), as the
-    /// published code initialises it; the cost volume's `reduce_conv` is kept.
-    pub fn with_backbone(self, backbone: ResnetEncoder) -> Self {
+    /// published code initialises it; the cost volume's `reduce_conv` is kept. An error for an
+    /// encoder of stacked images or of another ResNet.
+    pub fn with_backbone(self, backbone: ResnetEncoder) -> crate::Result<Self> {
         let net = backbone.encoder;
-        Self {
+        let blocks = |stages: [&Stage; 4]| stages.map(Vec::len);
+        let fits = net.conv1.weight.lazy_shape()[1] == 3
+            && blocks([&net.layer1, &net.layer2, &net.layer3, &net.layer4])
+                == blocks([&self.layer1, &self.layer2, &self.layer3, &self.layer4]);
+        if !fits {
+            return Err(crate::Error::Invalid {
+                what: "backbone",
+                problem: "the matching encoder takes a one-image encoder of its own ResNet".into(),
+            });
+        }
+        Ok(Self {
             layer0: Layer0 {
                 conv: net.conv1,
                 bn: net.bn1,
@@ -178,7 +189,7 @@ impl ResnetEncoderMatching {
             layer3: net.layer3,
             layer4: net.layer4,
             reduce_conv: self.reduce_conv,
-        }
+        })
     }
 
     /// The stem and layer 1 of one batch of images in [0, 1].
@@ -323,6 +334,28 @@ pub(crate) const MATCHING_KEYS: &[(&str, &str)] = &[
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_backbone_must_be_one_image_of_the_same_resnet() {
+        use crate::model::mono_encoder;
+        let device = crate::DeviceSpec::Cpu.open().unwrap();
+        let config = |depth| MatchingConfig {
+            depth,
+            num_depth_bins: 8,
+            binning: DepthBinning::Linear,
+        };
+        let encoder = || config(ResnetDepth::R18).init(&device);
+        assert!(encoder()
+            .with_backbone(mono_encoder(ResnetDepth::R18, 1, &device))
+            .is_ok());
+        for other in [
+            mono_encoder(ResnetDepth::R18, 2, &device),
+            mono_encoder(ResnetDepth::R34, 1, &device),
+        ] {
+            let err = encoder().with_backbone(other).unwrap_err().to_string();
+            assert!(err.contains("one-image encoder"), "{err}");
+        }
+    }
 
     #[test]
     fn bins_span_the_range_in_increasing_depth() {
