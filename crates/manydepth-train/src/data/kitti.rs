@@ -200,7 +200,8 @@ pub fn parse_poses(text: &str) -> Result<Vec<Mat4>, ParseError> {
             let orthonormal = (0..3).all(|a| {
                 (0..3).all(|b| {
                     let dot: f64 = (0..3).map(|c| m[a][c] * m[b][c]).sum();
-                    (dot - f64::from(u8::from(a == b))).abs() <= ROTATION_TOLERANCE
+                    let identity = if a == b { 1.0 } else { 0.0 };
+                    (dot - identity).abs() <= ROTATION_TOLERANCE
                 })
             });
             if !orthonormal {

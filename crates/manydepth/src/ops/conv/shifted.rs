@@ -70,18 +70,22 @@ pub(super) fn correlate(input: &[f32], l: Layout, weight: &[f32], epilogue: Epil
                     );
                 }
             }
-            // The block's positions row by row: the output's columns of each padded row.
-            let mut p = first;
-            while p < first + n {
-                let (y, x) = (p / width, p % width);
-                let run = (width - x).min(first + n - p);
-                let valid = ow.saturating_sub(x).min(run);
-                for channel in (0..c_out).filter(|_| valid > 0) {
-                    let at = ((image * c_out + channel) * oh + y) * ow + x;
-                    let from = &staged[channel * n + (p - first)..][..valid];
-                    // SAFETY: the output's pixels (x..x + valid) of row y of this channel,
-                    // which no other block writes; written through the pointer, as they are
-                    // not initialised.
+            // The block's positions row by row: the output's columns of each padded row (a
+            // block may start or end among a row's dropped positions).
+            let last = first + n - 1;
+            for y in first / width..=last / width {
+                let x0 = first.saturating_sub(y * width);
+                let x1 = (last + 1 - y * width).min(ow);
+                if x0 >= x1 {
+                    continue;
+                }
+                let valid = x1 - x0;
+                for channel in 0..c_out {
+                    let at = ((image * c_out + channel) * oh + y) * ow + x0;
+                    let from = &staged[channel * n + (y * width + x0 - first)..][..valid];
+                    // SAFETY: the output's pixels x0..x1 of row y of this channel, which no
+                    // other block writes; written through the pointer, as they are not
+                    // initialised.
                     let values = unsafe {
                         let row = dst.at(at);
                         std::ptr::copy_nonoverlapping(from.as_ptr(), row, valid);
@@ -89,7 +93,6 @@ pub(super) fn correlate(input: &[f32], l: Layout, weight: &[f32], epilogue: Epil
                     };
                     epilogue.apply(values, channel, at);
                 }
-                p += run;
             }
         })
     });
