@@ -46,7 +46,7 @@ pub struct InferArgs {
 /// smaller than the network's input or of a very different shape: the depth will be of the
 /// stretched image.
 pub fn check_size(path: &Path, (fw, fh): (u32, u32), width: usize, height: usize) -> Result<()> {
-    manydepth::predict::check_frame_size((fw, fh)).with_context(|| path.display().to_string())?;
+    manydepth::check_frame_size((fw, fh)).with_context(|| path.display().to_string())?;
     let (w, h) = (fw as f64, fh as f64);
     let aspect = (w / h) / (width as f64 / height as f64);
     if w < width as f64 / 2.0 || h < height as f64 / 2.0 {

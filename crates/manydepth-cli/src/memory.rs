@@ -10,9 +10,9 @@ pub fn check_fits(what: &str, bytes: u64) -> Result<()> {
 }
 
 /// Peak memory of a multi-frame prediction at `width` x `height` with `bins` planes and a batch
-/// of `batch` ([`manydepth::predict::inference_memory`]).
+/// of `batch` ([`manydepth::inference_memory`]).
 pub fn inference(width: usize, height: usize, bins: usize, batch: usize) -> u64 {
-    manydepth::predict::inference_memory(width, height, bins, batch)
+    manydepth::inference_memory(width, height, bins, batch)
 }
 
 /// Peak memory of a training step: 0.9 GB for the six networks, their gradients, Adam's

@@ -4,8 +4,8 @@
 use std::path::PathBuf;
 
 use anyhow::{bail, Result};
-use manydepth::model::matching_encoder::DepthBinning;
-use manydepth::model::resnet::ResnetDepth;
+use manydepth::model::DepthBinning;
+use manydepth::model::ResnetDepth;
 use manydepth::{DepthRange, DeviceSpec};
 use manydepth_train::step::StepConfig;
 use manydepth_train::trainer::options::{

@@ -4,8 +4,8 @@
 use std::path::PathBuf;
 
 use image::RgbImage;
+use manydepth::check_frame_size;
 use manydepth::image::load_rgb;
-use manydepth::predict::check_frame_size;
 use manydepth::{Intrinsics, Mode};
 use numpy::{PyArrayDescrMethods, PyUntypedArrayMethods};
 use pyo3::exceptions::PyTypeError;

@@ -7,10 +7,10 @@ use std::path::PathBuf;
 use std::sync::{Arc, Mutex};
 
 use image::RgbImage;
+use manydepth::check_pair_sizes;
 use manydepth::checkpoint::{load_model, LoadOptions, Need};
 use manydepth::geometry::point_cloud as cloud;
 use manydepth::image::resize_bilinear;
-use manydepth::predict::check_pair_sizes;
 use manydepth::to_vec;
 use manydepth::{
     DepthRange, DepthStream, DeviceSpec, Intrinsics, ManyDepth, Mode, StreamOptions, Tensor,
@@ -180,7 +180,7 @@ impl Model {
     fn load(py: Python<'_>, path: PathBuf, device: &str, teacher: bool) -> PyResult<Model> {
         let spec: DeviceSpec = device
             .parse()
-            .map_err(|e: manydepth::error::DeviceError| py_error(py, e.into()))?;
+            .map_err(|e: manydepth::DeviceError| py_error(py, e.into()))?;
         let options = LoadOptions {
             teacher: match teacher {
                 true => Need::Required,
@@ -281,8 +281,7 @@ impl Model {
             // A batch's networks hold every frame's activations at once.
             let n = target.len()?;
             let c = self.inner.config();
-            let per_frame =
-                manydepth::predict::inference_memory(c.width, c.height, c.num_depth_bins, 1);
+            let per_frame = manydepth::inference_memory(c.width, c.height, c.num_depth_bins, 1);
             memory_for(&format!("a batch of {n} frames"), per_frame * n as u64)?;
         }
         let targets = frames(target, "target")?;

@@ -158,11 +158,11 @@ pub fn values<const D: usize>(t: Tensor<D>) -> (Vec<usize>, Vec<f32>) {
 /// at `width` x `height`.
 pub fn model_config(width: usize, height: usize) -> manydepth::ModelConfig {
     manydepth::ModelConfig {
-        resnet: manydepth::model::resnet::ResnetDepth::R18,
+        resnet: manydepth::model::ResnetDepth::R18,
         height,
         width,
         num_depth_bins: 96,
-        binning: manydepth::model::matching_encoder::DepthBinning::Linear,
+        binning: manydepth::model::DepthBinning::Linear,
         bins: manydepth::DepthRange::INITIAL_BINS,
     }
 }

@@ -257,7 +257,7 @@ fn renamed(key: &str, net: NetworkFile) -> String {
 }
 
 /// Saves one network as `<stem>.safetensors` under the official key names, atomically.
-pub fn save_network<M: Module>(
+fn save_network<M: Module>(
     module: &M,
     dir: &Path,
     net: Network,
@@ -296,7 +296,7 @@ const MAX_SAFETENSORS_HEADER: u64 = 100 << 20;
 
 /// Reads the `__metadata__` map of a safetensors header (`bytes` starts with the file's
 /// first bytes; the header must lie within them).
-pub fn safetensors_metadata(bytes: &[u8]) -> Result<HashMap<String, String>, ParseError> {
+fn safetensors_metadata(bytes: &[u8]) -> Result<HashMap<String, String>, ParseError> {
     let len = bytes
         .get(..8)
         .ok_or("not a safetensors file (shorter than its length field)")?;

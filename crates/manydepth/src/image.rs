@@ -29,7 +29,7 @@ pub fn load_rgb(path: &Path) -> crate::Result<RgbImage> {
 
 /// Decodes an image held in memory: PNG, JPEG (strictly: a stream error is an error), BMP,
 /// TIFF, WebP or PNM.
-pub fn decode_rgb(bytes: &[u8]) -> Result<RgbImage, ParseError> {
+pub(crate) fn decode_rgb(bytes: &[u8]) -> Result<RgbImage, ParseError> {
     let reader = image::ImageReader::new(std::io::Cursor::new(bytes))
         .with_guessed_format()
         .map_err(|e| format!("cannot read: {e}"))?;

@@ -29,8 +29,8 @@
 #![warn(missing_docs)]
 
 pub mod checkpoint;
-pub mod device;
-pub mod error;
+mod device;
+mod error;
 pub mod geometry;
 pub mod image;
 pub mod model;
@@ -38,17 +38,21 @@ pub mod model;
 pub mod onnx;
 mod ops;
 pub mod paths;
-pub mod predict;
-pub mod stream;
+mod predict;
+mod stream;
 pub mod weights;
 
 pub use burn::tensor::{Device, Tensor};
 pub use checkpoint::{LoadOptions, Need};
 pub use device::DeviceSpec;
-pub use error::{Error, Result};
+pub use error::{CheckpointProblem, DeviceError, Error, IntrinsicsProblem, ParseError, Result};
 pub use geometry::{DepthRange, Intrinsics};
 pub use model::{ManyDepth, ModelConfig, ModelParts};
-pub use predict::{to_vec, Mode, PastFrame, PoseTrace, Prediction};
+pub use predict::{
+    check_frame_size, check_pair_sizes, inference_memory, to_vec, Mode, PastFrame, PoseTrace,
+    Prediction,
+};
+pub use stream::{DepthStream, StreamOptions};
 
 /// The kernels training needs beside the networks' (the Adam update, the photometric loss's
 /// SSIM and bilinear warping): for the training crate, behind the `train` feature.
@@ -57,4 +61,3 @@ pub mod train_ops {
     pub use crate::ops::adam::{adam_step, has_adam_step, AdamStep};
     pub use crate::ops::{dssim::dssim, grid_sample::grid_sample_border};
 }
-pub use stream::{DepthStream, StreamOptions};

@@ -8,8 +8,8 @@ use manydepth::checkpoint::{load_model, LoadOptions, Need};
 use manydepth::geometry::Intrinsics;
 use manydepth::image::load_rgb;
 use manydepth::image::{resize_lanczos, to_tensor};
-use manydepth::stream::{DepthStream, StreamOptions};
 use manydepth::Mode;
+use manydepth::{DepthStream, StreamOptions};
 use manydepth_testkit::*;
 
 fn odometry_frames(shared: &Path) -> Vec<PathBuf> {

@@ -339,7 +339,7 @@ fn kitti_training_logs_validation_and_tensorboard() {
 fn imagenet_weights_initialise_every_encoder() {
     use burn::store::{BurnToPyTorchAdapter, ModuleSnapshot, SafetensorsStore};
     use manydepth::checkpoint::{load_imagenet, Need};
-    use manydepth::model::resnet::ResnetDepth;
+    use manydepth::model::ResnetDepth;
     use manydepth::ManyDepth;
     let shared = shared();
     let tmp = tempfile::tempdir().unwrap();

@@ -3,7 +3,7 @@
 use std::path::PathBuf;
 
 use anyhow::{bail, Result};
-use manydepth::model::resnet::ResnetDepth;
+use manydepth::model::ResnetDepth;
 use manydepth_cli::memory;
 use manydepth_cli::values::WeightsInit;
 use manydepth_cli::values::{count, number, number32};

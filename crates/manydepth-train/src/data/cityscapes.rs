@@ -1,7 +1,7 @@
 //! Cityscapes: the raw test layout the published evaluation reads (`leftImg8bit`,
 //! `leftImg8bit_sequence`, `camera`, `disparity`), with the ego car (bottom quarter) cropped.
 
-use manydepth::error::ParseError;
+use manydepth::ParseError;
 use std::path::{Path, PathBuf};
 
 use image::RgbImage;

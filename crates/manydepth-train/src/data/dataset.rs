@@ -1,7 +1,7 @@
 //! Training samples: the frames of a sample from any layout, pyramids, augmentation, and
 //! batches assembled in parallel.
 
-use manydepth::error::ParseError;
+use manydepth::ParseError;
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;

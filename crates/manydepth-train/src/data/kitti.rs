@@ -1,7 +1,7 @@
 //! KITTI raw and odometry layouts, their split files (`folder frame side`), and the KITTI file
 //! formats of ground truth: poses (odometry rows) and 16-bit depth PNGs.
 
-use manydepth::error::ParseError;
+use manydepth::ParseError;
 use std::path::{Path, PathBuf};
 
 use crate::transform::Mat4;

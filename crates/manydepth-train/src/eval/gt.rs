@@ -1,7 +1,7 @@
 //! Ground truth: Velodyne scans projected into the camera, the improved KITTI ground truth,
 //! and the compressed file of maps that `eval` reads.
 
-use manydepth::error::ParseError;
+use manydepth::ParseError;
 use std::collections::HashMap;
 use std::fs::File;
 use std::path::Path;

@@ -4,7 +4,7 @@
 use crate::data::batch::{TruthNeeds, SCALES};
 use crate::error::{Error, Result};
 use manydepth::geometry::DepthRange;
-use manydepth::model::matching_encoder::DepthBinning;
+use manydepth::model::DepthBinning;
 
 /// What one step computes and how: the published trainer's loss options.
 #[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]

@@ -10,10 +10,8 @@ use burn::tensor::ops::{InterpolateMode, InterpolateOptions};
 use burn::tensor::{Device, Gradients, Tensor};
 use manydepth::checkpoint::{official_name, Network};
 use manydepth::geometry::DepthRange;
-use manydepth::model::depth_decoder::DepthDecoder;
-use manydepth::model::matching_encoder::{
-    depth_bins, MatchingIntrinsics, MatchingOutput, ResnetEncoderMatching,
-};
+use manydepth::model::DepthDecoder;
+use manydepth::model::{depth_bins, MatchingIntrinsics, MatchingOutput, ResnetEncoderMatching};
 use manydepth::model::{MonoDepth, PoseNet};
 use manydepth::paths::{self, PathVisitor};
 use manydepth::{ManyDepth, ModelConfig, ModelParts};

@@ -6,7 +6,7 @@ use std::path::Path;
 use burn::tensor::Device;
 use manydepth::checkpoint::{load_imagenet, load_network, network_path, read_config};
 use manydepth::geometry::DepthRange;
-use manydepth::model::resnet::ResnetDepth;
+use manydepth::model::ResnetDepth;
 
 use super::options::{EncoderInit, LoadWeights, Network, TrainOptions};
 use crate::error::{Error, Result};

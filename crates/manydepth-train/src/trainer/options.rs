@@ -7,7 +7,7 @@
 
 use std::path::{Path, PathBuf};
 
-use manydepth::model::resnet::ResnetDepth;
+use manydepth::model::ResnetDepth;
 use manydepth::{DepthRange, ModelConfig};
 
 pub use crate::data::source::{DataOptions, Dataset, Split};

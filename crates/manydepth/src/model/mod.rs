@@ -1,19 +1,28 @@
 //! The ManyDepth networks and the bundle that runs them together.
 
 pub(crate) mod batch_norm;
-pub mod depth_decoder;
-pub mod matching_encoder;
-pub mod pose;
-pub mod resnet;
+pub(crate) mod depth_decoder;
+pub(crate) mod matching_encoder;
+mod pose;
+pub(crate) mod resnet;
 
 use burn::module::Module;
 use burn::tensor::{Device, Tensor};
 
 use crate::geometry::{transformation_from_parameters, DepthRange};
-use depth_decoder::{DepthDecoder, DepthDecoderConfig};
-use matching_encoder::{DepthBinning, MatchingConfig, ResnetEncoderMatching};
-use pose::{PoseDecoder, PoseDecoderConfig, PoseOutput};
-use resnet::{ResnetDepth, ResnetEncoder, ResnetEncoderConfig};
+use depth_decoder::DepthDecoderConfig;
+use matching_encoder::MatchingConfig;
+use pose::PoseDecoderConfig;
+use resnet::ResnetEncoderConfig;
+
+pub use self::{
+    depth_decoder::DepthDecoder,
+    matching_encoder::{
+        depth_bins, DepthBinning, Lookup, MatchingIntrinsics, MatchingOutput, ResnetEncoderMatching,
+    },
+    pose::{PoseDecoder, PoseOutput},
+    resnet::{ResnetDepth, ResnetEncoder},
+};
 
 /// Everything that fixes the shapes of a ManyDepth model, stored beside its weights.
 #[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]

@@ -51,7 +51,7 @@ pub struct PoseOutput {
 impl PoseDecoder {
     /// # Shapes
     /// - `last_features`: `[batch, encoder_channels, h, w]`
-    pub fn forward(&self, last_features: Tensor<4>) -> PoseOutput {
+    pub(crate) fn forward(&self, last_features: Tensor<4>) -> PoseOutput {
         let mut x = last_features;
         for (i, conv) in self.net.iter().enumerate() {
             x = conv.forward(x);

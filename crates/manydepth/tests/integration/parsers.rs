@@ -2,11 +2,10 @@
 //! safetensors headers and files, and official `.pth` checkpoints. Random text and random edits of real
 //! files must give a value or an error, never a panic. Cases per parser: `MANYDEPTH_FUZZ_CASES`.
 
-use std::path::Path;
 use std::sync::OnceLock;
 
-use manydepth::checkpoint::{load_network, safetensors_metadata, Network};
-use manydepth::image::decode_rgb;
+use manydepth::checkpoint::{load_network, read_config, Network};
+use manydepth::image::load_rgb;
 use manydepth::{Intrinsics, ManyDepth};
 use manydepth_testkit::mutation::{apply, cases, edits};
 use manydepth_testkit::{model_config, reference, shared_if_present, test_device};
@@ -22,24 +21,39 @@ fn pth_seed() -> Option<&'static [u8]> {
     .as_deref()
 }
 
-/// A small model's pose decoder saved by this crate as safetensors.
-fn safetensors_seed() -> &'static [u8] {
-    static SEED: OnceLock<Vec<u8>> = OnceLock::new();
-    SEED.get_or_init(|| {
+/// A small model's encoder and pose decoder saved by this crate as safetensors.
+fn saved_seeds() -> &'static (Vec<u8>, Vec<u8>) {
+    static SEEDS: OnceLock<(Vec<u8>, Vec<u8>)> = OnceLock::new();
+    SEEDS.get_or_init(|| {
         let dir = tempfile::tempdir().unwrap();
         let config = manydepth::ModelConfig {
-            resnet: manydepth::model::resnet::ResnetDepth::R18,
+            resnet: manydepth::model::ResnetDepth::R18,
             height: 64,
             width: 64,
             num_depth_bins: 4,
-            binning: manydepth::model::matching_encoder::DepthBinning::Linear,
+            binning: manydepth::model::DepthBinning::Linear,
             bins: manydepth::DepthRange { min: 1.0, max: 9.0 },
         };
         ManyDepth::new(config, false, &test_device())
             .save(dir.path())
             .unwrap();
-        std::fs::read(dir.path().join("pose.safetensors")).unwrap()
+        let read = |name: &str| std::fs::read(dir.path().join(name)).unwrap();
+        (read("encoder.safetensors"), read("pose.safetensors"))
     })
+}
+
+/// The header (length and JSON, the model's configuration in its metadata) of the encoder.
+fn header_seed() -> &'static [u8] {
+    let bytes = &saved_seeds().0;
+    let len = u64::from_le_bytes(bytes[..8].try_into().unwrap()) as usize;
+    &bytes[..8 + len]
+}
+
+/// Writes `bytes` to a fresh folder as `name` and gives the folder.
+fn written(name: &str, bytes: &[u8]) -> tempfile::TempDir {
+    let dir = tempfile::tempdir().unwrap();
+    std::fs::write(dir.path().join(name), bytes).unwrap();
+    dir
 }
 
 /// A small JPEG frame.
@@ -60,16 +74,15 @@ fn jpeg_seed() -> &'static [u8] {
 
 /// Loads mutated checkpoint bytes as the pose decoder, from a file with `extension`.
 fn load_pose(bytes: &[u8], extension: &str) {
-    let dir = tempfile::tempdir().unwrap();
-    let path = dir.path().join(format!("pose.{extension}"));
-    std::fs::write(&path, bytes).unwrap();
+    let name = format!("pose.{extension}");
+    let dir = written(&name, bytes);
     let fresh = ManyDepth::new(model_config(64, 64), false, &test_device())
         .into_parts()
         .pose
         .expect("a fresh model has its pose network")
         .decoder;
     // Any outcome but a panic.
-    let _ = load_network(fresh, Path::new(&path), Network::Pose);
+    let _ = load_network(fresh, &dir.path().join(name), Network::Pose);
 }
 
 proptest! {
@@ -87,7 +100,8 @@ proptest! {
 
     #[test]
     fn safetensors_headers(e in edits(8)) {
-        let _ = safetensors_metadata(&apply(safetensors_seed(), &e));
+        let dir = written("encoder.safetensors", &apply(header_seed(), &e));
+        let _ = read_config(dir.path(), None);
     }
 
     /// Any matrix, extremes of f64 included, is a camera or refused; an accepted one is a
@@ -109,13 +123,16 @@ proptest! {
 
     #[test]
     fn colour_images(e in edits(6)) {
-        let _ = decode_rgb(&apply(jpeg_seed(), &e));
+        let dir = written("frame.jpg", &apply(jpeg_seed(), &e));
+        let _ = load_rgb(&dir.path().join("frame.jpg"));
     }
 }
 
 #[test]
-fn the_image_seed_decodes() {
-    assert!(decode_rgb(jpeg_seed()).is_ok());
+fn the_seeds_parse() {
+    assert!(load_rgb(&written("frame.jpg", jpeg_seed()).path().join("frame.jpg")).is_ok());
+    let config = read_config(written("encoder.safetensors", header_seed()).path(), None);
+    assert_eq!(config.unwrap().num_depth_bins, 4);
 }
 
 proptest! {
@@ -124,7 +141,7 @@ proptest! {
 
     #[test]
     fn safetensors_files(e in edits(4)) {
-        load_pose(&apply(safetensors_seed(), &e), "safetensors");
+        load_pose(&apply(&saved_seeds().1, &e), "safetensors");
     }
 
     /// Edits in the zip's first entries (the pickled state dict) or in its central directory
