@@ -34,7 +34,7 @@ fn recipe_section(results: &ExperimentResults) -> String {
     let seeds: Vec<String> = results.seeds.iter().map(u64::to_string).collect();
     let mut s = format!(
         "# ManyDepth on synthetic driving sequences\n\n\
-         Data: `manydepth synth`, {} sequences of {} frames rendered at {}x{} (data seed {}), {} \
+         Data: `manydepth-lab synth`, {} sequences of {} frames rendered at {}x{} (data seed {}), {} \
          test frames from {} held-out sequences; eigen_benchmark protocol (every pixel with \
          ground truth, depth capped to [0.001, 80] m, per-image median scaling).\n\
          Networks at {}x{}, batch {}, ResNet-18 {}, Adam {:e}, teacher and pose network \

@@ -1,4 +1,4 @@
-//! `manydepth experiment`: the proof that training learns depth, on `synth` data with ground
+//! `manydepth-lab experiment`: the proof that training learns depth, on `synth` data with ground
 //! truth. Generates the data, trains ManyDepth (and the ablation without motion masking) from
 //! several seeds, evaluates every `--eval-every` steps in every mode, and writes `results.md`,
 //! `results.json` and a plot of the learning curves (beside the published code's, given its
@@ -237,7 +237,7 @@ pub struct ExperimentResults {
     pub findings: Vec<Finding>,
 }
 
-/// `manydepth experiment`.
+/// `manydepth-lab experiment`.
 pub fn run(opts: &ExperimentOptions) -> Result<()> {
     opts.validate()?;
     let device = opts.device.open()?;

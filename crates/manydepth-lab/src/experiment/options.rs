@@ -18,7 +18,7 @@ use manydepth_train::TrainOptions;
 use super::Variant;
 use crate::synth::SynthOptions;
 
-/// `manydepth experiment`'s options.
+/// `manydepth-lab experiment`'s options.
 #[derive(Debug, Clone, clap::Args)]
 pub struct ExperimentOptions {
     /// Folder for the data, the runs and the results.

@@ -1,4 +1,4 @@
-//! `manydepth synth`: synthetic driving sequences with ground truth, written in the KITTI raw
+//! `manydepth-lab synth`: synthetic driving sequences with ground truth, written in the KITTI raw
 //! layout so that `train --dataset kitti`, `export-gt --split eigen-benchmark` and `eval` read
 //! them unchanged.
 //!
@@ -33,7 +33,7 @@ use manydepth_cli::values::{count, number32};
 pub use render::{Camera, Frame};
 pub use world::{World, WorldOptions};
 
-/// The options of `manydepth synth`.
+/// The options of `manydepth-lab synth`.
 #[derive(Debug, Clone, clap::Args, serde::Serialize, serde::Deserialize)]
 pub struct SynthOptions {
     /// Output folder.
@@ -238,7 +238,7 @@ pub fn write_frame(frame: &Frame, drive: &Path, t: usize, max_depth: f32) -> Res
     Ok(())
 }
 
-/// `manydepth synth`.
+/// `manydepth-lab synth`.
 pub fn run(opts: &SynthOptions) -> Result<()> {
     let start = std::time::Instant::now();
     let manifest = run_synth(opts)?;
