@@ -4,8 +4,7 @@
 use std::path::PathBuf;
 
 use anyhow::{bail, Result};
-use manydepth::model::DepthBinning;
-use manydepth::model::ResnetDepth;
+use manydepth::model::{DepthBinning, ResnetDepth};
 use manydepth::{DepthRange, DeviceSpec};
 use manydepth_train::step::StepConfig;
 use manydepth_train::trainer::options::{

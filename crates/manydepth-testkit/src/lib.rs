@@ -285,6 +285,29 @@ pub fn assert_refused(run: &std::process::Output, needle: &str) {
     );
 }
 
+/// Every file under `dir` by its path relative to `dir`, with its bytes (FIFOs and devices by
+/// their kind), in path order: to show that what was there is byte-identical afterwards, or
+/// that two folders hold the same files.
+pub fn snapshot(dir: &Path) -> Vec<(PathBuf, Vec<u8>)> {
+    let mut all = vec![];
+    let mut stack = vec![dir.to_path_buf()];
+    while let Some(d) = stack.pop() {
+        for e in std::fs::read_dir(&d).unwrap().flatten() {
+            let (p, t) = (e.path(), e.file_type().unwrap());
+            let name = p.strip_prefix(dir).unwrap().to_path_buf();
+            if t.is_dir() {
+                stack.push(p);
+            } else if t.is_file() {
+                all.push((name, std::fs::read(&p).unwrap()));
+            } else {
+                all.push((name, b"special".to_vec()));
+            }
+        }
+    }
+    all.sort();
+    all
+}
+
 /// Random edits of a seed file, for property tests of parsers: each edit replaces, inserts or
 /// removes one byte at a position, and the result may be cut short.
 pub mod mutation {

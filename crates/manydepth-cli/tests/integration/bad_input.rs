@@ -8,7 +8,7 @@ use manydepth::checkpoint::{load_model, LoadOptions, Need};
 use manydepth::ManyDepth;
 use manydepth_testkit::*;
 
-use crate::common::{manydepth, s, snapshot, train_command};
+use crate::common::{manydepth, s, train_command};
 
 /// Every file under `dir`, recursively.
 pub(crate) fn files(dir: &Path) -> Vec<PathBuf> {

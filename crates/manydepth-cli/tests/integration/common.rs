@@ -1,7 +1,7 @@
-//! What the modules' tests share: running the program, the state of a folder, a small training
-//! run, waiting on a child process.
+//! What the modules' tests share: running the program, a small training run, waiting on a child
+//! process.
 
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use std::process::{Command, Output};
 
 /// Runs `manydepth` with `args` to its end.
@@ -14,27 +14,6 @@ pub(crate) fn manydepth(args: &[&str]) -> Output {
 
 pub(crate) fn s(p: &Path) -> &str {
     p.to_str().unwrap()
-}
-
-/// Every file under `dir` with its bytes (FIFOs and devices by their kind), to show that what
-/// was there is byte-identical afterwards.
-pub(crate) fn snapshot(dir: &Path) -> Vec<(PathBuf, Vec<u8>)> {
-    let mut all = vec![];
-    let mut stack = vec![dir.to_path_buf()];
-    while let Some(d) = stack.pop() {
-        for e in std::fs::read_dir(&d).unwrap().flatten() {
-            let (p, t) = (e.path(), e.file_type().unwrap());
-            if t.is_dir() {
-                stack.push(p);
-            } else if t.is_file() {
-                all.push((p.clone(), std::fs::read(&p).unwrap()));
-            } else {
-                all.push((p, b"special".to_vec()));
-            }
-        }
-    }
-    all.sort();
-    all
 }
 
 /// `manydepth train` on a folder of frames at 96x64, logging under `runs`; the caller adds the

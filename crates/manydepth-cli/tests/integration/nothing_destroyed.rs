@@ -9,7 +9,7 @@ use std::process::{Command, Output};
 
 use manydepth_testkit::*;
 
-use crate::common::{manydepth, s, snapshot, train_command, wait_until};
+use crate::common::{manydepth, s, train_command, wait_until};
 
 /// A FIFO of our own, in `dir`.
 fn fifo(dir: &Path, name: &str) -> PathBuf {

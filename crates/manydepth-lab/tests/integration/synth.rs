@@ -2,9 +2,10 @@
 //! lets a run's data be rendered again on another machine instead of copied), another seed other
 //! worlds.
 
-use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use std::process::Command;
+
+use manydepth_testkit::{assert_success, snapshot};
 
 /// Renders a tiny data set with `seed` into `data` under `parent` (one relative name for every
 /// render: the options recorded in `synth.json` include it), and gives that folder.
@@ -24,43 +25,22 @@ fn render(parent: &Path, seed: &str) -> PathBuf {
         .args(["--frames", "4", "--width", "64", "--height", "32"])
         .output()
         .expect("run manydepth-lab synth");
-    assert!(
-        run.status.success(),
-        "{}",
-        String::from_utf8_lossy(&run.stderr)
-    );
+    assert_success(&run);
     parent.join("data")
-}
-
-/// Every file under `root` by its relative path, with its bytes.
-fn files(root: &Path) -> BTreeMap<PathBuf, Vec<u8>> {
-    let mut found = BTreeMap::new();
-    let mut folders = vec![root.to_path_buf()];
-    while let Some(folder) = folders.pop() {
-        for entry in std::fs::read_dir(folder).unwrap() {
-            let path = entry.unwrap().path();
-            if path.is_dir() {
-                folders.push(path);
-            } else {
-                let bytes = std::fs::read(&path).unwrap();
-                found.insert(path.strip_prefix(root).unwrap().to_path_buf(), bytes);
-            }
-        }
-    }
-    found
 }
 
 #[test]
 fn the_same_seed_renders_the_same_bytes() {
     let tmp = tempfile::tempdir().unwrap();
     let [a, b, c] = [("a", "3"), ("b", "3"), ("c", "4")]
-        .map(|(name, seed)| files(&render(&tmp.path().join(name), seed)));
+        .map(|(name, seed)| snapshot(&render(&tmp.path().join(name), seed)));
+    let paths = |s: &[(PathBuf, Vec<u8>)]| s.iter().map(|(p, _)| p.clone()).collect::<Vec<_>>();
     assert!(
         a.len() > 4,
         "frames, depths and split files: {:?}",
-        a.keys()
+        paths(&a)
     );
     assert!(a == b, "two renders with seed 3 differ");
-    assert_eq!(a.keys().collect::<Vec<_>>(), c.keys().collect::<Vec<_>>());
+    assert_eq!(paths(&a), paths(&c));
     assert!(a != c, "seeds 3 and 4 rendered the same data");
 }

@@ -10,9 +10,10 @@ use burn::tensor::ops::{InterpolateMode, InterpolateOptions};
 use burn::tensor::{Device, Gradients, Tensor};
 use manydepth::checkpoint::{official_name, Network};
 use manydepth::geometry::DepthRange;
-use manydepth::model::DepthDecoder;
-use manydepth::model::{depth_bins, MatchingIntrinsics, MatchingOutput, ResnetEncoderMatching};
-use manydepth::model::{MonoDepth, PoseNet};
+use manydepth::model::{
+    depth_bins, DepthDecoder, MatchingIntrinsics, MatchingOutput, MonoDepth, PoseNet,
+    ResnetEncoderMatching,
+};
 use manydepth::paths::{self, PathVisitor};
 use manydepth::{ManyDepth, ModelConfig, ModelParts};
 

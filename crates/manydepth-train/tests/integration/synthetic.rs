@@ -3,8 +3,7 @@
 
 use burn::tensor::{Device, Tensor, TensorData};
 use manydepth::geometry::DepthRange;
-use manydepth::model::DepthBinning;
-use manydepth::model::ResnetDepth;
+use manydepth::model::{DepthBinning, ResnetDepth};
 use manydepth::{Intrinsics, ModelConfig};
 use manydepth_train::data::batch::{camera_pyramid, Batch, BatchTruth, FrameImages, SCALES};
 

@@ -6,9 +6,7 @@ use std::path::Path;
 use burn::tensor::Tensor;
 use manydepth::checkpoint::{load_model, LoadOptions, Need};
 use manydepth::geometry::Intrinsics;
-use manydepth::model::DepthBinning;
-use manydepth::model::ResnetDepth;
-use manydepth::model::{ManyDepth, ModelConfig};
+use manydepth::model::{DepthBinning, ManyDepth, ModelConfig, ResnetDepth};
 use manydepth::Mode;
 use manydepth_testkit::*;
 

@@ -4,8 +4,7 @@ use burn::tensor::{Device, Tensor};
 use manydepth::checkpoint::{load_model, LoadOptions, Need};
 use manydepth::geometry::Intrinsics;
 use manydepth::image::load_rgb;
-use manydepth::model::ManyDepth;
-use manydepth::model::MatchingIntrinsics;
+use manydepth::model::{ManyDepth, MatchingIntrinsics};
 use manydepth::Mode;
 use manydepth_testkit::*;
 
