@@ -59,6 +59,18 @@ impl TrainModels {
         })
     }
 
+    /// The networks with the teacher's and the pose network's parameters fixed, for the steps
+    /// after the freeze: their passes record no graph. (The frozen step detaches their
+    /// outputs, but a recorded graph that no backward pass consumes keeps its activations: the
+    /// memory grew by about 130 MB a step at 192x64 until the run was killed.)
+    pub fn freeze_teacher_and_pose(self) -> Self {
+        TrainModels {
+            pose: self.pose.set_require_grad(false),
+            mono: self.mono.set_require_grad(false),
+            ..self
+        }
+    }
+
     /// The networks as the model `infer` and `eval` use (no autodiff), with the cost volume's
     /// learned range in `config` (which must be the one the networks were built with).
     pub fn to_model(&self, config: ModelConfig) -> manydepth::Result<ManyDepth> {

@@ -256,6 +256,10 @@ impl Trainer {
                 (models, Adam::init(), state, None)
             }
         };
+        let models = match state.teacher_frozen {
+            true => models.freeze_teacher_and_pose(),
+            false => models,
+        };
         let shape = options.model_config(bins);
         let replicas = Replicas::new(|d| TrainModels::new(shape, d), &devices[1..]);
         Ok(Trainer {
@@ -458,6 +462,7 @@ impl Trainer {
         self.state.teacher_frozen = true;
         self.state.teacher_frozen_at = Some(self.state.step);
         self.state.lr_base_epoch = self.state.epoch;
+        self.models = self.models.take().map(TrainModels::freeze_teacher_and_pose);
         self.optim = Adam::init();
     }
 

@@ -61,3 +61,27 @@ fn the_true_depth_control_trains_the_pose_network_alone() {
     let out = data_parallel_step(&[&models], vec![data], &[ctx], false);
     assert!(out.bin_targets.is_none());
 }
+
+#[test]
+fn the_frozen_teacher_and_pose_network_record_no_graph() {
+    // A pass recorded for autodiff but never differentiated keeps its activations: frozen
+    // networks whose passes were recorded grew a run's memory step by step until it was killed.
+    let device = test_device().autodiff();
+    let data = batch(&device);
+    let (current, previous) = (
+        data.frames[&0].color_aug.clone(),
+        data.frames[&-1].color_aug.clone(),
+    );
+    // Whether each output of both networks' passes is part of a recorded graph.
+    let tracked = |models: &TrainModels| {
+        let disp = models.mono.forward(current.clone());
+        let pose = models.pose.forward(previous.clone(), current.clone());
+        let mut outputs = disp.to_vec();
+        outputs.extend([pose.axisangle, pose.translation]);
+        outputs.iter().map(Tensor::is_tracked).collect::<Vec<_>>()
+    };
+    let models = TrainModels::new(config(), &device);
+    assert_eq!(tracked(&models), [true; 6], "before the freeze");
+    let models = models.freeze_teacher_and_pose();
+    assert_eq!(tracked(&models), [false; 6], "after the freeze");
+}
