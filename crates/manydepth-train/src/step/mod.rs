@@ -139,7 +139,8 @@ pub struct StepContext<'a> {
     pub config: &'a StepConfig,
     /// The cost volume's current range.
     pub trackers: DepthRange,
-    /// False once the teacher and pose networks are frozen.
+    /// False once the teacher and pose networks are frozen; their networks should then be
+    /// [`TrainModels::freeze_teacher_and_pose`]'s, or every step keeps their recorded passes.
     pub train_teacher_and_pose: bool,
     /// One per sample.
     pub augmentation: &'a [MatchingAugmentation],
