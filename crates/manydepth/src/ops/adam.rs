@@ -93,7 +93,7 @@ mod flex {
     use rayon::prelude::*;
 
     use super::{AdamBackend, AdamStep};
-    use crate::ops::host_f32;
+    use crate::ops::{host_f32, wide};
 
     /// Elements per parallel task: large enough that scheduling costs nothing beside the
     /// memory traffic.
@@ -150,12 +150,17 @@ mod flex {
                 .zip(b.par_chunks_mut(CHUNK))
                 .zip(grad.par_chunks(CHUNK))
                 .for_each(|(((p, a), b), g)| {
-                    for (((p, a), b), &g) in p.iter_mut().zip(a).zip(b).zip(g) {
-                        *a = *a * beta_1 + g * keep_1;
-                        *b = *b * beta_2 + g * g * keep_2;
-                        let update = *a * factor / (b.sqrt() + shift);
-                        *p -= update * learning_rate;
-                    }
+                    wide(
+                        #[inline(always)]
+                        || {
+                            for (((p, a), b), &g) in p.iter_mut().zip(a).zip(b).zip(g) {
+                                *a = *a * beta_1 + g * keep_1;
+                                *b = *b * beta_2 + g * g * keep_2;
+                                let update = *a * factor / (b.sqrt() + shift);
+                                *p -= update * learning_rate;
+                            }
+                        },
+                    )
                 });
             (param, m1, m2)
         }

@@ -177,7 +177,7 @@ mod flex {
     use rayon::prelude::*;
 
     use super::BatchNormBackend;
-    use crate::ops::host_f32;
+    use crate::ops::{host_f32, wide};
 
     /// Every plane of `values` (`[batch, channels, plane]`) grouped by channel.
     fn by_channel(values: &mut [f32], channels: usize, plane: usize) -> Vec<Vec<&mut [f32]>> {
@@ -219,22 +219,30 @@ mod flex {
                 .into_par_iter()
                 .enumerate()
                 .map(|(c, outputs)| {
-                    let sum: f64 = planes(&x, c, channels, plane)
-                        .map(|p| p.iter().map(|&v| v as f64).sum::<f64>())
-                        .sum();
-                    let mean = sum / n;
-                    let squares: f64 = planes(&x, c, channels, plane)
-                        .map(|p| p.iter().map(|&v| (v as f64 - mean).powi(2)).sum::<f64>())
-                        .sum();
-                    let variance = squares / n;
-                    let scale = gamma[c] as f64 / (variance + epsilon).sqrt();
-                    let (scale, shift) = (scale as f32, (beta[c] as f64 - mean * scale) as f32);
-                    for (dst, src) in outputs.into_iter().zip(planes(&x, c, channels, plane)) {
-                        dst.iter_mut()
-                            .zip(src)
-                            .for_each(|(d, v)| *d = v * scale + shift);
-                    }
-                    (mean as f32, variance as f32)
+                    wide(
+                        #[inline(always)]
+                        || {
+                            let sum: f64 = planes(&x, c, channels, plane)
+                                .map(|p| p.iter().map(|&v| v as f64).sum::<f64>())
+                                .sum();
+                            let mean = sum / n;
+                            let squares: f64 = planes(&x, c, channels, plane)
+                                .map(|p| p.iter().map(|&v| (v as f64 - mean).powi(2)).sum::<f64>())
+                                .sum();
+                            let variance = squares / n;
+                            let scale = gamma[c] as f64 / (variance + epsilon).sqrt();
+                            let (scale, shift) =
+                                (scale as f32, (beta[c] as f64 - mean * scale) as f32);
+                            for (dst, src) in
+                                outputs.into_iter().zip(planes(&x, c, channels, plane))
+                            {
+                                dst.iter_mut()
+                                    .zip(src)
+                                    .for_each(|(d, v)| *d = v * scale + shift);
+                            }
+                            (mean as f32, variance as f32)
+                        },
+                    )
                 })
                 .collect();
             let (mean, variance) = statistics.into_iter().unzip();
@@ -263,31 +271,37 @@ mod flex {
                 .into_par_iter()
                 .enumerate()
                 .map(|(c, outputs)| {
-                    let (m, inv_std) =
-                        (mean[c] as f64, 1.0 / (variance[c] as f64 + epsilon).sqrt());
-                    // d beta = sum(dy), d gamma = sum(dy * x_hat).
-                    let (mut sum_dy, mut sum_dy_xhat) = (0f64, 0f64);
-                    for (xs, gs) in
-                        planes(&x, c, channels, plane).zip(planes(&grad, c, channels, plane))
-                    {
-                        for (&v, &g) in xs.iter().zip(gs) {
-                            sum_dy += g as f64;
-                            sum_dy_xhat += g as f64 * (v as f64 - m) * inv_std;
-                        }
-                    }
-                    // dx = gamma inv_std (dy - mean(dy) - x_hat mean(dy x_hat))
-                    let k = (gamma[c] as f64 * inv_std) as f32;
-                    let (mean_dy, mean_dy_xhat) = ((sum_dy / n) as f32, (sum_dy_xhat / n) as f32);
-                    let (m, inv_std) = (m as f32, inv_std as f32);
-                    let inputs =
-                        planes(&x, c, channels, plane).zip(planes(&grad, c, channels, plane));
-                    for (dst, (xs, gs)) in outputs.into_iter().zip(inputs) {
-                        for ((d, &v), &g) in dst.iter_mut().zip(xs).zip(gs) {
-                            let x_hat = (v - m) * inv_std;
-                            *d = k * (g - mean_dy - x_hat * mean_dy_xhat);
-                        }
-                    }
-                    (sum_dy_xhat as f32, sum_dy as f32)
+                    wide(
+                        #[inline(always)]
+                        || {
+                            let (m, inv_std) =
+                                (mean[c] as f64, 1.0 / (variance[c] as f64 + epsilon).sqrt());
+                            // d beta = sum(dy), d gamma = sum(dy * x_hat).
+                            let (mut sum_dy, mut sum_dy_xhat) = (0f64, 0f64);
+                            for (xs, gs) in planes(&x, c, channels, plane)
+                                .zip(planes(&grad, c, channels, plane))
+                            {
+                                for (&v, &g) in xs.iter().zip(gs) {
+                                    sum_dy += g as f64;
+                                    sum_dy_xhat += g as f64 * (v as f64 - m) * inv_std;
+                                }
+                            }
+                            // dx = gamma inv_std (dy - mean(dy) - x_hat mean(dy x_hat))
+                            let k = (gamma[c] as f64 * inv_std) as f32;
+                            let (mean_dy, mean_dy_xhat) =
+                                ((sum_dy / n) as f32, (sum_dy_xhat / n) as f32);
+                            let (m, inv_std) = (m as f32, inv_std as f32);
+                            let inputs = planes(&x, c, channels, plane)
+                                .zip(planes(&grad, c, channels, plane));
+                            for (dst, (xs, gs)) in outputs.into_iter().zip(inputs) {
+                                for ((d, &v), &g) in dst.iter_mut().zip(xs).zip(gs) {
+                                    let x_hat = (v - m) * inv_std;
+                                    *d = k * (g - mean_dy - x_hat * mean_dy_xhat);
+                                }
+                            }
+                            (sum_dy_xhat as f32, sum_dy as f32)
+                        },
+                    )
                 })
                 .collect();
             let (grad_gamma, grad_beta) = sums.into_iter().unzip();

@@ -7,6 +7,8 @@
 
 use rayon::prelude::*;
 
+use super::wide;
+
 /// Shapes of one cost-volume call, batch first.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub(crate) struct CostVolumeDims {
@@ -111,7 +113,10 @@ pub(crate) fn cost_volume_cpu(
                 .for_each(|((costs, counts), &depth)| frame.accumulate(depth, costs, counts));
         }
         let miss = &mut missing[b * planes * plane..(b + 1) * planes * plane];
-        finish(vol, &counts, miss, planes, plane);
+        wide(
+            #[inline(always)]
+            || finish(vol, &counts, miss, planes, plane),
+        );
     }
     CostVolumeOutputs { volume, missing }
 }
@@ -139,17 +144,20 @@ impl Frame<'_> {
         if h <= 2 * BORDER || w <= 2 * BORDER {
             return;
         }
-        pulp::Arch::new().dispatch(|| {
-            for y in BORDER..h - BORDER {
-                for x in BORDER..w - BORDER {
-                    let i = y * w + x;
-                    if let Some(diff) = self.cost(depth, x, y) {
-                        costs[i] += diff;
-                        counts[i] += 1;
+        wide(
+            #[inline(always)]
+            || {
+                for y in BORDER..h - BORDER {
+                    for x in BORDER..w - BORDER {
+                        let i = y * w + x;
+                        if let Some(diff) = self.cost(depth, x, y) {
+                            costs[i] += diff;
+                            counts[i] += 1;
+                        }
                     }
                 }
-            }
-        })
+            },
+        )
     }
 
     /// The channel-mean distance between the current features at pixel (x, y) and the lookup
@@ -209,6 +217,7 @@ impl Frame<'_> {
 }
 
 /// Averages over contributing frames, marks missing entries and fills them with the pixel max.
+#[inline(always)]
 fn finish(vol: &mut [f32], counts: &[u16], missing: &mut [f32], planes: usize, plane: usize) {
     for (v, &n) in vol.iter_mut().zip(counts) {
         *v /= n as f32 + 1e-7;

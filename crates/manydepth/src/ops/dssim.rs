@@ -147,9 +147,13 @@ mod flex {
     use rayon::prelude::*;
 
     use super::{DssimBackend, C1, C2};
-    use crate::ops::{host_f32, reflect_index};
+    use crate::ops::{host_f32, reflect_index, wide};
+
+    // Each plane's work runs in `wide`, and every function it calls is `#[inline(always)]`:
+    // one left to the inliner would be built for the baseline vectors.
 
     /// One plane padded by one reflected pixel, as f64 for the moment sums.
+    #[inline(always)]
     fn reflect_pad(plane: &[f32], h: usize, w: usize) -> Vec<f64> {
         let wp = w + 2;
         let mut out = Vec::with_capacity((h + 2) * wp);
@@ -165,6 +169,7 @@ mod flex {
     /// The sums over every 3x3 window of a `height x width` plane: `(height - 2) x (width -
     /// 2)`, as a pass along the rows and one down the columns, so that each value is read a
     /// few times rather than nine.
+    #[inline(always)]
     fn box_sums(plane: &[f64], height: usize, width: usize) -> Vec<f64> {
         let w = width - 2;
         let mut across = Vec::with_capacity(height * w);
@@ -186,6 +191,7 @@ mod flex {
     }
 
     /// The elementwise product of two planes.
+    #[inline(always)]
     fn times(a: &[f64], b: &[f64]) -> Vec<f64> {
         a.iter().zip(b).map(|(a, b)| a * b).collect()
     }
@@ -203,6 +209,7 @@ mod flex {
 
     impl Window {
         /// From the window's sums of x, y, x², y² and xy.
+        #[inline(always)]
         fn new([sx, sy, sxx, syy, sxy]: [f64; 5]) -> Self {
             const NINTH: f64 = 1.0 / 9.0;
             let (mx, my) = (sx * NINTH, sy * NINTH);
@@ -221,6 +228,7 @@ mod flex {
             }
         }
 
+        #[inline(always)]
         fn ssim(&self) -> f64 {
             self.n1 * self.n2 / (self.d1 * self.d2)
         }
@@ -235,6 +243,7 @@ mod flex {
     }
 
     impl Moments {
+        #[inline(always)]
         fn new(x: &[f32], y: &[f32], h: usize, w: usize) -> Self {
             let (xp, yp) = (reflect_pad(x, h, w), reflect_pad(y, h, w));
             let sums = [
@@ -248,21 +257,25 @@ mod flex {
         }
 
         /// The window sums along output row `row` of a plane `w` wide.
+        #[inline(always)]
         fn row(&self, row: usize, w: usize) -> [&[f64]; 5] {
             self.sums.each_ref().map(|s| &s[row * w..][..w])
         }
     }
 
     /// The window at column `col` of a row of [`Moments::row`].
+    #[inline(always)]
     fn window(sums: &[&[f64]; 5], col: usize) -> Window {
         Window::new(sums.map(|s| s[col]))
     }
 
     /// (1 - SSIM) / 2 before clamping.
+    #[inline(always)]
     fn unclamped(ssim: f64) -> f64 {
         (1.0 - ssim) / 2.0
     }
 
+    #[inline(always)]
     fn forward_plane(x: &[f32], y: &[f32], h: usize, w: usize) -> Vec<f32> {
         let moments = Moments::new(x, y, h, w);
         let mut out = vec![0f32; h * w];
@@ -276,6 +289,7 @@ mod flex {
         out
     }
 
+    #[inline(always)]
     fn backward_plane(
         x: &[f32],
         y: &[f32],
@@ -317,19 +331,23 @@ mod flex {
         // Each padded pixel collects the coefficients of the (up to 9) windows containing it:
         // the 3x3 sums of the zero-bordered planes.
         let [a_x, a_y, square, product] = coef.map(|plane| box_sums(&plane, h + 4, w + 4));
-        // One image's gradient from its own mean's coefficients, its values and the other's.
-        let gradient = |mean: &[f64], own: &[f64], other: &[f64]| {
-            let padded: Vec<f64> = (0..(h + 2) * wp)
-                .map(|i| mean[i] + 2.0 * own[i] * square[i] + other[i] * product[i])
-                .collect();
-            fold(&padded, h, w)
-        };
+        // Each image's gradient from its own mean's coefficients, its values and the other's.
         let (xp, yp) = (&moments.xp, &moments.yp);
-        (gradient(&a_x, xp, yp), gradient(&a_y, yp, xp))
+        let [gx, gy] = [(&a_x, xp, yp), (&a_y, yp, xp)].map(
+            #[inline(always)]
+            |(mean, own, other)| {
+                let padded: Vec<f64> = (0..(h + 2) * wp)
+                    .map(|i| mean[i] + 2.0 * own[i] * square[i] + other[i] * product[i])
+                    .collect();
+                fold(&padded, h, w)
+            },
+        );
+        (gx, gy)
     }
 
     /// The gradient of [`reflect_pad`]: the padded plane's interior, with its border added
     /// onto the pixels it reflected.
+    #[inline(always)]
     fn fold(gp: &[f64], h: usize, w: usize) -> Vec<f32> {
         let wp = w + 2;
         let mut g = vec![0f64; h * w];
@@ -353,7 +371,12 @@ mod flex {
             let out: Vec<f32> = x
                 .par_chunks_exact(h * w)
                 .zip(y.par_chunks_exact(h * w))
-                .flat_map_iter(|(x, y)| forward_plane(x, y, h, w))
+                .flat_map_iter(|(x, y)| {
+                    wide(
+                        #[inline(always)]
+                        || forward_plane(x, y, h, w),
+                    )
+                })
                 .collect();
             FloatTensor::<Flex>::from_data(TensorData::new(out, shape))
         }
@@ -370,7 +393,12 @@ mod flex {
                 .par_chunks_exact(h * w)
                 .zip(y.par_chunks_exact(h * w))
                 .zip(grad.par_chunks_exact(h * w))
-                .map(|((x, y), g)| backward_plane(x, y, g, h, w))
+                .map(|((x, y), g)| {
+                    wide(
+                        #[inline(always)]
+                        || backward_plane(x, y, g, h, w),
+                    )
+                })
                 .collect();
             let (mut gx, mut gy) = (Vec::with_capacity(x.len()), Vec::with_capacity(x.len()));
             for (a, b) in parts {

@@ -177,7 +177,7 @@ mod flex {
     use rayon::prelude::*;
 
     use super::GridSampleBackend;
-    use crate::ops::host_f32;
+    use crate::ops::{host_f32, wide};
 
     /// Output pixels per parallel task.
     const CHUNK: usize = 4096;
@@ -197,23 +197,28 @@ mod flex {
     }
 
     impl Corners {
-        fn at(gx: f32, gy: f32, h: usize, w: usize) -> Self {
-            let axis = |g: f32, size: usize| {
-                let scale = (size - 1) as f32 / 2.0;
-                let raw = (g + 1.0) * scale;
-                let max = (size - 1) as f32;
-                let clamped = raw.clamp(0.0, max);
-                let slope = if (0.0..=max).contains(&raw) {
-                    scale
-                } else {
-                    0.0
-                };
-                let low = clamped.floor();
-                let high = (low + 1.0).min(max);
-                (low as usize, high as usize, clamped - low, slope)
+        /// Along an axis of `size` pixels, for grid coordinate `g`: the two source indices, the
+        /// fraction between them and the slope.
+        #[inline(always)]
+        fn axis(g: f32, size: usize) -> (usize, usize, f32, f32) {
+            let scale = (size - 1) as f32 / 2.0;
+            let raw = (g + 1.0) * scale;
+            let max = (size - 1) as f32;
+            let clamped = raw.clamp(0.0, max);
+            let slope = if (0.0..=max).contains(&raw) {
+                scale
+            } else {
+                0.0
             };
-            let (x0, x1, fx, sx) = axis(gx, w);
-            let (y0, y1, fy, sy) = axis(gy, h);
+            let low = clamped.floor();
+            let high = (low + 1.0).min(max);
+            (low as usize, high as usize, clamped - low, slope)
+        }
+
+        #[inline(always)]
+        fn at(gx: f32, gy: f32, h: usize, w: usize) -> Self {
+            let (x0, x1, fx, sx) = Self::axis(gx, w);
+            let (y0, y1, fy, sy) = Self::axis(gy, h);
             Self {
                 index: [y0 * w + x0, y0 * w + x1, y1 * w + x0, y1 * w + x1],
                 weight: [
@@ -227,6 +232,7 @@ mod flex {
             }
         }
 
+        #[inline(always)]
         fn sample(&self, plane: &[f32]) -> f32 {
             (0..4).map(|k| plane[self.index[k]] * self.weight[k]).sum()
         }
@@ -247,15 +253,21 @@ mod flex {
             // Tasks are chunks of one image's output pixels; each writes its chunk of every
             // channel plane, so the planes are split per image first.
             out.par_chunks_mut(c * n).enumerate().for_each(|(i, out)| {
-                let (img, grid) = (&image[i * c * h * w..][..c * h * w], &grid[i * 2 * n..]);
-                let planes: Vec<&[f32]> = img.chunks_exact(h * w).collect();
-                let mut rows: Vec<&mut [f32]> = out.chunks_exact_mut(n).collect();
-                for p in 0..n {
-                    let corners = Corners::at(grid[2 * p], grid[2 * p + 1], h, w);
-                    for (row, plane) in rows.iter_mut().zip(&planes) {
-                        row[p] = corners.sample(plane);
-                    }
-                }
+                wide(
+                    #[inline(always)]
+                    || {
+                        let (img, grid) =
+                            (&image[i * c * h * w..][..c * h * w], &grid[i * 2 * n..]);
+                        let planes: Vec<&[f32]> = img.chunks_exact(h * w).collect();
+                        let mut rows: Vec<&mut [f32]> = out.chunks_exact_mut(n).collect();
+                        for p in 0..n {
+                            let corners = Corners::at(grid[2 * p], grid[2 * p + 1], h, w);
+                            for (row, plane) in rows.iter_mut().zip(&planes) {
+                                row[p] = corners.sample(plane);
+                            }
+                        }
+                    },
+                )
             });
             FloatTensor::<Flex>::from_data(TensorData::new(out, [b, c, gh, gw]))
         }
@@ -272,14 +284,19 @@ mod flex {
             out.par_chunks_mut(h * w)
                 .enumerate()
                 .for_each(|(plane, out)| {
-                    let grid = &grid[plane / c * 2 * n..][..2 * n];
-                    let grad = &grad[plane * n..][..n];
-                    for (p, g) in grad.iter().enumerate() {
-                        let corners = Corners::at(grid[2 * p], grid[2 * p + 1], h, w);
-                        for k in 0..4 {
-                            out[corners.index[k]] += g * corners.weight[k];
-                        }
-                    }
+                    wide(
+                        #[inline(always)]
+                        || {
+                            let grid = &grid[plane / c * 2 * n..][..2 * n];
+                            let grad = &grad[plane * n..][..n];
+                            for (p, g) in grad.iter().enumerate() {
+                                let corners = Corners::at(grid[2 * p], grid[2 * p + 1], h, w);
+                                for k in 0..4 {
+                                    out[corners.index[k]] += g * corners.weight[k];
+                                }
+                            }
+                        },
+                    )
                 });
             FloatTensor::<Flex>::from_data(TensorData::new(out, [b, c, h, w]))
         }
@@ -296,22 +313,28 @@ mod flex {
             out.par_chunks_mut(2 * CHUNK)
                 .enumerate()
                 .for_each(|(chunk, out)| {
-                    for (q, d) in out.chunks_exact_mut(2).enumerate() {
-                        let pixel = chunk * CHUNK + q;
-                        let (i, p) = (pixel / n, pixel % n);
-                        let corners = Corners::at(grid[2 * pixel], grid[2 * pixel + 1], h, w);
-                        let [fx, fy] = corners.fraction;
-                        let (mut dx, mut dy) = (0f32, 0f32);
-                        for ch in 0..c {
-                            let plane = &image[(i * c + ch) * h * w..][..h * w];
-                            let v = corners.index.map(|k| plane[k]);
-                            let g = grad[(i * c + ch) * n + p];
-                            dx += g * ((v[1] - v[0]) * (1.0 - fy) + (v[3] - v[2]) * fy);
-                            dy += g * ((v[2] - v[0]) * (1.0 - fx) + (v[3] - v[1]) * fx);
-                        }
-                        d[0] = dx * corners.slope[0];
-                        d[1] = dy * corners.slope[1];
-                    }
+                    wide(
+                        #[inline(always)]
+                        || {
+                            for (q, d) in out.chunks_exact_mut(2).enumerate() {
+                                let pixel = chunk * CHUNK + q;
+                                let (i, p) = (pixel / n, pixel % n);
+                                let corners =
+                                    Corners::at(grid[2 * pixel], grid[2 * pixel + 1], h, w);
+                                let [fx, fy] = corners.fraction;
+                                let (mut dx, mut dy) = (0f32, 0f32);
+                                for ch in 0..c {
+                                    let plane = &image[(i * c + ch) * h * w..][..h * w];
+                                    let v = corners.index.map(|k| plane[k]);
+                                    let g = grad[(i * c + ch) * n + p];
+                                    dx += g * ((v[1] - v[0]) * (1.0 - fy) + (v[3] - v[2]) * fy);
+                                    dy += g * ((v[2] - v[0]) * (1.0 - fx) + (v[3] - v[1]) * fx);
+                                }
+                                d[0] = dx * corners.slope[0];
+                                d[1] = dy * corners.slope[1];
+                            }
+                        },
+                    )
                 });
             FloatTensor::<Flex>::from_data(TensorData::new(out, shape))
         }

@@ -125,9 +125,10 @@ mod flex {
     use rayon::prelude::*;
 
     use super::{pooled, MaxPoolBackend, KERNEL, PADDING, STRIDE};
-    use crate::ops::host_f32;
+    use crate::ops::{host_f32, wide};
 
     /// The input range a window covers along an axis of `n` pixels, for output index `o`.
+    #[inline(always)]
     fn window(o: usize, n: usize) -> std::ops::Range<usize> {
         let start = (o * STRIDE).saturating_sub(PADDING);
         start..(o * STRIDE + KERNEL - PADDING).min(n)
@@ -171,21 +172,27 @@ mod flex {
                 .for_each_init(
                     || vec![0f32; w],
                     |columns, (out, plane)| {
-                        for (oy, row) in out.chunks_exact_mut(ow).enumerate() {
-                            let mut rows = window(oy, h).map(|y| &plane[y * w..][..w]);
-                            columns.copy_from_slice(rows.next().expect("a window has rows"));
-                            for input in rows {
-                                columns
-                                    .iter_mut()
-                                    .zip(input)
-                                    .for_each(|(m, &v)| *m = larger(*m, v));
-                            }
-                            for (ox, o) in row.iter_mut().enumerate() {
-                                let mut across = columns[window(ox, w)].iter();
-                                let first = *across.next().expect("a window has columns");
-                                *o = across.fold(first, |m, &v| larger(m, v));
-                            }
-                        }
+                        wide(
+                            #[inline(always)]
+                            || {
+                                for (oy, row) in out.chunks_exact_mut(ow).enumerate() {
+                                    let mut rows = window(oy, h).map(|y| &plane[y * w..][..w]);
+                                    columns
+                                        .copy_from_slice(rows.next().expect("a window has rows"));
+                                    for input in rows {
+                                        columns
+                                            .iter_mut()
+                                            .zip(input)
+                                            .for_each(|(m, &v)| *m = larger(*m, v));
+                                    }
+                                    for (ox, o) in row.iter_mut().enumerate() {
+                                        let mut across = columns[window(ox, w)].iter();
+                                        let first = *across.next().expect("a window has columns");
+                                        *o = across.fold(first, |m, &v| larger(m, v));
+                                    }
+                                }
+                            },
+                        )
                     },
                 );
             FloatTensor::<Flex>::from_data(TensorData::new(out, [b, c, oh, ow]))

@@ -152,9 +152,20 @@ fn host_f32(t: &FloatTensor<Flex>) -> std::borrow::Cow<'_, [f32]> {
     }
 }
 
+/// `kernel` compiled for the CPU's widest vectors (AVX-512, AVX2, else the baseline), chosen at
+/// run time. The closure must be `#[inline(always)]`, and so must every function or closure
+/// with a loop that it calls: only what is inlined into pulp's dispatch is compiled for those
+/// vectors, and anything the inliner may leave out is built for the baseline (SSE2).
+#[cfg(feature = "flex")]
+#[inline(always)]
+fn wide<R>(kernel: impl FnOnce() -> R) -> R {
+    pulp::Arch::new().dispatch(kernel)
+}
+
 /// The source index of index `p` of an axis of length `n` padded by one reflected element on
 /// each side.
 #[cfg(feature = "flex")]
+#[inline(always)]
 fn reflect_index(p: usize, n: usize) -> usize {
     match p {
         0 => 1,

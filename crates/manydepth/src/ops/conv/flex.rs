@@ -9,8 +9,9 @@ use gemm::{gemm, Parallelism};
 use rayon::prelude::*;
 
 use super::epilogue::Epilogue;
+use super::padding::{fold_reflection_f32, padded_input};
 use super::{composed_x_backward, Activation, Border, ConvBackend, ConvWindow};
-use crate::ops::{host_f32, reflect_index};
+use crate::ops::{host_f32, wide};
 
 /// Output pixels per matrix product. A block's patches (`c_in k^2` rows of this many values)
 /// stay in a core's cache, and a 2-core machine gets several blocks per image even at the
@@ -115,6 +116,8 @@ impl Layout {
                     let start = (s * y + ky) * self.width + s * x + kx;
                     if s == 1 {
                         dst[at..at + len].copy_from_slice(&src[start..start + len]);
+                    } else if s == 2 {
+                        every_other(&mut dst[at..at + len], &src[start..]);
                     } else {
                         for (d, v) in dst[at..at + len]
                             .iter_mut()
@@ -127,6 +130,21 @@ impl Layout {
             }
         }
     }
+}
+
+/// `dst[i] = src[2 i]`. Written over pairs, which the compiler turns into vector loads and
+/// shuffles: an iterator stepping by 2 compiles to one scalar load and store per value, which
+/// took 4% of a 640x192 prediction in the stride-2 layers' patches.
+#[inline(always)]
+fn every_other(dst: &mut [f32], src: &[f32]) {
+    let Some(last) = dst.len().checked_sub(1) else {
+        return;
+    };
+    // The last value alone: its pair's second element may lie past the end of `src`.
+    for (d, pair) in dst[..last].iter_mut().zip(src.chunks_exact(2)) {
+        *d = pair[0];
+    }
+    dst[last] = src[2 * last];
 }
 
 /// Output pixels `first..first + pixels` of each of `images` consecutive images from
@@ -222,8 +240,9 @@ thread_local! {
 }
 
 /// `f` on this thread's two scratch buffers at `lens` elements (contents unspecified), run
-/// compiled for the CPU's widest vectors. A block that the product's own threads start on
-/// this thread meanwhile finds the buffers taken and makes its own.
+/// compiled for the CPU's widest vectors: `f` must be an `#[inline(always)]` closure (see
+/// [`wide`]). A block that the product's own threads start on this thread
+/// meanwhile finds the buffers taken and makes its own.
 #[inline(always)]
 pub(super) fn with_scratch<R>(lens: [usize; 2], f: impl FnOnce([&mut [f32]; 2]) -> R) -> R {
     let mut buffers = SCRATCH.take();
@@ -233,7 +252,10 @@ pub(super) fn with_scratch<R>(lens: [usize; 2], f: impl FnOnce([&mut [f32]; 2]) 
         }
     }
     let [a, b] = &mut buffers;
-    let result = pulp::Arch::new().dispatch(|| f([&mut a[..lens[0]], &mut b[..lens[1]]]));
+    let result = wide(
+        #[inline(always)]
+        || f([&mut a[..lens[0]], &mut b[..lens[1]]]),
+    );
     SCRATCH.set(buffers);
     result
 }
@@ -263,48 +285,53 @@ fn correlate(input: &[f32], l: Layout, weight: &[f32], epilogue: Epilogue) -> Ve
         0
     };
     blocks.par_iter().for_each(|&block| {
-        with_scratch([rows * widest, staged], |[patch, staged]| {
-            let (n, columns) = (block.pixels, block.columns());
-            l.patches(input, block, patch);
-            let at = |image: usize, channel: usize| (image * c_out + channel) * plane + block.first;
-            // One image's block is written in place; whole images together go through
-            // `staged` (`[c_out, columns]`), then to each image's rows.
-            let (target, stride) = match block.images {
-                // SAFETY: the block's first pixel of its image's first channel is inside
-                // `out`.
-                1 => (unsafe { dst.at(at(block.image, 0)) }, plane),
-                _ => (staged.as_mut_ptr(), columns),
-            };
-            // SAFETY: an in-place block writes columns first..first + n of its image's c_out
-            // rows, which no other block writes; `staged` holds c_out x columns values; the
-            // weight is [c_out, rows] and the patch [rows, columns].
-            unsafe {
-                product(
-                    (c_out, columns, rows),
-                    (target, stride, 1),
-                    false,
-                    (weight.as_ptr(), rows, 1),
-                    (patch.as_ptr(), columns, 1),
-                    parallelism,
-                );
-            }
-            for j in 0..block.images {
-                for channel in 0..c_out {
-                    // SAFETY: the block's first pixel of one of its output rows lies
-                    // inside `out`.
-                    let row = unsafe { dst.at(at(block.image + j, channel)) };
-                    if block.images > 1 {
-                        let from = &staged[channel * columns + j * n..][..n];
-                        // SAFETY: this block's pixels of that row, which no other block
-                        // writes; written through the pointer, as they are not initialised.
-                        unsafe { std::ptr::copy_nonoverlapping(from.as_ptr(), row, n) };
-                    }
-                    // SAFETY: the same pixels, now written by the product or the copy.
-                    let values = unsafe { std::slice::from_raw_parts_mut(row, n) };
-                    epilogue.apply(values, channel, at(block.image + j, channel));
+        with_scratch(
+            [rows * widest, staged],
+            #[inline(always)]
+            |[patch, staged]| {
+                let (n, columns) = (block.pixels, block.columns());
+                l.patches(input, block, patch);
+                let at =
+                    |image: usize, channel: usize| (image * c_out + channel) * plane + block.first;
+                // One image's block is written in place; whole images together go through
+                // `staged` (`[c_out, columns]`), then to each image's rows.
+                let (target, stride) = match block.images {
+                    // SAFETY: the block's first pixel of its image's first channel is inside
+                    // `out`.
+                    1 => (unsafe { dst.at(at(block.image, 0)) }, plane),
+                    _ => (staged.as_mut_ptr(), columns),
+                };
+                // SAFETY: an in-place block writes columns first..first + n of its image's c_out
+                // rows, which no other block writes; `staged` holds c_out x columns values; the
+                // weight is [c_out, rows] and the patch [rows, columns].
+                unsafe {
+                    product(
+                        (c_out, columns, rows),
+                        (target, stride, 1),
+                        false,
+                        (weight.as_ptr(), rows, 1),
+                        (patch.as_ptr(), columns, 1),
+                        parallelism,
+                    );
                 }
-            }
-        })
+                for j in 0..block.images {
+                    for channel in 0..c_out {
+                        // SAFETY: the block's first pixel of one of its output rows lies
+                        // inside `out`.
+                        let row = unsafe { dst.at(at(block.image + j, channel)) };
+                        if block.images > 1 {
+                            let from = &staged[channel * columns + j * n..][..n];
+                            // SAFETY: this block's pixels of that row, which no other block
+                            // writes; written through the pointer, as they are not initialised.
+                            unsafe { std::ptr::copy_nonoverlapping(from.as_ptr(), row, n) };
+                        }
+                        // SAFETY: the same pixels, now written by the product or the copy.
+                        let values = unsafe { std::slice::from_raw_parts_mut(row, n) };
+                        epilogue.apply(values, channel, at(block.image + j, channel));
+                    }
+                }
+            },
+        )
     });
     // SAFETY: the blocks cover every output pixel of every image and channel.
     unsafe { out.set_len(len) };
@@ -331,7 +358,10 @@ fn weight_gradient(input: &[f32], l: Layout, grad: &[f32], c_out: usize) -> Vec<
         let mut gathered = Vec::new();
         for (i, &block) in group.iter().enumerate() {
             let (n, columns) = (block.pixels, block.columns());
-            l.patches(input, block, &mut patch);
+            wide(
+                #[inline(always)]
+                || l.patches(input, block, &mut patch),
+            );
             let at = |image: usize| image * c_out * plane + block.first;
             // The gradient of whole images together, gathered as `[c_out, columns]`.
             let (lhs, stride) = if block.images == 1 {
@@ -371,60 +401,6 @@ fn weight_gradient(input: &[f32], l: Layout, grad: &[f32], c_out: usize) -> Vec<
     sum
 }
 
-/// Every image of `x` (`[batch, channels, height, width]`) with `padding` pixels of
-/// `border` on each side.
-fn pad(x: &[f32], [batch, channels, h, w]: [usize; 4], padding: usize, border: Border) -> Vec<f32> {
-    let (hp, wp) = (h + 2 * padding, w + 2 * padding);
-    let mut padded = vec![0f32; batch * channels * hp * wp];
-    let planes = x
-        .par_chunks_exact(h * w)
-        .zip(padded.par_chunks_exact_mut(hp * wp));
-    planes.for_each(|(plane, out)| {
-        for py in 0..hp {
-            let dst = &mut out[py * wp..(py + 1) * wp];
-            let y = match border {
-                Border::Zero if py < padding || py >= h + padding => continue,
-                Border::Zero => py - padding,
-                Border::Reflect => reflect_index(py, h),
-            };
-            let row = &plane[y * w..(y + 1) * w];
-            dst[padding..padding + w].copy_from_slice(row);
-            if border == Border::Reflect {
-                dst[0] = row[1];
-                dst[w + 1] = row[w - 2];
-            }
-        }
-    });
-    padded
-}
-
-/// The gradient of [`pad`] by one reflected pixel: each padded plane's border added onto
-/// the pixels it copied.
-#[cfg_attr(not(feature = "train"), allow(dead_code))] // the backward pass: training only
-fn fold_reflection_f32(grad: &[f32], [batch, channels, h, w]: [usize; 4]) -> Vec<f32> {
-    let (hp, wp) = (h + 2, w + 2);
-    let mut folded = vec![0f32; batch * channels * h * w];
-    let planes = folded
-        .par_chunks_exact_mut(h * w)
-        .zip(grad.par_chunks_exact(hp * wp));
-    planes.for_each(|(dst, src)| {
-        // Rows 1..=h first (each the first to reach its row), then rows 0 and h + 1.
-        let rows = (1..=h).chain([0, h + 1]);
-        for py in rows {
-            let (y, row) = (reflect_index(py, h), &src[py * wp..(py + 1) * wp]);
-            let out = &mut dst[y * w..(y + 1) * w];
-            if (1..=h).contains(&py) {
-                out.copy_from_slice(&row[1..=w]);
-            } else {
-                out.iter_mut().zip(&row[1..=w]).for_each(|(o, v)| *o += v);
-            }
-            out[1] += row[0];
-            out[w - 2] += row[w + 1];
-        }
-    });
-    folded
-}
-
 /// Whether the patch kernels apply: f32 data, and sizes a reflected border can mirror.
 fn direct(x: &FloatTensor<Flex>, other: &FloatTensor<Flex>, window: ConvWindow) -> bool {
     let [_, _, h, w] = x.shape().dims::<4>();
@@ -435,21 +411,6 @@ fn direct(x: &FloatTensor<Flex>, other: &FloatTensor<Flex>, window: ConvWindow) 
 
 fn tensor(values: Vec<f32>, shape: [usize; 4]) -> FloatTensor<Flex> {
     FloatTensor::<Flex>::from_data(TensorData::new(values, shape))
-}
-
-/// `x` padded as `window` says, and its layout under a `kernel`-wide window.
-fn padded_input(x: &FloatTensor<Flex>, kernel: usize, window: ConvWindow) -> (Vec<f32>, Layout) {
-    let dims = x.shape().dims::<4>();
-    let p = window.padding;
-    let layout = Layout {
-        batch: dims[0],
-        channels: dims[1],
-        height: dims[2] + 2 * p,
-        width: dims[3] + 2 * p,
-        kernel,
-        stride: window.stride,
-    };
-    (pad(&host_f32(x), dims, p, window.border), layout)
 }
 
 /// [`ConvBackend::conv_affine`] and its residual variant on flex.
@@ -626,9 +587,14 @@ impl ConvBackend for Flex {
             .par_chunks_mut(1 << 14)
             .zip(output.par_chunks(1 << 14).zip(grad.par_chunks(1 << 14)))
             .for_each(|(dst, (y, g))| {
-                for ((d, y), g) in dst.iter_mut().zip(y).zip(g) {
-                    *d = g * activation.slope(*y);
-                }
+                wide(
+                    #[inline(always)]
+                    || {
+                        for ((d, y), g) in dst.iter_mut().zip(y).zip(g) {
+                            *d = g * activation.slope(*y);
+                        }
+                    },
+                )
             });
         FloatTensor::<Flex>::from_data(TensorData::new(values, shape))
     }

@@ -82,6 +82,7 @@ pub(crate) enum Activation {
 
 impl Activation {
     /// The derivative at the input whose activation is `output`.
+    #[inline(always)]
     #[cfg_attr(not(feature = "train"), allow(dead_code))] // the backward pass: training only
     fn slope(self, output: f32) -> f32 {
         match self {
@@ -460,6 +461,8 @@ impl ConvBackend for burn::backend::Cube {}
 mod epilogue;
 #[cfg(feature = "flex")]
 mod flex;
+#[cfg(feature = "flex")]
+mod padding;
 #[cfg(feature = "flex")]
 mod shifted;
 

@@ -51,50 +51,54 @@ pub(super) fn correlate(input: &[f32], l: Layout, weight: &[f32], epilogue: Epil
     let (dst, parallelism) = (Shared(out.as_mut_ptr()), parallelism_for(blocks.len()));
     blocks.par_iter().for_each(|&(image, first)| {
         let n = n_max.min(span - first);
-        with_scratch([c_out * n, 0], |[staged, _]| {
-            let base = image * l.image() + first;
-            for tap in 0..taps {
-                let shift = tap / k * width + tap % k;
-                // SAFETY: staged is [c_out, n], the product's [n, c_out] with unit row
-                // stride; the tap's weights are c_out rows of c_in; the window's last
-                // element, position first + n - 1 <= span - 1 of channel c_in - 1 shifted by
-                // at most (k - 1) * (width + 1), is its image's last element at most.
-                unsafe {
-                    product(
-                        (n, c_out, c_in),
-                        (staged.as_mut_ptr(), 1, n),
-                        tap > 0,
-                        (input.as_ptr().add(base + shift), 1, l.plane()),
-                        (by_tap.as_ptr().add(tap * c_out * c_in), 1, c_in),
-                        parallelism,
-                    );
+        with_scratch(
+            [c_out * n, 0],
+            #[inline(always)]
+            |[staged, _]| {
+                let base = image * l.image() + first;
+                for tap in 0..taps {
+                    let shift = tap / k * width + tap % k;
+                    // SAFETY: staged is [c_out, n], the product's [n, c_out] with unit row
+                    // stride; the tap's weights are c_out rows of c_in; the window's last
+                    // element, position first + n - 1 <= span - 1 of channel c_in - 1 shifted by
+                    // at most (k - 1) * (width + 1), is its image's last element at most.
+                    unsafe {
+                        product(
+                            (n, c_out, c_in),
+                            (staged.as_mut_ptr(), 1, n),
+                            tap > 0,
+                            (input.as_ptr().add(base + shift), 1, l.plane()),
+                            (by_tap.as_ptr().add(tap * c_out * c_in), 1, c_in),
+                            parallelism,
+                        );
+                    }
                 }
-            }
-            // The block's positions row by row: the output's columns of each padded row (a
-            // block may start or end among a row's dropped positions).
-            let last = first + n - 1;
-            for y in first / width..=last / width {
-                let x0 = first.saturating_sub(y * width);
-                let x1 = (last + 1 - y * width).min(ow);
-                if x0 >= x1 {
-                    continue;
+                // The block's positions row by row: the output's columns of each padded row (a
+                // block may start or end among a row's dropped positions).
+                let last = first + n - 1;
+                for y in first / width..=last / width {
+                    let x0 = first.saturating_sub(y * width);
+                    let x1 = (last + 1 - y * width).min(ow);
+                    if x0 >= x1 {
+                        continue;
+                    }
+                    let valid = x1 - x0;
+                    for channel in 0..c_out {
+                        let at = ((image * c_out + channel) * oh + y) * ow + x0;
+                        let from = &staged[channel * n + (y * width + x0 - first)..][..valid];
+                        // SAFETY: the output's pixels x0..x1 of row y of this channel, which no
+                        // other block writes; written through the pointer, as they are not
+                        // initialised.
+                        let values = unsafe {
+                            let row = dst.at(at);
+                            std::ptr::copy_nonoverlapping(from.as_ptr(), row, valid);
+                            std::slice::from_raw_parts_mut(row, valid)
+                        };
+                        epilogue.apply(values, channel, at);
+                    }
                 }
-                let valid = x1 - x0;
-                for channel in 0..c_out {
-                    let at = ((image * c_out + channel) * oh + y) * ow + x0;
-                    let from = &staged[channel * n + (y * width + x0 - first)..][..valid];
-                    // SAFETY: the output's pixels x0..x1 of row y of this channel, which no
-                    // other block writes; written through the pointer, as they are not
-                    // initialised.
-                    let values = unsafe {
-                        let row = dst.at(at);
-                        std::ptr::copy_nonoverlapping(from.as_ptr(), row, valid);
-                        std::slice::from_raw_parts_mut(row, valid)
-                    };
-                    epilogue.apply(values, channel, at);
-                }
-            }
-        })
+            },
+        )
     });
     // SAFETY: the blocks cover every position, so every output pixel of every channel.
     unsafe { out.set_len(len) };
