@@ -6,7 +6,7 @@ use std::path::PathBuf;
 use anyhow::{bail, Result};
 use manydepth::model::{DepthBinning, ResnetDepth};
 use manydepth::{DepthRange, DeviceSpec};
-use manydepth_train::step::StepConfig;
+use manydepth_train::step::{ConsistencyQuantity, StepConfig};
 use manydepth_train::trainer::options::{
     DataOptions, Dataset, EncoderInit, LoadWeights, ModelOptions, Network, RunOptions, Schedule,
     Split,
@@ -82,6 +82,10 @@ pub struct TrainFlags {
     /// No consistency mask: the reprojection loss everywhere.
     #[arg(long)]
     pub disable_motion_masking: bool,
+    /// What the student's consistency loss compares with the teacher's: depth (as published)
+    /// or disparity (every pixel's gradient of one size, the far ones no longer dominating).
+    #[arg(long, default_value_t = defaults().step.consistency_on, value_parser = one_of::<ConsistencyQuantity>())]
+    pub consistency_on: ConsistencyQuantity,
     /// Samples per step (split evenly over --devices; 1 to 1024).
     #[arg(long, default_value_t = defaults().schedule.batch_size, allow_negative_numbers = true, value_parser = count(1, 1024))]
     pub batch_size: usize,
@@ -310,6 +314,7 @@ impl TrainFlags {
             ssim: !self.no_ssim,
             motion_masking: !self.disable_motion_masking,
             matching_augmentation: !self.no_matching_augmentation,
+            consistency_on: self.consistency_on,
             ..StepConfig::default()
         })
     }

@@ -6,9 +6,9 @@ use anyhow::{bail, Result};
 use manydepth::model::ResnetDepth;
 use manydepth_cli::memory;
 use manydepth_cli::values::WeightsInit;
-use manydepth_cli::values::{count, number, number32};
+use manydepth_cli::values::{count, number, number32, one_of};
 use manydepth_cli::DeviceArgs;
-use manydepth_train::step::{PoseSource, StepConfig, Supervision};
+use manydepth_train::step::{ConsistencyQuantity, PoseSource, StepConfig, Supervision};
 use manydepth_train::trainer::checkpoint::last_checkpoint;
 use manydepth_train::trainer::options::{
     DataOptions, Dataset, EncoderInit, ModelOptions, RunOptions, Schedule, Split,
@@ -108,6 +108,10 @@ pub struct ExperimentOptions {
     /// see motions of many pixels at full resolution as a few.
     #[arg(long)]
     pub v1_multiscale: bool,
+    /// What the student's consistency loss compares with the teacher's
+    /// (`train --consistency-on`).
+    #[arg(long, default_value_t = ConsistencyQuantity::Depth, value_parser = one_of::<ConsistencyQuantity>())]
+    pub consistency_on: ConsistencyQuantity,
     /// Keep training runs that go off track (their headline abs_rel more than
     /// --off-track-margin above the untrained networks', or the top third predicted nearer
     /// than the bottom) instead of stopping them there; a run an earlier invocation stopped
@@ -170,6 +174,9 @@ pub struct Recipe {
     /// The controls' factor on true metres (gt-pose's translations, gt-depth's depths).
     #[serde(default = "tenth")]
     pub gt_pose_scale: f64,
+    /// What the student's consistency loss compares with the teacher's.
+    #[serde(default)]
+    pub consistency_on: ConsistencyQuantity,
 }
 
 fn tenth() -> f64 {
@@ -217,6 +224,9 @@ impl std::fmt::Display for Recipe {
         }
         if let Some(scale) = self.pose_lr_scale {
             write!(f, ", the pose network at {scale}x the rate")?;
+        }
+        if self.consistency_on != ConsistencyQuantity::Depth {
+            write!(f, ", consistency loss on {}", self.consistency_on)?;
         }
         Ok(())
     }
@@ -287,6 +297,7 @@ impl ExperimentOptions {
             pose_warmup_steps: self.pose_warmup_steps,
             pose_lr_scale: self.pose_lr_scale,
             gt_pose_scale: self.gt_pose_scale,
+            consistency_on: self.consistency_on,
         }
     }
 
@@ -315,6 +326,7 @@ impl ExperimentOptions {
             step: StepConfig {
                 motion_masking: variant != Variant::NoMotionMasking,
                 v1_multiscale: self.v1_multiscale,
+                consistency_on: self.consistency_on,
                 poses: match variant {
                     Variant::GtPose => PoseSource::GroundTruth {
                         translation_scale: self.gt_pose_scale,

@@ -8,6 +8,7 @@ use std::path::Path;
 use anyhow::{Context, Result};
 
 use manydepth_cli::values::WeightsInit;
+use manydepth_train::step::ConsistencyQuantity;
 
 use super::report::Stat;
 use super::Recipe;
@@ -76,6 +77,7 @@ fn parse_recipe(header: &str) -> Option<Recipe> {
         pose_warmup_steps: None,
         pose_lr_scale: None,
         gt_pose_scale: 0.0,
+        consistency_on: ConsistencyQuantity::Depth,
     })
 }
 
@@ -197,6 +199,7 @@ mod tests {
                 pose_warmup_steps: None,
                 pose_lr_scale: None,
                 gt_pose_scale: 0.0,
+                consistency_on: ConsistencyQuantity::Depth,
             }
         );
         assert_eq!(parse_recipe("published code on x: 990 train"), None);

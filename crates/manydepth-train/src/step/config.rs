@@ -1,6 +1,8 @@
 //! What one step computes and how: the published trainer's loss options, and the two controls
 //! (true poses, true depth) that replace a part of the self-supervision.
 
+use burn::tensor::Tensor;
+
 use crate::data::batch::{TruthNeeds, SCALES};
 use crate::error::{Error, Result};
 use manydepth::geometry::DepthRange;
@@ -35,12 +37,50 @@ pub struct StepConfig {
     pub motion_masking: bool,
     /// Mask out augmented samples from the student's reprojection loss.
     pub matching_augmentation: bool,
+    /// What the student's consistency loss compares with the teacher's (depth, as published).
+    #[serde(default)]
+    pub consistency_on: ConsistencyQuantity,
     /// Where the poses come from (the pose network, as published).
     #[serde(default)]
     pub poses: PoseSource,
     /// What the networks learn from (photometric reprojection, as published).
     #[serde(default)]
     pub supervision: Supervision,
+}
+
+/// The quantity in which the student's consistency loss takes the L1 gap to the teacher.
+#[derive(
+    Debug,
+    Clone,
+    Copy,
+    Default,
+    PartialEq,
+    serde::Serialize,
+    serde::Deserialize,
+    strum::EnumString,
+    strum::Display,
+    strum::VariantNames,
+)]
+#[serde(rename_all = "lowercase")]
+#[strum(serialize_all = "lowercase")]
+pub enum ConsistencyQuantity {
+    /// Depth (as published). Through the sigmoid, a pixel's gradient grows with the square of
+    /// its depth, so far pixels (the sky, with the cost volume's range reaching 100) dominate.
+    #[default]
+    Depth,
+    /// Disparity, one over depth: every pixel's gradient through the sigmoid is of one size,
+    /// as the photometric loss's is.
+    Disparity,
+}
+
+impl ConsistencyQuantity {
+    /// `depth` as this quantity.
+    pub fn of(self, depth: Tensor<4>) -> Tensor<4> {
+        match self {
+            ConsistencyQuantity::Depth => depth,
+            ConsistencyQuantity::Disparity => depth.recip(),
+        }
+    }
 }
 
 /// Where a step's poses come from.
@@ -101,6 +141,7 @@ impl Default for StepConfig {
             ssim: true,
             motion_masking: true,
             matching_augmentation: true,
+            consistency_on: ConsistencyQuantity::Depth,
             poses: PoseSource::Network,
             supervision: Supervision::Photometric,
         }
@@ -197,5 +238,30 @@ impl StepConfig {
                 Supervision::GroundTruthDepth | Supervision::PoseByTrueDepth { .. }
             ),
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use manydepth::to_vec;
+
+    #[test]
+    fn the_consistency_quantity_is_depth_or_its_inverse() {
+        let device = manydepth::DeviceSpec::Cpu.open().unwrap();
+        let depth = Tensor::<4>::from_floats([[[[0.5f32, 4.0]]]], &device);
+        assert_eq!(
+            to_vec(ConsistencyQuantity::Depth.of(depth.clone())),
+            [0.5, 4.0]
+        );
+        assert_eq!(
+            to_vec(ConsistencyQuantity::Disparity.of(depth)),
+            [2.0, 0.25]
+        );
+        assert_eq!("disparity".parse(), Ok(ConsistencyQuantity::Disparity));
+        assert_eq!(
+            StepConfig::default().consistency_on,
+            ConsistencyQuantity::Depth
+        );
     }
 }

@@ -155,7 +155,8 @@ impl TrainModels {
                         opts,
                     );
                     let elsewhere = mask.clone().neg().add_scalar(1.0);
-                    let gap = (rec.depth[i].clone() - mono_depth[i].clone().detach()).abs();
+                    let quantity = |d: &Tensor<4>| opts.consistency_on.of(d.clone());
+                    let gap = (quantity(&rec.depth[i]) - quantity(&mono_depth[i]).detach()).abs();
                     (mask, Some((gap * elsewhere).mean()))
                 }
             };

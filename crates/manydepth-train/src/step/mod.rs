@@ -24,7 +24,7 @@ mod losses;
 mod poses;
 
 use crate::loss::matching_mask;
-pub use config::{PoseSource, StepConfig, Supervision};
+pub use config::{ConsistencyQuantity, PoseSource, StepConfig, Supervision};
 use losses::Masking;
 pub use losses::{Losses, ScaleLosses};
 
