@@ -110,7 +110,7 @@ pub struct ExperimentOptions {
     pub v1_multiscale: bool,
     /// What the student's consistency loss compares with the teacher's
     /// (`train --consistency-on`).
-    #[arg(long, default_value_t = ConsistencyQuantity::Depth, value_parser = one_of::<ConsistencyQuantity>())]
+    #[arg(long, default_value_t = StepConfig::default().consistency_on, value_parser = one_of::<ConsistencyQuantity>())]
     pub consistency_on: ConsistencyQuantity,
     /// Keep training runs that go off track (their headline abs_rel more than
     /// --off-track-margin above the untrained networks', or the top third predicted nearer
