@@ -86,6 +86,12 @@ pub struct TrainFlags {
     /// or disparity (every pixel's gradient of one size, the far ones no longer dominating).
     #[arg(long, default_value_t = defaults().step.consistency_on, value_parser = one_of::<ConsistencyQuantity>())]
     pub consistency_on: ConsistencyQuantity,
+    /// The pose network's translations times this, in the reprojection and the cost volume
+    /// (not published: 1 by default). With the published x0.01 the untrained network's
+    /// translations are far shorter than the depths it can predict call for; the models written
+    /// keep the published decoder, the factor folded into its last convolution.
+    #[arg(long, default_value_t = defaults().step.pose_translation_scale, allow_negative_numbers = true, value_parser = number(0.0, 1e6, true))]
+    pub pose_translation_scale: f64,
     /// Samples per step (split evenly over --devices; 1 to 1024).
     #[arg(long, default_value_t = defaults().schedule.batch_size, allow_negative_numbers = true, value_parser = count(1, 1024))]
     pub batch_size: usize,
@@ -315,6 +321,7 @@ impl TrainFlags {
             motion_masking: !self.disable_motion_masking,
             matching_augmentation: !self.no_matching_augmentation,
             consistency_on: self.consistency_on,
+            pose_translation_scale: self.pose_translation_scale,
             ..StepConfig::default()
         })
     }

@@ -355,7 +355,10 @@ pub fn prepare(opts: &ExperimentOptions, device: &Device) -> Result<Prepared> {
             let options = opts.train_options(Variant::Manydepth, seed, opts.steps);
             let (models, bins) = initial_models(&options, &device.clone().autodiff())?;
             // The baseline that training is compared with, as a model folder.
-            let model = models.to_model(options.model_config(bins))?;
+            let model = models.to_model(
+                options.model_config(bins),
+                options.step.pose_translation_scale,
+            )?;
             save_folder_atomically(&dir, |tmp| Ok(model.save(tmp)?))?;
         }
     }

@@ -104,6 +104,9 @@ pub struct ExperimentOptions {
     /// The pose network learns at N times the learning rate (`train --pose-lr-scale`).
     #[arg(long, allow_negative_numbers = true, value_parser = number(0.0, 1e6, true))]
     pub pose_lr_scale: Option<f64>,
+    /// The pose network's translations times this (`train --pose-translation-scale`).
+    #[arg(long, allow_negative_numbers = true, value_parser = number(0.0, 1e6, true))]
+    pub pose_translation_scale: Option<f64>,
     /// Every loss at its scale's own resolution (`train --v1-multiscale`): the coarse scales
     /// see motions of many pixels at full resolution as a few.
     #[arg(long)]
@@ -171,6 +174,9 @@ pub struct Recipe {
     /// The pose network's learning rate as a multiple of the rate, where it differs.
     #[serde(default)]
     pub pose_lr_scale: Option<f64>,
+    /// The factor on the pose network's translations, where there is one.
+    #[serde(default)]
+    pub pose_translation_scale: Option<f64>,
     /// The controls' factor on true metres (gt-pose's translations, gt-depth's depths).
     #[serde(default = "tenth")]
     pub gt_pose_scale: f64,
@@ -224,6 +230,9 @@ impl std::fmt::Display for Recipe {
         }
         if let Some(scale) = self.pose_lr_scale {
             write!(f, ", the pose network at {scale}x the rate")?;
+        }
+        if let Some(scale) = self.pose_translation_scale {
+            write!(f, ", pose translations x{scale}")?;
         }
         if self.consistency_on != ConsistencyQuantity::Depth {
             write!(f, ", consistency loss on {}", self.consistency_on)?;
@@ -296,6 +305,7 @@ impl ExperimentOptions {
             v1_multiscale: self.v1_multiscale,
             pose_warmup_steps: self.pose_warmup_steps,
             pose_lr_scale: self.pose_lr_scale,
+            pose_translation_scale: self.pose_translation_scale,
             gt_pose_scale: self.gt_pose_scale,
             consistency_on: self.consistency_on,
         }
@@ -327,6 +337,9 @@ impl ExperimentOptions {
                 motion_masking: variant != Variant::NoMotionMasking,
                 v1_multiscale: self.v1_multiscale,
                 consistency_on: self.consistency_on,
+                pose_translation_scale: self
+                    .pose_translation_scale
+                    .unwrap_or(defaults.step.pose_translation_scale),
                 poses: match variant {
                     Variant::GtPose => PoseSource::GroundTruth {
                         translation_scale: self.gt_pose_scale,

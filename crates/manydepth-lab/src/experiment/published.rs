@@ -76,6 +76,7 @@ fn parse_recipe(header: &str) -> Option<Recipe> {
         v1_multiscale: false,
         pose_warmup_steps: None,
         pose_lr_scale: None,
+        pose_translation_scale: None,
         gt_pose_scale: 0.0,
         consistency_on: ConsistencyQuantity::Depth,
     })
@@ -198,6 +199,7 @@ mod tests {
                 v1_multiscale: false,
                 pose_warmup_steps: None,
                 pose_lr_scale: None,
+                pose_translation_scale: None,
                 gt_pose_scale: 0.0,
                 consistency_on: ConsistencyQuantity::Depth,
             }

@@ -43,9 +43,20 @@ pub struct StepConfig {
     /// Where the poses come from (the pose network, as published).
     #[serde(default)]
     pub poses: PoseSource,
+    /// The pose network's translations are multiplied by this wherever the step uses them (1,
+    /// as published, whose decoder ends in x0.01). Its output is linear in its last
+    /// convolution, so the models written keep the published decoder, the factor folded in
+    /// ([`PoseDecoder::with_translation_scaled`](manydepth::model::PoseDecoder::with_translation_scaled)).
+    #[serde(default = "unscaled")]
+    pub pose_translation_scale: f64,
     /// What the networks learn from (photometric reprojection, as published).
     #[serde(default)]
     pub supervision: Supervision,
+}
+
+/// `pose_translation_scale`'s default, for configurations written before it existed.
+fn unscaled() -> f64 {
+    1.0
 }
 
 /// The quantity in which the student's consistency loss takes the L1 gap to the teacher.
@@ -143,6 +154,7 @@ impl Default for StepConfig {
             matching_augmentation: true,
             consistency_on: ConsistencyQuantity::Depth,
             poses: PoseSource::Network,
+            pose_translation_scale: 1.0,
             supervision: Supervision::Photometric,
         }
     }
@@ -215,6 +227,13 @@ impl StepConfig {
                     format!("the true depths' scale must be above 0 (got {depth_scale})"),
                 ));
             }
+        }
+        let scale = self.pose_translation_scale;
+        if !(scale.is_finite() && scale > 0.0) {
+            return Err(Error::option(
+                "step.pose_translation_scale",
+                format!("must be finite and above 0 (got {scale})"),
+            ));
         }
         if let PoseSource::GroundTruth { translation_scale } = self.poses {
             if !(translation_scale.is_finite() && translation_scale > 0.0) {

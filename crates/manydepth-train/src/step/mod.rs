@@ -72,15 +72,24 @@ impl TrainModels {
     }
 
     /// The networks as the model `infer` and `eval` use (no autodiff), with the cost volume's
-    /// learned range in `config` (which must be the one the networks were built with).
-    pub fn to_model(&self, config: ModelConfig) -> manydepth::Result<ManyDepth> {
+    /// learned range in `config` (which must be the one the networks were built with) and the
+    /// step's `pose_translation_scale` folded into the pose decoder.
+    pub fn to_model(
+        &self,
+        config: ModelConfig,
+        pose_translation_scale: f64,
+    ) -> manydepth::Result<ManyDepth> {
         let encoder = self.encoder.valid();
         let device = encoder.devices().into_iter().next().unwrap_or_default();
         ManyDepth::from_parts(ModelParts {
             config,
             encoder,
             depth: self.depth.valid(),
-            pose: Some(self.pose.valid()),
+            pose: Some(
+                self.pose
+                    .valid()
+                    .with_translation_scaled(pose_translation_scale),
+            ),
             mono: Some(self.mono.valid()),
             device,
         })

@@ -5,7 +5,7 @@ use std::collections::BTreeMap;
 
 use burn::tensor::{Tensor, TensorData};
 use manydepth::geometry::chain_poses;
-use manydepth::model::pose_matrix;
+use manydepth::model::{pose_matrix, PoseOutput};
 
 use super::{PoseSource, StepConfig, StepContext, TrainModels};
 use crate::data::batch::Batch;
@@ -23,9 +23,9 @@ impl TrainModels {
             .iter()
             .map(|&f| {
                 let out = if f < 0 {
-                    self.pose.forward(aug(f), aug(0))
+                    self.pose_output(aug(f), aug(0), ctx.config)
                 } else {
-                    self.pose.forward(aug(0), aug(f))
+                    self.pose_output(aug(0), aug(f), ctx.config)
                 };
                 let pose = pose_matrix(&out, f < 0);
                 let pose = if ctx.train_teacher_and_pose {
@@ -36,6 +36,19 @@ impl TrainModels {
                 (f, pose)
             })
             .collect()
+    }
+
+    /// The pose network's output for `cat[first, second]`, its translations times the step's
+    /// `pose_translation_scale`.
+    fn pose_output(&self, first: Tensor<4>, second: Tensor<4>, opts: &StepConfig) -> PoseOutput {
+        let out = self.pose.forward(first, second);
+        if opts.pose_translation_scale == 1.0 {
+            return out;
+        }
+        PoseOutput {
+            translation: out.translation.mul_scalar(opts.pose_translation_scale),
+            ..out
+        }
     }
 
     /// The poses the cost volume matches with, without gradients, chained 0 -> -1 -> -2; zero
@@ -83,13 +96,13 @@ impl TrainModels {
             .map(|&f| {
                 (
                     f,
-                    pose_matrix(&self.pose.forward(aug(f - 1), aug(f)), false),
+                    pose_matrix(&self.pose_output(aug(f - 1), aug(f), opts), false),
                 )
             })
             .collect();
         let past: Vec<i32> = opts.lookup_ids.iter().copied().filter(|&f| f < 0).collect();
         // Each past frame's link maps the frame after it into it.
-        let link = |f: i32| pose_matrix(&self.pose.forward(aug(f), aug(f + 1)), true);
+        let link = |f: i32| pose_matrix(&self.pose_output(aug(f), aug(f + 1), opts), true);
         if let Some(&first) = past.first() {
             let chained = chain_poses(link(first), past[1..].iter().map(|&f| link(f)));
             poses.extend(past.iter().copied().zip(chained));

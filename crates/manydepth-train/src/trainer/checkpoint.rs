@@ -155,17 +155,19 @@ pub fn save_folder_atomically(dir: &Path, fill: impl FnOnce(&Path) -> Result<()>
     std::fs::rename(&tmp, dir).at(dir)
 }
 
-/// Saves `weights_{epoch}`: the inference model, the exact training state and the optimiser.
+/// Saves `weights_{epoch}`: the inference model (the pose decoder with the step's translation
+/// scale folded in), the exact training state and the optimiser.
 pub fn save_checkpoint(
     models: &TrainModels,
     config: ModelConfig,
+    pose_translation_scale: f64,
     optim: &ModuleOptimizer,
     state: &TrainState,
     models_dir: &Path,
 ) -> Result<PathBuf> {
     let dir = models_dir.join(format!("weights_{}", state.epoch));
     save_folder_atomically(&dir, |tmp| {
-        models.to_model(config)?.save(tmp)?;
+        models.to_model(config, pose_translation_scale)?.save(tmp)?;
         std::fs::create_dir_all(tmp.join("resume")).at(tmp)?;
         let mut store = BurnpackStore::from_file(tmp.join(RESUME_MODELS));
         models

@@ -61,7 +61,9 @@ pub fn initial_models(opts: &TrainOptions, device: &Device) -> Result<(TrainMode
                 }
                 Network::Pose => {
                     let f = file(folder, Network::Pose)?;
-                    m.pose.decoder = load_network(m.pose.decoder.clone(), &f, Network::Pose)?;
+                    // A saved decoder is the published one: back to this run's parametrisation.
+                    m.pose.decoder = load_network(m.pose.decoder.clone(), &f, Network::Pose)?
+                        .with_translation_scaled(1.0 / opts.step.pose_translation_scale);
                 }
                 Network::MonoEncoder => {
                     let f = file(folder, Network::MonoEncoder)?;

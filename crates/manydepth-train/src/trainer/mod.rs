@@ -654,7 +654,6 @@ impl Trainer {
         ))
     }
 
-    /// Saves `weights_{epoch}`.
     /// Saves `weights_{epoch}`, with the options this invocation runs with.
     fn save_checkpoint(&mut self) -> Result<PathBuf> {
         let config = self.options.model_config(self.state.trackers);
@@ -662,6 +661,7 @@ impl Trainer {
         save_checkpoint(
             in_place(&self.models),
             config,
+            self.options.step.pose_translation_scale,
             &self.optim,
             &self.state,
             &self.models_dir(),

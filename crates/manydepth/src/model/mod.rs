@@ -173,6 +173,15 @@ impl PoseNet {
         let features = self.encoder.forward(Tensor::cat(vec![first, second], 1));
         self.decoder.forward(features[4].clone())
     }
+
+    /// The same network with its translations multiplied by `factor`
+    /// ([`PoseDecoder::with_translation_scaled`]).
+    pub fn with_translation_scaled(self, factor: f64) -> Self {
+        Self {
+            decoder: self.decoder.with_translation_scaled(factor),
+            ..self
+        }
+    }
 }
 
 /// cam_T_cam from the first predicted frame of a pose output (inverted for a frame before the

@@ -3,7 +3,7 @@
 use burn::module::Module;
 use burn::nn::conv::Conv2d;
 use burn::tensor::activation::relu;
-use burn::tensor::{Device, Tensor};
+use burn::tensor::{Device, Tensor, TensorData};
 
 use super::resnet::conv;
 
@@ -69,5 +69,84 @@ impl PoseDecoder {
             axisangle: out.clone().narrow(3, 0, 3),
             translation: out.narrow(3, 3, 3),
         }
+    }
+
+    /// The same decoder with every translation it predicts multiplied by `factor`, rotations
+    /// unchanged: folded into the last convolution's translation rows (weights and bias), since
+    /// the spatial mean and the x0.01 after it are linear. A trainer that scales the
+    /// translations saves this, so that what it writes is the published decoder.
+    pub fn with_translation_scaled(mut self, factor: f64) -> Self {
+        let last = self.net.pop().expect("the decoder has four convolutions");
+        let rows = last.weight.dims()[0];
+        let device = last.weight.device();
+        // Each predicted pose is six rows: axis-angle, then translation.
+        let per_row: Vec<f32> = (0..rows)
+            .map(|r| if r % 6 < 3 { 1.0 } else { factor as f32 })
+            .collect();
+        let per_row = Tensor::<1>::from_data(TensorData::new(per_row, [rows]), &device);
+        let column = per_row.clone().reshape([rows, 1, 1, 1]);
+        let weight = last.weight.map(|w| {
+            let trained = w.is_require_grad();
+            leaf(w * column, trained)
+        });
+        let bias = last.bias.map(|bias| {
+            bias.map(|b| {
+                let trained = b.is_require_grad();
+                leaf(b * per_row, trained)
+            })
+        });
+        self.net.push(Conv2d {
+            weight,
+            bias,
+            ..last
+        });
+        self
+    }
+}
+
+/// `scaled` as a parameter value of its own: trainable where the value it replaces was.
+fn leaf<const D: usize>(scaled: Tensor<D>, trained: bool) -> Tensor<D> {
+    let scaled = scaled.detach();
+    if trained {
+        scaled.require_grad()
+    } else {
+        scaled
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use burn::tensor::Distribution;
+
+    #[test]
+    fn a_translation_scale_folded_into_the_decoder_scales_its_translations_alone() {
+        let device = crate::DeviceSpec::Cpu.open().expect("the CPU");
+        let decoder = PoseDecoderConfig {
+            encoder_channels: 8,
+            frames: 2,
+        }
+        .init(&device);
+        let features = Tensor::<4>::random([2, 8, 3, 5], Distribution::Normal(0.0, 1.0), &device);
+        let plain = decoder.forward(features.clone());
+        let scaled = decoder
+            .clone()
+            .with_translation_scaled(5.0)
+            .forward(features.clone());
+        let close = |a: Tensor<4>, b: Tensor<4>| {
+            let gap: f32 = (a - b.clone()).abs().max().into_scalar();
+            let size: f32 = b.abs().max().into_scalar();
+            assert!(gap <= 1e-5 * size, "gap {gap} at size {size}");
+        };
+        close(scaled.axisangle, plain.axisangle.clone());
+        close(
+            scaled.translation,
+            plain.translation.clone().mul_scalar(5.0),
+        );
+        let back = decoder
+            .with_translation_scaled(5.0)
+            .with_translation_scaled(0.2)
+            .forward(features);
+        close(back.translation, plain.translation);
     }
 }
