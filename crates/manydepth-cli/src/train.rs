@@ -87,9 +87,9 @@ pub struct TrainFlags {
     #[arg(long, default_value_t = defaults().step.consistency_on, value_parser = one_of::<ConsistencyQuantity>())]
     pub consistency_on: ConsistencyQuantity,
     /// The pose network's translations times this, in the reprojection and the cost volume
-    /// (not published: 1 by default). With the published x0.01 the untrained network's
-    /// translations are far shorter than the depths it can predict call for; the models written
-    /// keep the published decoder, the factor folded into its last convolution.
+    /// (not published: 1 by default). With the published x0.01 a network trained from scratch
+    /// starts with translations far too short for the depths it can predict; the models
+    /// written keep the published decoder, the factor folded into its last convolution.
     #[arg(long, default_value_t = defaults().step.pose_translation_scale, allow_negative_numbers = true, value_parser = number(0.0, 1e6, true))]
     pub pose_translation_scale: f64,
     /// Samples per step (split evenly over --devices; 1 to 1024).

@@ -76,6 +76,9 @@ impl PoseDecoder {
     /// the spatial mean and the x0.01 after it are linear. A trainer that scales the
     /// translations saves this, so that what it writes is the published decoder.
     pub fn with_translation_scaled(mut self, factor: f64) -> Self {
+        if factor == 1.0 {
+            return self;
+        }
         let last = self.net.pop().expect("the decoder has four convolutions");
         let rows = last.weight.dims()[0];
         let device = last.weight.device();
@@ -148,5 +151,23 @@ mod tests {
             .with_translation_scaled(0.2)
             .forward(features);
         close(back.translation, plain.translation);
+    }
+
+    #[test]
+    fn a_folded_decoder_keeps_its_parameters_trainable_under_their_ids() {
+        let device = crate::DeviceSpec::Cpu.open().expect("the CPU").autodiff();
+        let decoder = PoseDecoderConfig {
+            encoder_channels: 8,
+            frames: 2,
+        }
+        .init(&device);
+        let last = |d: &PoseDecoder| d.net.last().cloned().expect("four convolutions");
+        let before = last(&decoder);
+        let after = last(&decoder.with_translation_scaled(5.0));
+        assert_eq!(after.weight.id, before.weight.id);
+        assert!(after.weight.val().is_require_grad());
+        let bias = after.bias.expect("the last convolution has a bias");
+        assert_eq!(bias.id, before.bias.expect("a bias").id);
+        assert!(bias.val().is_require_grad());
     }
 }
