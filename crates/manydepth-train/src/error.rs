@@ -114,6 +114,18 @@ impl Error {
     }
 }
 
+/// The rule for a factor option: finite and above 0.
+pub(crate) fn factor_above_zero(field: &str, value: f64) -> Result<()> {
+    if value.is_finite() && value > 0.0 {
+        Ok(())
+    } else {
+        Err(Error::option(
+            field,
+            format!("must be finite and above 0 (got {value})"),
+        ))
+    }
+}
+
 /// Attaches the path to an I/O error.
 pub(crate) trait IoContext<T> {
     /// The error as [`Error::Io`] on `path`.

@@ -4,7 +4,7 @@
 use burn::tensor::Tensor;
 
 use crate::data::batch::{TruthNeeds, SCALES};
-use crate::error::{Error, Result};
+use crate::error::{factor_above_zero, Error, Result};
 use manydepth::geometry::DepthRange;
 use manydepth::model::DepthBinning;
 
@@ -228,13 +228,7 @@ impl StepConfig {
                 ));
             }
         }
-        let scale = self.pose_translation_scale;
-        if !(scale.is_finite() && scale > 0.0) {
-            return Err(Error::option(
-                "step.pose_translation_scale",
-                format!("must be finite and above 0 (got {scale})"),
-            ));
-        }
+        factor_above_zero("step.pose_translation_scale", self.pose_translation_scale)?;
         if let PoseSource::GroundTruth { translation_scale } = self.poses {
             if !(translation_scale.is_finite() && translation_scale > 0.0) {
                 return Err(Error::option(

@@ -11,7 +11,7 @@ use manydepth::model::ResnetDepth;
 use manydepth::{DepthRange, ModelConfig};
 
 pub use crate::data::source::{DataOptions, Dataset, Split};
-use crate::error::{Change, Error, Result};
+use crate::error::{factor_above_zero, Change, Error, Result};
 use crate::step::StepConfig;
 
 pub use manydepth::checkpoint::Network;
@@ -277,12 +277,7 @@ impl Schedule {
             ("schedule.clip_grad_norm", self.clip_grad_norm),
         ];
         for (field, value) in factors {
-            if let Some(v) = value.filter(|v| !(v.is_finite() && *v > 0.0)) {
-                return Err(Error::option(
-                    field,
-                    format!("must be finite and above 0 (got {v})"),
-                ));
-            }
+            value.map_or(Ok(()), |v| factor_above_zero(field, v))?;
         }
         let lr = self.learning_rate;
         if !(lr.is_finite() && lr >= 0.0) {
